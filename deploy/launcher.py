@@ -1,0 +1,294 @@
+"""`swarm up`: start router, world, Q service and robots as separate OS processes, show progress,
+stop them all, and write summary.json.
+
+All children share one process group of their own (not the launcher's, so Ctrl-C reaches only
+the launcher, which then stops them in order); a final SIGKILL of that group leaves nothing
+behind, and each child also dies with the launcher (PR_SET_PDEATHSIG).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+
+from rich.console import Console
+
+from swarm.cli import scenario_from_args, stop_condition
+from swarm.config import Scenario
+from swarm.protocol import Episode, Keys, ProtocolError, QStats, decode
+from swarm.runtime import Inbox, write_json
+from swarm.transport import DEFAULT_ENDPOINT, ZenohArgs, open_session
+
+STOP_TIMEOUT_S = 15.0
+"""How long a process may take to exit after SIGTERM before it is killed."""
+WINDOW = 50
+"""Episodes in the moving window of the progress rates."""
+
+console = Console(stderr=True, highlight=False)
+
+
+def _die_with_parent() -> None:
+    """Runs in the child before exec: die if the launcher dies."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    log: Path
+    proc: subprocess.Popen | None = None
+    stopped_by_us: bool = False
+    killed: bool = False
+
+
+@dataclass
+class Progress:
+    """What the terminal shows, fed by the world's episode messages and the Q service's stats."""
+
+    episodes: int = 0
+    outcomes: deque = field(default_factory=lambda: deque(maxlen=WINDOW))
+    q_applied: int = 0
+    q_rate: float = 0.0
+    _last_q: tuple[float, int] | None = None
+
+    def on_episode(self, e: Episode) -> None:
+        self.episodes += 1
+        n = max(1, e.reached + e.collisions + e.timeouts + e.failed)
+        self.outcomes.append((e.reached / n, e.collisions / n))
+
+    def on_qstats(self, q: QStats) -> None:
+        now = time.monotonic()
+        if self._last_q is not None and now > self._last_q[0]:
+            self.q_rate = (q.updates_applied - self._last_q[1]) / (now - self._last_q[0])
+        self._last_q = (now, q.updates_applied)
+        self.q_applied = q.updates_applied
+
+    def line(self, total: int) -> str:
+        succ = sum(s for s, _ in self.outcomes) / len(self.outcomes) if self.outcomes else 0.0
+        coll = sum(c for _, c in self.outcomes) / len(self.outcomes) if self.outcomes else 0.0
+        of = f"/{total}" if total else ""
+        return (
+            f"episodes {self.episodes}{of}  success {succ:6.1%}  collisions {coll:6.1%} "
+            f"(last {len(self.outcomes)})  Q updates {self.q_applied} ({self.q_rate:,.0f}/s)"
+        )
+
+
+def default_run_dir(scenario: Scenario) -> Path:
+    stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+    return Path("runs") / f"{scenario.name}-{scenario.clock.mode}-{stamp}"
+
+
+def commands(ns: argparse.Namespace, scenario: Scenario, run_dir: Path, endpoint: str) -> list[Child]:
+    common = ["--swarm", ns.swarm, "--connect", endpoint, "--mode", ns.zenoh_mode]
+    world = ["world", str(ns.scenario), "--run-dir", str(run_dir), *common]
+    for flag, value in (("--robots", ns.robots), ("--clock", ns.clock), ("--seed", ns.seed), ("--ticks", ns.ticks), ("--episodes", ns.episodes)):
+        if value is not None:
+            world += [flag, str(value)]
+    specs = [
+        ("router", ["router", "--swarm", ns.swarm, "--listen", endpoint]),
+        ("world", world),
+        ("qserver", ["qserver", "--run-dir", str(run_dir), *common]),
+        *((f"robot-{i}", ["robot", str(i), "--run-dir", str(run_dir), *common]) for i in range(scenario.n_robots)),
+    ]
+    return [Child(name, argv, run_dir / f"{name}.out") for name, argv in specs]
+
+
+class Launcher:
+    def __init__(self, children: list[Child]) -> None:
+        self.children = children
+        self.inbox = Inbox()
+        self.group: int | None = None
+
+    def start(self, child: Child) -> None:
+        out = child.log.open("wb")
+        child.proc = subprocess.Popen(
+            [sys.executable, "-m", "swarm", *child.argv],
+            stdin=subprocess.DEVNULL,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            process_group=0 if self.group is None else self.group,
+            preexec_fn=_die_with_parent,
+        )
+        out.close()
+        if self.group is None:
+            self.group = child.proc.pid
+        threading.Thread(target=self._watch, args=(child,), daemon=True).start()
+
+    def _watch(self, child: Child) -> None:
+        assert child.proc is not None
+        child.proc.wait()
+        self.inbox.put("exit", child)
+
+    def stop(self, names: list[str]) -> None:
+        """SIGTERM these children, then wait for them; SIGKILL any that outlives the timeout."""
+        chosen = [c for c in self.children if c.name in names and c.proc is not None and c.proc.poll() is None]
+        for c in chosen:
+            c.stopped_by_us = True
+            c.proc.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + STOP_TIMEOUT_S
+        for c in chosen:
+            try:
+                c.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                console.print(f"[red]{c.name} did not stop within {STOP_TIMEOUT_S:g} s: killed[/red]")
+                c.killed = True
+                c.proc.kill()
+                c.proc.wait()
+
+    def kill_group(self) -> None:
+        if self.group is not None:
+            try:
+                os.killpg(self.group, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+
+
+def up(ns: argparse.Namespace) -> int:
+    scenario = scenario_from_args(ns)
+    ticks, episodes = stop_condition(ns, scenario)
+    run_dir = ns.run_dir or default_run_dir(scenario)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_json(run_dir / "scenario.json", scenario.to_dict())
+    endpoint = ns.listen or DEFAULT_ENDPOINT
+    children = commands(ns, scenario, run_dir, endpoint)
+    console.print(f"[bold]swarm {ns.swarm!r}: {scenario.name}, {scenario.n_robots} robots, {scenario.clock.mode}[/bold] -> {run_dir}")
+    console.print("processes (run each in its own terminal to launch by hand):")
+    for c in children:
+        console.print("  swarm " + shlex.join(c.argv), markup=False)
+    launcher = Launcher(children)
+    failed: list[str] = []
+    interrupted = False
+    try:
+        launcher.start(children[0])
+        z = ZenohArgs("client", (endpoint,), ())
+        with open_session(z) as session:
+            for c in children[1:]:
+                launcher.start(c)
+            interrupted = watch(launcher, session, Keys(ns.swarm), ticks, episodes, ns.quiet, failed)
+            # Robots first, so their last updates reach the Q service and get acknowledged.
+            launcher.stop(["world"])
+            launcher.stop([c.name for c in children if c.name.startswith("robot-")])
+            launcher.stop(["qserver"])
+        launcher.stop(["router"])
+    except KeyboardInterrupt:
+        interrupted = True
+        launcher.stop(["world"])
+        launcher.stop([c.name for c in children[1:]])
+        launcher.stop(["router"])
+    finally:
+        launcher.kill_group()
+    for c in children:
+        code = c.proc.returncode if c.proc is not None else None
+        if c.killed or (code not in (0, None) and c.name not in failed):
+            failed.append(c.name)
+    summary = write_summary(run_dir, scenario, children)
+    report(summary, failed, run_dir)
+    if interrupted:
+        return 130
+    return 1 if failed else 0
+
+
+def watch(launcher: Launcher, session, keys: Keys, ticks: int, episodes: int, quiet: bool, failed: list[str]) -> bool:
+    """Show progress until the world finishes; True if interrupted. Records early deaths in `failed`."""
+    progress = Progress()
+    inbox = launcher.inbox
+    subs = [
+        session.declare_subscriber(keys.episode, inbox.handler("episode")),
+        session.declare_subscriber(keys.qstats, inbox.handler("qstats")),
+    ]
+    total = episodes or 0
+    next_print = time.monotonic() + (0.5 if console.is_terminal else 5.0)
+    try:
+        while True:
+            item = inbox.get(max(0.0, next_print - time.monotonic()))
+            if item is not None:
+                tag, payload = item
+                if tag == "exit":
+                    if payload.name == "world":
+                        if payload.proc.returncode != 0:
+                            failed.append("world")
+                        break
+                    if not payload.stopped_by_us:
+                        console.print(f"[red]{payload.name} exited unexpectedly with code {payload.proc.returncode}; see {payload.log}[/red]")
+                        failed.append(payload.name)
+                        if payload.name in ("router", "qserver"):
+                            break
+                elif tag in ("episode", "qstats"):
+                    try:
+                        msg = decode(payload.payload.to_bytes(), Episode if tag == "episode" else QStats)
+                    except ProtocolError:
+                        continue
+                    progress.on_episode(msg) if tag == "episode" else progress.on_qstats(msg)
+            if not quiet and time.monotonic() >= next_print:
+                end = "\r" if console.is_terminal else "\n"
+                console.file.write(progress.line(total) + end)
+                console.file.flush()
+                next_print = time.monotonic() + (0.5 if console.is_terminal else 5.0)
+    except KeyboardInterrupt:
+        return True
+    finally:
+        for s in subs:
+            s.undeclare()
+        if not quiet:
+            console.file.write(progress.line(total) + "\n")
+    return False
+
+
+def _read(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+
+
+def write_summary(run_dir: Path, scenario: Scenario, children: list[Child]) -> dict:
+    world, q = _read(run_dir / "world.json"), _read(run_dir / "qserver.json")
+    pids = {c.name: c.proc.pid if c.proc else None for c in children}
+    codes = {c.name: c.proc.returncode if c.proc else None for c in children}
+    robots = {}
+    for i in range(scenario.n_robots):
+        r = _read(run_dir / f"robot-{i}.json")
+        robots[str(i)] = {"pid": pids.get(f"robot-{i}"), "exit_code": codes.get(f"robot-{i}"), **{k: v for k, v in r.items() if k != "pid"}}
+    summary = {
+        "scenario": scenario.name,
+        "mode": scenario.clock.mode,
+        "seed": scenario.seed,
+        "n_robots": scenario.n_robots,
+        "world": {"pid": pids["world"], "exit_code": codes["world"], **{k: v for k, v in world.items() if k != "pid"}},
+        "qserver": {"pid": pids["qserver"], "exit_code": codes["qserver"], **{k: v for k, v in q.items() if k not in ("pid", "robots")}},
+        "robots": robots,
+        "router": {"pid": pids["router"], "exit_code": codes["router"]},
+    }
+    write_json(run_dir / "summary.json", summary)
+    return summary
+
+
+def report(summary: dict, failed: list[str], run_dir: Path) -> None:
+    w, q, robots = summary["world"], summary["qserver"], summary["robots"].values()
+    sent = sum(r.get("updates_sent", 0) for r in robots)
+    reached = sum(r.get("reached", 0) for r in robots)
+    coll = sum(r.get("collisions", 0) for r in robots)
+    console.print(
+        f"ticks {w.get('ticks')}, episodes {w.get('episodes')}, late commands {w.get('late_commands')}; "
+        f"robots reached {reached}, collided {coll}; updates sent {sent}, applied {q.get('updates_applied')}, "
+        f"Q version {q.get('version')}"
+    )
+    if failed:
+        console.print(f"[red]failed: {', '.join(failed)} (logs in {run_dir})[/red]")
+    console.print(f"summary: {run_dir / 'summary.json'}")

@@ -1,0 +1,232 @@
+"""Merging robots' update batches into the table(s): exactly once per (robot, seq), counted.
+
+Pure: no zenoh. `QService` applies batches; `LockstepMerger` decides when, so that in lockstep
+the updates of tick t are merged together in robot-id order before robots act at t+1.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from swarm.config import Scenario
+from swarm.encoders import make_encoder
+from swarm.protocol import LOCKSTEP_NONE, SHARED_TABLE, Delta, Table, Update
+from swarm.qlearning import N_ACTIONS, check_transition, q_update
+
+
+class SeqTracker:
+    """Which sequence numbers of one robot were applied: a contiguous watermark plus the gaps above it."""
+
+    def __init__(self, watermark: int = 0) -> None:
+        self.watermark = watermark
+        self.above: set[int] = set()
+
+    def seen(self, seq: int) -> bool:
+        return seq <= self.watermark or seq in self.above
+
+    def add(self, seq: int) -> None:
+        self.above.add(seq)
+        while self.watermark + 1 in self.above:
+            self.watermark += 1
+            self.above.discard(self.watermark)
+
+
+@dataclass
+class RobotCounters:
+    """Per-robot accounting; transitions, not batches, except `batches`."""
+
+    batches: int = 0
+    updates_received: int = 0
+    updates_applied: int = 0
+    duplicates: int = 0
+    rejected: int = 0
+    staleness: dict[int, int] = field(default_factory=lambda: defaultdict(int))
+    """Histogram: table version at apply minus the version the robot acted on -> transitions."""
+
+
+class QService:
+    """The score base: one Q-table shared by all robots, or one per robot (`independent`).
+
+    Applies the Q-learning update itself, batch by batch, in the order it is given them.
+    Values are in reward units; versions count applied batches per table.
+    """
+
+    def __init__(self, scenario: Scenario) -> None:
+        self.scenario = scenario
+        self.n_states = make_encoder(scenario).n_states
+        self.independent = scenario.learning.sharing == "independent"
+        lrn = scenario.learning
+        self.alpha, self.gamma = lrn.alpha, lrn.gamma
+        self.reward_bounds = (
+            min(lrn.reward_collision, lrn.reward_away, lrn.reward_reached, 0.0),
+            max(lrn.reward_collision, lrn.reward_away, lrn.reward_reached, 0.0),
+        )
+        ids = range(scenario.n_robots) if self.independent else [SHARED_TABLE]
+        self.tables = {t: np.zeros((self.n_states, N_ACTIONS)) for t in ids}
+        self.versions = dict.fromkeys(ids, 0)
+        self.seqs: dict[int, SeqTracker] = {}
+        self.robots: dict[int, RobotCounters] = defaultdict(RobotCounters)
+        self.rejected_messages = 0
+        self.merged_tick = LOCKSTEP_NONE
+        self._changed: dict[int, set[tuple[int, int]]] = {t: set() for t in ids}
+        self._published = dict(self.versions)
+
+    def restore(
+        self,
+        tables: dict[int, np.ndarray],
+        versions: dict[int, int],
+        watermarks: dict[int, int],
+        above: list[tuple[int, int]],
+    ) -> None:
+        """Start from saved tables (and, when resuming the same run, what each robot had applied)."""
+        for tid, values in tables.items():
+            self.tables[tid][:] = values
+            self.versions[tid] = versions[tid]
+        self._published = dict(self.versions)
+        self.seqs = {r: SeqTracker(m) for r, m in watermarks.items()}
+        for r, seq in above:
+            self.seqs[r].above.add(seq)
+
+    def table_of(self, robot: int) -> int:
+        return robot if self.independent else SHARED_TABLE
+
+    def check(self, upd: Update) -> str | None:
+        """Why this batch is refused as a whole, or None."""
+        if not 0 <= upd.robot < self.scenario.n_robots:
+            return f"robot id {upd.robot} outside [0, {self.scenario.n_robots})"
+        if upd.seq < 0 or (upd.seq == 0) != (not upd.transitions):
+            return f"sequence number {upd.seq} with {len(upd.transitions)} transitions"
+        for t in upd.transitions:
+            why = check_transition(t, self.n_states, self.reward_bounds)
+            if why:
+                return why
+        return None
+
+    def apply(self, upd: Update) -> str | None:
+        """Apply one batch exactly once; returns why it was refused (or None). Counts everything."""
+        why = self.check(upd)
+        if why:
+            self.rejected_messages += 1
+            if 0 <= upd.robot < self.scenario.n_robots:
+                self.robots[upd.robot].rejected += len(upd.transitions)
+            return why
+        if upd.seq == 0:
+            return None  # an empty lockstep marker: nothing to apply
+        c = self.robots[upd.robot]
+        n = len(upd.transitions)
+        c.batches += 1
+        c.updates_received += n
+        tracker = self.seqs.setdefault(upd.robot, SeqTracker())
+        if tracker.seen(upd.seq):
+            c.duplicates += n
+            return None
+        tracker.add(upd.seq)
+        tid = self.table_of(upd.robot)
+        table, changed = self.tables[tid], self._changed[tid]
+        for t in upd.transitions:
+            q_update(table, t, self.alpha, self.gamma)
+            changed.add((t[0], t[1]))
+        self.versions[tid] += 1
+        c.updates_applied += n
+        c.staleness[max(0, self.versions[tid] - 1 - upd.version)] += n
+        return None
+
+    def acks(self, robots: Iterable[int] | None = None) -> tuple[tuple[int, int], ...]:
+        ids = sorted(self.seqs) if robots is None else sorted(r for r in robots if r in self.seqs)
+        return tuple((r, self.seqs[r].watermark) for r in ids)
+
+    def take_deltas(self) -> list[Delta]:
+        """The changes since the last call, one delta per table (empty ones too, in lockstep)."""
+        out = []
+        for tid, changed in self._changed.items():
+            table = self.tables[tid]
+            entries = tuple((s, a, float(table[s, a])) for s, a in sorted(changed))
+            robots = None if tid == SHARED_TABLE else [tid]
+            out.append(Delta(tid, self._published[tid], self.versions[tid], self.merged_tick, entries, self.acks(robots)))
+            self._published[tid] = self.versions[tid]
+            changed.clear()
+        return out
+
+    def snapshot(self, tid: int) -> Table:
+        table = self.tables[tid]
+        robots = None if tid == SHARED_TABLE else [tid]
+        return Table(tid, self.versions[tid], self.merged_tick, self.n_states, N_ACTIONS, table.astype("<f8").tobytes(), self.acks(robots))
+
+    def totals(self) -> dict[str, int]:
+        return {
+            "updates_received": sum(c.updates_received for c in self.robots.values()),
+            "updates_applied": sum(c.updates_applied for c in self.robots.values()),
+            "duplicates": sum(c.duplicates for c in self.robots.values()),
+            "rejected": self.rejected_messages,
+            "version": sum(self.versions.values()),
+            "nonzero_entries": int(sum(np.count_nonzero(t) for t in self.tables.values())),
+        }
+
+
+class LockstepMerger:
+    """Holds each tick's batches until every robot the world served at that tick has sent its own.
+
+    Then merges them in robot-id order (deterministic), or when the deadline passes. Batches of
+    ticks already merged (late) are applied at once.
+    """
+
+    def __init__(self, service: QService, timeout_s: float) -> None:
+        self.service = service
+        self.timeout_s = timeout_s
+        self.expected: dict[int, set[int]] = {}
+        self.deadline: dict[int, float] = {}
+        self.pending: dict[int, dict[int, list[Update]]] = defaultdict(lambda: defaultdict(list))
+        self.next_tick: int | None = None
+        self.late_batches = 0
+        self.incomplete_ticks = 0
+
+    def on_tick(self, tick: int, robots: Iterable[int], now: float) -> None:
+        if self.next_tick is None:
+            self.next_tick = tick
+        for missing in range(self.next_tick, tick):  # a lost Tick: merge what came, without waiting
+            self.expected.setdefault(missing, set())
+            self.deadline.setdefault(missing, now)
+        if tick >= self.next_tick:
+            self.expected[tick] = set(robots)
+            self.deadline[tick] = now + self.timeout_s
+
+    def on_update(self, upd: Update) -> str | None:
+        if self.next_tick is None or upd.tick < self.next_tick:
+            self.late_batches += self.next_tick is not None
+            return self.service.apply(upd)
+        why = self.service.check(upd)
+        if why:
+            return self.service.apply(upd)  # counts the rejection
+        self.pending[upd.tick][upd.robot].append(upd)
+        return None
+
+    def on_robot_lost(self, robot: int) -> None:
+        for robots in self.expected.values():
+            robots.discard(robot)
+
+    def merge_ready(self, now: float) -> list[int]:
+        """Merge every tick that is complete or overdue, in tick order; returns the ticks merged."""
+        merged = []
+        while self.next_tick is not None and self.next_tick in self.expected:
+            t = self.next_tick
+            batches = self.pending.get(t, {})
+            complete = self.expected[t] <= set(batches)
+            if not complete and now < self.deadline[t]:
+                break
+            self.incomplete_ticks += not complete
+            for robot in sorted(batches):
+                for upd in batches[robot]:
+                    self.service.apply(upd)
+            self.pending.pop(t, None)
+            del self.expected[t], self.deadline[t]
+            self.service.merged_tick = t
+            self.next_tick = t + 1
+            merged.append(t)
+        return merged
+
+    def next_deadline(self) -> float | None:
+        return self.deadline.get(self.next_tick) if self.next_tick is not None else None

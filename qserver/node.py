@@ -1,0 +1,197 @@
+"""The Q service process: wires qserver.merge to zenoh, publishes deltas, serves and saves the table."""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import time
+from pathlib import Path
+
+import zenoh
+
+from qserver import store
+from qserver.merge import LockstepMerger, QService
+from swarm.config import Scenario
+from swarm.log import Rejections
+from swarm.protocol import Keys, ProtocolError, QStats, Tick, Update, decode, encode
+from swarm.runtime import STOP, Inbox, fetch_scenario, liveliness_put, write_json
+from swarm.transport import ZenohArgs, open_session
+
+log = logging.getLogger("qserver")
+STATS_PERIOD_S = 1.0
+
+
+class QNode:
+    """Merges updates in arrival order (realtime) or per tick in robot-id order (lockstep)."""
+
+    def __init__(self, scenario: Scenario, session: zenoh.Session, keys: Keys, checkpoint: Path | None) -> None:
+        self.scenario = scenario
+        self.session = session
+        self.keys = keys
+        self.checkpoint = checkpoint
+        self.service = QService(scenario)
+        self.lockstep = scenario.clock.mode == "lockstep"
+        self.merger = LockstepMerger(self.service, scenario.clock.merge_timeout_s) if self.lockstep else None
+        self.inbox = Inbox()
+        self.rejections = Rejections(log)
+        self.stopping = False
+        self.pub_delta = {
+            tid: session.declare_publisher(keys.delta(tid), congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+            for tid in self.service.tables
+        }
+        self.pub_stats = session.declare_publisher(keys.qstats)
+        self._decls = [
+            session.declare_subscriber(keys.update("*"), self.inbox.handler("update")),
+            session.declare_subscriber(keys.tick, self.inbox.handler("tick")),
+            session.declare_queryable(f"{keys.root}/q/table/*", self.inbox.handler("query")),
+            session.liveliness().declare_subscriber(keys.alive("robot", "*"), self.inbox.handler("robot"), history=True),
+        ]
+        self.token = None
+
+    def start(self) -> None:
+        """Announce the service only once the table is loaded, so robots pull the right one."""
+        self.token = self.session.liveliness().declare_token(self.keys.alive("qserver"))
+
+    def close(self) -> None:
+        for d in self._decls:
+            d.undeclare()
+        if self.token is not None:
+            self.token.undeclare()
+
+    def handle(self, item: tuple[str, object] | None) -> None:
+        if item is None:
+            return
+        tag, payload = item
+        if tag == STOP:
+            self.stopping = True
+        elif tag == "update":
+            self._on_update(payload)
+        elif tag == "tick" and self.merger is not None:
+            try:
+                tick = decode(payload.payload.to_bytes(), Tick)
+            except ProtocolError as exc:
+                self.rejections(str(payload.key_expr), str(exc))
+                return
+            self.merger.on_tick(tick.tick, tick.robots, time.monotonic())
+        elif tag == "query":
+            self._answer(payload)
+        elif tag == "robot" and not liveliness_put(payload) and self.merger is not None:
+            robot = self.keys.robot_of(str(payload.key_expr))
+            if robot is not None:
+                self.merger.on_robot_lost(robot)
+
+    def _on_update(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        try:
+            upd = decode(sample.payload.to_bytes(), Update)
+            if upd.robot != self.keys.robot_of(key):
+                raise ProtocolError(f"update of robot {upd.robot} on the key of another")
+        except ProtocolError as exc:
+            self.service.rejected_messages += 1
+            self.rejections(key, str(exc))
+            return
+        why = self.merger.on_update(upd) if self.merger is not None else self.service.apply(upd)
+        if why:
+            self.rejections(key, why)
+
+    def _answer(self, query: zenoh.Query) -> None:
+        chunk = str(query.key_expr).rsplit("/", 1)[-1]
+        tid = -1 if chunk == "shared" else int(chunk) if chunk.isdigit() else None
+        if tid in self.service.tables:
+            query.reply(self.keys.table(tid), encode(self.service.snapshot(tid)))
+        else:
+            query.reply_err(f"no table {chunk!r}: this service holds {sorted(self.service.tables)}".encode())
+        query.drop()
+
+    def publish_deltas(self) -> None:
+        for delta in self.service.take_deltas():
+            self.pub_delta[delta.table].put(encode(delta))
+
+    def publish_stats(self) -> None:
+        t = self.service.totals()
+        self.pub_stats.put(encode(QStats(t["updates_received"], t["updates_applied"], t["duplicates"], t["rejected"], t["version"])))
+
+    def save(self) -> None:
+        if self.checkpoint is not None:
+            store.save(self.service, self.checkpoint)
+
+    def run(self) -> None:
+        lrn = self.scenario.learning
+        now = time.monotonic()
+        next_delta = now + 1.0 / lrn.publish_hz
+        next_stats = now + STATS_PERIOD_S
+        next_save = now + lrn.checkpoint_s
+        while not self.stopping:
+            wake = min(next_stats, next_save, next_delta if self.merger is None else math.inf)
+            if self.merger is not None and (d := self.merger.next_deadline()) is not None:
+                wake = min(wake, d)
+            self.handle(self.inbox.get(wake - time.monotonic()))
+            now = time.monotonic()
+            if self.merger is not None:
+                if self.merger.merge_ready(now):
+                    self.publish_deltas()
+            elif now >= next_delta:
+                self.publish_deltas()
+                next_delta = now + 1.0 / lrn.publish_hz
+            if now >= next_stats:
+                self.publish_stats()
+                next_stats = now + STATS_PERIOD_S
+            if now >= next_save:
+                self.save()
+                next_save = now + lrn.checkpoint_s
+
+    def finish(self) -> None:
+        """Merge what is still pending, publish it (robots wait for their acks), save."""
+        if self.merger is not None:
+            self.merger.merge_ready(float("inf"))
+        self.publish_deltas()
+        self.publish_stats()
+        self.save()
+
+    def summary(self) -> dict:
+        t = self.service.totals()
+        robots = {
+            str(r): {
+                "updates_received": c.updates_received,
+                "updates_applied": c.updates_applied,
+                "duplicates": c.duplicates,
+                "rejected": c.rejected,
+                "staleness": {str(k): v for k, v in sorted(c.staleness.items())},
+            }
+            for r, c in sorted(self.service.robots.items())
+        }
+        extra = {}
+        if self.merger is not None:
+            extra = {"late_batches": self.merger.late_batches, "incomplete_ticks": self.merger.incomplete_ticks}
+        return {"pid": os.getpid(), **t, **extra, "rejected_by_sender": dict(self.rejections.count), "robots": robots}
+
+
+def main(z: ZenohArgs, swarm: str, run_dir: Path | None, table: Path | None, scenario: Scenario | None, wait_s: float) -> int:
+    keys = Keys(swarm)
+    with open_session(z) as session:
+        if scenario is None:
+            scenario = fetch_scenario(session, keys, wait_s, log)
+        return _serve(scenario, session, keys, run_dir, table)
+
+
+def _serve(scenario: Scenario, session: zenoh.Session, keys: Keys, run_dir: Path | None, table: Path | None) -> int:
+    checkpoint = run_dir / "qtable.npz" if run_dir is not None else None
+    node = QNode(scenario, session, keys, checkpoint)
+    node.inbox.stop_on_signals()
+    try:
+        if checkpoint is not None and checkpoint.exists():
+            store.load(node.service, checkpoint, resume=True)
+            log.info("resumed from %s (version %d)", checkpoint, node.service.totals()["version"])
+        elif table is not None:
+            store.load(node.service, table, resume=False)
+            log.info("starting from table %s", table)
+        node.start()
+        log.info("serving %s table(s) of %d states", scenario.learning.sharing, node.service.n_states)
+        node.run()
+        node.finish()
+    finally:
+        node.close()
+        if run_dir is not None:
+            write_json(run_dir / "qserver.json", node.summary())
+    return 0

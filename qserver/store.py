@@ -1,0 +1,66 @@
+"""Checkpoints of the score base: atomic replace on save, refuse a damaged file on load."""
+
+from __future__ import annotations
+
+import json
+import os
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from qserver.merge import QService
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that cannot be used; the message names the file and the reason."""
+
+
+def save(service: QService, path: Path) -> None:
+    """Write to a temporary file, fsync, then rename over `path`: a crash leaves the old or the new."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    ids = sorted(service.tables)
+    robots = sorted(service.seqs)
+    meta = {"scenario": service.scenario.name, "encoder": service.scenario.learning.encoder, "sharing": service.scenario.learning.sharing}
+    with tmp.open("wb") as f:
+        np.savez(
+            f,
+            ids=np.array(ids, dtype=np.int64),
+            values=np.stack([service.tables[t] for t in ids]),
+            versions=np.array([service.versions[t] for t in ids], dtype=np.int64),
+            seq_robots=np.array(robots, dtype=np.int64),
+            seq_marks=np.array([service.seqs[r].watermark for r in robots], dtype=np.int64),
+            seq_above=np.array([(r, q) for r in robots for q in sorted(service.seqs[r].above)], dtype=np.int64).reshape(-1, 2),
+            meta=np.array(json.dumps(meta)),
+        )
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def load(service: QService, path: Path, resume: bool) -> None:
+    """Restore tables and versions into `service` (whose shape must match); with `resume` (the same
+    run restarting) also the robots' sequence watermarks, so resent batches are not applied twice."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            ids, values, versions = z["ids"], z["values"], z["versions"]
+            robots, marks, above = z["seq_robots"], z["seq_marks"], z["seq_above"]
+    except FileNotFoundError:
+        raise
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as exc:
+        raise CheckpointError(f"{path}: damaged or not a Q-table checkpoint ({type(exc).__name__}: {exc}); refusing to start") from None
+    want = sorted(service.tables)
+    if sorted(ids.tolist()) != want:
+        raise CheckpointError(f"{path}: holds tables {ids.tolist()}, the scenario needs {want} ({service.scenario.learning.sharing})")
+    shape = next(iter(service.tables.values())).shape
+    if values.shape[1:] != shape:
+        raise CheckpointError(f"{path}: tables of shape {values.shape[1:]}, the encoder needs {shape}")
+    if not np.all(np.isfinite(values)):
+        raise CheckpointError(f"{path}: holds non-finite values; refusing to start")
+    service.restore(
+        {t: values[i] for i, t in enumerate(ids.tolist())},
+        {t: int(versions[i]) for i, t in enumerate(ids.tolist())},
+        dict(zip(robots.tolist(), marks.tolist(), strict=True)) if resume else {},
+        [tuple(p) for p in above.tolist()] if resume else [],
+    )

@@ -1,0 +1,170 @@
+"""The robot's learner: rewards, epsilon-greedy Q-learning on a replica, and the four actions.
+
+Pure: no zenoh. The adapter in robots/node.py feeds it observations and table deltas.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from swarm.config import Scenario
+from swarm.encoders import Encoder, make_encoder
+from swarm.protocol import NO_ACTION, Action, Cmd, Delta, Motion, Obs, Status, Table, Transition
+from swarm.qlearning import N_ACTIONS, greedy, q_update
+
+
+def wrap_angle(a: float) -> float:
+    """Angle in [-pi, pi]."""
+    return math.remainder(a, math.tau)
+
+
+@dataclass
+class RobotStats:
+    """What a robot counts about itself (written to the run directory on exit)."""
+
+    ticks: int = 0
+    episodes: int = 0
+    reached: int = 0
+    collisions: int = 0
+    timeouts: int = 0
+    updates_sent: int = 0
+    reward_sum: float = 0.0
+    explored: int = 0
+    deltas_applied: int = 0
+    table_pulls: int = 0
+    stale_acts: int = 0
+    rejected: int = 0
+    outcomes: list[str] = field(default_factory=list)
+
+
+class Learner:
+    """One robot's controller: picks one of the paper's actions per tick and learns from rewards.
+
+    Models a disc robot with unicycle actuators (speed in m/s, turn rate in rad/s). The episode
+    of the robot ends (terminated) when it reaches its target or collides, or is truncated
+    (timeout) by the world; terminal transitions do not bootstrap, truncated ones do.
+    """
+
+    def __init__(self, scenario: Scenario, robot: int, rng: np.random.Generator) -> None:
+        self.scenario = scenario
+        self.robot = robot
+        self.rng = rng
+        self.encoder: Encoder = make_encoder(scenario)
+        self.replica = np.zeros((self.encoder.n_states, N_ACTIONS))
+        self.version = 0
+        """Server version the replica reflects (the last delta or table applied)."""
+        self.merged_tick = -1
+        """Lockstep: the last tick the Q service had merged in what the replica holds."""
+        self.stats = RobotStats()
+        self._prev: tuple[int, int, int, float] | None = None  # episode, state, action, distance
+        lrn = scenario.learning
+        self.reward_bounds = (
+            min(lrn.reward_collision, lrn.reward_away, lrn.reward_reached, 0.0),
+            max(lrn.reward_collision, lrn.reward_away, lrn.reward_reached, 0.0),
+        )
+
+    # --- the table replica ------------------------------------------------------------------
+
+    def apply_delta(self, delta: Delta) -> bool:
+        """Overwrite the entries the server changed; False if a version was missed (pull the table)."""
+        if delta.version <= self.version:
+            return True
+        if delta.base_version != self.version:
+            return False
+        for s, a, value in delta.entries:
+            if 0 <= s < self.replica.shape[0] and 0 <= a < N_ACTIONS:
+                self.replica[s, a] = value
+        self.version = delta.version
+        self.merged_tick = max(self.merged_tick, delta.tick)
+        self.stats.deltas_applied += 1
+        return True
+
+    def load_table(self, table: Table) -> None:
+        values = np.frombuffer(table.values, dtype="<f8")
+        if table.n_states != self.replica.shape[0] or table.n_actions != N_ACTIONS or values.size != self.replica.size:
+            raise ValueError(
+                f"table of {table.n_states} x {table.n_actions} does not fit the encoder's "
+                f"{self.replica.shape[0]} x {N_ACTIONS}"
+            )
+        if not np.all(np.isfinite(values)):
+            raise ValueError("table holds non-finite values")
+        self.replica[:] = values.reshape(self.replica.shape)
+        self.version = table.version
+        self.merged_tick = max(self.merged_tick, table.tick)
+        self.stats.table_pulls += 1
+
+    # --- one tick ---------------------------------------------------------------------------
+
+    def reward(self, status: Status, distance: float, prev_distance: float) -> float:
+        lrn = self.scenario.learning
+        if status is Status.COLLISION:
+            return lrn.reward_collision
+        if status is Status.REACHED:
+            return lrn.reward_reached
+        return lrn.reward_away if distance > prev_distance else 0.0
+
+    def step(self, obs: Obs, neighbours: Mapping[int, Motion]) -> tuple[Cmd, Transition | None]:
+        """Learn from the last action's outcome and choose the next one.
+
+        Returns the command for this tick and the transition to send to the Q service (None on
+        the first tick of an episode).
+        """
+        status = Status(obs.status)
+        state = self.encoder.encode(obs, neighbours)
+        distance = math.hypot(obs.goal_x - obs.x, obs.goal_y - obs.y)
+        prev = self._prev if self._prev is not None and self._prev[0] == obs.episode else None
+        if prev is None:
+            self.stats.episodes += 1
+        self.stats.ticks += 1
+        transition: Transition | None = None
+        if prev is not None:
+            _, s0, a0, d0 = prev
+            r = self.reward(status, distance, d0)
+            terminal = status in (Status.REACHED, Status.COLLISION)
+            transition = (s0, a0, r, state, terminal)
+            self.stats.reward_sum += r
+            if self.scenario.learning.local_updates:
+                q_update(self.replica, transition, self.scenario.learning.alpha, self.scenario.learning.gamma)
+        if status.finished:
+            self._count_outcome(status)
+            self._prev = None
+            return Cmd(self.robot, obs.tick, NO_ACTION, 0.0, 0.0), transition
+        action = self.choose(state)
+        self._prev = (obs.episode, state, action, distance)
+        speed, turn = self.motion(obs, Action(action))
+        return Cmd(self.robot, obs.tick, action, speed, turn), transition
+
+    def _count_outcome(self, status: Status) -> None:
+        name = {Status.REACHED: "reached", Status.COLLISION: "collision", Status.TIMEOUT: "timeout"}.get(status, "failed")
+        self.stats.outcomes.append(name)
+        if status is Status.REACHED:
+            self.stats.reached += 1
+        elif status is Status.COLLISION:
+            self.stats.collisions += 1
+        elif status is Status.TIMEOUT:
+            self.stats.timeouts += 1
+
+    def choose(self, state: int) -> int:
+        """Epsilon-greedy; always draws twice so the random stream does not depend on the table."""
+        explore = self.rng.random() < self.scenario.learning.epsilon
+        random_action = int(self.rng.integers(N_ACTIONS))
+        if explore:
+            self.stats.explored += 1
+            return random_action
+        return greedy(self.replica[state])
+
+    def motion(self, obs: Obs, action: Action) -> tuple[float, float]:
+        """The unicycle command (speed m/s, turn rate rad/s) that carries out `action` for one tick."""
+        cfg = self.scenario.robot
+        if action in (Action.TURN_L, Action.TURN_R):
+            rate = math.radians(cfg.turn_rate_deg_s)
+            return cfg.max_speed * cfg.turn_speed_factor, rate if action is Action.TURN_L else -rate
+        bearing = wrap_angle(math.atan2(obs.goal_y - obs.y, obs.goal_x - obs.x) - obs.heading)
+        max_rate = math.radians(cfg.max_turn_rate_deg_s)
+        turn = max(-max_rate, min(max_rate, bearing / self.scenario.clock.tick_s))
+        speed = cfg.max_speed * (1.0 if action is Action.IGNORE else cfg.follow_speed_factor)
+        return speed, turn

@@ -1,0 +1,334 @@
+"""The robot process: wires robots.learner.Learner to its observation, its IR links and the Q service."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import os
+import time
+from collections import OrderedDict
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from swarm.config import Scenario
+from swarm.log import Rejections
+from swarm.protocol import (
+    SHARED_TABLE,
+    Delta,
+    Keys,
+    Motion,
+    Obs,
+    ProtocolError,
+    Table,
+    Update,
+    decode,
+    encode,
+)
+from swarm.runtime import STOP, Inbox, fetch_scenario, liveliness_put, write_json
+from swarm.transport import ZenohArgs, open_session
+from robots.learner import Learner
+
+ROBOT_STREAM = 2
+"""Spawn key of the robots' random streams (with the robot id)."""
+ACK_WAIT_S = 5.0
+"""How long a stopping robot waits for the Q service to acknowledge what it sent."""
+
+log = logging.getLogger("robot")
+
+
+def link_range(scenario: Scenario) -> float:
+    """Centre-to-centre distance within which two robots' IR links hear each other."""
+    return scenario.robot.ir_range + 2 * scenario.robot.radius
+
+
+class IRLinks:
+    """The robot's IR receivers: subscribes to the 3 x 3 spatial cells around it and keeps the
+    latest broadcast of each robot within link range."""
+
+    def __init__(self, node: RobotNode) -> None:
+        self.node = node
+        self.range = link_range(node.scenario)
+        self.cell: tuple[int, int] | None = None
+        self.subs: list[zenoh.Subscriber] = []
+        self.heard: dict[int, Motion] = {}
+        self.pubs: OrderedDict[str, zenoh.Publisher] = OrderedDict()
+
+    def cell_of(self, x: float, y: float) -> tuple[int, int]:
+        return (math.floor(x / self.range), math.floor(y / self.range))
+
+    def move_to(self, x: float, y: float) -> tuple[int, int]:
+        cell = self.cell_of(x, y)
+        if cell != self.cell:
+            for s in self.subs:
+                s.undeclare()
+            cx, cy = cell
+            handler = self.node.inbox.handler("ir")
+            keys = self.node.keys
+            self.subs = [
+                self.node.session.declare_subscriber(keys.motion((cx + dx, cy + dy), "*"), handler)
+                for dx in (-1, 0, 1)
+                for dy in (-1, 0, 1)
+            ]
+            self.cell = cell
+        return cell
+
+    def broadcast(self, motion: Motion) -> None:
+        key = self.node.keys.motion(self.move_to(motion.x, motion.y), motion.robot)
+        pub = self.pubs.get(key)
+        if pub is None:
+            pub = self.pubs[key] = self.node.session.declare_publisher(key)
+            if len(self.pubs) > 4:
+                self.pubs.popitem(last=False)[1].undeclare()
+        pub.put(encode(motion))
+
+    def hear(self, msg: Motion, x: float, y: float) -> None:
+        if msg.robot != self.node.robot and math.hypot(msg.x - x, msg.y - y) <= self.range:
+            self.heard[msg.robot] = msg
+
+    def neighbours(self, tick: int) -> dict[int, Motion]:
+        """Broadcasts heard from the last two ticks (older ones are forgotten)."""
+        self.heard = {r: m for r, m in self.heard.items() if m.tick >= tick - 2}
+        return dict(sorted(self.heard.items()))
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.undeclare()
+        for p in self.pubs.values():
+            p.undeclare()
+
+
+class RobotNode:
+    """Acts on every observation; keeps learning on its replica when the Q service is away."""
+
+    def __init__(self, scenario: Scenario, robot: int, session: zenoh.Session, keys: Keys) -> None:
+        self.scenario = scenario
+        self.robot = robot
+        self.session = session
+        self.keys = keys
+        self.inbox = Inbox()
+        self.learner = Learner(scenario, robot, np.random.default_rng([scenario.seed, ROBOT_STREAM, robot]))
+        self.lockstep = scenario.clock.mode == "lockstep"
+        self.table_id = robot if scenario.learning.sharing == "independent" else SHARED_TABLE
+        self.rejections = Rejections(log)
+        self.links = IRLinks(self)
+        self.qserver_alive = False
+        self.world_alive = False
+        self.stopping = False
+        self.pending_deltas: list[Delta] = []
+        self.waiting: tuple[Obs, float] | None = None
+        self.last_tick = -1
+        self.batch: list = []
+        self.batch_age = 0
+        self.seq = 0
+        self.acked = 0
+        self.unacked: OrderedDict[int, bytes] = OrderedDict()
+        self.dropped_overflow = 0
+        self.resends = 0
+        self.pos = (math.nan, math.nan)
+        block = zenoh.CongestionControl.BLOCK
+        self.pub_cmd = session.declare_publisher(keys.cmd(robot), congestion_control=block, express=True)
+        self.pub_update = session.declare_publisher(keys.update(robot), congestion_control=block, express=True)
+        self._decls = [
+            session.declare_subscriber(keys.obs(robot), self.inbox.handler("obs")),
+            session.declare_subscriber(keys.delta(self.table_id), self.inbox.handler("delta")),
+            session.liveliness().declare_subscriber(keys.alive("qserver"), self.inbox.handler("qserver"), history=True),
+            session.liveliness().declare_subscriber(keys.alive("world"), self.inbox.handler("world"), history=True),
+        ]
+        self.token = session.liveliness().declare_token(keys.alive("robot", robot))
+
+    def close(self) -> None:
+        self.links.close()
+        for d in self._decls:
+            d.undeclare()
+        self.token.undeclare()
+        self.pub_cmd.undeclare()
+        self.pub_update.undeclare()
+
+    # --- the Q service ----------------------------------------------------------------------
+
+    def pull_table(self) -> bool:
+        """Fetch the whole table (on start, after a missed delta); False if nobody answered."""
+        for reply in self.session.get(self.keys.table(self.table_id), timeout=2.0):
+            if reply.ok is None:
+                continue
+            try:
+                table = decode(reply.ok.payload.to_bytes(), Table)
+                self.learner.load_table(table)
+            except (ProtocolError, ValueError) as exc:
+                self.rejections(self.keys.table(self.table_id), str(exc))
+                continue
+            self._take_acks(table.acks)
+            self.pending_deltas = [d for d in self.pending_deltas if d.version > table.version]
+            return True
+        return False
+
+    def _take_acks(self, acks: tuple[tuple[int, int], ...]) -> None:
+        for robot, seq in acks:
+            if robot == self.robot and seq > self.acked:
+                self.acked = seq
+                while self.unacked and next(iter(self.unacked)) <= seq:
+                    self.unacked.popitem(last=False)
+
+    def resend_unacked(self) -> None:
+        for payload in self.unacked.values():
+            self.pub_update.put(payload)
+            self.resends += 1
+
+    def send_update(self, tick: int, flush: bool = False) -> None:
+        """Send the batch (lockstep: every tick, an empty marker too, so the merge can close the tick)."""
+        self.batch_age += 1
+        due = flush or self.batch_age >= self.scenario.learning.batch_ticks
+        if not self.lockstep and (not self.batch or not due):
+            return
+        seq = 0
+        if self.batch:
+            self.seq += 1
+            seq = self.seq
+        payload = encode(Update(self.robot, seq, tick, self.learner.version, tuple(self.batch)))
+        if seq:
+            self.learner.stats.updates_sent += len(self.batch)
+            self.unacked[seq] = payload
+            if len(self.unacked) > self.scenario.learning.max_unacked:
+                self.unacked.popitem(last=False)
+                self.dropped_overflow += 1
+        self.pub_update.put(payload)
+        self.batch = []
+        self.batch_age = 0
+
+    # --- inbox ------------------------------------------------------------------------------
+
+    def handle(self, item: tuple[str, object] | None) -> None:
+        if item is None:
+            return
+        tag, payload = item
+        if tag == STOP:
+            self.stopping = True
+        elif tag == "obs":
+            obs = self._decode(payload, Obs)
+            if obs is not None and obs.tick > self.last_tick:
+                self.waiting = (obs, time.monotonic() + self.scenario.clock.q_wait_s)
+        elif tag == "delta":
+            delta = self._decode(payload, Delta)
+            if delta is not None:
+                self._take_acks(delta.acks)
+                self.pending_deltas.append(delta)
+        elif tag == "ir":
+            msg = self._decode(payload, Motion)
+            if msg is not None:
+                self.links.hear(msg, *self.pos)
+        elif tag == "qserver":
+            was, self.qserver_alive = self.qserver_alive, liveliness_put(payload)
+            if self.qserver_alive and not was:
+                log.info("Q service up: pulling the table, resending %d unacknowledged batches", len(self.unacked))
+                self.pull_table()
+                self.resend_unacked()
+            elif was and not self.qserver_alive:
+                log.warning("Q service gone: learning on the local replica, buffering updates")
+        elif tag == "world":
+            self.world_alive = liveliness_put(payload)
+            log.info("world %s", "up" if self.world_alive else "gone: waiting for it")
+
+    def _decode(self, sample: zenoh.Sample, cls: type):
+        try:
+            return decode(sample.payload.to_bytes(), cls)
+        except ProtocolError as exc:
+            self.learner.stats.rejected += 1
+            self.rejections(str(sample.key_expr), str(exc))
+            return None
+
+    def ready(self, obs: Obs, deadline: float) -> bool:
+        """Lockstep: act only on the table merged up to tick t-1-sync_delay (or when waiting is over)."""
+        if not self.lockstep or not self.qserver_alive:
+            return True
+        need = obs.tick - 1 - self.scenario.learning.sync_delay_ticks
+        have = max([self.learner.merged_tick, *(d.tick for d in self.pending_deltas)])
+        if have >= need:
+            return True
+        if time.monotonic() >= deadline:
+            self.learner.stats.stale_acts += 1
+            log.warning("tick %d: acting without table tick %d (have %d)", obs.tick, need, have)
+            return True
+        return False
+
+    def apply_deltas(self, obs: Obs) -> None:
+        need = obs.tick - 1 - self.scenario.learning.sync_delay_ticks
+        due = sorted((d for d in self.pending_deltas if not self.lockstep or d.tick <= need), key=lambda d: d.version)
+        self.pending_deltas = [d for d in self.pending_deltas if self.lockstep and d.tick > need]
+        for delta in due:
+            if not self.learner.apply_delta(delta):
+                log.info("missed a table version (%d -> %d): pulling the table", self.learner.version, delta.base_version)
+                if not self.pull_table():
+                    break
+
+    def act(self, obs: Obs) -> None:
+        self.last_tick = obs.tick
+        self.waiting = None
+        self.apply_deltas(obs)
+        self.pos = (obs.x, obs.y)
+        cmd, transition = self.learner.step(obs, self.links.neighbours(obs.tick))
+        if transition is not None:
+            self.batch.append(transition)
+        self.send_update(obs.tick)
+        self.pub_cmd.put(encode(cmd))
+        self.links.broadcast(Motion(self.robot, obs.tick, obs.x, obs.y, obs.heading, obs.speed))
+
+    def run(self) -> None:
+        while not self.stopping:
+            if self.waiting is not None:
+                obs, deadline = self.waiting
+                if self.ready(obs, deadline):
+                    self.act(obs)
+                    continue
+                self.handle(self.inbox.get(deadline - time.monotonic()))
+            else:
+                self.handle(self.inbox.get(None))
+
+    def drain(self) -> None:
+        """On stop: send what is batched and wait (bounded) until the Q service acknowledged it."""
+        if self.batch:
+            self.send_update(self.last_tick, flush=True)
+        deadline = time.monotonic() + ACK_WAIT_S
+        self.stopping = False
+        while self.unacked and self.qserver_alive and time.monotonic() < deadline:
+            item = self.inbox.get(deadline - time.monotonic())
+            if item is not None and item[0] not in ("obs", STOP):
+                self.handle(item)
+        self.stopping = True
+        if self.unacked:
+            log.warning("%d batches not acknowledged by the Q service at exit", len(self.unacked))
+
+    def summary(self) -> dict:
+        s = dataclasses.asdict(self.learner.stats)
+        s.pop("outcomes")
+        return {
+            "pid": os.getpid(),
+            **s,
+            "seq": self.seq,
+            "acked": self.acked,
+            "unacked": len(self.unacked),
+            "dropped_overflow": self.dropped_overflow,
+            "resends": self.resends,
+            "table_version": self.learner.version,
+        }
+
+
+def main(robot: int, z: ZenohArgs, swarm: str, run_dir: Path | None, wait_s: float) -> int:
+    keys = Keys(swarm)
+    with open_session(z) as session:
+        scenario = fetch_scenario(session, keys, wait_s, log)
+        if not 0 <= robot < scenario.n_robots:
+            raise SystemExit(f"error: robot id {robot}: scenario {scenario.name!r} has robots 0..{scenario.n_robots - 1}")
+        node = RobotNode(scenario, robot, session, keys)
+        node.inbox.stop_on_signals()
+        try:
+            log.info("robot %d of %s (%s mode)", robot, scenario.name, scenario.clock.mode)
+            node.run()
+            node.drain()
+        finally:
+            node.close()
+            if run_dir is not None:
+                write_json(run_dir / f"robot-{robot}.json", node.summary())
+    return 0

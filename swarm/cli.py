@@ -1,0 +1,151 @@
+"""The `swarm` command: one subcommand per process, and `swarm up` for the whole swarm."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from swarm.config import ConfigError, Scenario, load_scenario
+from swarm.log import setup_logging
+from swarm.protocol import Keys
+from swarm.runtime import Inbox
+from swarm.transport import TransportError, add_zenoh_args, open_session, zenoh_args
+
+log = logging.getLogger("swarm")
+
+
+def non_negative(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {value}")
+    return value
+
+
+def positive(text: str) -> int:
+    value = non_negative(text)
+    if value == 0:
+        raise argparse.ArgumentTypeError("expected a number >= 1, got 0")
+    return value
+
+
+def add_scenario_args(p: argparse.ArgumentParser, clock_flags: tuple[str, ...]) -> None:
+    p.add_argument("scenario", type=Path, help="scenario TOML file (deploy/scenarios/*.toml)")
+    p.add_argument("--robots", type=positive, metavar="N", help="number of robots (first N, or N random ones)")
+    p.add_argument(*clock_flags, dest="clock", choices=("lockstep", "realtime"), help="clock mode (default: the scenario's)")
+    p.add_argument("--seed", type=non_negative, help="seed of every random stream (default: the scenario's)")
+    p.add_argument("--ticks", type=non_negative, metavar="N", help="stop after N ticks (0: no limit)")
+    p.add_argument("--episodes", type=non_negative, metavar="N", help="stop after N episodes (0: no limit)")
+    p.add_argument("--run-dir", type=Path, help="where logs, the table and metrics go")
+
+
+def scenario_from_args(ns: argparse.Namespace) -> Scenario:
+    scenario = load_scenario(ns.scenario, robots=ns.robots)
+    changes: dict = {}
+    if ns.clock:
+        changes["clock"] = {"mode": ns.clock}
+    if ns.seed is not None:
+        changes["seed"] = ns.seed
+    return scenario.replace(**changes) if changes else scenario
+
+
+def stop_condition(ns: argparse.Namespace, scenario: Scenario) -> tuple[int, int]:
+    """(ticks, episodes): the flags win; `--ticks` alone means no episode limit."""
+    if ns.ticks is None and ns.episodes is None:
+        return scenario.run.ticks, scenario.run.episodes
+    return ns.ticks or 0, ns.episodes or 0
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="swarm", description=__doc__)
+    ap.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("router", help="the zenoh router every process connects to")
+    add_zenoh_args(p, default_mode="router")
+
+    p = sub.add_parser("world", help="the world: physics, sensors, episodes, the clock")
+    add_scenario_args(p, ("--clock",))
+    add_zenoh_args(p)
+
+    p = sub.add_parser("qserver", help="the Q-table service (the shared score base)")
+    p.add_argument("--scenario", type=Path, help="scenario file (default: ask the world)")
+    p.add_argument("--table", type=Path, help="start from this saved table (.npz)")
+    p.add_argument("--run-dir", type=Path, help="where the table checkpoint and counters go")
+    p.add_argument("--wait", type=float, default=30.0, metavar="S", help="seconds to wait for the world's config")
+    add_zenoh_args(p)
+
+    p = sub.add_parser("robot", help="one robot")
+    p.add_argument("id", type=non_negative, help="robot id (0-based index in the scenario)")
+    p.add_argument("--run-dir", type=Path, help="where the robot's counters go")
+    p.add_argument("--wait", type=float, default=30.0, metavar="S", help="seconds to wait for the world's config")
+    add_zenoh_args(p)
+
+    p = sub.add_parser("up", help="start a whole swarm: router, world, Q service and every robot")
+    add_scenario_args(p, ("--mode", "--clock"))
+    p.add_argument("--swarm", default="default", help="swarm name; namespaces every key (default: %(default)s)")
+    p.add_argument("--listen", default=None, metavar="ENDPOINT", help="router endpoint (default: tcp/127.0.0.1:7447)")
+    p.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer", help="zenoh mode of world, Q service and robots")
+    p.add_argument("--quiet", action="store_true", help="no progress display")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ns = parser().parse_args(argv)
+    try:
+        return run(ns)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except TransportError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 130
+
+
+def run(ns: argparse.Namespace) -> int:
+    try:
+        Keys(ns.swarm)  # validate the name before opening anything
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    if ns.command == "up":
+        from deploy.launcher import up
+
+        return up(ns)
+    run_dir: Path | None = getattr(ns, "run_dir", None)
+    name = {"robot": f"robot-{getattr(ns, 'id', '')}"}.get(ns.command, ns.command)
+    setup_logging(name, run_dir / f"{name}.log" if run_dir else None, ns.log_level)
+    z = zenoh_args(ns)
+    if ns.command == "router":
+        return run_router(z, ns.swarm)
+    if ns.command == "world":
+        from world.node import main as world_main
+
+        scenario = scenario_from_args(ns)
+        ticks, episodes = stop_condition(ns, scenario)
+        return world_main(scenario, z, ns.swarm, run_dir, ticks, episodes)
+    if ns.command == "qserver":
+        from qserver.node import main as q_main
+
+        if ns.table is not None and not ns.table.is_file():
+            raise ConfigError(f"{ns.table}: --table: no such file")
+        scenario = load_scenario(ns.scenario) if ns.scenario else None
+        return q_main(z, ns.swarm, run_dir, ns.table, scenario, ns.wait)
+    from robots.node import main as robot_main
+
+    return robot_main(ns.id, z, ns.swarm, run_dir, ns.wait)
+
+
+def run_router(z, swarm: str) -> int:
+    """A Python zenoh session in router mode is the router; it runs until SIGTERM or Ctrl-C."""
+    inbox = Inbox()
+    inbox.stop_on_signals()
+    with open_session(z):
+        log.info("router of swarm %r listening on %s", swarm, ", ".join(z.listen))
+        inbox.get(None)
+    return 0

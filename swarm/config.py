@@ -1,0 +1,509 @@
+"""Scenario configuration: typed dataclasses loaded from TOML with errors that name the field.
+
+Every number of the method is a default here, so a scenario file only states what it changes.
+The same loader rebuilds a scenario from the dict the world serves on its config key, so
+robots and the Q service run on exactly the world's configuration.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+Vec2 = tuple[float, float]
+
+
+class ConfigError(ValueError):
+    """A scenario or config value is wrong; the message names the source, the field and why."""
+
+
+@dataclass(frozen=True)
+class ArenaConfig:
+    """The rectangular arena, walled on all four sides, with its lower-left corner at (0, 0)."""
+
+    width: float = 4.0
+    """Arena width in metres."""
+    height: float = 4.0
+    """Arena height in metres."""
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """The robot body, its five IR sensors and how each action moves it (unicycle kinematics)."""
+
+    radius: float = 0.1
+    """Body radius in metres."""
+    max_speed: float = 0.5
+    """Speed of Ignore (full speed towards the goal) in m/s."""
+    follow_speed_factor: float = 0.5
+    """Follow moves towards the goal at this fraction of max_speed."""
+    turn_speed_factor: float = 0.5
+    """TurnL/TurnR move at this fraction of max_speed while turning."""
+    turn_rate_deg_s: float = 180.0
+    """TurnL/TurnR turn rate in degrees per second (relative to the robot's own heading)."""
+    max_turn_rate_deg_s: float = 360.0
+    """Largest turn rate Ignore and Follow may use to face the goal, in degrees per second."""
+    sensor_angles_deg: tuple[float, ...] = (90.0, 45.0, 0.0, -45.0, -90.0)
+    """Direction of each IR sector relative to the heading, degrees, counter-clockwise positive."""
+    sensor_half_width_deg: float = 22.5
+    """Half the opening angle of each IR sector, in degrees."""
+    ir_range: float = 0.5
+    """IR sensing and link range in metres, measured from the robot's edge."""
+
+
+@dataclass(frozen=True)
+class LearningConfig:
+    """Watkins Q-learning with the paper's parameters and rewards, and how the table is shared."""
+
+    alpha: float = 0.4
+    """Learning rate."""
+    gamma: float = 0.9
+    """Discount factor."""
+    epsilon: float = 0.125
+    """Exploration ratio of the epsilon-greedy policy."""
+    reward_reached: float = 2.0
+    """Reward on reaching the target."""
+    reward_away: float = -0.1
+    """Reward for a step that increases the distance to the target."""
+    reward_collision: float = -5.0
+    """Reward on a collision."""
+    encoder: str = "paper"
+    """State encoder name (see swarm.encoders.ENCODERS); 'paper' is the 5-bit occupancy pattern."""
+    sharing: Literal["shared", "independent"] = "shared"
+    """One score base for all robots, or one table per robot (the no-sharing baseline)."""
+    local_updates: bool = True
+    """Robots also apply their own transitions to their replica at once (the server stays authoritative)."""
+    sync_delay_ticks: int = 0
+    """Lockstep: a robot acting at tick t uses the table merged up to tick t-1-sync_delay_ticks."""
+    batch_ticks: int = 1
+    """Realtime: a robot sends its transitions to the Q service every this many ticks."""
+    publish_hz: float = 20.0
+    """Realtime: rate at which the Q service publishes table changes."""
+    checkpoint_s: float = 30.0
+    """Seconds between periodic table checkpoints of the Q service."""
+    max_unacked: int = 4096
+    """Update batches a robot keeps for resending until the Q service acknowledges them."""
+
+
+@dataclass(frozen=True)
+class ClockConfig:
+    """How simulated time advances: lockstep (barrier per tick) or realtime (fixed rate)."""
+
+    mode: Literal["lockstep", "realtime"] = "lockstep"
+    """'lockstep' waits for every live robot each tick; 'realtime' ticks at a fixed rate."""
+    tick_s: float = 0.05
+    """Simulated seconds per tick; in realtime mode also the wall-clock period (20 Hz)."""
+    cmd_timeout_s: float = 2.0
+    """Lockstep: how long the world waits for a robot's command before counting it late."""
+    cmd_max_age_s: float = 0.25
+    """Realtime: a robot whose last command is older than this stops."""
+    q_wait_s: float = 2.0
+    """Lockstep: how long a robot waits for the table version it must act on."""
+    merge_timeout_s: float = 2.0
+    """Lockstep: how long the Q service waits for every robot's updates of a tick."""
+    start_timeout_s: float = 60.0
+    """How long the world waits for all robots and the Q service before the first tick."""
+
+
+@dataclass(frozen=True)
+class EpisodeConfig:
+    """What ends an episode, and how it starts."""
+
+    max_ticks: int = 400
+    """Ticks after which unfinished robots are truncated (outcome: timeout)."""
+    goal_tolerance: float = 0.1
+    """A robot reaches its target when its centre is this close to it, in metres."""
+    on_finish: Literal["remove", "park"] = "remove"
+    """A robot that reached its target or collided leaves the arena, or parks as an obstacle."""
+    start_jitter: float = 0.0
+    """Uniform jitter in metres added to starts and goals at each episode (world RNG)."""
+    heading_jitter_deg: float = 0.0
+    """Uniform jitter in degrees added to the start heading at each episode (world RNG)."""
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """When a run stops (the `swarm up` defaults; 0 means no limit)."""
+
+    episodes: int = 600
+    """Stop after this many episodes."""
+    ticks: int = 0
+    """Stop after this many ticks."""
+
+
+@dataclass(frozen=True)
+class RobotSpec:
+    """One robot's start and goal, in metres, and its start heading in degrees."""
+
+    start: Vec2
+    """Start position (x, y) in metres."""
+    goal: Vec2
+    """Target position (x, y) in metres."""
+    heading_deg: float | None = None
+    """Start heading in degrees; by default the robot faces its goal."""
+
+
+@dataclass(frozen=True)
+class CircleObstacle:
+    """A static disc."""
+
+    center: Vec2
+    """Centre (x, y) in metres."""
+    radius: float
+    """Radius in metres."""
+
+
+@dataclass(frozen=True)
+class BoxObstacle:
+    """A static rectangle."""
+
+    center: Vec2
+    """Centre (x, y) in metres."""
+    size: Vec2
+    """Width and height in metres."""
+    angle_deg: float = 0.0
+    """Rotation in degrees, counter-clockwise."""
+
+
+@dataclass(frozen=True)
+class MovingObstacle:
+    """A disc that moves back and forth along its waypoints at constant speed (kinematic)."""
+
+    radius: float
+    """Radius in metres."""
+    waypoints: tuple[Vec2, ...]
+    """Points (x, y) in metres visited in order, then in reverse."""
+    speed: float
+    """Speed in m/s."""
+
+
+@dataclass(frozen=True)
+class RandomRobots:
+    """N robots with random starts and goals, drawn from the scenario seed."""
+
+    count: int
+    """Number of robots."""
+    min_separation: float = 0.4
+    """Smallest distance between any two starts (and any two goals) in metres."""
+    min_travel: float = 1.0
+    """Smallest distance between a robot's start and its goal in metres."""
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A complete swarm: arena, robots, obstacles, learning, clock and episode rules."""
+
+    name: str
+    """Short name, used in run directory names."""
+    description: str = ""
+    """What the scenario reproduces."""
+    seed: int = 0
+    """Seed of every random generator of the run (world, robots)."""
+    arena: ArenaConfig = field(default_factory=ArenaConfig)
+    """The arena."""
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    """The robot model shared by all robots."""
+    learning: LearningConfig = field(default_factory=LearningConfig)
+    """Learning parameters."""
+    clock: ClockConfig = field(default_factory=ClockConfig)
+    """Clock mode and timeouts."""
+    episode: EpisodeConfig = field(default_factory=EpisodeConfig)
+    """Episode rules."""
+    run: RunConfig = field(default_factory=RunConfig)
+    """Default stop condition."""
+    robots: tuple[RobotSpec, ...] = ()
+    """The robots, indexed from 0 in this order."""
+    random: RandomRobots | None = None
+    """If set, robots are generated at random instead (and `robots` must be empty)."""
+    obstacles: tuple[CircleObstacle | BoxObstacle, ...] = ()
+    """Static obstacles."""
+    moving_obstacles: tuple[MovingObstacle, ...] = ()
+    """Moving obstacles (the paper's dynamic environment)."""
+
+    @property
+    def n_robots(self) -> int:
+        return len(self.robots)
+
+    def to_dict(self) -> dict[str, Any]:
+        """A plain dict (lists, no None) that `scenario_from_dict` turns back into this scenario."""
+        d = _strip_none(dataclasses.asdict(self))
+        d["obstacles"] = [
+            {"kind": "circle" if isinstance(o, CircleObstacle) else "box", **_strip_none(dataclasses.asdict(o))}
+            for o in self.obstacles
+        ]
+        if self.random is not None:
+            del d["robots"]  # regenerated from the seed, identically
+        return d
+
+    def replace(self, **sections: Any) -> Scenario:
+        """Copy with some top-level fields or section fields changed, validated again."""
+        d = self.to_dict()
+        for key, value in sections.items():
+            if isinstance(value, dict):
+                d.setdefault(key, {}).update(value)
+            else:
+                d[key] = value
+        return scenario_from_dict(d, source="override")
+
+
+def _strip_none(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _strip_none(v) for k, v in value.items() if v is not None}
+    if isinstance(value, (list, tuple)):
+        return [_strip_none(v) for v in value]
+    return value
+
+
+# --- loading ------------------------------------------------------------------------------------
+
+
+def load_scenario(path: str | Path, robots: int | None = None) -> Scenario:
+    """Read and validate a scenario TOML file; `robots` picks the first N robots (or N random ones)."""
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such scenario file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot read: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    raw.setdefault("name", path.stem)
+    if robots is not None:
+        raw = _with_robot_count(raw, robots, str(path))
+    return scenario_from_dict(raw, source=str(path))
+
+
+def _with_robot_count(raw: dict[str, Any], n: int, source: str) -> dict[str, Any]:
+    if n < 1:
+        raise ConfigError(f"{source}: --robots must be at least 1, got {n}")
+    raw = dict(raw)
+    if "random" in raw:
+        raw["random"] = {**raw["random"], "count": n}
+        return raw
+    listed = raw.get("robots", [])
+    if n > len(listed):
+        raise ConfigError(
+            f"{source}: --robots {n} asks for more robots than the {len(listed)} the scenario "
+            "lists (use a scenario with a [random] section for any N)"
+        )
+    raw["robots"] = listed[:n]
+    return raw
+
+
+def scenario_from_dict(raw: dict[str, Any], source: str) -> Scenario:
+    """Build and validate a Scenario from plain data; errors name `source` and the field."""
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{source}: expected a table of scenario fields, got {type(raw).__name__}")
+    raw = dict(raw)
+    obstacles = raw.pop("obstacles", [])
+    scenario = _build(Scenario, {**raw, "obstacles": []}, source, "")
+    parsed = tuple(_obstacle(o, source, f"obstacles[{i}]") for i, o in enumerate(_list(obstacles, source, "obstacles")))
+    scenario = dataclasses.replace(scenario, obstacles=parsed)
+    if scenario.random is not None:
+        if scenario.robots:
+            raise ConfigError(f"{source}: give either [[robots]] or [random], not both")
+        rng = np.random.default_rng([scenario.seed, 0x5EED])
+        scenario = dataclasses.replace(
+            scenario, robots=random_robots(scenario.random, scenario.arena, scenario.robot, rng, source)
+        )
+    _validate(scenario, source)
+    return scenario
+
+
+def _list(value: Any, source: str, where: str) -> list[Any]:
+    if not isinstance(value, (list, tuple)):
+        raise ConfigError(f"{source}: {where}: expected an array, got {_show(value)}")
+    return list(value)
+
+
+def _obstacle(raw: Any, source: str, where: str) -> CircleObstacle | BoxObstacle:
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{source}: {where}: expected a table, got {_show(raw)}")
+    raw = dict(raw)
+    kind = raw.pop("kind", None)
+    if kind == "circle":
+        return _build(CircleObstacle, raw, source, where)
+    if kind == "box":
+        return _build(BoxObstacle, raw, source, where)
+    raise ConfigError(f"{source}: {where}.kind: expected 'circle' or 'box', got {_show(kind)}")
+
+
+def _show(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _build(cls: type, raw: Any, source: str, where: str) -> Any:
+    """Instantiate dataclass `cls` from `raw`, checking names and types of every field."""
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{source}: {where or cls.__name__}: expected a table, got {_show(raw)}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(raw) - names)
+    if unknown:
+        raise ConfigError(
+            f"{source}: {_join(where, unknown[0])}: unknown field (expected one of: {', '.join(sorted(names))})"
+        )
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        path = _join(where, f.name)
+        if f.name in raw:
+            kwargs[f.name] = _convert(hints[f.name], raw[f.name], source, path)
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise ConfigError(f"{source}: {path}: required field is missing")
+    return cls(**kwargs)
+
+
+def _join(where: str, name: str) -> str:
+    return f"{where}.{name}" if where else name
+
+
+def _convert(hint: Any, value: Any, source: str, path: str) -> Any:
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in (a for a in args if a is not type(None)):
+            try:
+                return _convert(arg, value, source, path)
+            except ConfigError as exc:
+                errors.append(str(exc))
+        raise ConfigError(errors[0])
+    if origin is Literal:
+        if value not in args:
+            raise ConfigError(
+                f"{source}: {path}: expected one of {', '.join(repr(a) for a in args)}, got {_show(value)}"
+            )
+        return value
+    if origin is tuple:
+        items = _list(value, source, path)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(args[0], v, source, f"{path}[{i}]") for i, v in enumerate(items))
+        if len(items) != len(args):
+            raise ConfigError(f"{source}: {path}: expected {len(args)} numbers, got {_show(value)}")
+        return tuple(_convert(a, v, source, f"{path}[{i}]") for i, (a, v) in enumerate(zip(args, items, strict=True)))
+    if dataclasses.is_dataclass(hint):
+        return _build(hint, value, source, path)
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{source}: {path}: expected true or false, got {_show(value)}")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{source}: {path}: expected an integer, got {_show(value)}")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{source}: {path}: expected a number, got {_show(value)}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{source}: {path}: expected a finite number, got {_show(value)}")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{source}: {path}: expected a string, got {_show(value)}")
+        return value
+    raise ConfigError(f"{source}: {path}: unsupported field type {hint}")  # pragma: no cover
+
+
+# --- semantic checks ----------------------------------------------------------------------------
+
+
+def _validate(s: Scenario, source: str) -> None:
+    def check(ok: bool, path: str, expected: str, value: Any) -> None:
+        if not ok:
+            raise ConfigError(f"{source}: {path}: expected {expected}, got {_show(value)}")
+
+    from swarm.encoders import ENCODERS  # local: encoders import config types
+
+    check(bool(s.name) and "/" not in s.name, "name", "a non-empty name without '/'", s.name)
+    for sec, names in (
+        ("arena", ("width", "height")),
+        ("robot", ("radius", "max_speed", "ir_range", "turn_rate_deg_s", "max_turn_rate_deg_s")),
+        ("clock", ("tick_s", "cmd_timeout_s", "cmd_max_age_s", "q_wait_s", "merge_timeout_s", "start_timeout_s")),
+        ("episode", ("goal_tolerance",)),
+        ("learning", ("publish_hz", "checkpoint_s")),
+    ):
+        for n in names:
+            v = getattr(getattr(s, sec), n)
+            check(v > 0, f"{sec}.{n}", "a positive number", v)
+    r, lrn, ep = s.robot, s.learning, s.episode
+    for n in ("follow_speed_factor", "turn_speed_factor"):
+        v = getattr(r, n)
+        check(0 < v <= 1, f"robot.{n}", "a fraction in (0, 1]", v)
+    check(len(r.sensor_angles_deg) >= 1, "robot.sensor_angles_deg", "at least one sensor", r.sensor_angles_deg)
+    check(0 < r.sensor_half_width_deg <= 90, "robot.sensor_half_width_deg", "a number in (0, 90]", r.sensor_half_width_deg)
+    check(0 < lrn.alpha <= 1, "learning.alpha", "a number in (0, 1]", lrn.alpha)
+    check(0 <= lrn.gamma < 1, "learning.gamma", "a number in [0, 1)", lrn.gamma)
+    check(0 <= lrn.epsilon <= 1, "learning.epsilon", "a probability in [0, 1]", lrn.epsilon)
+    check(lrn.encoder in ENCODERS, "learning.encoder", f"one of {', '.join(sorted(ENCODERS))}", lrn.encoder)
+    check(lrn.sync_delay_ticks >= 0, "learning.sync_delay_ticks", "a non-negative integer", lrn.sync_delay_ticks)
+    check(lrn.batch_ticks >= 1, "learning.batch_ticks", "a positive integer", lrn.batch_ticks)
+    check(lrn.max_unacked >= 1, "learning.max_unacked", "a positive integer", lrn.max_unacked)
+    check(ep.max_ticks >= 1, "episode.max_ticks", "a positive integer", ep.max_ticks)
+    check(ep.start_jitter >= 0, "episode.start_jitter", "a non-negative number", ep.start_jitter)
+    check(ep.heading_jitter_deg >= 0, "episode.heading_jitter_deg", "a non-negative number", ep.heading_jitter_deg)
+    check(s.run.episodes >= 0, "run.episodes", "a non-negative integer", s.run.episodes)
+    check(s.run.ticks >= 0, "run.ticks", "a non-negative integer", s.run.ticks)
+    check(s.n_robots >= 1, "robots", "at least one [[robots]] entry or a [random] section", s.robots)
+    w, h = s.arena.width, s.arena.height
+    inside = lambda p, m: m <= p[0] <= w - m and m <= p[1] <= h - m  # noqa: E731
+    for i, spec in enumerate(s.robots):
+        check(inside(spec.start, r.radius), f"robots[{i}].start", f"a point at least one radius inside the {w} x {h} arena", spec.start)
+        check(inside(spec.goal, 0.0), f"robots[{i}].goal", f"a point inside the {w} x {h} arena", spec.goal)
+    for i, o in enumerate(s.obstacles):
+        if isinstance(o, CircleObstacle):
+            check(o.radius > 0, f"obstacles[{i}].radius", "a positive number", o.radius)
+        else:
+            check(o.size[0] > 0 and o.size[1] > 0, f"obstacles[{i}].size", "two positive numbers", o.size)
+    for i, m in enumerate(s.moving_obstacles):
+        check(m.radius > 0, f"moving_obstacles[{i}].radius", "a positive number", m.radius)
+        check(m.speed >= 0, f"moving_obstacles[{i}].speed", "a non-negative number", m.speed)
+        check(len(m.waypoints) >= 1, f"moving_obstacles[{i}].waypoints", "at least one point", m.waypoints)
+        for j, p in enumerate(m.waypoints):
+            check(inside(p, m.radius), f"moving_obstacles[{i}].waypoints[{j}]", "a point inside the arena", p)
+
+
+def random_robots(
+    spec: RandomRobots, arena: ArenaConfig, robot: RobotConfig, rng: np.random.Generator, source: str
+) -> tuple[RobotSpec, ...]:
+    """Draw starts and goals by rejection sampling; fails clearly when the arena is too crowded."""
+    if spec.count < 1:
+        raise ConfigError(f"{source}: random.count: expected a positive integer, got {spec.count}")
+    margin = robot.radius * 2
+    lo, hi = np.array([margin, margin]), np.array([arena.width - margin, arena.height - margin])
+    if np.any(hi <= lo):
+        raise ConfigError(f"{source}: arena: too small for robots of radius {robot.radius}")
+    starts: list[np.ndarray] = []
+    goals: list[np.ndarray] = []
+    for _ in range(200_000):
+        if len(starts) == spec.count:
+            break
+        a, b = rng.uniform(lo, hi), rng.uniform(lo, hi)
+        if np.linalg.norm(a - b) < spec.min_travel:
+            continue
+        if any(np.linalg.norm(a - p) < spec.min_separation for p in starts):
+            continue
+        if any(np.linalg.norm(b - q) < spec.min_separation for q in goals):
+            continue
+        starts.append(a)
+        goals.append(b)
+    if len(starts) < spec.count:
+        raise ConfigError(
+            f"{source}: random: cannot place {spec.count} robots {spec.min_separation} m apart in a "
+            f"{arena.width} x {arena.height} arena (enlarge the arena or lower random.min_separation)"
+        )
+    return tuple(
+        RobotSpec(start=(round(float(a[0]), 4), round(float(a[1]), 4)), goal=(round(float(b[0]), 4), round(float(b[1]), 4)))
+        for a, b in zip(starts, goals, strict=True)
+    )

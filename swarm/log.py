@@ -1,0 +1,46 @@
+"""Logging for every process, and a rate-limited reporter of rejected messages."""
+
+from __future__ import annotations
+
+import logging
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+
+def setup_logging(name: str, log_file: Path | None = None, level: str = "INFO") -> logging.Logger:
+    """Log to stderr and, if given, to `log_file`, with the process name on every line."""
+    fmt = logging.Formatter(f"%(asctime)s {name} %(levelname)s %(message)s")
+    root = logging.getLogger()
+    root.handlers.clear()
+    root.setLevel(level)
+    handlers: list[logging.Handler] = [logging.StreamHandler(sys.stderr)]
+    if log_file is not None:
+        log_file.parent.mkdir(parents=True, exist_ok=True)
+        handlers.append(logging.FileHandler(log_file, encoding="utf-8"))
+    for h in handlers:
+        h.setFormatter(fmt)
+        root.addHandler(h)
+    return logging.getLogger(name)
+
+
+class Rejections:
+    """Counts dropped messages by sender and logs each sender at most once per `every_s` seconds."""
+
+    def __init__(self, log: logging.Logger, every_s: float = 10.0) -> None:
+        self.log = log
+        self.every_s = every_s
+        self.count: Counter[str] = Counter()
+        self._last: dict[str, float] = {}
+
+    def __call__(self, sender: str, reason: str) -> None:
+        self.count[sender] += 1
+        now = time.monotonic()
+        if now - self._last.get(sender, -self.every_s) >= self.every_s:
+            self._last[sender] = now
+            self.log.warning("dropped a message from %s (%d so far): %s", sender, self.count[sender], reason)
+
+    @property
+    def total(self) -> int:
+        return sum(self.count.values())

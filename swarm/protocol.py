@@ -1,0 +1,418 @@
+"""The wire protocol: key expressions and MessagePack messages, each carrying the schema version.
+
+A message is a MessagePack array `[SCHEMA_VERSION, KIND, field, field, ...]` with its fields in
+the order of the dataclass below (docs/PROTOCOL.md lists them). Positional arrays keep the hot
+messages small and are trivial to produce from any language. `decode` checks the version, the
+kind, the arity and the type of every field (floats must be finite) and raises `ProtocolError`
+with the reason; range checks that need the scenario (state, action, robot id) are made by the
+receiving core.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import typing
+from dataclasses import dataclass
+from enum import IntEnum
+from typing import Any, ClassVar
+
+import msgpack
+
+SCHEMA_VERSION = 1
+MAX_ARRAY = 1 << 20
+"""Largest array a message may hold; larger ones are refused before they are allocated."""
+MAX_BIN = 64 << 20
+"""Largest binary field (a whole Q-table) in bytes."""
+
+
+class ProtocolError(ValueError):
+    """A message that cannot be accepted; the text says why."""
+
+
+class Kind(IntEnum):
+    OBS = 1
+    CMD = 2
+    MOTION = 3
+    UPDATE = 4
+    DELTA = 5
+    TABLE = 6
+    TICK = 7
+    STATE = 8
+    CONFIG = 9
+    EPISODE = 10
+    QSTATS = 11
+
+
+class Status(IntEnum):
+    """Where a robot is in its episode."""
+
+    RUNNING = 0
+    REACHED = 1
+    """Terminated: it reached its target (+2)."""
+    COLLISION = 2
+    """Terminated: it touched a robot, an obstacle or a wall (-5)."""
+    TIMEOUT = 3
+    """Truncated: the episode ran out of ticks."""
+    FAILED = 4
+    """Its process vanished; it stands still as an obstacle."""
+    ABSENT = 5
+    """No process has joined for it yet; it stands still as an obstacle."""
+
+    @property
+    def finished(self) -> bool:
+        return self is not Status.RUNNING
+
+
+class Action(IntEnum):
+    """The paper's four actions."""
+
+    IGNORE = 0
+    FOLLOW = 1
+    TURN_L = 2
+    TURN_R = 3
+
+
+NO_ACTION = -1
+"""Action of a command that moves nothing (the robot's episode has ended)."""
+SHARED_TABLE = -1
+"""Table id of the one shared score base; independent tables use the robot id."""
+LOCKSTEP_NONE = -1
+"""`tick` of a delta merged outside lockstep."""
+
+
+# --- messages -----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class Obs:
+    """World -> robot: what robot `robot/<id>/obs` senses after tick `tick`'s physics."""
+
+    KIND: ClassVar[Kind] = Kind.OBS
+    tick: int
+    episode: int
+    status: int
+    x: float
+    y: float
+    heading: float
+    speed: float
+    goal_x: float
+    goal_y: float
+    ir_kind: tuple[int, ...]
+    ir_dist: tuple[float, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class Cmd:
+    """Robot -> world: the command for tick `tick` (unicycle: speed and turn rate)."""
+
+    KIND: ClassVar[Kind] = Kind.CMD
+    robot: int
+    tick: int
+    action: int
+    speed: float
+    turn_rate: float
+
+
+@dataclass(frozen=True, slots=True)
+class Motion:
+    """Robot -> robots in IR range: its motion broadcast."""
+
+    KIND: ClassVar[Kind] = Kind.MOTION
+    robot: int
+    tick: int
+    x: float
+    y: float
+    heading: float
+    speed: float
+
+
+Transition = tuple[int, int, float, int, bool]
+"""(state, action, reward, next_state, terminal)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Update:
+    """Robot -> Q service: a batch of transitions with a per-robot sequence number."""
+
+    KIND: ClassVar[Kind] = Kind.UPDATE
+    robot: int
+    seq: int
+    tick: int
+    version: int
+    transitions: tuple[Transition, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class Delta:
+    """Q service -> robots: the table entries changed from `base_version` to `version`."""
+
+    KIND: ClassVar[Kind] = Kind.DELTA
+    table: int
+    base_version: int
+    version: int
+    tick: int
+    entries: tuple[tuple[int, int, float], ...]
+    acks: tuple[tuple[int, int], ...]
+
+
+@dataclass(frozen=True, slots=True)
+class Table:
+    """Q service -> a querier: the whole table (float64, little-endian, row-major)."""
+
+    KIND: ClassVar[Kind] = Kind.TABLE
+    table: int
+    version: int
+    tick: int
+    n_states: int
+    n_actions: int
+    values: bytes
+    acks: tuple[tuple[int, int], ...]
+
+
+@dataclass(frozen=True, slots=True)
+class Tick:
+    """World -> Q service and observers: tick `tick` has begun; these robots were sent an obs."""
+
+    KIND: ClassVar[Kind] = Kind.TICK
+    tick: int
+    episode: int
+    robots: tuple[int, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class State:
+    """World -> observers: the whole swarm after a tick, one column per field."""
+
+    KIND: ClassVar[Kind] = Kind.STATE
+    tick: int
+    episode: int
+    ids: tuple[int, ...]
+    x: tuple[float, ...]
+    y: tuple[float, ...]
+    heading: tuple[float, ...]
+    status: tuple[int, ...]
+    movers: tuple[float, ...]
+    events: tuple[tuple[int, int, int], ...]
+
+
+@dataclass(frozen=True, slots=True)
+class Config:
+    """World -> a querier: the scenario as a map (see swarm.config.Scenario.to_dict)."""
+
+    KIND: ClassVar[Kind] = Kind.CONFIG
+    scenario: dict
+
+
+@dataclass(frozen=True, slots=True)
+class Episode:
+    """World -> observers: an episode ended; how its robots fared."""
+
+    KIND: ClassVar[Kind] = Kind.EPISODE
+    episode: int
+    tick: int
+    ticks: int
+    reached: int
+    collisions: int
+    timeouts: int
+    failed: int
+
+
+@dataclass(frozen=True, slots=True)
+class QStats:
+    """Q service -> observers, once a second: its counters."""
+
+    KIND: ClassVar[Kind] = Kind.QSTATS
+    updates_received: int
+    updates_applied: int
+    duplicates: int
+    rejected: int
+    version: int
+
+
+MESSAGES: dict[Kind, type] = {
+    cls.KIND: cls for cls in (Obs, Cmd, Motion, Update, Delta, Table, Tick, State, Config, Episode, QStats)
+}
+
+
+# --- codec --------------------------------------------------------------------------------------
+
+
+def encode(msg: Any) -> bytes:
+    """Pack a message dataclass into its versioned MessagePack array."""
+    return msgpack.packb([SCHEMA_VERSION, int(msg.KIND), *(getattr(msg, n) for n in _FIELDS[type(msg)])])
+
+
+def decode(data: bytes | bytearray | memoryview, expected: type[Any]) -> Any:
+    """Unpack and check one message of class `expected`; raise ProtocolError saying what is wrong."""
+    try:
+        raw = msgpack.unpackb(
+            bytes(data),
+            raw=False,
+            strict_map_key=False,
+            max_array_len=MAX_ARRAY,
+            max_map_len=MAX_ARRAY,
+            max_bin_len=MAX_BIN,
+            max_str_len=1 << 20,
+        )
+    except Exception as exc:  # msgpack raises several unrelated types for garbage
+        raise ProtocolError(f"not MessagePack: {type(exc).__name__}: {exc}") from None
+    if not isinstance(raw, list) or len(raw) < 2:
+        raise ProtocolError("expected an array [schema_version, kind, ...]")
+    version, kind = raw[0], raw[1]
+    if version != SCHEMA_VERSION:
+        raise ProtocolError(f"schema version {_show(version)}, this build speaks {SCHEMA_VERSION}")
+    if kind != expected.KIND:
+        raise ProtocolError(f"kind {_show(kind)}, expected {int(expected.KIND)} ({expected.__name__})")
+    names = _FIELDS[expected]
+    values = raw[2:]
+    if len(values) != len(names):
+        raise ProtocolError(f"{expected.__name__}: {len(values)} fields, expected {len(names)}")
+    checked = [check(v, f"{expected.__name__}.{n}") for check, v, n in zip(_CHECKS[expected], values, names, strict=True)]
+    return expected(*checked)
+
+
+def _show(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _checker(hint: Any) -> Any:
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if hint is int:
+
+        def check_int(v: Any, where: str) -> int:
+            if type(v) is not int:
+                raise ProtocolError(f"{where}: expected an integer, got {_show(v)}")
+            return v
+
+        return check_int
+    if hint is float:
+
+        def check_float(v: Any, where: str) -> float:
+            if type(v) not in (float, int):
+                raise ProtocolError(f"{where}: expected a number, got {_show(v)}")
+            if not math.isfinite(v):
+                raise ProtocolError(f"{where}: expected a finite number, got {v}")
+            return float(v)
+
+        return check_float
+    if hint is bool:
+
+        def check_bool(v: Any, where: str) -> bool:
+            if type(v) is not bool:
+                raise ProtocolError(f"{where}: expected true/false, got {_show(v)}")
+            return v
+
+        return check_bool
+    if hint is bytes:
+
+        def check_bytes(v: Any, where: str) -> bytes:
+            if type(v) is not bytes:
+                raise ProtocolError(f"{where}: expected binary, got {type(v).__name__}")
+            return v
+
+        return check_bytes
+    if hint is dict:
+
+        def check_dict(v: Any, where: str) -> dict:
+            if type(v) is not dict:
+                raise ProtocolError(f"{where}: expected a map, got {type(v).__name__}")
+            return v
+
+        return check_dict
+    if origin is tuple and len(args) == 2 and args[1] is Ellipsis:
+        item = _checker(args[0])
+
+        def check_seq(v: Any, where: str) -> tuple:
+            if type(v) is not list:
+                raise ProtocolError(f"{where}: expected an array, got {_show(v)}")
+            return tuple([item(x, where) for x in v])
+
+        return check_seq
+    if origin is tuple:
+        items = [_checker(a) for a in args]
+        n = len(items)
+
+        def check_tuple(v: Any, where: str) -> tuple:
+            if type(v) is not list or len(v) != n:
+                raise ProtocolError(f"{where}: expected an array of {n}, got {_show(v)}")
+            return tuple([c(x, where) for c, x in zip(items, v, strict=True)])
+
+        return check_tuple
+    raise TypeError(f"no wire type for {hint}")  # pragma: no cover
+
+
+_FIELDS: dict[type, tuple[str, ...]] = {cls: tuple(f.name for f in dataclasses.fields(cls)) for cls in MESSAGES.values()}
+_CHECKS: dict[type, list[Any]] = {
+    cls: [_checker(typing.get_type_hints(cls)[n]) for n in _FIELDS[cls]] for cls in MESSAGES.values()
+}
+
+
+# --- key expressions ----------------------------------------------------------------------------
+
+
+class Keys:
+    """Every key expression of one swarm, all under `swarm/<name>/`."""
+
+    def __init__(self, swarm: str) -> None:
+        if not swarm or any(c in swarm for c in "/*$?#"):
+            raise ValueError(f"--swarm: {swarm!r} is not a valid swarm name (no '/', '*', '$', '?', '#')")
+        self.swarm = swarm
+        self.root = f"swarm/{swarm}"
+
+    def obs(self, robot: int) -> str:
+        return f"{self.root}/robot/{robot}/obs"
+
+    def cmd(self, robot: int | str) -> str:
+        return f"{self.root}/robot/{robot}/cmd"
+
+    def motion(self, cell: tuple[int, int] | None, robot: int | str) -> str:
+        """IR broadcast key; `cell` is the sender's spatial cell, so receivers subscribe nearby."""
+        cx, cy = ("*", "*") if cell is None else cell
+        return f"{self.root}/ir/{cx}/{cy}/{robot}"
+
+    def update(self, robot: int | str) -> str:
+        return f"{self.root}/q/update/{robot}"
+
+    def delta(self, table: int | str) -> str:
+        return f"{self.root}/q/delta/{_table_chunk(table)}"
+
+    def table(self, table: int | str) -> str:
+        return f"{self.root}/q/table/{_table_chunk(table)}"
+
+    @property
+    def tick(self) -> str:
+        return f"{self.root}/world/tick"
+
+    @property
+    def state(self) -> str:
+        return f"{self.root}/world/state"
+
+    @property
+    def config(self) -> str:
+        return f"{self.root}/world/config"
+
+    @property
+    def episode(self) -> str:
+        return f"{self.root}/world/episode"
+
+    @property
+    def qstats(self) -> str:
+        return f"{self.root}/q/stats"
+
+    def alive(self, role: str, robot: int | str | None = None) -> str:
+        """Liveliness token of a process: `alive/world`, `alive/qserver`, `alive/robot/<id>`."""
+        return f"{self.root}/alive/{role}" + ("" if robot is None else f"/{robot}")
+
+    def robot_of(self, key: str) -> int | None:
+        """The robot id in a `.../robot/<id>/...`, `.../update/<id>` or `alive/robot/<id>` key."""
+        parts = str(key).split("/")
+        for i, p in enumerate(parts[:-1]):
+            if p in ("robot", "update") and parts[i + 1].isdigit():
+                return int(parts[i + 1])
+        return None
+
+
+def _table_chunk(table: int | str) -> str:
+    return "shared" if table in (SHARED_TABLE, "shared") else str(table)

@@ -1,0 +1,98 @@
+"""Zenoh session setup shared by every process: CLI flags, config, opening with clear errors.
+
+Modelled on the zenoh-python examples' common.py: `--mode`, `--connect`, `--listen`,
+`--zenoh-config`, multicast scouting always off (endpoints are explicit).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import zenoh
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+DEFAULT_SWARM = "default"
+CONNECT_TIMEOUT_MS = 5000
+
+
+class TransportError(RuntimeError):
+    """The session could not be opened: the message says which endpoint and why."""
+
+
+@dataclass(frozen=True)
+class ZenohArgs:
+    """How a process joins the zenoh network."""
+
+    mode: str
+    """'peer', 'client' or 'router'."""
+    connect: tuple[str, ...]
+    """Endpoints to connect to (the router)."""
+    listen: tuple[str, ...]
+    """Endpoints to listen on."""
+    config_file: str | None = None
+    """A zenoh JSON5 config file applied before the flags above."""
+
+
+def add_zenoh_args(parser: argparse.ArgumentParser, default_mode: str = "peer") -> None:
+    g = parser.add_argument_group("zenoh")
+    g.add_argument("--swarm", default=DEFAULT_SWARM, help="swarm name; namespaces every key (default: %(default)s)")
+    g.add_argument("--mode", choices=("peer", "client", "router"), default=default_mode, help="zenoh mode (default: %(default)s)")
+    g.add_argument("--connect", "-e", action="append", default=None, metavar="ENDPOINT", help=f"endpoint to connect to (default: {DEFAULT_ENDPOINT})")
+    g.add_argument("--listen", "-l", action="append", default=None, metavar="ENDPOINT", help="endpoint to listen on")
+    g.add_argument("--zenoh-config", "--config", dest="zenoh_config", metavar="FILE", help="zenoh JSON5 config file")
+
+
+def zenoh_args(ns: argparse.Namespace) -> ZenohArgs:
+    """Defaults: a router listens on the default endpoint; others connect to it and listen on loopback."""
+    if ns.mode == "router":
+        listen = tuple(ns.listen or [DEFAULT_ENDPOINT])
+        connect = tuple(ns.connect or [])
+    else:
+        connect = tuple(ns.connect or [DEFAULT_ENDPOINT])
+        listen = tuple(ns.listen or (["tcp/127.0.0.1:0"] if ns.mode == "peer" else []))
+    return ZenohArgs(ns.mode, connect, listen, ns.zenoh_config)
+
+
+def shipped_config(mode: str) -> Path:
+    """The zenoh config file deploy/zenoh/<mode>.json5 that the project ships."""
+    return Path(str(resources.files("deploy") / "zenoh" / f"{mode}.json5"))
+
+
+def make_config(z: ZenohArgs) -> zenoh.Config:
+    path = Path(z.config_file) if z.config_file else shipped_config(z.mode)
+    try:
+        conf = zenoh.Config.from_file(str(path))
+    except Exception as exc:
+        raise TransportError(f"{path}: not a valid zenoh config: {exc}") from None
+    conf.insert_json5("mode", json.dumps(z.mode))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps(list(z.listen)))
+    conf.insert_json5("connect/endpoints", json.dumps(list(z.connect)))
+    if z.connect:
+        conf.insert_json5("connect/timeout_ms", str(CONNECT_TIMEOUT_MS))
+        conf.insert_json5("connect/exit_on_failure", "true")
+    return conf
+
+
+def open_session(z: ZenohArgs) -> zenoh.Session:
+    """Open a session or raise TransportError within seconds (port in use, router unreachable)."""
+    zenoh.init_log_from_env_or("error")
+    conf = make_config(z)
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        text = str(exc)
+        if "Address already in use" in text:
+            port = re.search(r"tcp/[^ \]:]+:\d+", text)
+            raise TransportError(f"cannot listen on {port.group(0) if port else list(z.listen)}: address already in use") from None
+        if "Unable to connect" in text:
+            raise TransportError(
+                f"cannot reach {', '.join(z.connect)} within {CONNECT_TIMEOUT_MS / 1000:g} s: "
+                "is `swarm router` running there?"
+            ) from None
+        raise TransportError(f"cannot open a zenoh session ({z.mode}): {text.split(' at /')[0]}") from None

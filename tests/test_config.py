@@ -1,0 +1,79 @@
+"""Scenario loading: defaults from the paper, and errors that name the file, the field and why."""
+
+from pathlib import Path
+
+import pytest
+
+from swarm.config import ConfigError, load_scenario, scenario_from_dict
+
+SCENARIOS = sorted(Path(__file__).parent.parent.joinpath("deploy", "scenarios").glob("*.toml"))
+MINIMAL = 'name = "t"\n[[robots]]\nstart = [1.0, 1.0]\ngoal = [3.0, 3.0]\n'
+
+
+def write(tmp_path, text):
+    p = tmp_path / "s.toml"
+    p.write_text(text)
+    return p
+
+
+def test_paper_defaults(tmp_path):
+    s = load_scenario(write(tmp_path, MINIMAL))
+    lrn = s.learning
+    assert (lrn.alpha, lrn.gamma, lrn.epsilon) == (0.4, 0.9, 0.125)
+    assert (lrn.reward_reached, lrn.reward_away, lrn.reward_collision) == (2.0, -0.1, -5.0)
+    assert s.robot.sensor_angles_deg == (90.0, 45.0, 0.0, -45.0, -90.0)
+    assert s.clock.mode == "lockstep" and s.clock.tick_s == 0.05
+
+
+@pytest.mark.parametrize("path", SCENARIOS, ids=lambda p: p.stem)
+def test_shipped_scenarios_load_and_round_trip(path):
+    s = load_scenario(path)
+    assert s.n_robots >= 1
+    assert scenario_from_dict(s.to_dict(), source="round trip") == s
+
+
+def test_the_papers_three_scenarios_are_shipped():
+    names = {p.stem for p in SCENARIOS}
+    assert {"narrow_passage", "crossing3", "dynamic8", "random"} <= names
+    assert load_scenario(Path("deploy/scenarios/dynamic8.toml")).n_robots >= 8
+    assert load_scenario(Path("deploy/scenarios/dynamic8.toml")).moving_obstacles
+
+
+def test_random_scenario_takes_any_n_deterministically():
+    a = load_scenario("deploy/scenarios/random.toml", robots=16)
+    b = load_scenario("deploy/scenarios/random.toml", robots=16)
+    assert a.n_robots == 16 and a.robots == b.robots
+    assert a.replace(seed=a.seed + 1).robots != a.robots
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("name = 't'\n[[robots]]\nstart = [1.0, 1.0]\n", "robots[0].goal: required field is missing"),
+        (MINIMAL + "[learning]\nalpha = 'fast'\n", "learning.alpha: expected a number, got 'fast'"),
+        (MINIMAL + "[learning]\nalpha = 1.5\n", "learning.alpha: expected a number in (0, 1]"),
+        (MINIMAL + "[learning]\nepsilon = -0.1\n", "learning.epsilon: expected a probability"),
+        (MINIMAL + "[learning]\nencoder = 'magic'\n", "learning.encoder: expected one of"),
+        (MINIMAL + "[clock]\nmode = 'fast'\n", "clock.mode: expected one of 'lockstep', 'realtime'"),
+        (MINIMAL + "[arena]\nwidht = 3.0\n", "arena.widht: unknown field"),
+        (MINIMAL + "[[obstacles]]\nkind = 'blob'\n", "obstacles[0].kind: expected 'circle' or 'box'"),
+        (MINIMAL + "[[obstacles]]\nkind = 'circle'\ncenter = [1.0]\nradius = 1\n", "obstacles[0].center: expected 2 numbers"),
+        ("name = 't'\n[[robots]]\nstart = [9.0, 1.0]\ngoal = [3.0, 3.0]\n", "robots[0].start: expected a point"),
+        ("name = 't'\n", "robots: expected at least one"),
+        ("name = 't'\n[random]\ncount = 500\nmin_separation = 1.0\n", "random: cannot place 500 robots"),
+        ("name = [", "not valid TOML"),
+    ],
+)
+def test_errors_name_file_field_and_expectation(tmp_path, text, message):
+    path = write(tmp_path, text)
+    with pytest.raises(ConfigError) as err:
+        load_scenario(path)
+    assert str(path) in str(err.value)
+    assert message in str(err.value)
+
+
+def test_missing_file_and_too_many_robots(tmp_path):
+    with pytest.raises(ConfigError, match="no such scenario file"):
+        load_scenario(tmp_path / "nope.toml")
+    with pytest.raises(ConfigError, match="--robots 5 asks for more robots than the 1"):
+        load_scenario(write(tmp_path, MINIMAL), robots=5)

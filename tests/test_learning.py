@@ -1,0 +1,89 @@
+"""Q-learning arithmetic, rewards, epsilon-greedy and the action kinematics, against hand values."""
+
+import math
+
+import numpy as np
+import pytest
+
+from robots.learner import Learner
+from swarm.config import scenario_from_dict
+from swarm.protocol import NO_ACTION, Action, Delta, Obs, Status
+from swarm.qlearning import check_transition, q_update
+
+SCENARIO = scenario_from_dict({"name": "t", "robots": [{"start": [1, 1], "goal": [3, 1]}]}, source="test")
+
+
+def test_q_update_matches_hand_computation():
+    q = np.zeros((4, 4))
+    q[2] = [0.0, 1.0, 0.5, -1.0]
+    # Q(0,1) = 0 + 0.4 * (-0.1 + 0.9 * 1.0 - 0) = 0.32
+    assert q_update(q, (0, 1, -0.1, 2, False), 0.4, 0.9) == pytest.approx(0.32)
+    # again: 0.32 + 0.4 * (-0.1 + 0.9 - 0.32) = 0.512
+    assert q_update(q, (0, 1, -0.1, 2, False), 0.4, 0.9) == pytest.approx(0.512)
+    # terminal: no bootstrap: 0 + 0.4 * (-5 - 0) = -2
+    assert q_update(q, (3, 0, -5.0, 2, True), 0.4, 0.9) == pytest.approx(-2.0)
+    assert q[3, 0] == pytest.approx(-2.0) and q[0, 1] == pytest.approx(0.512)
+
+
+def test_transition_checks():
+    assert check_transition((0, 0, 2.0, 31, True), 32, (-5, 2)) is None
+    assert "state 32" in check_transition((32, 0, 0.0, 1, False), 32, (-5, 2))
+    assert "next state -1" in check_transition((0, 0, 0.0, -1, False), 32, (-5, 2))
+    assert "action 4" in check_transition((0, 4, 0.0, 1, False), 32, (-5, 2))
+    assert "reward 7" in check_transition((0, 0, 7.0, 1, False), 32, (-5, 2))
+
+
+def obs(tick, x, status=Status.RUNNING, kinds=(0, 0, 0, 0, 0), episode=0, heading=0.0):
+    return Obs(tick, episode, int(status), x, 1.0, heading, 0.5, 3.0, 1.0, kinds, (0.5,) * 5)
+
+
+def test_rewards_follow_the_paper():
+    lrn = Learner(SCENARIO, 0, np.random.default_rng(0))
+    assert lrn.reward(Status.REACHED, 0.0, 1.0) == 2.0
+    assert lrn.reward(Status.COLLISION, 0.5, 1.0) == -5.0
+    assert lrn.reward(Status.RUNNING, 1.1, 1.0) == pytest.approx(-0.1)
+    assert lrn.reward(Status.RUNNING, 0.9, 1.0) == 0.0
+
+
+def test_step_produces_transitions_with_the_papers_state_bits():
+    lrn = Learner(SCENARIO, 0, np.random.default_rng(0))
+    cmd, t = lrn.step(obs(0, 1.0), {})
+    assert t is None and cmd.action != NO_ACTION
+    cmd2, t = lrn.step(obs(1, 0.9, kinds=(1, 0, 2, 0, 0)), {})  # moved away; sectors 0 and 2 occupied
+    assert t == (0, cmd.action, pytest.approx(-0.1), 0b00101, False)
+    _, t = lrn.step(obs(2, 1.0, status=Status.COLLISION), {})
+    assert t == (0b00101, cmd2.action, -5.0, 0, True)
+    assert lrn.stats.collisions == 1 and lrn.stats.episodes == 1
+    # the next episode starts fresh: no transition spans episodes
+    _, t = lrn.step(obs(3, 1.0, episode=1), {})
+    assert t is None and lrn.stats.episodes == 2
+
+
+def test_local_update_is_applied_to_the_replica_and_deltas_overwrite():
+    lrn = Learner(SCENARIO, 0, np.random.default_rng(0))
+    cmd, _ = lrn.step(obs(0, 1.0), {})
+    lrn.step(obs(1, 3.0, status=Status.REACHED), {})
+    assert lrn.replica[0, cmd.action] == pytest.approx(0.4 * 2.0)
+    assert lrn.apply_delta(Delta(-1, 0, 3, 1, ((0, cmd.action, 1.5),), ()))
+    assert lrn.replica[0, cmd.action] == 1.5 and lrn.version == 3 and lrn.merged_tick == 1
+    assert not lrn.apply_delta(Delta(-1, 5, 6, 2, (), ()))  # a gap: the robot must pull the table
+
+
+def test_epsilon_greedy_explores_at_the_configured_rate():
+    lrn = Learner(SCENARIO, 0, np.random.default_rng(1))
+    lrn.replica[0] = [0.0, 0.0, 1.0, 0.0]
+    picks = [lrn.choose(0) for _ in range(8000)]
+    assert lrn.stats.explored / 8000 == pytest.approx(0.125, abs=0.015)
+    assert picks.count(2) / 8000 == pytest.approx(0.875 + 0.125 / 4, abs=0.015)
+
+
+def test_actions_move_as_documented():
+    lrn = Learner(SCENARIO, 0, np.random.default_rng(0))
+    o = obs(0, 1.0, heading=math.pi / 2)  # facing +y, goal along +x
+    rate = math.radians(SCENARIO.robot.max_turn_rate_deg_s)
+    assert lrn.motion(o, Action.IGNORE) == (0.5, pytest.approx(-rate))
+    assert lrn.motion(o, Action.FOLLOW) == (0.25, pytest.approx(-rate))
+    assert lrn.motion(o, Action.TURN_L) == (0.25, pytest.approx(math.pi))
+    assert lrn.motion(o, Action.TURN_R) == (0.25, pytest.approx(-math.pi))
+    facing = obs(0, 1.0, heading=0.0)
+    assert lrn.motion(facing, Action.IGNORE) == (0.5, 0.0)

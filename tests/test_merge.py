@@ -1,0 +1,126 @@
+"""The Q service core: exactly-once merging, counters, staleness, lockstep ordering, checkpoints."""
+
+import numpy as np
+import pytest
+
+from qserver import store
+from qserver.merge import LockstepMerger, QService, SeqTracker
+from swarm.config import scenario_from_dict
+from swarm.protocol import SHARED_TABLE, Update
+
+ROBOTS = [{"start": [1, 1], "goal": [3, 3]}, {"start": [3, 1], "goal": [1, 3]}]
+
+
+def service(sharing="shared"):
+    s = scenario_from_dict({"name": "t", "robots": ROBOTS, "learning": {"sharing": sharing}}, source="test")
+    return QService(s)
+
+
+def test_seq_tracker_watermark_and_gaps():
+    t = SeqTracker()
+    for seq in (1, 2, 4):
+        t.add(seq)
+    assert t.watermark == 2 and t.seen(4) and not t.seen(3)
+    t.add(3)
+    assert t.watermark == 4 and not t.above
+
+
+def test_apply_is_exactly_once_and_counted():
+    q = service()
+    u = Update(0, 1, 5, 0, ((0, 1, -0.1, 2, False), (2, 0, 2.0, 3, True)))
+    assert q.apply(u) is None
+    assert q.apply(u) is None  # a resend: dropped as a duplicate
+    table = q.tables[SHARED_TABLE]
+    assert table[0, 1] == pytest.approx(-0.04) and table[2, 0] == pytest.approx(0.8)
+    c = q.robots[0]
+    assert (c.updates_received, c.updates_applied, c.duplicates) == (4, 2, 2)
+    assert q.totals()["version"] == 1 and q.totals()["nonzero_entries"] == 2
+
+
+def test_bad_batches_are_rejected_whole_and_the_table_is_untouched():
+    q = service()
+    before = q.tables[SHARED_TABLE].copy()
+    for bad, why in [
+        (Update(9, 1, 0, 0, ((0, 0, 0.0, 1, False),)), "robot id 9"),
+        (Update(0, 1, 0, 0, ((0, 0, 0.0, 1, False), (40, 0, 0.0, 1, False))), "state 40"),
+        (Update(0, 1, 0, 0, ((0, 0, 99.0, 1, False),)), "reward 99"),
+        (Update(0, 0, 0, 0, ((0, 0, 0.0, 1, False),)), "sequence number 0"),
+    ]:
+        assert why in q.apply(bad)
+    assert np.array_equal(q.tables[SHARED_TABLE], before)
+    assert q.rejected_messages == 4 and q.totals()["updates_applied"] == 0
+
+
+def test_staleness_counts_versions_applied_since_the_robot_acted():
+    q = service()
+    q.apply(Update(0, 1, 0, 0, ((0, 0, 0.0, 1, False),)))
+    q.apply(Update(1, 1, 0, 0, ((0, 0, 0.0, 1, False),)))  # acted on version 0; one batch came first
+    assert dict(q.robots[0].staleness) == {0: 1} and dict(q.robots[1].staleness) == {1: 1}
+
+
+def test_deltas_carry_changed_entries_and_acks():
+    q = service()
+    q.apply(Update(1, 1, 0, 0, ((3, 2, 2.0, 4, True),)))
+    (d,) = q.take_deltas()
+    assert (d.base_version, d.version, d.entries, d.acks) == (0, 1, ((3, 2, pytest.approx(0.8)),), ((1, 1),))
+    (d2,) = q.take_deltas()
+    assert d2.entries == () and d2.base_version == d2.version == 1
+
+
+def test_independent_tables_do_not_share():
+    q = service("independent")
+    q.apply(Update(0, 1, 0, 0, ((0, 0, 2.0, 1, True),)))
+    assert q.tables[0][0, 0] == pytest.approx(0.8) and q.tables[1][0, 0] == 0.0
+    deltas = {d.table: d for d in q.take_deltas()}
+    assert deltas[0].acks == ((0, 1),) and deltas[1].acks == ()
+
+
+def test_lockstep_merges_a_tick_in_robot_id_order_once_complete():
+    q = service()
+    m = LockstepMerger(q, timeout_s=1.0)
+    m.on_tick(0, [0, 1], now=0.0)
+    # robot 1 arrives first, but robot 0's update must be applied first
+    m.on_update(Update(1, 1, 0, 0, ((0, 0, -0.1, 0, False),)))
+    assert m.merge_ready(0.1) == [] and q.totals()["version"] == 0
+    m.on_update(Update(0, 1, 0, 0, ((0, 0, -0.1, 0, False),)))
+    assert m.merge_ready(0.2) == [0] and q.merged_tick == 0
+    # robot 0 first: -0.04; then robot 1 on top (max of row 0 is now 0): -0.04 + 0.4 * (-0.1 + 0.04)
+    assert q.tables[SHARED_TABLE][0, 0] == pytest.approx(-0.064)
+    assert dict(q.robots[1].staleness) == {1: 1}
+
+
+def test_lockstep_deadline_and_lost_robots():
+    q = service()
+    m = LockstepMerger(q, timeout_s=1.0)
+    m.on_tick(0, [0, 1], now=0.0)
+    m.on_update(Update(0, 0, 0, 0, ()))
+    assert m.merge_ready(0.5) == []
+    assert m.merge_ready(1.5) == [0] and m.incomplete_ticks == 1
+    m.on_tick(1, [0, 1], now=1.5)
+    m.on_update(Update(0, 0, 1, 0, ()))
+    m.on_robot_lost(1)
+    assert m.merge_ready(1.6) == [1]
+    m.on_update(Update(1, 1, 0, 0, ((0, 0, 0.0, 1, False),)))  # a late batch is applied at once
+    assert m.late_batches == 1 and q.totals()["updates_applied"] == 1
+
+
+def test_checkpoint_round_trip_and_damage_is_refused(tmp_path):
+    q = service()
+    q.apply(Update(0, 1, 0, 0, ((1, 1, 2.0, 1, True),)))
+    q.apply(Update(0, 3, 0, 0, ((1, 1, 2.0, 1, True),)))
+    path = tmp_path / "q.npz"
+    store.save(q, path)
+    fresh = service()
+    store.load(fresh, path, resume=True)
+    assert np.array_equal(fresh.tables[SHARED_TABLE], q.tables[SHARED_TABLE])
+    assert fresh.versions == q.versions
+    assert fresh.seqs[0].watermark == 1 and fresh.seqs[0].seen(3) and not fresh.seqs[0].seen(2)
+    store.load(fresh := service(), path, resume=False)
+    assert fresh.seqs == {}
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(store.CheckpointError, match="damaged"):
+        store.load(service(), path, resume=True)
+    with pytest.raises(store.CheckpointError, match="holds tables"):
+        store.save(service("independent"), tmp_path / "i.npz")
+        store.load(service(), tmp_path / "i.npz", resume=True)

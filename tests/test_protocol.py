@@ -1,0 +1,113 @@
+"""Wire protocol: every message round-trips; malformed or foreign bytes are refused with a reason."""
+
+import math
+
+import msgpack
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from swarm.protocol import (
+    MESSAGES,
+    SCHEMA_VERSION,
+    Cmd,
+    Config,
+    Delta,
+    Episode,
+    Keys,
+    Kind,
+    Motion,
+    Obs,
+    ProtocolError,
+    QStats,
+    State,
+    Table,
+    Tick,
+    Update,
+    decode,
+    encode,
+)
+
+SAMPLES = [
+    Obs(3, 1, 0, 1.0, 2.0, 0.5, 0.25, 3.0, 3.5, (0, 1, 2, 0, 0), (0.5, 0.1, 0.2, 0.5, 0.5)),
+    Cmd(2, 3, 1, 0.25, -1.5),
+    Motion(2, 3, 1.0, 2.0, 0.5, 0.25),
+    Update(2, 7, 3, 11, ((1, 2, -0.1, 3, False), (3, 0, 2.0, 4, True))),
+    Delta(-1, 10, 12, 3, ((1, 2, -0.04),), ((2, 7),)),
+    Table(-1, 12, 3, 32, 4, b"\x00" * (32 * 4 * 8), ((2, 7),)),
+    Tick(3, 1, (0, 1, 2)),
+    State(3, 1, (0, 1), (1.0, 2.0), (1.0, 2.0), (0.0, 1.0), (0, 1), (0.5, 0.5), ((1, 0, 1),)),
+    Config({"name": "x", "robots": [{"start": [1, 1], "goal": [2, 2]}]}),
+    Episode(4, 100, 90, 2, 1, 0, 0),
+    QStats(10, 9, 1, 0, 5),
+]
+
+
+def test_every_kind_has_a_sample():
+    assert {type(m) for m in SAMPLES} == set(MESSAGES.values())
+
+
+@pytest.mark.parametrize("msg", SAMPLES, ids=lambda m: type(m).__name__)
+def test_round_trip(msg):
+    assert decode(encode(msg), type(msg)) == msg
+
+
+def test_wire_layout_is_versioned_array():
+    raw = msgpack.unpackb(encode(Cmd(2, 3, 1, 0.25, -1.5)))
+    assert raw == [SCHEMA_VERSION, int(Kind.CMD), 2, 3, 1, 0.25, -1.5]
+
+
+def test_integers_are_accepted_for_floats():
+    data = msgpack.packb([SCHEMA_VERSION, int(Kind.CMD), 2, 3, 1, 1, 0])
+    assert decode(data, Cmd) == Cmd(2, 3, 1, 1.0, 0.0)
+
+
+@pytest.mark.parametrize(
+    ("data", "cls", "reason"),
+    [
+        (b"\xc1garbage", Cmd, "not MessagePack"),
+        (msgpack.packb({"v": 1}), Cmd, "expected an array"),
+        (msgpack.packb([SCHEMA_VERSION + 1, int(Kind.CMD), 2, 3, 1, 0.0, 0.0]), Cmd, "schema version"),
+        (msgpack.packb([SCHEMA_VERSION, int(Kind.OBS), 2, 3, 1, 0.0, 0.0]), Cmd, "kind"),
+        (msgpack.packb([SCHEMA_VERSION, int(Kind.CMD), 2, 3, 1, 0.0]), Cmd, "fields"),
+        (msgpack.packb([SCHEMA_VERSION, int(Kind.CMD), "2", 3, 1, 0.0, 0.0]), Cmd, "Cmd.robot"),
+        (msgpack.packb([SCHEMA_VERSION, int(Kind.CMD), 2, 3, 1, math.nan, 0.0]), Cmd, "finite"),
+        (msgpack.packb([SCHEMA_VERSION, int(Kind.CMD), 2, 3, 1, 0.0, math.inf]), Cmd, "finite"),
+        (msgpack.packb([SCHEMA_VERSION, int(Kind.CMD), 2, 3, True, 0.0, 0.0]), Cmd, "Cmd.action"),
+        (msgpack.packb([SCHEMA_VERSION, int(Kind.UPDATE), 1, 1, 1, 1, [[1, 2, 0.1, 3]]]), Update, "array of 5"),
+        (msgpack.packb([SCHEMA_VERSION, int(Kind.UPDATE), 1, 1, 1, 1, [[1, 2, 0.1, 3, 1]]]), Update, "true/false"),
+    ],
+)
+def test_bad_messages_are_refused_with_a_reason(data, cls, reason):
+    with pytest.raises(ProtocolError, match=reason):
+        decode(data, cls)
+
+
+def test_huge_arrays_are_refused_before_allocation():
+    data = b"\x92\x01\xdd\xff\xff\xff\xff"  # [1, array32 of 4 billion]
+    with pytest.raises(ProtocolError):
+        decode(data, Update)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=200))
+def test_random_bytes_never_escape_as_another_exception(data):
+    for cls in MESSAGES.values():
+        try:
+            decode(data, cls)
+        except ProtocolError:
+            pass
+
+
+def test_keys_namespace_everything_and_parse_robot_ids():
+    k = Keys("t1")
+    assert k.obs(3) == "swarm/t1/robot/3/obs"
+    assert k.motion((1, -2), 5) == "swarm/t1/ir/1/-2/5"
+    assert k.delta(-1) == "swarm/t1/q/delta/shared"
+    assert k.table(4) == "swarm/t1/q/table/4"
+    assert k.robot_of(k.cmd(12)) == 12
+    assert k.robot_of(k.update(7)) == 7
+    assert k.robot_of(k.alive("robot", 9)) == 9
+    assert k.robot_of(k.tick) is None
+    with pytest.raises(ValueError, match="not a valid swarm name"):
+        Keys("a/b")

@@ -1,0 +1,133 @@
+"""The real swarm: separate OS processes, real zenoh sessions on loopback, real pymunk physics."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import psutil
+import pytest
+
+from tests.conftest import SCENARIOS, free_endpoint, read_json, wait_for_router
+
+pytestmark = pytest.mark.integration
+CROSSING = str(SCENARIOS / "crossing3.toml")
+TICKS = "400"
+
+
+def up(procs, run_dir, *extra, endpoint=None):
+    return procs.run(
+        "up", CROSSING, "--ticks", TICKS, "--swarm", procs.swarm, "--listen", endpoint or free_endpoint(), "--run-dir", str(run_dir), "--quiet", *extra
+    )
+
+
+def assert_accounting(summary):
+    robots = summary["robots"]
+    sent = sum(r["updates_sent"] for r in robots.values())
+    assert sent > 0
+    assert sent == summary["qserver"]["updates_applied"] == summary["qserver"]["updates_received"]
+    assert summary["qserver"]["duplicates"] == 0 and summary["qserver"]["rejected"] == 0
+    assert all(r["unacked"] == 0 and r["dropped_overflow"] == 0 for r in robots.values())
+
+
+def test_swarm_up_runs_a_learning_swarm_of_separate_processes(procs, tmp_path):
+    result = up(procs, tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert "swarm robot 2 " in result.stderr  # the command lines to run by hand are printed
+    s = read_json(tmp_path / "summary.json")
+    assert {"scenario", "mode", "seed", "world", "qserver", "robots"} <= set(s)
+    assert {"pid", "ticks", "episodes", "late_commands"} <= set(s["world"])
+    assert {"pid", "updates_received", "updates_applied", "duplicates", "rejected", "version", "nonzero_entries"} <= set(s["qserver"])
+    assert set(s["robots"]) == {"0", "1", "2"}
+    for r in s["robots"].values():
+        assert {"pid", "ticks", "episodes", "reached", "collisions", "updates_sent"} <= set(r)
+    pids = {s["world"]["pid"], s["qserver"]["pid"], s["router"]["pid"], *(r["pid"] for r in s["robots"].values())}
+    assert len(pids) >= 6
+    assert s["world"]["ticks"] == int(TICKS) and s["world"]["late_commands"] == 0
+    assert_accounting(s)
+    assert s["qserver"]["nonzero_entries"] > 0 and s["qserver"]["version"] > 0
+    assert not any(psutil.pid_exists(p) for p in pids)
+    with np.load(tmp_path / "qtable.npz") as z:
+        assert np.count_nonzero(z["values"]) == s["qserver"]["nonzero_entries"]
+    assert (tmp_path / "episodes.csv").read_text().startswith("episode,robot,outcome")
+
+
+def test_the_same_swarm_started_one_process_at_a_time(procs, tmp_path):
+    endpoint = free_endpoint()
+    common = ["--swarm", procs.swarm, "--connect", endpoint, "--run-dir", str(tmp_path)]
+    router = procs.start("router", "--swarm", procs.swarm, "--listen", endpoint, log=tmp_path / "router.out")
+    world = procs.start("world", CROSSING, "--ticks", TICKS, *common, log=tmp_path / "world.out")
+    q = procs.start("qserver", *common, log=tmp_path / "q.out")
+    robots = [procs.start("robot", str(i), *common, log=tmp_path / f"r{i}.out") for i in range(3)]
+    assert world.wait(timeout=180) == 0
+    for p in [*robots, q, router]:
+        p.terminate()
+        assert p.wait(timeout=20) == 0
+    sent = sum(read_json(tmp_path / f"robot-{i}.json")["updates_sent"] for i in range(3))
+    qs = read_json(tmp_path / "qserver.json")
+    assert sent > 0 and sent == qs["updates_applied"]
+    assert read_json(tmp_path / "world.json")["ticks"] == int(TICKS)
+
+
+def test_lockstep_runs_with_the_same_seed_are_identical(procs, tmp_path):
+    runs = []
+    for name in ("a", "b"):
+        result = up(procs, tmp_path / name, "--seed", "7")
+        assert result.returncode == 0, result.stderr
+        runs.append(tmp_path / name)
+
+    def comparable(run):
+        s = read_json(run / "summary.json")
+        drop = {"pid", "exit_code", "rejected_by_sender", "resends", "deltas_applied", "table_pulls"}
+        clean = lambda d: {k: v for k, v in d.items() if k not in drop}  # noqa: E731
+        return clean(s["world"]), clean(s["qserver"]), {k: clean(v) for k, v in s["robots"].items()}
+
+    assert comparable(runs[0]) == comparable(runs[1])
+    with np.load(runs[0] / "qtable.npz") as a, np.load(runs[1] / "qtable.npz") as b:
+        assert np.array_equal(a["values"], b["values"]) and np.count_nonzero(a["values"]) > 0
+    assert (runs[0] / "episodes.csv").read_text() == (runs[1] / "episodes.csv").read_text()
+
+
+def test_a_bad_scenario_fails_fast_and_starts_nothing(procs, tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "bad"\n[[robots]]\nstart = [1.0, 1.0]\ngoal = [2.0, 2.0]\n[learning]\ngamma = "high"\n')
+    result = procs.run("up", str(bad), "--swarm", procs.swarm, "--listen", free_endpoint(), "--run-dir", str(tmp_path / "run"))
+    assert result.returncode == 2
+    assert str(bad) in result.stderr and "learning.gamma: expected a number, got 'high'" in result.stderr
+    assert not (tmp_path / "run").exists()
+
+
+def test_port_in_use_and_unreachable_router_fail_within_seconds(procs, tmp_path):
+    endpoint = free_endpoint()
+    router = procs.start("router", "--swarm", procs.swarm, "--listen", endpoint)
+    wait_for_router(endpoint)  # the first router holds the port
+    t0 = time.monotonic()
+    result = procs.run("router", "--swarm", procs.swarm, "--listen", endpoint, timeout=30)
+    assert result.returncode == 1 and "address already in use" in result.stderr
+    assert time.monotonic() - t0 < 15
+    t0 = time.monotonic()
+    result = procs.run("robot", "0", "--swarm", procs.swarm, "--connect", free_endpoint(), timeout=30)
+    assert result.returncode == 1 and "cannot reach" in result.stderr
+    assert time.monotonic() - t0 < 15
+    router.terminate()
+    assert router.wait(timeout=10) == 0
+
+
+def test_bad_cli_arguments_are_named(procs):
+    result = procs.run("up", CROSSING, "--robots", "0", "--swarm", procs.swarm)
+    assert result.returncode == 2 and "--robots" in result.stderr
+    result = procs.run("up", CROSSING, "--robots", "9", "--swarm", procs.swarm, "--listen", free_endpoint())
+    assert result.returncode == 2 and "--robots 9 asks for more robots than the 3" in result.stderr
+    result = procs.run("robot", "0", "--swarm", "a/b")
+    assert result.returncode != 0 and "not a valid swarm name" in result.stderr
+
+
+def test_run_process_left_running_is_detected(procs):
+    """The fixture itself: a process we start and leave is found (so the other tests can trust it)."""
+    p = procs.start("router", "--swarm", procs.swarm, "--listen", free_endpoint())
+    assert p.poll() is None
+    left = procs.cleanup()
+    assert p.pid in left
+    assert p.wait(timeout=10) == -9 or p.returncode is not None
+    procs.started.clear()
+

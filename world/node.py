@@ -1,0 +1,275 @@
+"""The world process: wires world.core.World to zenoh and runs the clock (lockstep or realtime)."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import logging
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from swarm.config import Scenario
+from swarm.log import Rejections
+from swarm.protocol import Cmd, Config, Episode, Keys, ProtocolError, Tick, decode, encode
+from swarm.runtime import STOP, Inbox, liveliness_put, write_json
+from swarm.transport import ZenohArgs, open_session
+from world.core import EpisodeRecord, StepResult, World
+
+WORLD_STREAM = 1
+"""Spawn key of the world's random stream (robots use 2, with their id)."""
+
+log = logging.getLogger("world")
+
+
+@dataclasses.dataclass
+class WorldStats:
+    ticks: int = 0
+    episodes: int = 0
+    late_commands: int = 0
+    stale_commands: int = 0
+    rejected: int = 0
+    overruns: int = 0
+    failures: int = 0
+    joins: int = 0
+
+
+class WorldNode:
+    """Publishes observations, collects commands and steps the world core."""
+
+    def __init__(
+        self, scenario: Scenario, session: zenoh.Session, keys: Keys, run_dir: Path | None
+    ) -> None:
+        self.scenario = scenario
+        self.session = session
+        self.keys = keys
+        self.run_dir = run_dir
+        self.world = World(scenario, np.random.default_rng([scenario.seed, WORLD_STREAM]))
+        self.inbox = Inbox()
+        self.stats = WorldStats()
+        self.rejections = Rejections(log)
+        self.alive: set[int] = set()
+        self.qserver_alive = False
+        self.stopping = False
+        self.lockstep = scenario.clock.mode == "lockstep"
+        block = zenoh.CongestionControl.BLOCK
+        self.pub_obs = [
+            session.declare_publisher(keys.obs(i), congestion_control=block, express=True)
+            for i in range(scenario.n_robots)
+        ]
+        self.pub_tick = session.declare_publisher(keys.tick, congestion_control=block, express=True)
+        self.pub_state = session.declare_publisher(keys.state)
+        self.pub_episode = session.declare_publisher(keys.episode, congestion_control=block)
+        config = encode(Config(scenario.to_dict()))
+        self._decls = [
+            session.declare_queryable(keys.config, lambda q: q.reply(keys.config, config)),
+            session.declare_subscriber(keys.cmd("*"), self.inbox.handler("cmd")),
+            session.liveliness().declare_subscriber(
+                keys.alive("robot", "*"), self.inbox.handler("robot"), history=True
+            ),
+            session.liveliness().declare_subscriber(
+                keys.alive("qserver"), self.inbox.handler("qserver"), history=True
+            ),
+        ]
+        self.token = session.liveliness().declare_token(keys.alive("world"))
+        self.cmds: dict[int, tuple[Cmd, float]] = {}
+        self._csv = None
+        if run_dir is not None:
+            run_dir.mkdir(parents=True, exist_ok=True)
+            self._csv_file = (run_dir / "episodes.csv").open("w", newline="", encoding="utf-8")
+            fields = [f.name for f in dataclasses.fields(EpisodeRecord)]
+            self._csv = csv.DictWriter(self._csv_file, fieldnames=fields)
+            self._csv.writeheader()
+
+    def close(self) -> None:
+        for d in self._decls:
+            d.undeclare()
+        self.token.undeclare()
+        if self._csv is not None:
+            self._csv_file.close()
+
+    # --- inbox ------------------------------------------------------------------------------
+
+    def handle(self, item: tuple[str, object] | None) -> None:
+        if item is None:
+            return
+        tag, payload = item
+        if tag == STOP:
+            self.stopping = True
+        elif tag == "cmd":
+            self._on_cmd(payload)
+        elif tag == "robot":
+            robot = self.keys.robot_of(str(payload.key_expr))
+            if robot is None or not 0 <= robot < self.scenario.n_robots:
+                log.warning("ignoring liveliness of unknown robot %s", payload.key_expr)
+            elif liveliness_put(payload):
+                log.info("robot %d joined", robot)
+                self.alive.add(robot)
+                self.stats.joins += 1
+                self.world.join(robot)
+            elif robot in self.alive:
+                log.warning(
+                    "robot %d failed (liveliness token vanished); it stays as an obstacle", robot
+                )
+                self.alive.discard(robot)
+                self.stats.failures += 1
+                self.world.fail(robot)
+        elif tag == "qserver":
+            self.qserver_alive = liveliness_put(payload)
+            log.info("Q service %s", "up" if self.qserver_alive else "gone")
+
+    def _on_cmd(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        try:
+            cmd = decode(sample.payload.to_bytes(), Cmd)
+        except ProtocolError as exc:
+            self.stats.rejected += 1
+            self.rejections(key, str(exc))
+            return
+        if cmd.robot != self.keys.robot_of(key) or not 0 <= cmd.robot < self.scenario.n_robots:
+            self.stats.rejected += 1
+            self.rejections(key, f"command of robot {cmd.robot} on the key of another")
+            return
+        if self.lockstep and cmd.tick != self.world.tick:
+            self.stats.stale_commands += 1
+            return
+        self.cmds[cmd.robot] = (cmd, time.monotonic())
+
+    # --- the clock --------------------------------------------------------------------------
+
+    def wait_for_start(self) -> None:
+        """Wait until every robot (and in lockstep the Q service) is up, or the start timeout."""
+        n = self.scenario.n_robots
+        deadline = time.monotonic() + self.scenario.clock.start_timeout_s
+        log.info("waiting for %d robot(s)%s", n, " and the Q service" if self.lockstep else "")
+        while not self.stopping and (
+            len(self.alive) < n or (self.lockstep and not self.qserver_alive)
+        ):
+            left = deadline - time.monotonic()
+            if left <= 0:
+                log.warning(
+                    "starting without robots %s%s after %.0f s",
+                    sorted(set(range(n)) - self.alive),
+                    " and without the Q service" if not self.qserver_alive else "",
+                    self.scenario.clock.start_timeout_s,
+                )
+                return
+            self.handle(self.inbox.get(left))
+
+    def publish(self, result: StepResult) -> None:
+        world = self.world
+        self.pub_tick.put(encode(Tick(world.tick, world.episode, tuple(sorted(result.obs)))))
+        for robot, obs in result.obs.items():
+            self.pub_obs[robot].put(encode(obs))
+        self.pub_state.put(encode(world.state(result.events)))
+
+    def run(self, ticks: int, episodes: int) -> None:
+        """Run until `ticks` ticks or `episodes` episodes (0: no limit) or a stop signal."""
+        clock = self.scenario.clock
+        result = self.world.reset()
+        next_tick = time.monotonic()
+        while not self.stopping:
+            if self.lockstep:
+                self.cmds.clear()
+            self.publish(result)
+            if self.lockstep:
+                self._collect_lockstep(set(result.obs), clock.cmd_timeout_s)
+                commands = {r: c for r, (c, _) in self.cmds.items()}
+            else:
+                next_tick += clock.tick_s
+                self._collect_until(next_tick)
+                now = time.monotonic()
+                if now > next_tick + clock.tick_s:
+                    self.stats.overruns += 1
+                    next_tick = now
+                commands = {
+                    r: c for r, (c, at) in self.cmds.items() if now - at <= clock.cmd_max_age_s
+                }
+            self.stats.ticks += 1
+            if result.episode_over:
+                self._episode_done()
+                if episodes and self.stats.episodes >= episodes:
+                    break
+            if ticks and self.stats.ticks >= ticks:
+                break
+            result = self.world.reset() if result.episode_over else self.world.step(commands)
+
+    def _collect_lockstep(self, awaiting: set[int], timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not self.stopping:
+            missing = (awaiting & self.alive) - set(self.cmds)
+            if not missing:
+                return
+            left = deadline - time.monotonic()
+            if left <= 0:
+                self.stats.late_commands += len(missing)
+                log.warning(
+                    "tick %d: no command from robots %s in %.1f s",
+                    self.world.tick,
+                    sorted(missing),
+                    timeout_s,
+                )
+                return
+            self.handle(self.inbox.get(left))
+
+    def _collect_until(self, until: float) -> None:
+        while not self.stopping:
+            left = until - time.monotonic()
+            if left <= 0:
+                return
+            self.handle(self.inbox.get(left))
+
+    def _episode_done(self) -> None:
+        self.stats.episodes += 1
+        records = [r for r in self.world.records if r.episode == self.world.episode]
+        counts = {
+            o: sum(r.outcome == o for r in records)
+            for o in ("reached", "collision", "timeout", "failed")
+        }
+        ticks = max((r.ticks for r in records), default=0)
+        self.pub_episode.put(
+            encode(
+                Episode(
+                    self.world.episode,
+                    self.world.tick,
+                    ticks,
+                    counts["reached"],
+                    counts["collision"],
+                    counts["timeout"],
+                    counts["failed"],
+                )
+            )
+        )
+        if self._csv is not None:
+            for r in records:
+                self._csv.writerow(dataclasses.asdict(r))
+            self._csv_file.flush()
+
+    def summary(self) -> dict:
+        return {
+            "pid": os.getpid(),
+            **dataclasses.asdict(self.stats),
+            "rejected_by_sender": dict(self.rejections.count),
+        }
+
+
+def main(
+    scenario: Scenario, z: ZenohArgs, swarm: str, run_dir: Path | None, ticks: int, episodes: int
+) -> int:
+    keys = Keys(swarm)
+    with open_session(z) as session:
+        node = WorldNode(scenario, session, keys, run_dir)
+        node.inbox.stop_on_signals()
+        try:
+            node.wait_for_start()
+            log.info("running %s in %s mode", scenario.name, scenario.clock.mode)
+            node.run(ticks, episodes)
+            log.info("done after %d ticks, %d episodes", node.stats.ticks, node.stats.episodes)
+        finally:
+            node.close()
+            if run_dir is not None:
+                write_json(run_dir / "world.json", node.summary())
+    return 0
