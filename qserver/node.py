@@ -71,6 +71,7 @@ class QNode:
             try:
                 tick = decode(payload.payload.to_bytes(), Tick)
             except ProtocolError as exc:
+                self.service.rejected_messages += 1
                 self.rejections(str(payload.key_expr), str(exc))
                 return
             self.merger.on_tick(tick.tick, tick.robots, time.monotonic())

@@ -35,6 +35,10 @@ class WorldStats:
     overruns: int = 0
     failures: int = 0
     joins: int = 0
+    robot_steps: int = 0
+    """Observations answered by a command in time (lockstep) or sent (realtime)."""
+    run_s: float = 0.0
+    """Wall-clock seconds from the first tick to the end of the run."""
 
 
 class WorldNode:
@@ -168,9 +172,15 @@ class WorldNode:
 
     def run(self, ticks: int, episodes: int) -> None:
         """Run until `ticks` ticks or `episodes` episodes (0: no limit) or a stop signal."""
-        clock = self.scenario.clock
         result = self.world.reset()
-        next_tick = time.monotonic()
+        started = next_tick = time.monotonic()
+        try:
+            self._loop(result, ticks, episodes, next_tick)
+        finally:
+            self.stats.run_s = round(time.monotonic() - started, 3)
+
+    def _loop(self, result: StepResult, ticks: int, episodes: int, next_tick: float) -> None:
+        clock = self.scenario.clock
         while not self.stopping:
             if self.lockstep:
                 self.cmds.clear()
@@ -178,6 +188,7 @@ class WorldNode:
             if self.lockstep:
                 self._collect_lockstep(set(result.obs), clock.cmd_timeout_s)
                 commands = {r: c for r, (c, _) in self.cmds.items()}
+                self.stats.robot_steps += len(commands)
             else:
                 next_tick += clock.tick_s
                 self._collect_until(next_tick)
@@ -188,6 +199,7 @@ class WorldNode:
                 commands = {
                     r: c for r, (c, at) in self.cmds.items() if now - at <= clock.cmd_max_age_s
                 }
+                self.stats.robot_steps += len(result.obs)
             self.stats.ticks += 1
             if result.episode_over:
                 self._episode_done()

@@ -1,0 +1,128 @@
+"""The running swarm under bad input, a dead robot, an absent Q service, and in realtime mode."""
+
+from __future__ import annotations
+
+import math
+import queue
+import signal
+
+import msgpack
+import numpy as np
+import pytest
+
+from swarm.protocol import SCHEMA_VERSION, Cmd, Keys, Kind, Tick, Update, decode, encode
+from swarm.transport import ZenohArgs, open_session
+from tests.conftest import SCENARIOS, free_endpoint, processes_of, read_json
+
+pytestmark = pytest.mark.integration
+CROSSING = str(SCENARIOS / "crossing3.toml")
+
+
+def observer(endpoint):
+    return open_session(ZenohArgs("peer", (endpoint,), ("tcp/127.0.0.1:0",)))
+
+
+def wait_for_tick(session, keys, tick, timeout=60.0):
+    """Block until the world announces `tick` (an event, with a deadline)."""
+    q: queue.SimpleQueue = queue.SimpleQueue()
+    sub = session.declare_subscriber(keys.tick, lambda s: q.put(decode(s.payload.to_bytes(), Tick).tick))
+    try:
+        while True:
+            if q.get(timeout=timeout) >= tick:
+                return
+    finally:
+        sub.undeclare()
+
+
+def test_garbage_on_every_key_is_dropped_and_counted_while_learning_goes_on(procs, tmp_path):
+    endpoint = free_endpoint()
+    launcher = procs.start("up", CROSSING, "--ticks", "600", "--swarm", procs.swarm, "--listen", endpoint, "--run-dir", str(tmp_path), "--quiet", log=tmp_path / "up.out")
+    keys = Keys(procs.swarm)
+    bad_cmds = [
+        b"\x00\xff garbage",
+        msgpack.packb([SCHEMA_VERSION + 5, int(Kind.CMD), 0, 1, 0, 0.5, 0.0]),
+        msgpack.packb([SCHEMA_VERSION, int(Kind.CMD), 0, 1, 0, math.nan, 0.0]),
+        msgpack.packb({"robot": 0}),
+        encode(Cmd(1, 1, 0, 0.5, 0.0)),  # robot 1's command on robot 0's key
+    ]
+    bad_updates = [
+        b"not msgpack at all \xc1",
+        msgpack.packb([SCHEMA_VERSION, int(Kind.UPDATE), 0, 1, 1, 0, [[1, 2, math.inf, 3, False]]]),
+        encode(Update(0, 10**6, 1, 0, ((99, 0, 0.0, 1, False),))),  # state out of range
+        encode(Update(0, 10**6, 1, 0, ((1, 7, 0.0, 1, False),))),  # action out of range
+        encode(Update(1, 10**6, 1, 0, ((1, 1, 0.0, 1, False),))),  # robot 1 on robot 0's key
+        encode(Update(0, 10**6, 1, 0, ((1, 1, 50.0, 1, False),))),  # reward out of bounds
+    ]
+    bad_robot_inputs = [b"\x93\x01\x01", msgpack.packb([SCHEMA_VERSION, int(Kind.OBS), "x"])]
+    with observer(endpoint) as s:
+        wait_for_tick(s, keys, 50)
+        for data in bad_cmds:
+            s.put(keys.cmd(0), data)
+        for data in bad_updates:
+            s.put(keys.update(0), data)
+        for data in bad_robot_inputs:
+            s.put(keys.obs(0), data)
+            s.put(keys.delta("shared"), data)
+        s.put(keys.tick, b"\xc1")
+    assert launcher.wait(timeout=180) == 0, (tmp_path / "up.out").read_text()
+    summary = read_json(tmp_path / "summary.json")
+    assert summary["world"]["rejected"] == len(bad_cmds)
+    assert summary["world"]["rejected_by_sender"] == {keys.cmd(0): len(bad_cmds)}
+    assert summary["qserver"]["rejected"] == len(bad_updates) + 1
+    assert summary["robots"]["0"]["rejected"] == 2 * len(bad_robot_inputs)
+    assert all(summary["robots"][r]["rejected"] == len(bad_robot_inputs) for r in ("1", "2"))
+    sent = sum(r["updates_sent"] for r in summary["robots"].values())
+    assert sent == summary["qserver"]["updates_applied"] and summary["world"]["ticks"] == 600
+    with np.load(tmp_path / "qtable.npz") as z:
+        values = z["values"]
+    assert np.all(np.isfinite(values)) and values.min() >= -5 / (1 - 0.9) and values.max() <= 2 / (1 - 0.9)
+    log = (tmp_path / "world.log").read_text()
+    assert log.count("dropped a message from") == 1  # rate-limited: once per sender
+
+
+def test_a_killed_robot_is_marked_failed_and_the_swarm_goes_on(procs, tmp_path):
+    endpoint = free_endpoint()
+    launcher = procs.start("up", CROSSING, "--ticks", "500", "--swarm", procs.swarm, "--listen", endpoint, "--run-dir", str(tmp_path), "--quiet", log=tmp_path / "up.out")
+    with observer(endpoint) as s:
+        wait_for_tick(s, Keys(procs.swarm), 20)
+        (victim,) = [p for p in processes_of(procs.swarm) if p.cmdline()[3:5] == ["robot", "1"]]
+        victim.send_signal(signal.SIGKILL)
+    assert launcher.wait(timeout=180) == 1  # a process failed: the launcher says so
+    summary = read_json(tmp_path / "summary.json")
+    assert summary["world"]["failures"] == 1 and summary["world"]["ticks"] == 500
+    assert summary["robots"]["1"]["exit_code"] == -signal.SIGKILL
+    assert "robot-1 exited unexpectedly" in (tmp_path / "up.out").read_text()
+    assert "robot 1 failed" in (tmp_path / "world.log").read_text()
+    for r in ("0", "2"):
+        assert summary["robots"][r]["ticks"] > 0 and summary["robots"][r]["unacked"] == 0
+
+
+def test_robots_learn_without_the_q_service_and_resend_when_it_comes(procs, tmp_path):
+    endpoint = free_endpoint()
+    common = ["--swarm", procs.swarm, "--connect", endpoint, "--run-dir", str(tmp_path)]
+    router = procs.start("router", "--swarm", procs.swarm, "--listen", endpoint)
+    world = procs.start("world", CROSSING, "--clock", "realtime", "--ticks", "160", *common, log=tmp_path / "world.out")
+    robots = [procs.start("robot", str(i), *common, log=tmp_path / f"r{i}.out") for i in range(3)]
+    keys = Keys(procs.swarm)
+    with observer(endpoint) as s:
+        wait_for_tick(s, keys, 60)  # the robots have acted for 60 ticks with no Q service
+        q = procs.start("qserver", *common, log=tmp_path / "q.out")
+        assert world.wait(timeout=60) == 0
+    for p in [*robots, q, router]:
+        p.terminate()
+        assert p.wait(timeout=30) == 0
+    stats = [read_json(tmp_path / f"robot-{i}.json") for i in range(3)]
+    qs = read_json(tmp_path / "qserver.json")
+    sent = sum(r["updates_sent"] for r in stats)
+    assert sent > 0 and sum(r["resends"] for r in stats) > 0
+    assert sent == qs["updates_applied"] and qs["duplicates"] == 0
+    assert all(r["unacked"] == 0 for r in stats)
+
+
+def test_realtime_swarm_up_balances_its_accounts(procs, tmp_path):
+    result = procs.run("up", CROSSING, "--mode", "realtime", "--ticks", "100", "--swarm", procs.swarm, "--listen", free_endpoint(), "--run-dir", str(tmp_path), "--quiet")
+    assert result.returncode == 0, result.stderr
+    s = read_json(tmp_path / "summary.json")
+    assert s["mode"] == "realtime" and s["world"]["ticks"] == 100
+    sent = sum(r["updates_sent"] for r in s["robots"].values())
+    assert sent > 0 and sent == s["qserver"]["updates_applied"]

@@ -1,0 +1,1 @@
+"""The simulated arena: pymunk physics, exact IR sensing and episode bookkeeping (no networking)."""
