@@ -9,6 +9,7 @@ behind, and each child also dies with the launcher (PR_SET_PDEATHSIG).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import ctypes
 import json
 import os
@@ -41,10 +42,8 @@ console = Console(stderr=True, highlight=False)
 
 def _die_with_parent() -> None:
     """Runs in the child before exec: die if the launcher dies."""
-    try:
+    with contextlib.suppress(OSError, AttributeError):
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
 
 
 @dataclass
@@ -94,17 +93,28 @@ def default_run_dir(scenario: Scenario) -> Path:
     return Path("runs") / f"{scenario.name}-{scenario.clock.mode}-{stamp}"
 
 
-def commands(ns: argparse.Namespace, scenario: Scenario, run_dir: Path, endpoint: str) -> list[Child]:
+def commands(
+    ns: argparse.Namespace, scenario: Scenario, run_dir: Path, endpoint: str
+) -> list[Child]:
     common = ["--swarm", ns.swarm, "--connect", endpoint, "--mode", ns.zenoh_mode]
     world = ["world", str(ns.scenario), "--run-dir", str(run_dir), *common]
-    for flag, value in (("--robots", ns.robots), ("--clock", ns.clock), ("--seed", ns.seed), ("--ticks", ns.ticks), ("--episodes", ns.episodes)):
+    for flag, value in (
+        ("--robots", ns.robots),
+        ("--clock", ns.clock),
+        ("--seed", ns.seed),
+        ("--ticks", ns.ticks),
+        ("--episodes", ns.episodes),
+    ):
         if value is not None:
             world += [flag, str(value)]
     specs = [
         ("router", ["router", "--swarm", ns.swarm, "--listen", endpoint]),
         ("world", world),
         ("qserver", ["qserver", "--run-dir", str(run_dir), *common]),
-        *((f"robot-{i}", ["robot", str(i), "--run-dir", str(run_dir), *common]) for i in range(scenario.n_robots)),
+        *(
+            (f"robot-{i}", ["robot", str(i), "--run-dir", str(run_dir), *common])
+            for i in range(scenario.n_robots)
+        ),
     ]
     return [Child(name, argv, run_dir / f"{name}.out") for name, argv in specs]
 
@@ -137,7 +147,11 @@ class Launcher:
 
     def stop(self, names: list[str]) -> None:
         """SIGTERM these children, then wait for them; SIGKILL any that outlives the timeout."""
-        chosen = [c for c in self.children if c.name in names and c.proc is not None and c.proc.poll() is None]
+        chosen = [
+            c
+            for c in self.children
+            if c.name in names and c.proc is not None and c.proc.poll() is None
+        ]
         for c in chosen:
             c.stopped_by_us = True
             c.proc.send_signal(signal.SIGTERM)
@@ -146,17 +160,17 @@ class Launcher:
             try:
                 c.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
-                console.print(f"[red]{c.name} did not stop within {STOP_TIMEOUT_S:g} s: killed[/red]")
+                console.print(
+                    f"[red]{c.name} did not stop within {STOP_TIMEOUT_S:g} s: killed[/red]"
+                )
                 c.killed = True
                 c.proc.kill()
                 c.proc.wait()
 
     def kill_group(self) -> None:
         if self.group is not None:
-            try:
+            with contextlib.suppress(ProcessLookupError):
                 os.killpg(self.group, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
 
 
 def up(ns: argparse.Namespace) -> int:
@@ -167,7 +181,9 @@ def up(ns: argparse.Namespace) -> int:
     write_json(run_dir / "scenario.json", scenario.to_dict())
     endpoint = ns.listen or DEFAULT_ENDPOINT
     children = commands(ns, scenario, run_dir, endpoint)
-    console.print(f"[bold]swarm {ns.swarm!r}: {scenario.name}, {scenario.n_robots} robots, {scenario.clock.mode}[/bold] -> {run_dir}")
+    console.print(
+        f"[bold]swarm {ns.swarm!r}: {scenario.name}, {scenario.n_robots} robots, {scenario.clock.mode}[/bold] -> {run_dir}"
+    )
     console.print("processes (run each in its own terminal to launch by hand):")
     for c in children:
         console.print("  swarm " + shlex.join(c.argv), markup=False)
@@ -180,7 +196,9 @@ def up(ns: argparse.Namespace) -> int:
         with open_session(z) as session:
             for c in children[1:]:
                 launcher.start(c)
-            interrupted = watch(launcher, session, Keys(ns.swarm), ticks, episodes, ns.quiet, failed)
+            interrupted = watch(
+                launcher, session, Keys(ns.swarm), ticks, episodes, ns.quiet, failed
+            )
             # Robots first, so their last updates reach the Q service and get acknowledged.
             launcher.stop(["world"])
             launcher.stop([c.name for c in children if c.name.startswith("robot-")])
@@ -204,7 +222,15 @@ def up(ns: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
-def watch(launcher: Launcher, session, keys: Keys, ticks: int, episodes: int, quiet: bool, failed: list[str]) -> bool:
+def watch(
+    launcher: Launcher,
+    session,
+    keys: Keys,
+    ticks: int,
+    episodes: int,
+    quiet: bool,
+    failed: list[str],
+) -> bool:
     """Show progress until the world finishes; True if interrupted. Records early deaths in `failed`."""
     progress = Progress()
     inbox = launcher.inbox
@@ -225,13 +251,17 @@ def watch(launcher: Launcher, session, keys: Keys, ticks: int, episodes: int, qu
                             failed.append("world")
                         break
                     if not payload.stopped_by_us:
-                        console.print(f"[red]{payload.name} exited unexpectedly with code {payload.proc.returncode}; see {payload.log}[/red]")
+                        console.print(
+                            f"[red]{payload.name} exited unexpectedly with code {payload.proc.returncode}; see {payload.log}[/red]"
+                        )
                         failed.append(payload.name)
                         if payload.name in ("router", "qserver"):
                             break
                 elif tag in ("episode", "qstats"):
                     try:
-                        msg = decode(payload.payload.to_bytes(), Episode if tag == "episode" else QStats)
+                        msg = decode(
+                            payload.payload.to_bytes(), Episode if tag == "episode" else QStats
+                        )
                     except ProtocolError:
                         continue
                     progress.on_episode(msg) if tag == "episode" else progress.on_qstats(msg)
@@ -264,14 +294,26 @@ def write_summary(run_dir: Path, scenario: Scenario, children: list[Child]) -> d
     robots = {}
     for i in range(scenario.n_robots):
         r = _read(run_dir / f"robot-{i}.json")
-        robots[str(i)] = {"pid": pids.get(f"robot-{i}"), "exit_code": codes.get(f"robot-{i}"), **{k: v for k, v in r.items() if k != "pid"}}
+        robots[str(i)] = {
+            "pid": pids.get(f"robot-{i}"),
+            "exit_code": codes.get(f"robot-{i}"),
+            **{k: v for k, v in r.items() if k != "pid"},
+        }
     summary = {
         "scenario": scenario.name,
         "mode": scenario.clock.mode,
         "seed": scenario.seed,
         "n_robots": scenario.n_robots,
-        "world": {"pid": pids["world"], "exit_code": codes["world"], **{k: v for k, v in world.items() if k != "pid"}},
-        "qserver": {"pid": pids["qserver"], "exit_code": codes["qserver"], **{k: v for k, v in q.items() if k not in ("pid", "robots")}},
+        "world": {
+            "pid": pids["world"],
+            "exit_code": codes["world"],
+            **{k: v for k, v in world.items() if k != "pid"},
+        },
+        "qserver": {
+            "pid": pids["qserver"],
+            "exit_code": codes["qserver"],
+            **{k: v for k, v in q.items() if k not in ("pid", "robots")},
+        },
         "robots": robots,
         "router": {"pid": pids["router"], "exit_code": codes["router"]},
     }

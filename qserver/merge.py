@@ -146,7 +146,16 @@ class QService:
             table = self.tables[tid]
             entries = tuple((s, a, float(table[s, a])) for s, a in sorted(changed))
             robots = None if tid == SHARED_TABLE else [tid]
-            out.append(Delta(tid, self._published[tid], self.versions[tid], self.merged_tick, entries, self.acks(robots)))
+            out.append(
+                Delta(
+                    tid,
+                    self._published[tid],
+                    self.versions[tid],
+                    self.merged_tick,
+                    entries,
+                    self.acks(robots),
+                )
+            )
             self._published[tid] = self.versions[tid]
             changed.clear()
         return out
@@ -154,7 +163,15 @@ class QService:
     def snapshot(self, tid: int) -> Table:
         table = self.tables[tid]
         robots = None if tid == SHARED_TABLE else [tid]
-        return Table(tid, self.versions[tid], self.merged_tick, self.n_states, N_ACTIONS, table.astype("<f8").tobytes(), self.acks(robots))
+        return Table(
+            tid,
+            self.versions[tid],
+            self.merged_tick,
+            self.n_states,
+            N_ACTIONS,
+            table.astype("<f8").tobytes(),
+            self.acks(robots),
+        )
 
     def totals(self) -> dict[str, int]:
         return {

@@ -25,19 +25,25 @@ STATS_PERIOD_S = 1.0
 class QNode:
     """Merges updates in arrival order (realtime) or per tick in robot-id order (lockstep)."""
 
-    def __init__(self, scenario: Scenario, session: zenoh.Session, keys: Keys, checkpoint: Path | None) -> None:
+    def __init__(
+        self, scenario: Scenario, session: zenoh.Session, keys: Keys, checkpoint: Path | None
+    ) -> None:
         self.scenario = scenario
         self.session = session
         self.keys = keys
         self.checkpoint = checkpoint
         self.service = QService(scenario)
         self.lockstep = scenario.clock.mode == "lockstep"
-        self.merger = LockstepMerger(self.service, scenario.clock.merge_timeout_s) if self.lockstep else None
+        self.merger = (
+            LockstepMerger(self.service, scenario.clock.merge_timeout_s) if self.lockstep else None
+        )
         self.inbox = Inbox()
         self.rejections = Rejections(log)
         self.stopping = False
         self.pub_delta = {
-            tid: session.declare_publisher(keys.delta(tid), congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+            tid: session.declare_publisher(
+                keys.delta(tid), congestion_control=zenoh.CongestionControl.BLOCK, express=True
+            )
             for tid in self.service.tables
         }
         self.pub_stats = session.declare_publisher(keys.qstats)
@@ -45,7 +51,9 @@ class QNode:
             session.declare_subscriber(keys.update("*"), self.inbox.handler("update")),
             session.declare_subscriber(keys.tick, self.inbox.handler("tick")),
             session.declare_queryable(f"{keys.root}/q/table/*", self.inbox.handler("query")),
-            session.liveliness().declare_subscriber(keys.alive("robot", "*"), self.inbox.handler("robot"), history=True),
+            session.liveliness().declare_subscriber(
+                keys.alive("robot", "*"), self.inbox.handler("robot"), history=True
+            ),
         ]
         self.token = None
 
@@ -102,7 +110,9 @@ class QNode:
         if tid in self.service.tables:
             query.reply(self.keys.table(tid), encode(self.service.snapshot(tid)))
         else:
-            query.reply_err(f"no table {chunk!r}: this service holds {sorted(self.service.tables)}".encode())
+            query.reply_err(
+                f"no table {chunk!r}: this service holds {sorted(self.service.tables)}".encode()
+            )
         query.drop()
 
     def publish_deltas(self) -> None:
@@ -111,7 +121,17 @@ class QNode:
 
     def publish_stats(self) -> None:
         t = self.service.totals()
-        self.pub_stats.put(encode(QStats(t["updates_received"], t["updates_applied"], t["duplicates"], t["rejected"], t["version"])))
+        self.pub_stats.put(
+            encode(
+                QStats(
+                    t["updates_received"],
+                    t["updates_applied"],
+                    t["duplicates"],
+                    t["rejected"],
+                    t["version"],
+                )
+            )
+        )
 
     def save(self) -> None:
         if self.checkpoint is not None:
@@ -164,11 +184,27 @@ class QNode:
         }
         extra = {}
         if self.merger is not None:
-            extra = {"late_batches": self.merger.late_batches, "incomplete_ticks": self.merger.incomplete_ticks}
-        return {"pid": os.getpid(), **t, **extra, "rejected_by_sender": dict(self.rejections.count), "robots": robots}
+            extra = {
+                "late_batches": self.merger.late_batches,
+                "incomplete_ticks": self.merger.incomplete_ticks,
+            }
+        return {
+            "pid": os.getpid(),
+            **t,
+            **extra,
+            "rejected_by_sender": dict(self.rejections.count),
+            "robots": robots,
+        }
 
 
-def main(z: ZenohArgs, swarm: str, run_dir: Path | None, table: Path | None, scenario: Scenario | None, wait_s: float) -> int:
+def main(
+    z: ZenohArgs,
+    swarm: str,
+    run_dir: Path | None,
+    table: Path | None,
+    scenario: Scenario | None,
+    wait_s: float,
+) -> int:
     keys = Keys(swarm)
     with open_session(z) as session:
         if scenario is None:
@@ -176,7 +212,9 @@ def main(z: ZenohArgs, swarm: str, run_dir: Path | None, table: Path | None, sce
         return _serve(scenario, session, keys, run_dir, table)
 
 
-def _serve(scenario: Scenario, session: zenoh.Session, keys: Keys, run_dir: Path | None, table: Path | None) -> int:
+def _serve(
+    scenario: Scenario, session: zenoh.Session, keys: Keys, run_dir: Path | None, table: Path | None
+) -> int:
     checkpoint = run_dir / "qtable.npz" if run_dir is not None else None
     node = QNode(scenario, session, keys, checkpoint)
     node.inbox.stop_on_signals()
@@ -188,7 +226,9 @@ def _serve(scenario: Scenario, session: zenoh.Session, keys: Keys, run_dir: Path
             store.load(node.service, table, resume=False)
             log.info("starting from table %s", table)
         node.start()
-        log.info("serving %s table(s) of %d states", scenario.learning.sharing, node.service.n_states)
+        log.info(
+            "serving %s table(s) of %d states", scenario.learning.sharing, node.service.n_states
+        )
         node.run()
         node.finish()
     finally:

@@ -22,7 +22,11 @@ def save(service: QService, path: Path) -> None:
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     ids = sorted(service.tables)
     robots = sorted(service.seqs)
-    meta = {"scenario": service.scenario.name, "encoder": service.scenario.learning.encoder, "sharing": service.scenario.learning.sharing}
+    meta = {
+        "scenario": service.scenario.name,
+        "encoder": service.scenario.learning.encoder,
+        "sharing": service.scenario.learning.sharing,
+    }
     with tmp.open("wb") as f:
         np.savez(
             f,
@@ -31,7 +35,9 @@ def save(service: QService, path: Path) -> None:
             versions=np.array([service.versions[t] for t in ids], dtype=np.int64),
             seq_robots=np.array(robots, dtype=np.int64),
             seq_marks=np.array([service.seqs[r].watermark for r in robots], dtype=np.int64),
-            seq_above=np.array([(r, q) for r in robots for q in sorted(service.seqs[r].above)], dtype=np.int64).reshape(-1, 2),
+            seq_above=np.array(
+                [(r, q) for r in robots for q in sorted(service.seqs[r].above)], dtype=np.int64
+            ).reshape(-1, 2),
             meta=np.array(json.dumps(meta)),
         )
         f.flush()
@@ -49,13 +55,19 @@ def load(service: QService, path: Path, resume: bool) -> None:
     except FileNotFoundError:
         raise
     except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as exc:
-        raise CheckpointError(f"{path}: damaged or not a Q-table checkpoint ({type(exc).__name__}: {exc}); refusing to start") from None
+        raise CheckpointError(
+            f"{path}: damaged or not a Q-table checkpoint ({type(exc).__name__}: {exc}); refusing to start"
+        ) from None
     want = sorted(service.tables)
     if sorted(ids.tolist()) != want:
-        raise CheckpointError(f"{path}: holds tables {ids.tolist()}, the scenario needs {want} ({service.scenario.learning.sharing})")
+        raise CheckpointError(
+            f"{path}: holds tables {ids.tolist()}, the scenario needs {want} ({service.scenario.learning.sharing})"
+        )
     shape = next(iter(service.tables.values())).shape
     if values.shape[1:] != shape:
-        raise CheckpointError(f"{path}: tables of shape {values.shape[1:]}, the encoder needs {shape}")
+        raise CheckpointError(
+            f"{path}: tables of shape {values.shape[1:]}, the encoder needs {shape}"
+        )
     if not np.all(np.isfinite(values)):
         raise CheckpointError(f"{path}: holds non-finite values; refusing to start")
     service.restore(

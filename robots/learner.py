@@ -85,7 +85,11 @@ class Learner:
 
     def load_table(self, table: Table) -> None:
         values = np.frombuffer(table.values, dtype="<f8")
-        if table.n_states != self.replica.shape[0] or table.n_actions != N_ACTIONS or values.size != self.replica.size:
+        if (
+            table.n_states != self.replica.shape[0]
+            or table.n_actions != N_ACTIONS
+            or values.size != self.replica.size
+        ):
             raise ValueError(
                 f"table of {table.n_states} x {table.n_actions} does not fit the encoder's "
                 f"{self.replica.shape[0]} x {N_ACTIONS}"
@@ -128,7 +132,12 @@ class Learner:
             transition = (s0, a0, r, state, terminal)
             self.stats.reward_sum += r
             if self.scenario.learning.local_updates:
-                q_update(self.replica, transition, self.scenario.learning.alpha, self.scenario.learning.gamma)
+                q_update(
+                    self.replica,
+                    transition,
+                    self.scenario.learning.alpha,
+                    self.scenario.learning.gamma,
+                )
         if status.finished:
             self._count_outcome(status)
             self._prev = None
@@ -139,7 +148,11 @@ class Learner:
         return Cmd(self.robot, obs.tick, action, speed, turn), transition
 
     def _count_outcome(self, status: Status) -> None:
-        name = {Status.REACHED: "reached", Status.COLLISION: "collision", Status.TIMEOUT: "timeout"}.get(status, "failed")
+        name = {
+            Status.REACHED: "reached",
+            Status.COLLISION: "collision",
+            Status.TIMEOUT: "timeout",
+        }.get(status, "failed")
         self.stats.outcomes.append(name)
         if status is Status.REACHED:
             self.stats.reached += 1

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from robots.learner import Learner
 from swarm.config import Scenario
 from swarm.log import Rejections
 from swarm.protocol import (
@@ -29,7 +30,6 @@ from swarm.protocol import (
 )
 from swarm.runtime import STOP, Inbox, fetch_scenario, liveliness_put, write_json
 from swarm.transport import ZenohArgs, open_session
-from robots.learner import Learner
 
 ROBOT_STREAM = 2
 """Spawn key of the robots' random streams (with the robot id)."""
@@ -109,7 +109,9 @@ class RobotNode:
         self.session = session
         self.keys = keys
         self.inbox = Inbox()
-        self.learner = Learner(scenario, robot, np.random.default_rng([scenario.seed, ROBOT_STREAM, robot]))
+        self.learner = Learner(
+            scenario, robot, np.random.default_rng([scenario.seed, ROBOT_STREAM, robot])
+        )
         self.lockstep = scenario.clock.mode == "lockstep"
         self.table_id = robot if scenario.learning.sharing == "independent" else SHARED_TABLE
         self.rejections = Rejections(log)
@@ -129,13 +131,21 @@ class RobotNode:
         self.resends = 0
         self.pos = (math.nan, math.nan)
         block = zenoh.CongestionControl.BLOCK
-        self.pub_cmd = session.declare_publisher(keys.cmd(robot), congestion_control=block, express=True)
-        self.pub_update = session.declare_publisher(keys.update(robot), congestion_control=block, express=True)
+        self.pub_cmd = session.declare_publisher(
+            keys.cmd(robot), congestion_control=block, express=True
+        )
+        self.pub_update = session.declare_publisher(
+            keys.update(robot), congestion_control=block, express=True
+        )
         self._decls = [
             session.declare_subscriber(keys.obs(robot), self.inbox.handler("obs")),
             session.declare_subscriber(keys.delta(self.table_id), self.inbox.handler("delta")),
-            session.liveliness().declare_subscriber(keys.alive("qserver"), self.inbox.handler("qserver"), history=True),
-            session.liveliness().declare_subscriber(keys.alive("world"), self.inbox.handler("world"), history=True),
+            session.liveliness().declare_subscriber(
+                keys.alive("qserver"), self.inbox.handler("qserver"), history=True
+            ),
+            session.liveliness().declare_subscriber(
+                keys.alive("world"), self.inbox.handler("world"), history=True
+            ),
         ]
         self.token = session.liveliness().declare_token(keys.alive("robot", robot))
 
@@ -222,7 +232,10 @@ class RobotNode:
         elif tag == "qserver":
             was, self.qserver_alive = self.qserver_alive, liveliness_put(payload)
             if self.qserver_alive and not was:
-                log.info("Q service up: pulling the table, resending %d unacknowledged batches", len(self.unacked))
+                log.info(
+                    "Q service up: pulling the table, resending %d unacknowledged batches",
+                    len(self.unacked),
+                )
                 self.pull_table()
                 self.resend_unacked()
             elif was and not self.qserver_alive:
@@ -255,11 +268,18 @@ class RobotNode:
 
     def apply_deltas(self, obs: Obs) -> None:
         need = obs.tick - 1 - self.scenario.learning.sync_delay_ticks
-        due = sorted((d for d in self.pending_deltas if not self.lockstep or d.tick <= need), key=lambda d: d.version)
+        due = sorted(
+            (d for d in self.pending_deltas if not self.lockstep or d.tick <= need),
+            key=lambda d: d.version,
+        )
         self.pending_deltas = [d for d in self.pending_deltas if self.lockstep and d.tick > need]
         for delta in due:
             if not self.learner.apply_delta(delta):
-                log.info("missed a table version (%d -> %d): pulling the table", self.learner.version, delta.base_version)
+                log.info(
+                    "missed a table version (%d -> %d): pulling the table",
+                    self.learner.version,
+                    delta.base_version,
+                )
                 if not self.pull_table():
                     break
 
@@ -320,7 +340,9 @@ def main(robot: int, z: ZenohArgs, swarm: str, run_dir: Path | None, wait_s: flo
     with open_session(z) as session:
         scenario = fetch_scenario(session, keys, wait_s, log)
         if not 0 <= robot < scenario.n_robots:
-            raise SystemExit(f"error: robot id {robot}: scenario {scenario.name!r} has robots 0..{scenario.n_robots - 1}")
+            raise SystemExit(
+                f"error: robot id {robot}: scenario {scenario.name!r} has robots 0..{scenario.n_robots - 1}"
+            )
         node = RobotNode(scenario, robot, session, keys)
         node.inbox.stop_on_signals()
         try:

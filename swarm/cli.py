@@ -35,11 +35,24 @@ def positive(text: str) -> int:
 
 def add_scenario_args(p: argparse.ArgumentParser, clock_flags: tuple[str, ...]) -> None:
     p.add_argument("scenario", type=Path, help="scenario TOML file (deploy/scenarios/*.toml)")
-    p.add_argument("--robots", type=positive, metavar="N", help="number of robots (first N, or N random ones)")
-    p.add_argument(*clock_flags, dest="clock", choices=("lockstep", "realtime"), help="clock mode (default: the scenario's)")
-    p.add_argument("--seed", type=non_negative, help="seed of every random stream (default: the scenario's)")
-    p.add_argument("--ticks", type=non_negative, metavar="N", help="stop after N ticks (0: no limit)")
-    p.add_argument("--episodes", type=non_negative, metavar="N", help="stop after N episodes (0: no limit)")
+    p.add_argument(
+        "--robots", type=positive, metavar="N", help="number of robots (first N, or N random ones)"
+    )
+    p.add_argument(
+        *clock_flags,
+        dest="clock",
+        choices=("lockstep", "realtime"),
+        help="clock mode (default: the scenario's)",
+    )
+    p.add_argument(
+        "--seed", type=non_negative, help="seed of every random stream (default: the scenario's)"
+    )
+    p.add_argument(
+        "--ticks", type=non_negative, metavar="N", help="stop after N ticks (0: no limit)"
+    )
+    p.add_argument(
+        "--episodes", type=non_negative, metavar="N", help="stop after N episodes (0: no limit)"
+    )
     p.add_argument("--run-dir", type=Path, help="where logs, the table and metrics go")
 
 
@@ -76,20 +89,44 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", type=Path, help="scenario file (default: ask the world)")
     p.add_argument("--table", type=Path, help="start from this saved table (.npz)")
     p.add_argument("--run-dir", type=Path, help="where the table checkpoint and counters go")
-    p.add_argument("--wait", type=float, default=30.0, metavar="S", help="seconds to wait for the world's config")
+    p.add_argument(
+        "--wait",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="seconds to wait for the world's config",
+    )
     add_zenoh_args(p)
 
     p = sub.add_parser("robot", help="one robot")
     p.add_argument("id", type=non_negative, help="robot id (0-based index in the scenario)")
     p.add_argument("--run-dir", type=Path, help="where the robot's counters go")
-    p.add_argument("--wait", type=float, default=30.0, metavar="S", help="seconds to wait for the world's config")
+    p.add_argument(
+        "--wait",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="seconds to wait for the world's config",
+    )
     add_zenoh_args(p)
 
     p = sub.add_parser("up", help="start a whole swarm: router, world, Q service and every robot")
     add_scenario_args(p, ("--mode", "--clock"))
-    p.add_argument("--swarm", default="default", help="swarm name; namespaces every key (default: %(default)s)")
-    p.add_argument("--listen", default=None, metavar="ENDPOINT", help="router endpoint (default: tcp/127.0.0.1:7447)")
-    p.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer", help="zenoh mode of world, Q service and robots")
+    p.add_argument(
+        "--swarm", default="default", help="swarm name; namespaces every key (default: %(default)s)"
+    )
+    p.add_argument(
+        "--listen",
+        default=None,
+        metavar="ENDPOINT",
+        help="router endpoint (default: tcp/127.0.0.1:7447)",
+    )
+    p.add_argument(
+        "--zenoh-mode",
+        choices=("peer", "client"),
+        default="peer",
+        help="zenoh mode of world, Q service and robots",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress display")
     return ap
 

@@ -236,7 +236,10 @@ class Scenario:
         """A plain dict (lists, no None) that `scenario_from_dict` turns back into this scenario."""
         d = _strip_none(dataclasses.asdict(self))
         d["obstacles"] = [
-            {"kind": "circle" if isinstance(o, CircleObstacle) else "box", **_strip_none(dataclasses.asdict(o))}
+            {
+                "kind": "circle" if isinstance(o, CircleObstacle) else "box",
+                **_strip_none(dataclasses.asdict(o)),
+            }
             for o in self.obstacles
         ]
         if self.random is not None:
@@ -302,18 +305,24 @@ def _with_robot_count(raw: dict[str, Any], n: int, source: str) -> dict[str, Any
 def scenario_from_dict(raw: dict[str, Any], source: str) -> Scenario:
     """Build and validate a Scenario from plain data; errors name `source` and the field."""
     if not isinstance(raw, dict):
-        raise ConfigError(f"{source}: expected a table of scenario fields, got {type(raw).__name__}")
+        raise ConfigError(
+            f"{source}: expected a table of scenario fields, got {type(raw).__name__}"
+        )
     raw = dict(raw)
     obstacles = raw.pop("obstacles", [])
     scenario = _build(Scenario, {**raw, "obstacles": []}, source, "")
-    parsed = tuple(_obstacle(o, source, f"obstacles[{i}]") for i, o in enumerate(_list(obstacles, source, "obstacles")))
+    parsed = tuple(
+        _obstacle(o, source, f"obstacles[{i}]")
+        for i, o in enumerate(_list(obstacles, source, "obstacles"))
+    )
     scenario = dataclasses.replace(scenario, obstacles=parsed)
     if scenario.random is not None:
         if scenario.robots:
             raise ConfigError(f"{source}: give either [[robots]] or [random], not both")
         rng = np.random.default_rng([scenario.seed, 0x5EED])
         scenario = dataclasses.replace(
-            scenario, robots=random_robots(scenario.random, scenario.arena, scenario.robot, rng, source)
+            scenario,
+            robots=random_robots(scenario.random, scenario.arena, scenario.robot, rng, source),
         )
     _validate(scenario, source)
     return scenario
@@ -392,7 +401,10 @@ def _convert(hint: Any, value: Any, source: str, path: str) -> Any:
             return tuple(_convert(args[0], v, source, f"{path}[{i}]") for i, v in enumerate(items))
         if len(items) != len(args):
             raise ConfigError(f"{source}: {path}: expected {len(args)} numbers, got {_show(value)}")
-        return tuple(_convert(a, v, source, f"{path}[{i}]") for i, (a, v) in enumerate(zip(args, items, strict=True)))
+        return tuple(
+            _convert(a, v, source, f"{path}[{i}]")
+            for i, (a, v) in enumerate(zip(args, items, strict=True))
+        )
     if dataclasses.is_dataclass(hint):
         return _build(hint, value, source, path)
     if hint is bool:
@@ -430,7 +442,17 @@ def _validate(s: Scenario, source: str) -> None:
     for sec, names in (
         ("arena", ("width", "height")),
         ("robot", ("radius", "max_speed", "ir_range", "turn_rate_deg_s", "max_turn_rate_deg_s")),
-        ("clock", ("tick_s", "cmd_timeout_s", "cmd_max_age_s", "q_wait_s", "merge_timeout_s", "start_timeout_s")),
+        (
+            "clock",
+            (
+                "tick_s",
+                "cmd_timeout_s",
+                "cmd_max_age_s",
+                "q_wait_s",
+                "merge_timeout_s",
+                "start_timeout_s",
+            ),
+        ),
         ("episode", ("goal_tolerance",)),
         ("learning", ("publish_hz", "checkpoint_s")),
     ):
@@ -441,41 +463,97 @@ def _validate(s: Scenario, source: str) -> None:
     for n in ("follow_speed_factor", "turn_speed_factor"):
         v = getattr(r, n)
         check(0 < v <= 1, f"robot.{n}", "a fraction in (0, 1]", v)
-    check(len(r.sensor_angles_deg) >= 1, "robot.sensor_angles_deg", "at least one sensor", r.sensor_angles_deg)
-    check(0 < r.sensor_half_width_deg <= 90, "robot.sensor_half_width_deg", "a number in (0, 90]", r.sensor_half_width_deg)
+    check(
+        len(r.sensor_angles_deg) >= 1,
+        "robot.sensor_angles_deg",
+        "at least one sensor",
+        r.sensor_angles_deg,
+    )
+    check(
+        0 < r.sensor_half_width_deg <= 90,
+        "robot.sensor_half_width_deg",
+        "a number in (0, 90]",
+        r.sensor_half_width_deg,
+    )
     check(0 < lrn.alpha <= 1, "learning.alpha", "a number in (0, 1]", lrn.alpha)
     check(0 <= lrn.gamma < 1, "learning.gamma", "a number in [0, 1)", lrn.gamma)
     check(0 <= lrn.epsilon <= 1, "learning.epsilon", "a probability in [0, 1]", lrn.epsilon)
-    check(lrn.encoder in ENCODERS, "learning.encoder", f"one of {', '.join(sorted(ENCODERS))}", lrn.encoder)
-    check(lrn.sync_delay_ticks >= 0, "learning.sync_delay_ticks", "a non-negative integer", lrn.sync_delay_ticks)
+    check(
+        lrn.encoder in ENCODERS,
+        "learning.encoder",
+        f"one of {', '.join(sorted(ENCODERS))}",
+        lrn.encoder,
+    )
+    check(
+        lrn.sync_delay_ticks >= 0,
+        "learning.sync_delay_ticks",
+        "a non-negative integer",
+        lrn.sync_delay_ticks,
+    )
     check(lrn.batch_ticks >= 1, "learning.batch_ticks", "a positive integer", lrn.batch_ticks)
     check(lrn.max_unacked >= 1, "learning.max_unacked", "a positive integer", lrn.max_unacked)
     check(ep.max_ticks >= 1, "episode.max_ticks", "a positive integer", ep.max_ticks)
     check(ep.start_jitter >= 0, "episode.start_jitter", "a non-negative number", ep.start_jitter)
-    check(ep.heading_jitter_deg >= 0, "episode.heading_jitter_deg", "a non-negative number", ep.heading_jitter_deg)
+    check(
+        ep.heading_jitter_deg >= 0,
+        "episode.heading_jitter_deg",
+        "a non-negative number",
+        ep.heading_jitter_deg,
+    )
     check(s.run.episodes >= 0, "run.episodes", "a non-negative integer", s.run.episodes)
     check(s.run.ticks >= 0, "run.ticks", "a non-negative integer", s.run.ticks)
-    check(s.n_robots >= 1, "robots", "at least one [[robots]] entry or a [random] section", s.robots)
+    check(
+        s.n_robots >= 1, "robots", "at least one [[robots]] entry or a [random] section", s.robots
+    )
     w, h = s.arena.width, s.arena.height
     inside = lambda p, m: m <= p[0] <= w - m and m <= p[1] <= h - m  # noqa: E731
     for i, spec in enumerate(s.robots):
-        check(inside(spec.start, r.radius), f"robots[{i}].start", f"a point at least one radius inside the {w} x {h} arena", spec.start)
-        check(inside(spec.goal, 0.0), f"robots[{i}].goal", f"a point inside the {w} x {h} arena", spec.goal)
+        check(
+            inside(spec.start, r.radius),
+            f"robots[{i}].start",
+            f"a point at least one radius inside the {w} x {h} arena",
+            spec.start,
+        )
+        check(
+            inside(spec.goal, 0.0),
+            f"robots[{i}].goal",
+            f"a point inside the {w} x {h} arena",
+            spec.goal,
+        )
     for i, o in enumerate(s.obstacles):
         if isinstance(o, CircleObstacle):
             check(o.radius > 0, f"obstacles[{i}].radius", "a positive number", o.radius)
         else:
-            check(o.size[0] > 0 and o.size[1] > 0, f"obstacles[{i}].size", "two positive numbers", o.size)
+            check(
+                o.size[0] > 0 and o.size[1] > 0,
+                f"obstacles[{i}].size",
+                "two positive numbers",
+                o.size,
+            )
     for i, m in enumerate(s.moving_obstacles):
         check(m.radius > 0, f"moving_obstacles[{i}].radius", "a positive number", m.radius)
         check(m.speed >= 0, f"moving_obstacles[{i}].speed", "a non-negative number", m.speed)
-        check(len(m.waypoints) >= 1, f"moving_obstacles[{i}].waypoints", "at least one point", m.waypoints)
+        check(
+            len(m.waypoints) >= 1,
+            f"moving_obstacles[{i}].waypoints",
+            "at least one point",
+            m.waypoints,
+        )
         for j, p in enumerate(m.waypoints):
-            check(inside(p, m.radius), f"moving_obstacles[{i}].waypoints[{j}]", "a point inside the arena", p)
+            check(
+                inside(p, m.radius),
+                f"moving_obstacles[{i}].waypoints[{j}]",
+                "a point inside the arena",
+                p,
+            )
 
 
 def random_robots(
-    spec: RandomRobots, arena: ArenaConfig, robot: RobotConfig, rng: np.random.Generator, source: str
+    spec: RandomRobots,
+    arena: ArenaConfig,
+    robot: RobotConfig,
+    rng: np.random.Generator,
+    source: str,
 ) -> tuple[RobotSpec, ...]:
     """Draw starts and goals by rejection sampling; fails clearly when the arena is too crowded."""
     if spec.count < 1:
@@ -504,6 +582,9 @@ def random_robots(
             f"{arena.width} x {arena.height} arena (enlarge the arena or lower random.min_separation)"
         )
     return tuple(
-        RobotSpec(start=(round(float(a[0]), 4), round(float(a[1]), 4)), goal=(round(float(b[0]), 4), round(float(b[1]), 4)))
+        RobotSpec(
+            start=(round(float(a[0]), 4), round(float(a[1]), 4)),
+            goal=(round(float(b[0]), 4), round(float(b[1]), 4)),
+        )
         for a, b in zip(starts, goals, strict=True)
     )

@@ -39,7 +39,9 @@ class Rejections:
         now = time.monotonic()
         if now - self._last.get(sender, -self.every_s) >= self.every_s:
             self._last[sender] = now
-            self.log.warning("dropped a message from %s (%d so far): %s", sender, self.count[sender], reason)
+            self.log.warning(
+                "dropped a message from %s (%d so far): %s", sender, self.count[sender], reason
+            )
 
     @property
     def total(self) -> int:

@@ -231,7 +231,8 @@ class QStats:
 
 
 MESSAGES: dict[Kind, type] = {
-    cls.KIND: cls for cls in (Obs, Cmd, Motion, Update, Delta, Table, Tick, State, Config, Episode, QStats)
+    cls.KIND: cls
+    for cls in (Obs, Cmd, Motion, Update, Delta, Table, Tick, State, Config, Episode, QStats)
 }
 
 
@@ -240,7 +241,9 @@ MESSAGES: dict[Kind, type] = {
 
 def encode(msg: Any) -> bytes:
     """Pack a message dataclass into its versioned MessagePack array."""
-    return msgpack.packb([SCHEMA_VERSION, int(msg.KIND), *(getattr(msg, n) for n in _FIELDS[type(msg)])])
+    return msgpack.packb(
+        [SCHEMA_VERSION, int(msg.KIND), *(getattr(msg, n) for n in _FIELDS[type(msg)])]
+    )
 
 
 def decode(data: bytes | bytearray | memoryview, expected: type[Any]) -> Any:
@@ -263,12 +266,17 @@ def decode(data: bytes | bytearray | memoryview, expected: type[Any]) -> Any:
     if version != SCHEMA_VERSION:
         raise ProtocolError(f"schema version {_show(version)}, this build speaks {SCHEMA_VERSION}")
     if kind != expected.KIND:
-        raise ProtocolError(f"kind {_show(kind)}, expected {int(expected.KIND)} ({expected.__name__})")
+        raise ProtocolError(
+            f"kind {_show(kind)}, expected {int(expected.KIND)} ({expected.__name__})"
+        )
     names = _FIELDS[expected]
     values = raw[2:]
     if len(values) != len(names):
         raise ProtocolError(f"{expected.__name__}: {len(values)} fields, expected {len(names)}")
-    checked = [check(v, f"{expected.__name__}.{n}") for check, v, n in zip(_CHECKS[expected], values, names, strict=True)]
+    checked = [
+        check(v, f"{expected.__name__}.{n}")
+        for check, v, n in zip(_CHECKS[expected], values, names, strict=True)
+    ]
     return expected(*checked)
 
 
@@ -343,9 +351,12 @@ def _checker(hint: Any) -> Any:
     raise TypeError(f"no wire type for {hint}")  # pragma: no cover
 
 
-_FIELDS: dict[type, tuple[str, ...]] = {cls: tuple(f.name for f in dataclasses.fields(cls)) for cls in MESSAGES.values()}
+_FIELDS: dict[type, tuple[str, ...]] = {
+    cls: tuple(f.name for f in dataclasses.fields(cls)) for cls in MESSAGES.values()
+}
 _CHECKS: dict[type, list[Any]] = {
-    cls: [_checker(typing.get_type_hints(cls)[n]) for n in _FIELDS[cls]] for cls in MESSAGES.values()
+    cls: [_checker(typing.get_type_hints(cls)[n]) for n in _FIELDS[cls]]
+    for cls in MESSAGES.values()
 }
 
 
@@ -357,7 +368,9 @@ class Keys:
 
     def __init__(self, swarm: str) -> None:
         if not swarm or any(c in swarm for c in "/*$?#"):
-            raise ValueError(f"--swarm: {swarm!r} is not a valid swarm name (no '/', '*', '$', '?', '#')")
+            raise ValueError(
+                f"--swarm: {swarm!r} is not a valid swarm name (no '/', '*', '$', '?', '#')"
+            )
         self.swarm = swarm
         self.root = f"swarm/{swarm}"
 

@@ -21,7 +21,9 @@ def q_update(table: np.ndarray, t: Transition, alpha: float, gamma: float) -> fl
     return value
 
 
-def check_transition(t: Transition, n_states: int, reward_bounds: tuple[float, float]) -> str | None:
+def check_transition(
+    t: Transition, n_states: int, reward_bounds: tuple[float, float]
+) -> str | None:
     """Why a transition cannot be applied to a table of `n_states` rows, or None if it can."""
     s, a, r, s2, _ = t
     if not 0 <= s < n_states:

@@ -63,7 +63,9 @@ def write_json(path: Path, data: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
-def fetch_scenario(session: zenoh.Session, keys: Keys, wait_s: float, log: logging.Logger) -> Scenario:
+def fetch_scenario(
+    session: zenoh.Session, keys: Keys, wait_s: float, log: logging.Logger
+) -> Scenario:
     """Ask the world for the scenario, retrying until `wait_s` passes."""
     deadline = time.monotonic() + wait_s
     told = False
@@ -75,7 +77,9 @@ def fetch_scenario(session: zenoh.Session, keys: Keys, wait_s: float, log: loggi
                 msg = decode(reply.ok.payload.to_bytes(), Config)
                 return scenario_from_dict(msg.scenario, source=f"config served on {keys.config}")
             except (ProtocolError, ConfigError) as exc:
-                raise SystemExit(f"error: the world's config on {keys.config} is unusable: {exc}") from None
+                raise SystemExit(
+                    f"error: the world's config on {keys.config} is unusable: {exc}"
+                ) from None
         if time.monotonic() >= deadline:
             raise SystemExit(
                 f"error: no world answered on {keys.config} within {wait_s:g} s; is `swarm world` "

@@ -40,11 +40,40 @@ class ZenohArgs:
 
 def add_zenoh_args(parser: argparse.ArgumentParser, default_mode: str = "peer") -> None:
     g = parser.add_argument_group("zenoh")
-    g.add_argument("--swarm", default=DEFAULT_SWARM, help="swarm name; namespaces every key (default: %(default)s)")
-    g.add_argument("--mode", choices=("peer", "client", "router"), default=default_mode, help="zenoh mode (default: %(default)s)")
-    g.add_argument("--connect", "-e", action="append", default=None, metavar="ENDPOINT", help=f"endpoint to connect to (default: {DEFAULT_ENDPOINT})")
-    g.add_argument("--listen", "-l", action="append", default=None, metavar="ENDPOINT", help="endpoint to listen on")
-    g.add_argument("--zenoh-config", "--config", dest="zenoh_config", metavar="FILE", help="zenoh JSON5 config file")
+    g.add_argument(
+        "--swarm",
+        default=DEFAULT_SWARM,
+        help="swarm name; namespaces every key (default: %(default)s)",
+    )
+    g.add_argument(
+        "--mode",
+        choices=("peer", "client", "router"),
+        default=default_mode,
+        help="zenoh mode (default: %(default)s)",
+    )
+    g.add_argument(
+        "--connect",
+        "-e",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help=f"endpoint to connect to (default: {DEFAULT_ENDPOINT})",
+    )
+    g.add_argument(
+        "--listen",
+        "-l",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="endpoint to listen on",
+    )
+    g.add_argument(
+        "--zenoh-config",
+        "--config",
+        dest="zenoh_config",
+        metavar="FILE",
+        help="zenoh JSON5 config file",
+    )
 
 
 def zenoh_args(ns: argparse.Namespace) -> ZenohArgs:
@@ -89,10 +118,14 @@ def open_session(z: ZenohArgs) -> zenoh.Session:
         text = str(exc)
         if "Address already in use" in text:
             port = re.search(r"tcp/[^ \]:]+:\d+", text)
-            raise TransportError(f"cannot listen on {port.group(0) if port else list(z.listen)}: address already in use") from None
+            raise TransportError(
+                f"cannot listen on {port.group(0) if port else list(z.listen)}: address already in use"
+            ) from None
         if "Unable to connect" in text:
             raise TransportError(
                 f"cannot reach {', '.join(z.connect)} within {CONNECT_TIMEOUT_MS / 1000:g} s: "
                 "is `swarm router` running there?"
             ) from None
-        raise TransportError(f"cannot open a zenoh session ({z.mode}): {text.split(' at /')[0]}") from None
+        raise TransportError(
+            f"cannot open a zenoh session ({z.mode}): {text.split(' at /')[0]}"
+        ) from None

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -55,12 +56,27 @@ class Procs:
 
     def start(self, *args: str, log: Path | None = None) -> subprocess.Popen:
         out = log.open("wb") if log else subprocess.DEVNULL
-        p = subprocess.Popen(swarm_cmd(*args), cwd=ROOT, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+        p = subprocess.Popen(
+            swarm_cmd(*args),
+            cwd=ROOT,
+            stdin=subprocess.DEVNULL,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
         self.started.append(p)
         return p
 
     def run(self, *args: str, timeout: float = 240) -> subprocess.CompletedProcess:
-        p = subprocess.Popen(swarm_cmd(*args), cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True, text=True)
+        p = subprocess.Popen(
+            swarm_cmd(*args),
+            cwd=ROOT,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            start_new_session=True,
+            text=True,
+        )
         self.started.append(p)
         out, err = p.communicate(timeout=timeout)
         return subprocess.CompletedProcess(p.args, p.returncode, out, err)
@@ -71,10 +87,8 @@ class Procs:
         for p in self.started:
             if p.poll() is None:
                 leftovers.append(p.pid)
-            try:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
                 os.killpg(p.pid, signal.SIGKILL)
-            except (ProcessLookupError, PermissionError):
-                pass
             p.wait()
         for p in processes_of(self.swarm):
             p.kill()

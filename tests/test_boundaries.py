@@ -7,7 +7,12 @@ import pytest
 
 ROOT = Path(__file__).parent.parent
 # swarm/cli.py is the one exception: it starts whichever process the user asked for.
-FORBIDDEN = {"robots": {"world", "qserver"}, "world": {"robots", "qserver"}, "qserver": {"robots", "world"}, "swarm": {"robots", "world", "qserver"}}
+FORBIDDEN = {
+    "robots": {"world", "qserver"},
+    "world": {"robots", "qserver"},
+    "qserver": {"robots", "world"},
+    "swarm": {"robots", "world", "qserver"},
+}
 
 
 def imported_packages(path: Path) -> set[str]:

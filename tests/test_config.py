@@ -49,18 +49,36 @@ def test_random_scenario_takes_any_n_deterministically():
 @pytest.mark.parametrize(
     ("text", "message"),
     [
-        ("name = 't'\n[[robots]]\nstart = [1.0, 1.0]\n", "robots[0].goal: required field is missing"),
+        (
+            "name = 't'\n[[robots]]\nstart = [1.0, 1.0]\n",
+            "robots[0].goal: required field is missing",
+        ),
         (MINIMAL + "[learning]\nalpha = 'fast'\n", "learning.alpha: expected a number, got 'fast'"),
         (MINIMAL + "[learning]\nalpha = 1.5\n", "learning.alpha: expected a number in (0, 1]"),
         (MINIMAL + "[learning]\nepsilon = -0.1\n", "learning.epsilon: expected a probability"),
         (MINIMAL + "[learning]\nencoder = 'magic'\n", "learning.encoder: expected one of"),
-        (MINIMAL + "[clock]\nmode = 'fast'\n", "clock.mode: expected one of 'lockstep', 'realtime'"),
+        (
+            MINIMAL + "[clock]\nmode = 'fast'\n",
+            "clock.mode: expected one of 'lockstep', 'realtime'",
+        ),
         (MINIMAL + "[arena]\nwidht = 3.0\n", "arena.widht: unknown field"),
-        (MINIMAL + "[[obstacles]]\nkind = 'blob'\n", "obstacles[0].kind: expected 'circle' or 'box'"),
-        (MINIMAL + "[[obstacles]]\nkind = 'circle'\ncenter = [1.0]\nradius = 1\n", "obstacles[0].center: expected 2 numbers"),
-        ("name = 't'\n[[robots]]\nstart = [9.0, 1.0]\ngoal = [3.0, 3.0]\n", "robots[0].start: expected a point"),
+        (
+            MINIMAL + "[[obstacles]]\nkind = 'blob'\n",
+            "obstacles[0].kind: expected 'circle' or 'box'",
+        ),
+        (
+            MINIMAL + "[[obstacles]]\nkind = 'circle'\ncenter = [1.0]\nradius = 1\n",
+            "obstacles[0].center: expected 2 numbers",
+        ),
+        (
+            "name = 't'\n[[robots]]\nstart = [9.0, 1.0]\ngoal = [3.0, 3.0]\n",
+            "robots[0].start: expected a point",
+        ),
         ("name = 't'\n", "robots: expected at least one"),
-        ("name = 't'\n[random]\ncount = 500\nmin_separation = 1.0\n", "random: cannot place 500 robots"),
+        (
+            "name = 't'\n[random]\ncount = 500\nmin_separation = 1.0\n",
+            "random: cannot place 500 robots",
+        ),
         ("name = [", "not valid TOML"),
     ],
 )

@@ -10,7 +10,9 @@ from swarm.config import scenario_from_dict
 from swarm.protocol import NO_ACTION, Action, Delta, Obs, Status
 from swarm.qlearning import check_transition, q_update
 
-SCENARIO = scenario_from_dict({"name": "t", "robots": [{"start": [1, 1], "goal": [3, 1]}]}, source="test")
+SCENARIO = scenario_from_dict(
+    {"name": "t", "robots": [{"start": [1, 1], "goal": [3, 1]}]}, source="test"
+)
 
 
 def test_q_update_matches_hand_computation():
@@ -49,7 +51,9 @@ def test_step_produces_transitions_with_the_papers_state_bits():
     lrn = Learner(SCENARIO, 0, np.random.default_rng(0))
     cmd, t = lrn.step(obs(0, 1.0), {})
     assert t is None and cmd.action != NO_ACTION
-    cmd2, t = lrn.step(obs(1, 0.9, kinds=(1, 0, 2, 0, 0)), {})  # moved away; sectors 0 and 2 occupied
+    cmd2, t = lrn.step(
+        obs(1, 0.9, kinds=(1, 0, 2, 0, 0)), {}
+    )  # moved away; sectors 0 and 2 occupied
     assert t == (0, cmd.action, pytest.approx(-0.1), 0b00101, False)
     _, t = lrn.step(obs(2, 1.0, status=Status.COLLISION), {})
     assert t == (0b00101, cmd2.action, -5.0, 0, True)

@@ -12,7 +12,9 @@ ROBOTS = [{"start": [1, 1], "goal": [3, 3]}, {"start": [3, 1], "goal": [1, 3]}]
 
 
 def service(sharing="shared"):
-    s = scenario_from_dict({"name": "t", "robots": ROBOTS, "learning": {"sharing": sharing}}, source="test")
+    s = scenario_from_dict(
+        {"name": "t", "robots": ROBOTS, "learning": {"sharing": sharing}}, source="test"
+    )
     return QService(s)
 
 
@@ -54,7 +56,9 @@ def test_bad_batches_are_rejected_whole_and_the_table_is_untouched():
 def test_staleness_counts_versions_applied_since_the_robot_acted():
     q = service()
     q.apply(Update(0, 1, 0, 0, ((0, 0, 0.0, 1, False),)))
-    q.apply(Update(1, 1, 0, 0, ((0, 0, 0.0, 1, False),)))  # acted on version 0; one batch came first
+    q.apply(
+        Update(1, 1, 0, 0, ((0, 0, 0.0, 1, False),))
+    )  # acted on version 0; one batch came first
     assert dict(q.robots[0].staleness) == {0: 1} and dict(q.robots[1].staleness) == {1: 1}
 
 
@@ -62,7 +66,12 @@ def test_deltas_carry_changed_entries_and_acks():
     q = service()
     q.apply(Update(1, 1, 0, 0, ((3, 2, 2.0, 4, True),)))
     (d,) = q.take_deltas()
-    assert (d.base_version, d.version, d.entries, d.acks) == (0, 1, ((3, 2, pytest.approx(0.8)),), ((1, 1),))
+    assert (d.base_version, d.version, d.entries, d.acks) == (
+        0,
+        1,
+        ((3, 2, pytest.approx(0.8)),),
+        ((1, 1),),
+    )
     (d2,) = q.take_deltas()
     assert d2.entries == () and d2.base_version == d2.version == 1
 

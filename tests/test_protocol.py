@@ -1,5 +1,6 @@
 """Wire protocol: every message round-trips; malformed or foreign bytes are refused with a reason."""
 
+import contextlib
 import math
 
 import msgpack
@@ -67,15 +68,27 @@ def test_integers_are_accepted_for_floats():
     [
         (b"\xc1garbage", Cmd, "not MessagePack"),
         (msgpack.packb({"v": 1}), Cmd, "expected an array"),
-        (msgpack.packb([SCHEMA_VERSION + 1, int(Kind.CMD), 2, 3, 1, 0.0, 0.0]), Cmd, "schema version"),
+        (
+            msgpack.packb([SCHEMA_VERSION + 1, int(Kind.CMD), 2, 3, 1, 0.0, 0.0]),
+            Cmd,
+            "schema version",
+        ),
         (msgpack.packb([SCHEMA_VERSION, int(Kind.OBS), 2, 3, 1, 0.0, 0.0]), Cmd, "kind"),
         (msgpack.packb([SCHEMA_VERSION, int(Kind.CMD), 2, 3, 1, 0.0]), Cmd, "fields"),
         (msgpack.packb([SCHEMA_VERSION, int(Kind.CMD), "2", 3, 1, 0.0, 0.0]), Cmd, "Cmd.robot"),
         (msgpack.packb([SCHEMA_VERSION, int(Kind.CMD), 2, 3, 1, math.nan, 0.0]), Cmd, "finite"),
         (msgpack.packb([SCHEMA_VERSION, int(Kind.CMD), 2, 3, 1, 0.0, math.inf]), Cmd, "finite"),
         (msgpack.packb([SCHEMA_VERSION, int(Kind.CMD), 2, 3, True, 0.0, 0.0]), Cmd, "Cmd.action"),
-        (msgpack.packb([SCHEMA_VERSION, int(Kind.UPDATE), 1, 1, 1, 1, [[1, 2, 0.1, 3]]]), Update, "array of 5"),
-        (msgpack.packb([SCHEMA_VERSION, int(Kind.UPDATE), 1, 1, 1, 1, [[1, 2, 0.1, 3, 1]]]), Update, "true/false"),
+        (
+            msgpack.packb([SCHEMA_VERSION, int(Kind.UPDATE), 1, 1, 1, 1, [[1, 2, 0.1, 3]]]),
+            Update,
+            "array of 5",
+        ),
+        (
+            msgpack.packb([SCHEMA_VERSION, int(Kind.UPDATE), 1, 1, 1, 1, [[1, 2, 0.1, 3, 1]]]),
+            Update,
+            "true/false",
+        ),
     ],
 )
 def test_bad_messages_are_refused_with_a_reason(data, cls, reason):
@@ -93,10 +106,8 @@ def test_huge_arrays_are_refused_before_allocation():
 @given(st.binary(max_size=200))
 def test_random_bytes_never_escape_as_another_exception(data):
     for cls in MESSAGES.values():
-        try:
+        with contextlib.suppress(ProtocolError):
             decode(data, cls)
-        except ProtocolError:
-            pass
 
 
 def test_keys_namespace_everything_and_parse_robot_ids():

@@ -25,7 +25,9 @@ def observer(endpoint):
 def wait_for_tick(session, keys, tick, timeout=60.0):
     """Block until the world announces `tick` (an event, with a deadline)."""
     q: queue.SimpleQueue = queue.SimpleQueue()
-    sub = session.declare_subscriber(keys.tick, lambda s: q.put(decode(s.payload.to_bytes(), Tick).tick))
+    sub = session.declare_subscriber(
+        keys.tick, lambda s: q.put(decode(s.payload.to_bytes(), Tick).tick)
+    )
     try:
         while True:
             if q.get(timeout=timeout) >= tick:
@@ -36,7 +38,20 @@ def wait_for_tick(session, keys, tick, timeout=60.0):
 
 def test_garbage_on_every_key_is_dropped_and_counted_while_learning_goes_on(procs, tmp_path):
     endpoint = free_endpoint()
-    launcher = procs.start("up", CROSSING, "--ticks", "600", "--swarm", procs.swarm, "--listen", endpoint, "--run-dir", str(tmp_path), "--quiet", log=tmp_path / "up.out")
+    launcher = procs.start(
+        "up",
+        CROSSING,
+        "--ticks",
+        "600",
+        "--swarm",
+        procs.swarm,
+        "--listen",
+        endpoint,
+        "--run-dir",
+        str(tmp_path),
+        "--quiet",
+        log=tmp_path / "up.out",
+    )
     keys = Keys(procs.swarm)
     bad_cmds = [
         b"\x00\xff garbage",
@@ -75,14 +90,31 @@ def test_garbage_on_every_key_is_dropped_and_counted_while_learning_goes_on(proc
     assert sent == summary["qserver"]["updates_applied"] and summary["world"]["ticks"] == 600
     with np.load(tmp_path / "qtable.npz") as z:
         values = z["values"]
-    assert np.all(np.isfinite(values)) and values.min() >= -5 / (1 - 0.9) and values.max() <= 2 / (1 - 0.9)
+    assert (
+        np.all(np.isfinite(values))
+        and values.min() >= -5 / (1 - 0.9)
+        and values.max() <= 2 / (1 - 0.9)
+    )
     log = (tmp_path / "world.log").read_text()
     assert log.count("dropped a message from") == 1  # rate-limited: once per sender
 
 
 def test_a_killed_robot_is_marked_failed_and_the_swarm_goes_on(procs, tmp_path):
     endpoint = free_endpoint()
-    launcher = procs.start("up", CROSSING, "--ticks", "500", "--swarm", procs.swarm, "--listen", endpoint, "--run-dir", str(tmp_path), "--quiet", log=tmp_path / "up.out")
+    launcher = procs.start(
+        "up",
+        CROSSING,
+        "--ticks",
+        "500",
+        "--swarm",
+        procs.swarm,
+        "--listen",
+        endpoint,
+        "--run-dir",
+        str(tmp_path),
+        "--quiet",
+        log=tmp_path / "up.out",
+    )
     with observer(endpoint) as s:
         wait_for_tick(s, Keys(procs.swarm), 20)
         (victim,) = [p for p in processes_of(procs.swarm) if p.cmdline()[3:5] == ["robot", "1"]]
@@ -101,7 +133,16 @@ def test_robots_learn_without_the_q_service_and_resend_when_it_comes(procs, tmp_
     endpoint = free_endpoint()
     common = ["--swarm", procs.swarm, "--connect", endpoint, "--run-dir", str(tmp_path)]
     router = procs.start("router", "--swarm", procs.swarm, "--listen", endpoint)
-    world = procs.start("world", CROSSING, "--clock", "realtime", "--ticks", "160", *common, log=tmp_path / "world.out")
+    world = procs.start(
+        "world",
+        CROSSING,
+        "--clock",
+        "realtime",
+        "--ticks",
+        "160",
+        *common,
+        log=tmp_path / "world.out",
+    )
     robots = [procs.start("robot", str(i), *common, log=tmp_path / f"r{i}.out") for i in range(3)]
     keys = Keys(procs.swarm)
     with observer(endpoint) as s:
@@ -120,7 +161,21 @@ def test_robots_learn_without_the_q_service_and_resend_when_it_comes(procs, tmp_
 
 
 def test_realtime_swarm_up_balances_its_accounts(procs, tmp_path):
-    result = procs.run("up", CROSSING, "--mode", "realtime", "--ticks", "100", "--swarm", procs.swarm, "--listen", free_endpoint(), "--run-dir", str(tmp_path), "--quiet")
+    result = procs.run(
+        "up",
+        CROSSING,
+        "--mode",
+        "realtime",
+        "--ticks",
+        "100",
+        "--swarm",
+        procs.swarm,
+        "--listen",
+        free_endpoint(),
+        "--run-dir",
+        str(tmp_path),
+        "--quiet",
+    )
     assert result.returncode == 0, result.stderr
     s = read_json(tmp_path / "summary.json")
     assert s["mode"] == "realtime" and s["world"]["ticks"] == 100

@@ -17,7 +17,18 @@ TICKS = "400"
 
 def up(procs, run_dir, *extra, endpoint=None):
     return procs.run(
-        "up", CROSSING, "--ticks", TICKS, "--swarm", procs.swarm, "--listen", endpoint or free_endpoint(), "--run-dir", str(run_dir), "--quiet", *extra
+        "up",
+        CROSSING,
+        "--ticks",
+        TICKS,
+        "--swarm",
+        procs.swarm,
+        "--listen",
+        endpoint or free_endpoint(),
+        "--run-dir",
+        str(run_dir),
+        "--quiet",
+        *extra,
     )
 
 
@@ -37,11 +48,24 @@ def test_swarm_up_runs_a_learning_swarm_of_separate_processes(procs, tmp_path):
     s = read_json(tmp_path / "summary.json")
     assert {"scenario", "mode", "seed", "world", "qserver", "robots"} <= set(s)
     assert {"pid", "ticks", "episodes", "late_commands"} <= set(s["world"])
-    assert {"pid", "updates_received", "updates_applied", "duplicates", "rejected", "version", "nonzero_entries"} <= set(s["qserver"])
+    assert {
+        "pid",
+        "updates_received",
+        "updates_applied",
+        "duplicates",
+        "rejected",
+        "version",
+        "nonzero_entries",
+    } <= set(s["qserver"])
     assert set(s["robots"]) == {"0", "1", "2"}
     for r in s["robots"].values():
         assert {"pid", "ticks", "episodes", "reached", "collisions", "updates_sent"} <= set(r)
-    pids = {s["world"]["pid"], s["qserver"]["pid"], s["router"]["pid"], *(r["pid"] for r in s["robots"].values())}
+    pids = {
+        s["world"]["pid"],
+        s["qserver"]["pid"],
+        s["router"]["pid"],
+        *(r["pid"] for r in s["robots"].values()),
+    }
     assert len(pids) >= 6
     assert s["world"]["ticks"] == int(TICKS) and s["world"]["late_commands"] == 0
     assert_accounting(s)
@@ -55,7 +79,9 @@ def test_swarm_up_runs_a_learning_swarm_of_separate_processes(procs, tmp_path):
 def test_the_same_swarm_started_one_process_at_a_time(procs, tmp_path):
     endpoint = free_endpoint()
     common = ["--swarm", procs.swarm, "--connect", endpoint, "--run-dir", str(tmp_path)]
-    router = procs.start("router", "--swarm", procs.swarm, "--listen", endpoint, log=tmp_path / "router.out")
+    router = procs.start(
+        "router", "--swarm", procs.swarm, "--listen", endpoint, log=tmp_path / "router.out"
+    )
     world = procs.start("world", CROSSING, "--ticks", TICKS, *common, log=tmp_path / "world.out")
     q = procs.start("qserver", *common, log=tmp_path / "q.out")
     robots = [procs.start("robot", str(i), *common, log=tmp_path / f"r{i}.out") for i in range(3)]
@@ -78,7 +104,14 @@ def test_lockstep_runs_with_the_same_seed_are_identical(procs, tmp_path):
 
     def comparable(run):
         s = read_json(run / "summary.json")
-        drop = {"pid", "exit_code", "rejected_by_sender", "resends", "deltas_applied", "table_pulls"}
+        drop = {
+            "pid",
+            "exit_code",
+            "rejected_by_sender",
+            "resends",
+            "deltas_applied",
+            "table_pulls",
+        }
         clean = lambda d: {k: v for k, v in d.items() if k not in drop}  # noqa: E731
         return clean(s["world"]), clean(s["qserver"]), {k: clean(v) for k, v in s["robots"].items()}
 
@@ -90,10 +123,24 @@ def test_lockstep_runs_with_the_same_seed_are_identical(procs, tmp_path):
 
 def test_a_bad_scenario_fails_fast_and_starts_nothing(procs, tmp_path):
     bad = tmp_path / "bad.toml"
-    bad.write_text('name = "bad"\n[[robots]]\nstart = [1.0, 1.0]\ngoal = [2.0, 2.0]\n[learning]\ngamma = "high"\n')
-    result = procs.run("up", str(bad), "--swarm", procs.swarm, "--listen", free_endpoint(), "--run-dir", str(tmp_path / "run"))
+    bad.write_text(
+        'name = "bad"\n[[robots]]\nstart = [1.0, 1.0]\ngoal = [2.0, 2.0]\n[learning]\ngamma = "high"\n'
+    )
+    result = procs.run(
+        "up",
+        str(bad),
+        "--swarm",
+        procs.swarm,
+        "--listen",
+        free_endpoint(),
+        "--run-dir",
+        str(tmp_path / "run"),
+    )
     assert result.returncode == 2
-    assert str(bad) in result.stderr and "learning.gamma: expected a number, got 'high'" in result.stderr
+    assert (
+        str(bad) in result.stderr
+        and "learning.gamma: expected a number, got 'high'" in result.stderr
+    )
     assert not (tmp_path / "run").exists()
 
 
@@ -106,7 +153,9 @@ def test_port_in_use_and_unreachable_router_fail_within_seconds(procs, tmp_path)
     assert result.returncode == 1 and "address already in use" in result.stderr
     assert time.monotonic() - t0 < 15
     t0 = time.monotonic()
-    result = procs.run("robot", "0", "--swarm", procs.swarm, "--connect", free_endpoint(), timeout=30)
+    result = procs.run(
+        "robot", "0", "--swarm", procs.swarm, "--connect", free_endpoint(), timeout=30
+    )
     assert result.returncode == 1 and "cannot reach" in result.stderr
     assert time.monotonic() - t0 < 15
     router.terminate()
@@ -116,7 +165,9 @@ def test_port_in_use_and_unreachable_router_fail_within_seconds(procs, tmp_path)
 def test_bad_cli_arguments_are_named(procs):
     result = procs.run("up", CROSSING, "--robots", "0", "--swarm", procs.swarm)
     assert result.returncode == 2 and "--robots" in result.stderr
-    result = procs.run("up", CROSSING, "--robots", "9", "--swarm", procs.swarm, "--listen", free_endpoint())
+    result = procs.run(
+        "up", CROSSING, "--robots", "9", "--swarm", procs.swarm, "--listen", free_endpoint()
+    )
     assert result.returncode == 2 and "--robots 9 asks for more robots than the 3" in result.stderr
     result = procs.run("robot", "0", "--swarm", "a/b")
     assert result.returncode != 0 and "not a valid swarm name" in result.stderr
@@ -130,4 +181,3 @@ def test_run_process_left_running_is_detected(procs):
     assert p.pid in left
     assert p.wait(timeout=10) == -9 or p.returncode is not None
     procs.started.clear()
-
