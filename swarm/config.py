@@ -562,20 +562,22 @@ def random_robots(
     lo, hi = np.array([margin, margin]), np.array([arena.width - margin, arena.height - margin])
     if np.any(hi <= lo):
         raise ConfigError(f"{source}: arena: too small for robots of radius {robot.radius}")
-    starts: list[np.ndarray] = []
-    goals: list[np.ndarray] = []
-    for _ in range(200_000):
-        if len(starts) == spec.count:
-            break
+    starts = np.empty((0, 2))
+    goals = np.empty((0, 2))
+    misses = 0
+    while len(starts) < spec.count and misses < 2000:  # a crowded arena fails fast
         a, b = rng.uniform(lo, hi), rng.uniform(lo, hi)
-        if np.linalg.norm(a - b) < spec.min_travel:
+        if np.hypot(*(a - b)) < spec.min_travel or (
+            len(starts)
+            and (
+                np.hypot(*(starts - a).T).min() < spec.min_separation
+                or np.hypot(*(goals - b).T).min() < spec.min_separation
+            )
+        ):
+            misses += 1
             continue
-        if any(np.linalg.norm(a - p) < spec.min_separation for p in starts):
-            continue
-        if any(np.linalg.norm(b - q) < spec.min_separation for q in goals):
-            continue
-        starts.append(a)
-        goals.append(b)
+        misses = 0
+        starts, goals = np.vstack([starts, a]), np.vstack([goals, b])
     if len(starts) < spec.count:
         raise ConfigError(
             f"{source}: random: cannot place {spec.count} robots {spec.min_separation} m apart in a "

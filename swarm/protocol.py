@@ -73,6 +73,13 @@ class Action(IntEnum):
     TURN_R = 3
 
 
+IR_FREE, IR_OBSTACLE, IR_ROBOT = 0, 1, 2
+"""What an IR sector reads (`Obs.ir_kind`): nothing, an obstacle or wall, another robot."""
+EVENT_COLLISION, EVENT_REACHED = 1, 2
+"""Kinds of `State.events` entries (kind, robot, other)."""
+OTHER_OBSTACLE, OTHER_WALL, OTHER_REACHED = -1, -2, -3
+"""`other` of an event when it is not a robot id: an obstacle, a wall, or a reached target."""
+
 NO_ACTION = -1
 """Action of a command that moves nothing (the robot's episode has ended)."""
 SHARED_TABLE = -1

@@ -10,17 +10,22 @@ import numpy as np
 import pytest
 
 from swarm.config import Scenario, scenario_from_dict
-from swarm.protocol import NO_ACTION, Action, Cmd, Obs, Status
-from world.core import (
+from swarm.protocol import (
     EVENT_COLLISION,
     EVENT_REACHED,
+    NO_ACTION,
     OTHER_OBSTACLE,
     OTHER_REACHED,
     OTHER_WALL,
-    StepResult,
-    World,
+    Action,
+    Cmd,
+    Obs,
+    Status,
 )
-from world.sensors import FREE, OBSTACLE, ROBOT
+from swarm.protocol import IR_FREE as FREE
+from swarm.protocol import IR_OBSTACLE as OBSTACLE
+from swarm.protocol import IR_ROBOT as ROBOT
+from world.core import StepResult, World
 
 
 def scenario(robots: list[dict[str, Any]], **sections: Any) -> Scenario:

@@ -14,13 +14,21 @@ import numpy as np
 import pymunk
 
 from swarm.config import BoxObstacle, CircleObstacle, MovingObstacle, RobotSpec, Scenario
-from swarm.protocol import NO_ACTION, Cmd, Obs, State, Status
-from world.sensors import OBSTACLE, ROBOT, sense, wrap_angle
-
-EVENT_COLLISION, EVENT_REACHED = 1, 2
-"""Event kinds of StepResult.events and State.events."""
-OTHER_OBSTACLE, OTHER_WALL, OTHER_REACHED = -1, -2, -3
-"""`other` of an event that is not a robot: a static or moving obstacle, a wall, the target."""
+from swarm.protocol import (
+    EVENT_COLLISION,
+    EVENT_REACHED,
+    IR_OBSTACLE,
+    IR_ROBOT,
+    NO_ACTION,
+    OTHER_OBSTACLE,
+    OTHER_REACHED,
+    OTHER_WALL,
+    Cmd,
+    Obs,
+    State,
+    Status,
+)
+from world.sensors import sense, wrap_angle
 
 SUBSTEPS = 2
 """Physics substeps per tick (robots move at most max_speed * tick_s / SUBSTEPS per substep)."""
@@ -401,8 +409,8 @@ class World:
                 for d in (robot_discs, self._discs, mover_discs)
             ]
         )
-        kind = np.full(len(circles), OBSTACLE, dtype=np.int8)
-        kind[: len(in_arena)] = ROBOT
+        kind = np.full(len(circles), IR_OBSTACLE, dtype=np.int8)
+        kind[: len(in_arena)] = IR_ROBOT
         owner = np.full(len(circles), -1)
         owner[: len(in_arena)] = [index.get(i, -1) for i in in_arena]
         poses = np.array([self._robots[i].pose for i in ids], dtype=float)

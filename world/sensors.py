@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import numpy as np
 
-FREE, OBSTACLE, ROBOT = 0, 1, 2
+from swarm.protocol import IR_FREE as FREE
+from swarm.protocol import IR_OBSTACLE as OBSTACLE
+from swarm.protocol import IR_ROBOT as ROBOT
 
 _EPS = 1e-12
 
