@@ -15,6 +15,7 @@ import json
 import os
 import shlex
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -30,7 +31,7 @@ from swarm.cli import scenario_from_args, stop_condition
 from swarm.config import Scenario
 from swarm.protocol import Episode, Keys, ProtocolError, QStats, decode
 from swarm.runtime import Inbox, write_json
-from swarm.transport import DEFAULT_ENDPOINT, ZenohArgs, open_session
+from swarm.transport import DEFAULT_ENDPOINT, TransportError, ZenohArgs, open_session
 
 STOP_TIMEOUT_S = 15.0
 """How long a process may take to exit after SIGTERM before it is killed."""
@@ -173,27 +174,53 @@ class Launcher:
                 os.killpg(self.group, signal.SIGKILL)
 
 
+def check_port_free(endpoint: str) -> None:
+    """Refuse at once a tcp endpoint someone already listens on (else we would join their router)."""
+    proto, _, address = endpoint.partition("/")
+    host, _, port = address.rpartition(":")
+    if proto != "tcp" or not port.isdigit():
+        return
+    with socket.socket(socket.AF_INET6 if ":" in host.strip("[]") else socket.AF_INET) as s:
+        try:
+            s.bind((host.strip("[]"), int(port)))
+        except OSError as exc:
+            raise TransportError(f"cannot listen on {endpoint}: {exc.strerror.lower()}") from None
+
+
+def connect_observer(router: Child, endpoint: str):
+    """The launcher's own session, once the router accepts it; a router that died says why."""
+    try:
+        return open_session(ZenohArgs("client", (endpoint,), ()))
+    except TransportError:
+        if router.proc is not None and router.proc.poll() is not None:
+            lines = router.log.read_text(encoding="utf-8", errors="replace").strip().splitlines()
+            raise TransportError(
+                f"the router did not start: {lines[-1] if lines else 'no output'}"
+            ) from None
+        raise
+
+
 def up(ns: argparse.Namespace) -> int:
     scenario = scenario_from_args(ns)
     ticks, episodes = stop_condition(ns, scenario)
+    endpoint = ns.listen or DEFAULT_ENDPOINT
+    check_port_free(endpoint)
     run_dir = ns.run_dir or default_run_dir(scenario)
     run_dir.mkdir(parents=True, exist_ok=True)
     write_json(run_dir / "scenario.json", scenario.to_dict())
-    endpoint = ns.listen or DEFAULT_ENDPOINT
     children = commands(ns, scenario, run_dir, endpoint)
     console.print(
         f"[bold]swarm {ns.swarm!r}: {scenario.name}, {scenario.n_robots} robots, {scenario.clock.mode}[/bold] -> {run_dir}"
     )
     console.print("processes (run each in its own terminal to launch by hand):")
     for c in children:
-        console.print("  swarm " + shlex.join(c.argv), markup=False)
+        console.print("  swarm " + shlex.join(c.argv), markup=False, soft_wrap=True)
     launcher = Launcher(children)
     failed: list[str] = []
     interrupted = False
     try:
         launcher.start(children[0])
-        z = ZenohArgs("client", (endpoint,), ())
-        with open_session(z) as session:
+        with connect_observer(children[0], endpoint) as session:
             for c in children[1:]:
                 launcher.start(c)
             interrupted = watch(

@@ -162,6 +162,18 @@ def test_port_in_use_and_unreachable_router_fail_within_seconds(procs, tmp_path)
     assert router.wait(timeout=10) == 0
 
 
+def test_swarm_up_on_a_port_in_use_says_so_and_leaves_nothing(procs, tmp_path):
+    endpoint = free_endpoint()
+    router = procs.start("router", "--swarm", procs.swarm, "--listen", endpoint)
+    wait_for_router(endpoint)
+    t0 = time.monotonic()
+    result = up(procs, tmp_path, endpoint=endpoint)
+    assert result.returncode == 1 and "address already in use" in result.stderr
+    assert time.monotonic() - t0 < 30
+    router.terminate()
+    assert router.wait(timeout=10) == 0
+
+
 def test_bad_cli_arguments_are_named(procs):
     result = procs.run("up", CROSSING, "--robots", "0", "--swarm", procs.swarm)
     assert result.returncode == 2 and "--robots" in result.stderr
