@@ -35,6 +35,8 @@ from swarm.transport import DEFAULT_ENDPOINT, TransportError, ZenohArgs, open_se
 
 STOP_TIMEOUT_S = 15.0
 """How long a process may take to exit after SIGTERM before it is killed."""
+ROUTER_START_S = 20.0
+"""How long the launcher waits for the router it started to accept connections."""
 WINDOW = 50
 """Episodes in the moving window of the progress rates."""
 
@@ -190,7 +192,7 @@ def check_port_free(endpoint: str) -> None:
 def connect_observer(router: Child, endpoint: str):
     """The launcher's own session, once the router accepts it; a router that died says why."""
     try:
-        return open_session(ZenohArgs("client", (endpoint,), ()))
+        return open_session(ZenohArgs("client", (endpoint,), (), connect_timeout_s=ROUTER_START_S))
     except TransportError:
         if router.proc is not None and router.proc.poll() is not None:
             lines = router.log.read_text(encoding="utf-8", errors="replace").strip().splitlines()

@@ -13,96 +13,69 @@ import zenoh
 from qserver import store
 from qserver.merge import LockstepMerger, QService
 from swarm.config import Scenario
-from swarm.log import Rejections
-from swarm.protocol import Keys, ProtocolError, QStats, Tick, Update, decode, encode
-from swarm.runtime import STOP, Inbox, fetch_scenario, liveliness_put, write_json
+from swarm.protocol import Keys, QStats, Tick, Update, encode
+from swarm.runtime import Node, fetch_scenario, liveliness_put, write_json
 from swarm.transport import ZenohArgs, open_session
 
 log = logging.getLogger("qserver")
 STATS_PERIOD_S = 1.0
 
 
-class QNode:
+class QNode(Node):
     """Merges updates in arrival order (realtime) or per tick in robot-id order (lockstep)."""
 
     def __init__(
         self, scenario: Scenario, session: zenoh.Session, keys: Keys, checkpoint: Path | None
     ) -> None:
+        super().__init__(session, log)
         self.scenario = scenario
-        self.session = session
         self.keys = keys
         self.checkpoint = checkpoint
         self.service = QService(scenario)
-        self.lockstep = scenario.clock.mode == "lockstep"
         self.merger = (
-            LockstepMerger(self.service, scenario.clock.merge_timeout_s) if self.lockstep else None
+            LockstepMerger(self.service, scenario.clock.merge_timeout_s)
+            if scenario.clock.mode == "lockstep"
+            else None
         )
-        self.inbox = Inbox()
-        self.rejections = Rejections(log)
-        self.stopping = False
         self.pub_delta = {
-            tid: session.declare_publisher(
-                keys.delta(tid), congestion_control=zenoh.CongestionControl.BLOCK, express=True
-            )
-            for tid in self.service.tables
+            tid: self.publisher(keys.delta(tid), lockstep=True) for tid in self.service.tables
         }
-        self.pub_stats = session.declare_publisher(keys.qstats)
-        self._decls = [
-            session.declare_subscriber(keys.update("*"), self.inbox.handler("update")),
-            session.declare_subscriber(keys.tick, self.inbox.handler("tick")),
-            session.declare_queryable(f"{keys.root}/q/table/*", self.inbox.handler("query")),
-            session.liveliness().declare_subscriber(
-                keys.alive("robot", "*"), self.inbox.handler("robot"), history=True
-            ),
-        ]
-        self.token = None
+        self.pub_stats = self.publisher(keys.qstats)
+        self.subscribe(keys.update("*"), "update", self._on_update)
+        self.serve(f"{keys.root}/q/table/*", self._answer)
+        if self.merger is not None:
+            self.subscribe(keys.tick, "tick", self._on_tick)
+            self.watch(keys.alive("robot", "*"), "robot", self._on_robot)
 
     def start(self) -> None:
         """Announce the service only once the table is loaded, so robots pull the right one."""
-        self.token = self.session.liveliness().declare_token(self.keys.alive("qserver"))
+        self.announce(self.keys.alive("qserver"))
 
-    def close(self) -> None:
-        for d in self._decls:
-            d.undeclare()
-        if self.token is not None:
-            self.token.undeclare()
+    def reject(self, sender: str, reason: str) -> None:
+        self.service.rejected_messages += 1
+        super().reject(sender, reason)
 
-    def handle(self, item: tuple[str, object] | None) -> None:
-        if item is None:
-            return
-        tag, payload = item
-        if tag == STOP:
-            self.stopping = True
-        elif tag == "update":
-            self._on_update(payload)
-        elif tag == "tick" and self.merger is not None:
-            try:
-                tick = decode(payload.payload.to_bytes(), Tick)
-            except ProtocolError as exc:
-                self.service.rejected_messages += 1
-                self.rejections(str(payload.key_expr), str(exc))
-                return
+    def _on_tick(self, sample: zenoh.Sample) -> None:
+        tick = self.receive(sample, Tick)
+        if tick is not None:
             self.merger.on_tick(tick.tick, tick.robots, time.monotonic())
-        elif tag == "query":
-            self._answer(payload)
-        elif tag == "robot" and not liveliness_put(payload) and self.merger is not None:
-            robot = self.keys.robot_of(str(payload.key_expr))
-            if robot is not None:
-                self.merger.on_robot_lost(robot)
+
+    def _on_robot(self, sample: zenoh.Sample) -> None:
+        robot = self.keys.robot_of(str(sample.key_expr))
+        if robot is not None and not liveliness_put(sample):
+            self.merger.on_robot_lost(robot)
 
     def _on_update(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
-        try:
-            upd = decode(sample.payload.to_bytes(), Update)
-            if upd.robot != self.keys.robot_of(key):
-                raise ProtocolError(f"update of robot {upd.robot} on the key of another")
-        except ProtocolError as exc:
-            self.service.rejected_messages += 1
-            self.rejections(key, str(exc))
+        upd = self.receive(sample, Update)
+        if upd is None:
+            return
+        if upd.robot != self.keys.robot_of(key):
+            self.reject(key, f"update of robot {upd.robot} on the key of another")
             return
         why = self.merger.on_update(upd) if self.merger is not None else self.service.apply(upd)
         if why:
-            self.rejections(key, why)
+            super().reject(key, why)  # counted by the service
 
     def _answer(self, query: zenoh.Query) -> None:
         chunk = str(query.key_expr).rsplit("/", 1)[-1]
@@ -113,7 +86,6 @@ class QNode:
             query.reply_err(
                 f"no table {chunk!r}: this service holds {sorted(self.service.tables)}".encode()
             )
-        query.drop()
 
     def publish_deltas(self) -> None:
         for delta in self.service.take_deltas():

@@ -15,7 +15,6 @@ import zenoh
 
 from robots.learner import Learner
 from swarm.config import Scenario
-from swarm.log import Rejections
 from swarm.protocol import (
     SHARED_TABLE,
     Delta,
@@ -28,7 +27,7 @@ from swarm.protocol import (
     decode,
     encode,
 )
-from swarm.runtime import STOP, Inbox, fetch_scenario, liveliness_put, write_json
+from swarm.runtime import STOP, Node, fetch_scenario, liveliness_put, write_json
 from swarm.transport import ZenohArgs, open_session
 
 ROBOT_STREAM = 2
@@ -65,7 +64,7 @@ class IRLinks:
             for s in self.subs:
                 s.undeclare()
             cx, cy = cell
-            handler = self.node.inbox.handler("ir")
+            handler = self.node.enqueue_ir
             keys = self.node.keys
             self.subs = [
                 self.node.session.declare_subscriber(keys.motion((cx + dx, cy + dy), "*"), handler)
@@ -100,25 +99,22 @@ class IRLinks:
             p.undeclare()
 
 
-class RobotNode:
+class RobotNode(Node):
     """Acts on every observation; keeps learning on its replica when the Q service is away."""
 
     def __init__(self, scenario: Scenario, robot: int, session: zenoh.Session, keys: Keys) -> None:
         self.scenario = scenario
+        super().__init__(session, log)
         self.robot = robot
-        self.session = session
         self.keys = keys
-        self.inbox = Inbox()
         self.learner = Learner(
             scenario, robot, np.random.default_rng([scenario.seed, ROBOT_STREAM, robot])
         )
         self.lockstep = scenario.clock.mode == "lockstep"
         self.table_id = robot if scenario.learning.sharing == "independent" else SHARED_TABLE
-        self.rejections = Rejections(log)
         self.links = IRLinks(self)
         self.qserver_alive = False
         self.world_alive = False
-        self.stopping = False
         self.pending_deltas: list[Delta] = []
         self.waiting: tuple[Obs, float] | None = None
         self.last_tick = -1
@@ -130,32 +126,18 @@ class RobotNode:
         self.dropped_overflow = 0
         self.resends = 0
         self.pos = (math.nan, math.nan)
-        block = zenoh.CongestionControl.BLOCK
-        self.pub_cmd = session.declare_publisher(
-            keys.cmd(robot), congestion_control=block, express=True
-        )
-        self.pub_update = session.declare_publisher(
-            keys.update(robot), congestion_control=block, express=True
-        )
-        self._decls = [
-            session.declare_subscriber(keys.obs(robot), self.inbox.handler("obs")),
-            session.declare_subscriber(keys.delta(self.table_id), self.inbox.handler("delta")),
-            session.liveliness().declare_subscriber(
-                keys.alive("qserver"), self.inbox.handler("qserver"), history=True
-            ),
-            session.liveliness().declare_subscriber(
-                keys.alive("world"), self.inbox.handler("world"), history=True
-            ),
-        ]
-        self.token = session.liveliness().declare_token(keys.alive("robot", robot))
+        self.pub_cmd = self.publisher(keys.cmd(robot), lockstep=True)
+        self.pub_update = self.publisher(keys.update(robot), lockstep=True)
+        self.subscribe(keys.obs(robot), "obs", self._on_obs)
+        self.subscribe(keys.delta(self.table_id), "delta", self._on_delta)
+        self.enqueue_ir = self.on("ir", self._on_ir)
+        self.watch(keys.alive("qserver"), "qserver", self._on_qserver)
+        self.watch(keys.alive("world"), "world", self._on_world)
+        self.announce(keys.alive("robot", robot))
 
     def close(self) -> None:
         self.links.close()
-        for d in self._decls:
-            d.undeclare()
-        self.token.undeclare()
-        self.pub_cmd.undeclare()
-        self.pub_update.undeclare()
+        super().close()
 
     # --- the Q service ----------------------------------------------------------------------
 
@@ -168,7 +150,7 @@ class RobotNode:
                 table = decode(reply.ok.payload.to_bytes(), Table)
                 self.learner.load_table(table)
             except (ProtocolError, ValueError) as exc:
-                self.rejections(self.keys.table(self.table_id), str(exc))
+                self.reject(self.keys.table(self.table_id), str(exc))
                 continue
             self._take_acks(table.acks)
             self.pending_deltas = [d for d in self.pending_deltas if d.version > table.version]
@@ -210,47 +192,41 @@ class RobotNode:
 
     # --- inbox ------------------------------------------------------------------------------
 
-    def handle(self, item: tuple[str, object] | None) -> None:
-        if item is None:
-            return
-        tag, payload = item
-        if tag == STOP:
-            self.stopping = True
-        elif tag == "obs":
-            obs = self._decode(payload, Obs)
-            if obs is not None and obs.tick > self.last_tick:
-                self.waiting = (obs, time.monotonic() + self.scenario.clock.q_wait_s)
-        elif tag == "delta":
-            delta = self._decode(payload, Delta)
-            if delta is not None:
-                self._take_acks(delta.acks)
-                self.pending_deltas.append(delta)
-        elif tag == "ir":
-            msg = self._decode(payload, Motion)
-            if msg is not None:
-                self.links.hear(msg, *self.pos)
-        elif tag == "qserver":
-            was, self.qserver_alive = self.qserver_alive, liveliness_put(payload)
-            if self.qserver_alive and not was:
-                log.info(
-                    "Q service up: pulling the table, resending %d unacknowledged batches",
-                    len(self.unacked),
-                )
-                self.pull_table()
-                self.resend_unacked()
-            elif was and not self.qserver_alive:
-                log.warning("Q service gone: learning on the local replica, buffering updates")
-        elif tag == "world":
-            self.world_alive = liveliness_put(payload)
-            log.info("world %s", "up" if self.world_alive else "gone: waiting for it")
+    def reject(self, sender: str, reason: str) -> None:
+        self.learner.stats.rejected += 1
+        super().reject(sender, reason)
 
-    def _decode(self, sample: zenoh.Sample, cls: type):
-        try:
-            return decode(sample.payload.to_bytes(), cls)
-        except ProtocolError as exc:
-            self.learner.stats.rejected += 1
-            self.rejections(str(sample.key_expr), str(exc))
-            return None
+    def _on_obs(self, sample: zenoh.Sample) -> None:
+        obs = self.receive(sample, Obs)
+        if obs is not None and obs.tick > self.last_tick:
+            self.waiting = (obs, time.monotonic() + self.scenario.clock.q_wait_s)
+
+    def _on_delta(self, sample: zenoh.Sample) -> None:
+        delta = self.receive(sample, Delta)
+        if delta is not None:
+            self._take_acks(delta.acks)
+            self.pending_deltas.append(delta)
+
+    def _on_ir(self, sample: zenoh.Sample) -> None:
+        msg = self.receive(sample, Motion)
+        if msg is not None:
+            self.links.hear(msg, *self.pos)
+
+    def _on_qserver(self, sample: zenoh.Sample) -> None:
+        was, self.qserver_alive = self.qserver_alive, liveliness_put(sample)
+        if self.qserver_alive and not was:
+            log.info(
+                "Q service up: pulling the table, resending %d unacknowledged batches",
+                len(self.unacked),
+            )
+            self.pull_table()
+            self.resend_unacked()
+        elif was and not self.qserver_alive:
+            log.warning("Q service gone: learning on the local replica, buffering updates")
+
+    def _on_world(self, sample: zenoh.Sample) -> None:
+        self.world_alive = liveliness_put(sample)
+        log.info("world %s", "up" if self.world_alive else "gone: waiting for it")
 
     def ready(self, obs: Obs, deadline: float) -> bool:
         """Lockstep: act only on the table merged up to tick t-1-sync_delay (or when waiting is over)."""

@@ -19,6 +19,7 @@ from typing import Any
 import zenoh
 
 from swarm.config import ConfigError, Scenario, scenario_from_dict
+from swarm.log import Rejections
 from swarm.protocol import Config, Keys, ProtocolError, decode
 
 STOP = "stop"
@@ -88,3 +89,83 @@ def fetch_scenario(
         if not told:
             log.info("waiting for a world on %s", keys.config)
             told = True
+
+
+class Node:
+    """What every process's adapter shares: one inbox that all its zenoh callbacks feed, the
+    entities it declared (undeclared on close), a stop flag, and the decoding of what arrives
+    with bad messages counted and reported."""
+
+    def __init__(self, session: zenoh.Session, log: logging.Logger) -> None:
+        self.session = session
+        self.inbox = Inbox()
+        self.stopping = False
+        self.rejections = Rejections(log)
+        self._handlers: dict[str, Callable[[Any], None]] = {}
+        self._decls: list[Any] = []
+
+    def on(self, tag: str, handler: Callable[[Any], None]) -> Callable[[Any], None]:
+        """Handle inbox items tagged `tag`; returns the callback that enqueues them."""
+        self._handlers[tag] = handler
+        return self.inbox.handler(tag)
+
+    def subscribe(self, key: str, tag: str, handler: Callable[[zenoh.Sample], None]) -> None:
+        self._decls.append(self.session.declare_subscriber(key, self.on(tag, handler)))
+
+    def watch(self, key: str, tag: str, handler: Callable[[zenoh.Sample], None]) -> None:
+        """Liveliness of `key` (with history): the handler gets PUT and DELETE samples."""
+        sub = self.session.liveliness().declare_subscriber(key, self.on(tag, handler), history=True)
+        self._decls.append(sub)
+
+    def serve(
+        self, key: str, handler: Callable[[zenoh.Query], None], *, inline: bool = False
+    ) -> None:
+        """A queryable answered on the main thread (or, `inline`, on zenoh's thread for
+        immutable answers), then dropped, which finalises the query."""
+
+        def answer(query: zenoh.Query) -> None:
+            handler(query)
+            query.drop()
+
+        callback = answer if inline else self.on(f"query {key}", answer)
+        self._decls.append(self.session.declare_queryable(key, callback))
+
+    def publisher(self, key: str, *, lockstep: bool = False) -> zenoh.Publisher:
+        """`lockstep` traffic is never dropped (congestion BLOCK) and skips batching (express)."""
+        if lockstep:
+            pub = self.session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK, express=True
+            )
+        else:
+            pub = self.session.declare_publisher(key)
+        self._decls.append(pub)
+        return pub
+
+    def announce(self, key: str) -> None:
+        """Declare this process's liveliness token."""
+        self._decls.append(self.session.liveliness().declare_token(key))
+
+    def handle(self, item: tuple[str, Any] | None) -> None:
+        if item is None:
+            return
+        tag, payload = item
+        if tag == STOP:
+            self.stopping = True
+        else:
+            self._handlers[tag](payload)
+
+    def receive(self, sample: zenoh.Sample, cls: type) -> Any:
+        """The decoded message, or None after counting and reporting why it was refused."""
+        try:
+            return decode(sample.payload.to_bytes(), cls)
+        except ProtocolError as exc:
+            self.reject(str(sample.key_expr), str(exc))
+            return None
+
+    def reject(self, sender: str, reason: str) -> None:
+        self.rejections(sender, reason)
+
+    def close(self) -> None:
+        for d in reversed(self._decls):
+            d.undeclare()
+        self._decls.clear()

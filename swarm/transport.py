@@ -17,7 +17,7 @@ import zenoh
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 DEFAULT_SWARM = "default"
-CONNECT_TIMEOUT_MS = 5000
+CONNECT_TIMEOUT_S = 5.0
 
 
 class TransportError(RuntimeError):
@@ -36,6 +36,8 @@ class ZenohArgs:
     """Endpoints to listen on."""
     config_file: str | None = None
     """A zenoh JSON5 config file applied before the flags above."""
+    connect_timeout_s: float = CONNECT_TIMEOUT_S
+    """How long to keep trying the connect endpoints before giving up."""
 
 
 def add_zenoh_args(parser: argparse.ArgumentParser, default_mode: str = "peer") -> None:
@@ -103,7 +105,7 @@ def make_config(z: ZenohArgs) -> zenoh.Config:
     conf.insert_json5("listen/endpoints", json.dumps(list(z.listen)))
     conf.insert_json5("connect/endpoints", json.dumps(list(z.connect)))
     if z.connect:
-        conf.insert_json5("connect/timeout_ms", str(CONNECT_TIMEOUT_MS))
+        conf.insert_json5("connect/timeout_ms", str(int(z.connect_timeout_s * 1000)))
         conf.insert_json5("connect/exit_on_failure", "true")
     return conf
 
@@ -123,7 +125,7 @@ def open_session(z: ZenohArgs) -> zenoh.Session:
             ) from None
         if "Unable to connect" in text:
             raise TransportError(
-                f"cannot reach {', '.join(z.connect)} within {CONNECT_TIMEOUT_MS / 1000:g} s: "
+                f"cannot reach {', '.join(z.connect)} within {z.connect_timeout_s:g} s: "
                 "is `swarm router` running there?"
             ) from None
         raise TransportError(

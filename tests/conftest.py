@@ -29,7 +29,7 @@ def wait_for_router(endpoint: str) -> None:
     """Block until a zenoh client can connect to `endpoint` (the transport's own retry deadline)."""
     from swarm.transport import ZenohArgs, open_session
 
-    with open_session(ZenohArgs("client", (endpoint,), ())):
+    with open_session(ZenohArgs("client", (endpoint,), (), connect_timeout_s=30)):
         pass
 
 

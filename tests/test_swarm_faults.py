@@ -19,7 +19,7 @@ CROSSING = str(SCENARIOS / "crossing3.toml")
 
 
 def observer(endpoint):
-    return open_session(ZenohArgs("peer", (endpoint,), ("tcp/127.0.0.1:0",)))
+    return open_session(ZenohArgs("peer", (endpoint,), ("tcp/127.0.0.1:0",), connect_timeout_s=30))
 
 
 def wait_for_tick(session, keys, tick, timeout=60.0):

@@ -13,9 +13,8 @@ import numpy as np
 import zenoh
 
 from swarm.config import Scenario
-from swarm.log import Rejections
-from swarm.protocol import Cmd, Config, Episode, Keys, ProtocolError, Tick, decode, encode
-from swarm.runtime import STOP, Inbox, liveliness_put, write_json
+from swarm.protocol import Cmd, Config, Episode, Keys, Tick, encode
+from swarm.runtime import Node, liveliness_put, write_json
 from swarm.transport import ZenohArgs, open_session
 from world.core import EpisodeRecord, StepResult, World
 
@@ -41,44 +40,32 @@ class WorldStats:
     """Wall-clock seconds from the first tick to the end of the run."""
 
 
-class WorldNode:
+class WorldNode(Node):
     """Publishes observations, collects commands and steps the world core."""
 
     def __init__(
         self, scenario: Scenario, session: zenoh.Session, keys: Keys, run_dir: Path | None
     ) -> None:
+        super().__init__(session, log)
         self.scenario = scenario
-        self.session = session
         self.keys = keys
-        self.run_dir = run_dir
         self.world = World(scenario, np.random.default_rng([scenario.seed, WORLD_STREAM]))
-        self.inbox = Inbox()
         self.stats = WorldStats()
-        self.rejections = Rejections(log)
         self.alive: set[int] = set()
         self.qserver_alive = False
-        self.stopping = False
         self.lockstep = scenario.clock.mode == "lockstep"
-        block = zenoh.CongestionControl.BLOCK
         self.pub_obs = [
-            session.declare_publisher(keys.obs(i), congestion_control=block, express=True)
-            for i in range(scenario.n_robots)
+            self.publisher(keys.obs(i), lockstep=True) for i in range(scenario.n_robots)
         ]
-        self.pub_tick = session.declare_publisher(keys.tick, congestion_control=block, express=True)
-        self.pub_state = session.declare_publisher(keys.state)
-        self.pub_episode = session.declare_publisher(keys.episode, congestion_control=block)
+        self.pub_tick = self.publisher(keys.tick, lockstep=True)
+        self.pub_state = self.publisher(keys.state)
+        self.pub_episode = self.publisher(keys.episode, lockstep=True)
         config = encode(Config(scenario.to_dict()))
-        self._decls = [
-            session.declare_queryable(keys.config, lambda q: q.reply(keys.config, config)),
-            session.declare_subscriber(keys.cmd("*"), self.inbox.handler("cmd")),
-            session.liveliness().declare_subscriber(
-                keys.alive("robot", "*"), self.inbox.handler("robot"), history=True
-            ),
-            session.liveliness().declare_subscriber(
-                keys.alive("qserver"), self.inbox.handler("qserver"), history=True
-            ),
-        ]
-        self.token = session.liveliness().declare_token(keys.alive("world"))
+        self.serve(keys.config, lambda q: q.reply(keys.config, config), inline=True)
+        self.subscribe(keys.cmd("*"), "cmd", self._on_cmd)
+        self.watch(keys.alive("robot", "*"), "robot", self._on_robot)
+        self.watch(keys.alive("qserver"), "qserver", self._on_qserver)
+        self.announce(keys.alive("world"))
         self.cmds: dict[int, tuple[Cmd, float]] = {}
         self._csv = None
         if run_dir is not None:
@@ -89,53 +76,44 @@ class WorldNode:
             self._csv.writeheader()
 
     def close(self) -> None:
-        for d in self._decls:
-            d.undeclare()
-        self.token.undeclare()
+        super().close()
         if self._csv is not None:
             self._csv_file.close()
 
+    def reject(self, sender: str, reason: str) -> None:
+        self.stats.rejected += 1
+        super().reject(sender, reason)
+
     # --- inbox ------------------------------------------------------------------------------
 
-    def handle(self, item: tuple[str, object] | None) -> None:
-        if item is None:
-            return
-        tag, payload = item
-        if tag == STOP:
-            self.stopping = True
-        elif tag == "cmd":
-            self._on_cmd(payload)
-        elif tag == "robot":
-            robot = self.keys.robot_of(str(payload.key_expr))
-            if robot is None or not 0 <= robot < self.scenario.n_robots:
-                log.warning("ignoring liveliness of unknown robot %s", payload.key_expr)
-            elif liveliness_put(payload):
-                log.info("robot %d joined", robot)
-                self.alive.add(robot)
-                self.stats.joins += 1
-                self.world.join(robot)
-            elif robot in self.alive:
-                log.warning(
-                    "robot %d failed (liveliness token vanished); it stays as an obstacle", robot
-                )
-                self.alive.discard(robot)
-                self.stats.failures += 1
-                self.world.fail(robot)
-        elif tag == "qserver":
-            self.qserver_alive = liveliness_put(payload)
-            log.info("Q service %s", "up" if self.qserver_alive else "gone")
+    def _on_robot(self, sample: zenoh.Sample) -> None:
+        robot = self.keys.robot_of(str(sample.key_expr))
+        if robot is None or not 0 <= robot < self.scenario.n_robots:
+            log.warning("ignoring liveliness of unknown robot %s", sample.key_expr)
+        elif liveliness_put(sample):
+            log.info("robot %d joined", robot)
+            self.alive.add(robot)
+            self.stats.joins += 1
+            self.world.join(robot)
+        elif robot in self.alive:
+            log.warning(
+                "robot %d failed (liveliness token vanished); it stays as an obstacle", robot
+            )
+            self.alive.discard(robot)
+            self.stats.failures += 1
+            self.world.fail(robot)
+
+    def _on_qserver(self, sample: zenoh.Sample) -> None:
+        self.qserver_alive = liveliness_put(sample)
+        log.info("Q service %s", "up" if self.qserver_alive else "gone")
 
     def _on_cmd(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
-        try:
-            cmd = decode(sample.payload.to_bytes(), Cmd)
-        except ProtocolError as exc:
-            self.stats.rejected += 1
-            self.rejections(key, str(exc))
+        cmd = self.receive(sample, Cmd)
+        if cmd is None:
             return
         if cmd.robot != self.keys.robot_of(key) or not 0 <= cmd.robot < self.scenario.n_robots:
-            self.stats.rejected += 1
-            self.rejections(key, f"command of robot {cmd.robot} on the key of another")
+            self.reject(key, f"command of robot {cmd.robot} on the key of another")
             return
         if self.lockstep and cmd.tick != self.world.tick:
             self.stats.stale_commands += 1
