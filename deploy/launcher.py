@@ -12,6 +12,7 @@ import argparse
 import contextlib
 import ctypes
 import json
+import math
 import os
 import shlex
 import signal
@@ -268,10 +269,11 @@ def watch(
         session.declare_subscriber(keys.qstats, inbox.handler("qstats")),
     ]
     total = episodes or 0
-    next_print = time.monotonic() + (0.5 if console.is_terminal else 5.0)
+    period = 0.5 if console.is_terminal else 5.0
+    next_print = math.inf if quiet else time.monotonic() + period
     try:
         while True:
-            item = inbox.get(max(0.0, next_print - time.monotonic()))
+            item = inbox.get(None if quiet else next_print - time.monotonic())
             if item is not None:
                 tag, payload = item
                 if tag == "exit":
@@ -294,11 +296,11 @@ def watch(
                     except ProtocolError:
                         continue
                     progress.on_episode(msg) if tag == "episode" else progress.on_qstats(msg)
-            if not quiet and time.monotonic() >= next_print:
+            if time.monotonic() >= next_print:
                 end = "\r" if console.is_terminal else "\n"
                 console.file.write(progress.line(total) + end)
                 console.file.flush()
-                next_print = time.monotonic() + (0.5 if console.is_terminal else 5.0)
+                next_print = time.monotonic() + period
     except KeyboardInterrupt:
         return True
     finally:

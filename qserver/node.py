@@ -162,6 +162,7 @@ class QNode(Node):
             }
         return {
             "pid": os.getpid(),
+            "cpu_s": round(time.process_time(), 3),
             **t,
             **extra,
             "rejected_by_sender": dict(self.rejections.count),

@@ -27,7 +27,7 @@ from swarm.protocol import (
     decode,
     encode,
 )
-from swarm.runtime import STOP, Node, fetch_scenario, liveliness_put, write_json
+from swarm.runtime import STOP, LazyPublisher, Node, fetch_scenario, liveliness_put, write_json
 from swarm.transport import ZenohArgs, open_session
 
 ROBOT_STREAM = 2
@@ -51,26 +51,24 @@ class IRLinks:
         self.node = node
         self.range = link_range(node.scenario)
         self.cell: tuple[int, int] | None = None
-        self.subs: list[zenoh.Subscriber] = []
+        self.subs: dict[tuple[int, int], zenoh.Subscriber] = {}
         self.heard: dict[int, Motion] = {}
-        self.pubs: OrderedDict[str, zenoh.Publisher] = OrderedDict()
+        self.pubs: OrderedDict[str, LazyPublisher] = OrderedDict()
 
     def cell_of(self, x: float, y: float) -> tuple[int, int]:
         return (math.floor(x / self.range), math.floor(y / self.range))
 
     def move_to(self, x: float, y: float) -> tuple[int, int]:
+        """Listen to the 3 x 3 cells around (x, y); a move re-declares only the cells it changes."""
         cell = self.cell_of(x, y)
         if cell != self.cell:
-            for s in self.subs:
-                s.undeclare()
             cx, cy = cell
-            handler = self.node.enqueue_ir
-            keys = self.node.keys
-            self.subs = [
-                self.node.session.declare_subscriber(keys.motion((cx + dx, cy + dy), "*"), handler)
-                for dx in (-1, 0, 1)
-                for dy in (-1, 0, 1)
-            ]
+            wanted = {(cx + dx, cy + dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)}
+            for c in set(self.subs) - wanted:
+                self.subs.pop(c).undeclare()
+            for c in sorted(wanted - set(self.subs)):
+                key = self.node.keys.motion(c, "*")
+                self.subs[c] = self.node.session.declare_subscriber(key, self.node.enqueue_ir)
             self.cell = cell
         return cell
 
@@ -78,10 +76,10 @@ class IRLinks:
         key = self.node.keys.motion(self.move_to(motion.x, motion.y), motion.robot)
         pub = self.pubs.get(key)
         if pub is None:
-            pub = self.pubs[key] = self.node.session.declare_publisher(key)
+            pub = self.pubs[key] = LazyPublisher(self.node.session, key)
             if len(self.pubs) > 4:
                 self.pubs.popitem(last=False)[1].undeclare()
-        pub.put(encode(motion))
+        pub.send(lambda: motion)
 
     def hear(self, msg: Motion, x: float, y: float) -> None:
         if msg.robot != self.node.robot and math.hypot(msg.x - x, msg.y - y) <= self.range:
@@ -93,7 +91,7 @@ class IRLinks:
         return dict(sorted(self.heard.items()))
 
     def close(self) -> None:
-        for s in self.subs:
+        for s in self.subs.values():
             s.undeclare()
         for p in self.pubs.values():
             p.undeclare()
@@ -267,8 +265,8 @@ class RobotNode(Node):
         cmd, transition = self.learner.step(obs, self.links.neighbours(obs.tick))
         if transition is not None:
             self.batch.append(transition)
+        self.pub_cmd.put(encode(cmd))  # first: the world waits for it
         self.send_update(obs.tick)
-        self.pub_cmd.put(encode(cmd))
         self.links.broadcast(Motion(self.robot, obs.tick, obs.x, obs.y, obs.heading, obs.speed))
 
     def run(self) -> None:
@@ -301,6 +299,7 @@ class RobotNode(Node):
         s.pop("outcomes")
         return {
             "pid": os.getpid(),
+            "cpu_s": round(time.process_time(), 3),
             **s,
             "seq": self.seq,
             "acked": self.acked,

@@ -20,7 +20,7 @@ import zenoh
 
 from swarm.config import ConfigError, Scenario, scenario_from_dict
 from swarm.log import Rejections
-from swarm.protocol import Config, Keys, ProtocolError, decode
+from swarm.protocol import Config, Keys, ProtocolError, decode, encode
 
 STOP = "stop"
 
@@ -91,6 +91,28 @@ def fetch_scenario(
             told = True
 
 
+class LazyPublisher:
+    """A publisher for lossy, observer-facing traffic that skips encoding and sending while no
+    subscriber matches its key (zenoh would drop such a sample anyway)."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self._pub = session.declare_publisher(key)
+        self.matched = self._pub.matching_status.matching
+        self._listener = self._pub.declare_matching_listener(self._on_matching)
+
+    def _on_matching(self, status: zenoh.MatchingStatus) -> None:
+        self.matched = status.matching
+
+    def send(self, make: Callable[[], Any]) -> None:
+        """Encode and send the message `make()` builds, if anyone listens."""
+        if self.matched:
+            self._pub.put(encode(make()))
+
+    def undeclare(self) -> None:
+        self._listener.undeclare()
+        self._pub.undeclare()
+
+
 class Node:
     """What every process's adapter shares: one inbox that all its zenoh callbacks feed, the
     entities it declared (undeclared on close), a stop flag, and the decoding of what arrives
@@ -138,6 +160,11 @@ class Node:
             )
         else:
             pub = self.session.declare_publisher(key)
+        self._decls.append(pub)
+        return pub
+
+    def lazy_publisher(self, key: str) -> LazyPublisher:
+        pub = LazyPublisher(self.session, key)
         self._decls.append(pub)
         return pub
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import signal
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -114,6 +115,9 @@ def open_session(z: ZenohArgs) -> zenoh.Session:
     """Open a session or raise TransportError within seconds (port in use, router unreachable)."""
     zenoh.init_log_from_env_or("error")
     conf = make_config(z)
+    # zenoh's threads inherit this mask: SIGTERM/SIGINT then always reach the main thread, whose
+    # blocking waits they interrupt (a signal taken by another thread would not wake it).
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM, signal.SIGINT})
     try:
         return zenoh.open(conf)
     except zenoh.ZError as exc:
@@ -131,3 +135,5 @@ def open_session(z: ZenohArgs) -> zenoh.Session:
         raise TransportError(
             f"cannot open a zenoh session ({z.mode}): {text.split(' at /')[0]}"
         ) from None
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)

@@ -58,7 +58,7 @@ class WorldNode(Node):
             self.publisher(keys.obs(i), lockstep=True) for i in range(scenario.n_robots)
         ]
         self.pub_tick = self.publisher(keys.tick, lockstep=True)
-        self.pub_state = self.publisher(keys.state)
+        self.pub_state = self.lazy_publisher(keys.state)
         self.pub_episode = self.publisher(keys.episode, lockstep=True)
         config = encode(Config(scenario.to_dict()))
         self.serve(keys.config, lambda q: q.reply(keys.config, config), inline=True)
@@ -146,7 +146,7 @@ class WorldNode(Node):
         self.pub_tick.put(encode(Tick(world.tick, world.episode, tuple(sorted(result.obs)))))
         for robot, obs in result.obs.items():
             self.pub_obs[robot].put(encode(obs))
-        self.pub_state.put(encode(world.state(result.events)))
+        self.pub_state.send(lambda: world.state(result.events))
 
     def run(self, ticks: int, episodes: int) -> None:
         """Run until `ticks` ticks or `episodes` episodes (0: no limit) or a stop signal."""
@@ -241,6 +241,7 @@ class WorldNode(Node):
     def summary(self) -> dict:
         return {
             "pid": os.getpid(),
+            "cpu_s": round(time.process_time(), 3),
             **dataclasses.asdict(self.stats),
             "rejected_by_sender": dict(self.rejections.count),
         }

@@ -68,12 +68,14 @@ def sense(
 
     if len(circles):
         robot, obj = _circle_pairs(poses, circles, circle_owner, reach)
+    if len(circles) and len(robot):  # most ticks of a sparse swarm have no pair at all
         dist = _disc_nearest(
             poses[robot, :2], circles[obj], centre[robot], edge_dirs[robot], half_width, reach
         )
         record(robot, circle_kind[obj], dist)
     if len(segments):
         robot, obj = _segment_pairs(poses, segments, reach)
+    if len(segments) and len(robot):
         dist = _segment_nearest(
             poses[robot, :2], segments[obj], centre[robot], edge_dirs[robot], half_width, reach
         )

@@ -1,0 +1,319 @@
+"""The transport ceiling of the lockstep benchmark: a bare zenoh echo with the emulator's layout.
+
+A router (`swarm router`), one world and N robots, each a separate OS process, every one but the
+router a peer of the router. Per tick the world publishes one ~100-byte message on each robot's
+own key and waits until every robot has sent it back; robots do nothing but answer. What the
+emulator adds on top of this (physics, sensors, learning, the Q service) is what its ratio to
+the echo costs.
+
+Run alone: `python benchmarks/echo.py --robots 16 --ticks 3000` prints the world's JSON result.
+The same file is the world and robot processes (`--role world|robot`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import ctypes
+import json
+import os
+import queue
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from typing import Any
+
+import zenoh
+
+from swarm.transport import ZenohArgs, open_session
+
+MESSAGE = struct.Struct("<iq")
+"""Robot id and tick; robots send the whole message back unchanged."""
+PAYLOAD_BYTES = 100
+PADDING = bytes(PAYLOAD_BYTES - MESSAGE.size)
+START_TIMEOUT_S = 90.0
+"""How long the router may take to listen and the robots to join (64 starting on 2 cores)."""
+REPLY_TIMEOUT_S = 10.0
+"""How long a timed tick may wait for its answers before the run counts as failed."""
+RESEND_S = 0.5
+"""Warm-up only: republish to robots that have not answered, as a robot's subscription may reach
+the world a moment after its liveliness token."""
+STOP_TIMEOUT_S = 10.0
+"""How long a process may take to exit after SIGTERM before its process group is killed."""
+
+
+class EchoError(RuntimeError):
+    """The echo could not run or finish; the message says which process and why."""
+
+
+class EchoKeys:
+    """The echo's keys, under `bench/<swarm>/`, apart from any emulator swarm's."""
+
+    def __init__(self, swarm: str) -> None:
+        self.root = f"bench/{swarm}"
+
+    def obs(self, robot: int | str) -> str:
+        return f"{self.root}/robot/{robot}/obs"
+
+    def cmd(self, robot: int | str) -> str:
+        return f"{self.root}/robot/{robot}/cmd"
+
+    def alive(self, robot: int | str) -> str:
+        return f"{self.root}/alive/{robot}"
+
+
+def peer(endpoint: str) -> ZenohArgs:
+    """The emulator's peer layout: connect to the router, listen on an ephemeral loopback port."""
+    return ZenohArgs("peer", (endpoint,), ("tcp/127.0.0.1:0",))
+
+
+# --- the world process ----------------------------------------------------------------------
+
+
+def run_world(z: ZenohArgs, keys: EchoKeys, robots: int, ticks: int, warmup: int) -> dict[str, Any]:
+    """Wait for every robot, warm up, then time `ticks` lockstep ticks."""
+    replies: queue.SimpleQueue[zenoh.Sample] = queue.SimpleQueue()
+    joins: queue.SimpleQueue[zenoh.Sample] = queue.SimpleQueue()
+    block = zenoh.CongestionControl.BLOCK
+    with open_session(z) as session:
+        pubs = [
+            session.declare_publisher(keys.obs(i), congestion_control=block, express=True)
+            for i in range(robots)
+        ]
+        decls = [
+            session.declare_subscriber(keys.cmd("*"), replies.put),
+            session.liveliness().declare_subscriber(keys.alive("*"), joins.put, history=True),
+        ]
+        try:
+            began = time.monotonic()
+            _wait_for_robots(joins, keys, robots)
+            joined = time.monotonic()
+            for t in range(warmup):
+                _tick(pubs, replies, t, START_TIMEOUT_S, RESEND_S)
+            print(
+                f"echo world: {robots} robots joined in {joined - began:.1f} s, "
+                f"{warmup} warm-up ticks in {time.monotonic() - joined:.1f} s",
+                file=sys.stderr,
+            )
+            started = time.perf_counter()
+            for t in range(warmup, warmup + ticks):
+                _tick(pubs, replies, t, REPLY_TIMEOUT_S, None)
+            seconds = time.perf_counter() - started
+        finally:
+            for d in decls:
+                d.undeclare()
+    return {
+        "robots": robots,
+        "ticks": ticks,
+        "warmup_ticks": warmup,
+        "seconds": round(seconds, 4),
+        "ticks_per_s": round(ticks / seconds, 1),
+        "robot_steps_per_s": round(ticks * robots / seconds, 1),
+    }
+
+
+def _wait_for_robots(joins: queue.SimpleQueue[zenoh.Sample], keys: EchoKeys, robots: int) -> None:
+    alive: set[str] = set()
+    deadline = time.monotonic() + START_TIMEOUT_S
+    while len(alive) < robots:
+        try:
+            sample = joins.get(timeout=max(0.0, deadline - time.monotonic()))
+        except queue.Empty:
+            raise EchoError(
+                f"only {len(alive)} of {robots} robots joined within {START_TIMEOUT_S:g} s"
+            ) from None
+        robot = str(sample.key_expr).removeprefix(keys.alive(""))
+        if sample.kind == zenoh.SampleKind.PUT:
+            alive.add(robot)
+        else:
+            alive.discard(robot)
+
+
+def _tick(
+    pubs: list[zenoh.Publisher],
+    replies: queue.SimpleQueue[zenoh.Sample],
+    tick: int,
+    timeout_s: float,
+    resend_s: float | None,
+) -> None:
+    """Publish one message per robot and wait until every robot has answered this tick."""
+    messages = [MESSAGE.pack(i, tick) + PADDING for i in range(len(pubs))]
+    for pub, message in zip(pubs, messages, strict=True):
+        pub.put(message)
+    missing = set(range(len(pubs)))
+    now = time.monotonic()
+    deadline = now + timeout_s
+    resend_at = now + resend_s if resend_s is not None else deadline
+    while missing:
+        now = time.monotonic()
+        if now >= deadline:
+            raise EchoError(
+                f"tick {tick}: no answer from robots {sorted(missing)} in {timeout_s} s"
+            )
+        if resend_s is not None and now >= resend_at:
+            for i in missing:
+                pubs[i].put(messages[i])
+            resend_at = now + resend_s
+        try:
+            sample = replies.get(timeout=min(deadline, resend_at) - now)
+        except queue.Empty:
+            continue
+        robot, answered = MESSAGE.unpack_from(sample.payload.to_bytes())
+        if answered == tick:
+            missing.discard(robot)
+
+
+# --- a robot process ------------------------------------------------------------------------
+
+
+def run_robot(z: ZenohArgs, keys: EchoKeys, robot: int) -> None:
+    """Answer every message on the robot's key, from zenoh's callback thread, until SIGTERM."""
+    # Blocked before zenoh starts its threads, which inherit the mask: otherwise the kernel may
+    # hand SIGTERM to a zenoh thread and a main thread blocked on a queue never runs the handler
+    # (seen here: 1 robot in 64 never stopped). sigwait below takes it instead.
+    stop_signals = {signal.SIGTERM, signal.SIGINT}
+    signal.pthread_sigmask(signal.SIG_BLOCK, stop_signals)
+    block = zenoh.CongestionControl.BLOCK
+    with open_session(z) as session:
+        pub = session.declare_publisher(keys.cmd(robot), congestion_control=block, express=True)
+        sub = session.declare_subscriber(keys.obs(robot), lambda sample: pub.put(sample.payload))
+        # Declared last: once the world sees the token, the subscription is on its way too.
+        token = session.liveliness().declare_token(keys.alive(robot))
+        signal.sigwait(stop_signals)
+        token.undeclare()
+        sub.undeclare()
+
+
+# --- the layout: starting and stopping the processes ----------------------------------------
+
+
+def free_endpoint() -> str:
+    """A loopback TCP endpoint on a port that was free a moment ago."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def _die_with_parent() -> None:
+    """Runs in the child before exec: die if the benchmark dies, even by SIGKILL."""
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+
+
+def start(argv: list[str], **popen: Any) -> subprocess.Popen:
+    """Start a process in a process group of its own, so stopping it reaches all it started."""
+    popen.setdefault("stdout", subprocess.DEVNULL)
+    return subprocess.Popen(
+        argv,
+        stdin=subprocess.DEVNULL,
+        start_new_session=True,
+        preexec_fn=_die_with_parent,
+        **popen,
+    )
+
+
+def _signal_group(proc: subprocess.Popen, sig: signal.Signals) -> None:
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(proc.pid, sig)
+
+
+def stop(procs: list[subprocess.Popen], timeout_s: float = STOP_TIMEOUT_S) -> None:
+    """SIGTERM each process group, then SIGKILL the groups of those still running at the deadline."""
+    running = [p for p in procs if p.poll() is None]
+    for p in running:
+        _signal_group(p, signal.SIGTERM)
+    deadline = time.monotonic() + timeout_s
+    for p in running:
+        try:
+            p.wait(timeout=max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            print(f"echo: pid {p.pid} outlived SIGTERM by {timeout_s:g} s: killed", file=sys.stderr)
+            _signal_group(p, signal.SIGKILL)
+            p.wait()
+
+
+def _wait_until_listening(router: subprocess.Popen, timeout_s: float) -> None:
+    """Block until the router logs that it listens (its stderr is drained from then on)."""
+    lines: list[str] = []
+    ready = threading.Event()
+
+    def drain() -> None:
+        for line in router.stderr:
+            lines.append(line)
+            if "listening" in line:
+                ready.set()
+        ready.set()
+
+    threading.Thread(target=drain, daemon=True).start()
+    ready.wait(timeout_s)
+    if not any("listening" in line for line in lines):
+        raise EchoError("the router did not start:\n" + "".join(lines))
+
+
+def exit_on_sigterm() -> None:
+    """Turn SIGTERM into SystemExit, so the finally blocks stop every process started so far."""
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
+
+
+def run_echo(robots: int, ticks: int, warmup: int, timeout_s: float = 600.0) -> dict[str, Any]:
+    """Run router, world and `robots` robots as separate processes; the world's result."""
+    swarm = f"bench-{uuid.uuid4().hex[:12]}"
+    endpoint = free_endpoint()
+    me = [sys.executable, os.path.abspath(__file__)]
+    common = ["--swarm", swarm, "--connect", endpoint]
+    router_argv = [sys.executable, "-m", "swarm", "router", "--swarm", swarm, "--listen", endpoint]
+    router = start(router_argv, stderr=subprocess.PIPE, text=True)
+    others: list[subprocess.Popen] = []
+    try:
+        _wait_until_listening(router, START_TIMEOUT_S)
+        world_argv = [*me, "--role", "world", *common, "--robots", str(robots)]
+        world_argv += ["--ticks", str(ticks), "--warmup", str(warmup)]
+        world = start(world_argv, stdout=subprocess.PIPE, text=True)
+        others.append(world)
+        others += [start([*me, "--role", "robot", "--id", str(i), *common]) for i in range(robots)]
+        try:
+            out, _ = world.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            raise EchoError(f"the echo world did not finish within {timeout_s:g} s") from None
+        if world.returncode != 0:
+            raise EchoError(f"the echo world exited with code {world.returncode}")
+        return json.loads(out)
+    finally:
+        stop(others)
+        stop([router])
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--role", choices=("run", "world", "robot"), default="run")
+    ap.add_argument("--robots", type=int, default=4, metavar="N", help="robot processes")
+    ap.add_argument("--ticks", type=int, default=5000, help="timed ticks (default: %(default)s)")
+    ap.add_argument("--warmup", type=int, default=200, help="untimed first ticks")
+    ap.add_argument("--id", type=int, default=0, help="robot id (--role robot)")
+    ap.add_argument("--swarm", help="echo swarm name (--role world|robot)")
+    ap.add_argument("--connect", help="router endpoint (--role world|robot)")
+    ns = ap.parse_args(argv)
+    try:
+        if ns.role == "run":
+            exit_on_sigterm()
+            result = run_echo(ns.robots, ns.ticks, ns.warmup)
+        elif ns.role == "world":
+            exit_on_sigterm()
+            result = run_world(peer(ns.connect), EchoKeys(ns.swarm), ns.robots, ns.ticks, ns.warmup)
+        else:
+            run_robot(peer(ns.connect), EchoKeys(ns.swarm), ns.id)
+            return 0
+    except EchoError as exc:
+        print(f"echo: error: {exc}", file=sys.stderr)
+        return 1
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

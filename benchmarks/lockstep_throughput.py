@@ -1,0 +1,208 @@
+"""Lockstep robot-steps per second of the full emulator, against a bare zenoh echo as the ceiling.
+
+For each N it runs `swarm up` on the random scenario with N robot processes and reads the
+world's counters from summary.json, samples the robots' resident memory while they run, then
+runs benchmarks/echo.py with the same process layout. One JSON document goes to stdout
+(progress to stderr):
+
+    python benchmarks/lockstep_throughput.py --robots 4 16 64 --output bench.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import platform
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+from importlib.metadata import version
+from pathlib import Path
+from typing import Any
+
+import psutil
+from echo import EchoError, exit_on_sigterm, free_endpoint, run_echo, start, stop
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENARIO = ROOT / "deploy" / "scenarios" / "random.toml"
+EMULATOR_STEPS = 8_000
+"""Default emulator ticks are this over N: about 5-20 s per run on 2 cores."""
+ECHO_STEPS = 40_000
+"""Default echo ticks are this over N; the echo is several times faster."""
+MIN_TICKS = 50
+QUICK_TICKS = 50
+POLL_S = 0.1
+"""How often the world's log is checked for the start of the run."""
+RSS_EVERY_S = 1.0
+"""How often the robots' memory is sampled while the run goes on."""
+
+
+class BenchmarkError(RuntimeError):
+    """A run failed; the message says where its logs are."""
+
+
+def swarm_processes(swarm: str) -> list[psutil.Process]:
+    """Every process whose command line names this swarm (`--swarm NAME`)."""
+    found = []
+    for p in psutil.process_iter(["cmdline"]):
+        cmd = p.info["cmdline"] or []
+        if "--swarm" in cmd and swarm in cmd:
+            found.append(p)
+    return found
+
+
+def _world_running(world_log: Path) -> bool:
+    try:
+        return " running " in world_log.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        return False
+
+
+def _robot_rss_mb(
+    up: subprocess.Popen, swarm: str, robots: int, world_log: Path, deadline: float
+) -> float | None:
+    """Median RSS of the robot processes in the last sample, taken once the world ticks, that
+    found all of them (None if the run ended before one)."""
+    while not _world_running(world_log):
+        if time.monotonic() > deadline:
+            raise BenchmarkError(f"the world did not start ticking; see {world_log}")
+        try:
+            up.wait(timeout=POLL_S)
+            return None
+        except subprocess.TimeoutExpired:
+            pass
+    procs = [p for p in swarm_processes(swarm) if "robot" in (p.info["cmdline"] or [])]
+    last: list[int] = []
+    while True:
+        sample = []
+        for p in procs:
+            with contextlib.suppress(psutil.Error):
+                sample.append(p.memory_info().rss)
+        if len(sample) == robots:
+            last = sample
+        if time.monotonic() > deadline:
+            raise BenchmarkError(f"the emulator run outlived its deadline; see {world_log.parent}")
+        try:
+            up.wait(timeout=RSS_EVERY_S)
+            break
+        except subprocess.TimeoutExpired:
+            pass
+    return round(statistics.median(last) / 2**20, 1) if last else None
+
+
+def run_emulator(robots: int, ticks: int, timeout_s: float) -> dict[str, Any]:
+    """One `swarm up` run in lockstep; its logs are kept only if it fails."""
+    swarm = f"bench-{uuid.uuid4().hex[:12]}"
+    run_dir = Path(tempfile.mkdtemp(prefix="bench-"))
+    argv = [sys.executable, "-m", "swarm", "up", str(SCENARIO), "--robots", str(robots)]
+    argv += ["--ticks", str(ticks), "--swarm", swarm, "--listen", free_endpoint()]
+    argv += ["--run-dir", str(run_dir), "--quiet"]
+    with (run_dir / "up.out").open("wb") as out:
+        up = start(argv, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT)
+    try:
+        rss = _robot_rss_mb(up, swarm, robots, run_dir / "world.log", time.monotonic() + timeout_s)
+    except BaseException:
+        print(f"emulator run aborted; logs kept in {run_dir}", file=sys.stderr)
+        raise
+    finally:
+        stop([up])
+        for p in swarm_processes(swarm):  # what the launcher's own cleanup missed
+            p.kill()
+    if up.returncode != 0:
+        raise BenchmarkError(f"swarm up exited with code {up.returncode}; logs in {run_dir}")
+    world = json.loads((run_dir / "summary.json").read_text(encoding="utf-8"))["world"]
+    shutil.rmtree(run_dir)
+    return {
+        "steps_per_s": world["robot_steps"] / world["run_s"],
+        "ticks": world["ticks"],
+        "rss_mb": rss,
+    }
+
+
+def per_robots(values: list[int] | None, robots: list[int], total: int, flag: str) -> list[int]:
+    """Ticks for each N: one value for all, one per N, or `total` robot-steps over N."""
+    if values is None:
+        return [max(MIN_TICKS, total // n) for n in robots]
+    if len(values) == 1:
+        return values * len(robots)
+    if len(values) != len(robots):
+        raise SystemExit(f"error: {flag}: give one value or one per --robots value")
+    return values
+
+
+def parse(argv: list[str] | None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--robots", type=int, nargs="+", metavar="N", help="default: 4 16 64")
+    ap.add_argument(
+        "--emulator-ticks", type=int, nargs="+", metavar="T", help=f"default: {EMULATOR_STEPS}/N"
+    )
+    ap.add_argument(
+        "--echo-ticks", type=int, nargs="+", metavar="T", help=f"default: {ECHO_STEPS}/N"
+    )
+    ap.add_argument("--quick", action="store_true", help=f"2 robots, {QUICK_TICKS} ticks each")
+    ap.add_argument("--timeout", type=float, default=600.0, help="seconds per run (default: 600)")
+    ap.add_argument("--output", type=Path, help="also write the JSON document here")
+    ns = ap.parse_args(argv)
+    if ns.quick:
+        ns.robots = ns.robots or [2]
+        ns.emulator_ticks = ns.emulator_ticks or [QUICK_TICKS]
+        ns.echo_ticks = ns.echo_ticks or [QUICK_TICKS]
+    ns.robots = ns.robots or [4, 16, 64]
+    ns.emulator_ticks = per_robots(ns.emulator_ticks, ns.robots, EMULATOR_STEPS, "--emulator-ticks")
+    ns.echo_ticks = per_robots(ns.echo_ticks, ns.robots, ECHO_STEPS, "--echo-ticks")
+    return ns
+
+
+def echo_warmup(ticks: int) -> int:
+    """Untimed first ticks: with 64 peers, the first ~30 ticks wait for gossip to mesh them."""
+    return max(50, ticks // 5)
+
+
+def measure(robots: int, emulator_ticks: int, echo_ticks: int, timeout_s: float) -> dict[str, Any]:
+    print(f"N={robots}: emulator, {emulator_ticks} ticks", file=sys.stderr)
+    emu = run_emulator(robots, emulator_ticks, timeout_s)
+    print(f"N={robots}: {emu['steps_per_s']:,.0f} robot-steps/s; echo", file=sys.stderr)
+    echo = run_echo(robots, echo_ticks, echo_warmup(echo_ticks), timeout_s)
+    print(f"N={robots}: echo {echo['robot_steps_per_s']:,.0f} robot-steps/s", file=sys.stderr)
+    return {
+        "robots": robots,
+        "emulator_steps_per_s": round(emu["steps_per_s"], 1),
+        "echo_steps_per_s": echo["robot_steps_per_s"],
+        "ratio": float(f"{emu['steps_per_s'] / echo['robot_steps_per_s']:.4g}"),
+        "emulator_ticks": emu["ticks"],
+        "echo_ticks": echo["ticks"],
+        "robot_rss_mb": emu["rss_mb"],
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ns = parse(argv)
+    exit_on_sigterm()
+    machine = {
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "zenoh": version("eclipse-zenoh"),
+    }
+    try:
+        results = [
+            measure(n, emu, echo, ns.timeout)
+            for n, emu, echo in zip(ns.robots, ns.emulator_ticks, ns.echo_ticks, strict=True)
+        ]
+    except (BenchmarkError, EchoError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    text = json.dumps({"machine": machine, "results": results}, indent=2)
+    print(text)
+    if ns.output:
+        ns.output.write_text(text + "\n", encoding="utf-8")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

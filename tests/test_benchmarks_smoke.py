@@ -1,0 +1,55 @@
+"""The lockstep benchmark runs end to end, reports consistent numbers and leaves no process behind."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import psutil
+import pytest
+
+from tests.conftest import ROOT
+
+SWARM_PREFIX = "bench-"
+"""Every swarm the benchmark starts (emulator and echo) is named bench-<uuid>."""
+
+
+def benchmark_processes() -> list[psutil.Process]:
+    """Processes whose command line passes the benchmark a swarm name."""
+    found = []
+    for p in psutil.process_iter(["cmdline"]):
+        cmd = p.info["cmdline"] or []
+        names = [cmd[i + 1] for i, arg in enumerate(cmd[:-1]) if arg == "--swarm"]
+        if p.pid != os.getpid() and any(n.startswith(SWARM_PREFIX) for n in names):
+            found.append(p)
+    return found
+
+
+@pytest.mark.integration
+def test_quick_benchmark_reports_both_rates_and_cleans_up() -> None:
+    before = {p.pid for p in benchmark_processes()}
+    proc = subprocess.run(
+        [sys.executable, "benchmarks/lockstep_throughput.py", "--quick"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        start_new_session=True,
+    )
+    assert proc.returncode == 0, proc.stderr
+    doc = json.loads(proc.stdout)
+    assert doc["machine"]["cpus"] >= 1
+    [result] = doc["results"]
+    assert result["robots"] == 2
+    assert result["emulator_steps_per_s"] > 0
+    assert result["echo_steps_per_s"] > 0
+    assert result["ratio"] == pytest.approx(
+        result["emulator_steps_per_s"] / result["echo_steps_per_s"], rel=1e-3
+    )
+    assert result["emulator_ticks"] > 0 and result["echo_ticks"] > 0
+    left = [p for p in benchmark_processes() if p.pid not in before]
+    for p in left:  # started by this test: do not let them outlive it
+        p.kill()
+    assert left == [], f"benchmark processes left running: {[p.info['cmdline'] for p in left]}"
