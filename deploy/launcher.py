@@ -344,6 +344,7 @@ def write_summary(run_dir: Path, scenario: Scenario, children: list[Child]) -> d
             "pid": pids["qserver"],
             "exit_code": codes["qserver"],
             **{k: v for k, v in q.items() if k not in ("pid", "robots")},
+            "per_robot": q.get("robots", {}),
         },
         "robots": robots,
         "router": {"pid": pids["router"], "exit_code": codes["router"]},

@@ -1,4 +1,4 @@
-"""The lockstep benchmark runs end to end, reports consistent numbers and leaves no process behind."""
+"""The benchmark scripts run end to end, report consistent numbers and leave no process behind."""
 
 from __future__ import annotations
 
@@ -53,3 +53,17 @@ def test_quick_benchmark_reports_both_rates_and_cleans_up() -> None:
     for p in left:  # started by this test: do not let them outlive it
         p.kill()
     assert left == [], f"benchmark processes left running: {[p.info['cmdline'] for p in left]}"
+
+
+def test_world_tick_benchmark_reports_a_time_per_tick() -> None:
+    proc = subprocess.run(
+        [sys.executable, "benchmarks/world_tick.py", "--robots", "2", "8", "--ticks", "30"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 0, proc.stderr
+    results = json.loads(proc.stdout)["results"]
+    assert [r["robots"] for r in results] == [3, 2, 8]
+    assert all(r["ms_per_tick"] > 0 for r in results)

@@ -76,6 +76,27 @@ def test_swarm_up_runs_a_learning_swarm_of_separate_processes(procs, tmp_path):
     assert (tmp_path / "episodes.csv").read_text().startswith("episode,robot,outcome")
 
 
+def test_independent_tables_learn_apart(procs, tmp_path):
+    scenario = tmp_path / "independent.toml"
+    scenario.write_text(
+        (SCENARIOS / "crossing3.toml").read_text() + '\n[learning]\nsharing = "independent"\n'
+    )
+    result = procs.run(
+        "up", str(scenario), "--ticks", "300", "--swarm", procs.swarm, "--listen", free_endpoint(),
+        "--run-dir", str(tmp_path / "run"), "--quiet",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    s = read_json(tmp_path / "run" / "summary.json")
+    assert_accounting(s)
+    per_robot = s["qserver"]["per_robot"]
+    for rid, r in s["robots"].items():
+        assert per_robot[rid]["updates_applied"] == r["updates_sent"]
+        assert set(per_robot[rid]["staleness"]) == {"0"}  # nobody else writes a robot's own table
+    with np.load(tmp_path / "run" / "qtable.npz") as z:
+        assert sorted(z["ids"].tolist()) == [0, 1, 2]
+        assert not np.array_equal(z["values"][0], z["values"][1])
+
+
 def test_the_same_swarm_started_one_process_at_a_time(procs, tmp_path):
     endpoint = free_endpoint()
     common = ["--swarm", procs.swarm, "--connect", endpoint, "--run-dir", str(tmp_path)]
