@@ -184,6 +184,10 @@ class QService:
         }
 
 
+MAX_TICK_GAP = 1000
+"""Ticks a Tick announcement may skip ahead (a lost announcement is merged without waiting)."""
+
+
 class LockstepMerger:
     """Holds each tick's batches until every robot the world served at that tick has sent its own.
 
@@ -200,6 +204,14 @@ class LockstepMerger:
         self.next_tick: int | None = None
         self.late_batches = 0
         self.incomplete_ticks = 0
+
+    def check_tick(self, tick: int, robots: Iterable[int], n_robots: int) -> str | None:
+        """Why a Tick announcement cannot be true (so a forged one cannot stall or flood the merge)."""
+        if any(not 0 <= r < n_robots for r in robots):
+            return f"tick {tick} names robots outside [0, {n_robots})"
+        if self.next_tick is not None and not 0 <= tick - self.next_tick <= MAX_TICK_GAP:
+            return f"tick {tick} is not within {MAX_TICK_GAP} ticks after {self.next_tick}"
+        return None
 
     def on_tick(self, tick: int, robots: Iterable[int], now: float) -> None:
         if self.next_tick is None:

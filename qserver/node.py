@@ -57,7 +57,12 @@ class QNode(Node):
 
     def _on_tick(self, sample: zenoh.Sample) -> None:
         tick = self.receive(sample, Tick)
-        if tick is not None:
+        if tick is None:
+            return
+        why = self.merger.check_tick(tick.tick, tick.robots, self.scenario.n_robots)
+        if why:
+            self.reject(str(sample.key_expr), why)
+        else:
             self.merger.on_tick(tick.tick, tick.robots, time.monotonic())
 
     def _on_robot(self, sample: zenoh.Sample) -> None:

@@ -13,7 +13,20 @@ import numpy as np
 
 from swarm.config import Scenario
 from swarm.encoders import Encoder, make_encoder
-from swarm.protocol import NO_ACTION, Action, Cmd, Delta, Motion, Obs, Status, Table, Transition
+from swarm.protocol import (
+    IR_FREE,
+    IR_OBSTACLE,
+    IR_ROBOT,
+    NO_ACTION,
+    Action,
+    Cmd,
+    Delta,
+    Motion,
+    Obs,
+    Status,
+    Table,
+    Transition,
+)
 from swarm.qlearning import N_ACTIONS, greedy, q_update
 
 
@@ -102,6 +115,17 @@ class Learner:
         self.stats.table_pulls += 1
 
     # --- one tick ---------------------------------------------------------------------------
+
+    def check(self, obs: Obs) -> str | None:
+        """Why this observation cannot come from the world of this scenario, or None."""
+        n = len(self.scenario.robot.sensor_angles_deg)
+        if len(obs.ir_kind) != n or len(obs.ir_dist) != n:
+            return f"{len(obs.ir_kind)} IR kinds and {len(obs.ir_dist)} distances, expected {n}"
+        if any(k not in (IR_FREE, IR_OBSTACLE, IR_ROBOT) for k in obs.ir_kind):
+            return f"IR kinds {obs.ir_kind} outside {{0, 1, 2}}"
+        if obs.status not in (Status.RUNNING, Status.REACHED, Status.COLLISION, Status.TIMEOUT):
+            return f"status {obs.status} is not one a robot is sent"
+        return None
 
     def reward(self, status: Status, distance: float, prev_distance: float) -> float:
         lrn = self.scenario.learning

@@ -196,7 +196,12 @@ class RobotNode(Node):
 
     def _on_obs(self, sample: zenoh.Sample) -> None:
         obs = self.receive(sample, Obs)
-        if obs is not None and obs.tick > self.last_tick:
+        if obs is None:
+            return
+        why = self.learner.check(obs)
+        if why:
+            self.reject(str(sample.key_expr), why)
+        elif obs.tick != self.last_tick:  # not `>`: a forged future tick must not stall the robot
             self.waiting = (obs, time.monotonic() + self.scenario.clock.q_wait_s)
 
     def _on_delta(self, sample: zenoh.Sample) -> None:

@@ -91,3 +91,12 @@ def test_actions_move_as_documented():
     assert lrn.motion(o, Action.TURN_R) == (0.25, pytest.approx(-math.pi))
     facing = obs(0, 1.0, heading=0.0)
     assert lrn.motion(facing, Action.IGNORE) == (0.5, 0.0)
+
+
+def test_observations_that_cannot_come_from_this_world_are_named():
+    lrn = Learner(SCENARIO, 0, np.random.default_rng(0))
+    assert lrn.check(obs(0, 1.0)) is None
+    bad_len = Obs(0, 0, 0, 1.0, 1.0, 0.0, 0.0, 3.0, 1.0, (0,) * 7, (0.5,) * 7)
+    assert "7 IR kinds" in lrn.check(bad_len)
+    assert "IR kinds" in lrn.check(obs(0, 1.0, kinds=(0, 9, 0, 0, 0)))
+    assert "status 4" in lrn.check(obs(0, 1.0, status=Status.FAILED))

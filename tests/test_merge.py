@@ -133,3 +133,12 @@ def test_checkpoint_round_trip_and_damage_is_refused(tmp_path):
     with pytest.raises(store.CheckpointError, match="holds tables"):
         store.save(service("independent"), tmp_path / "i.npz")
         store.load(service(), tmp_path / "i.npz", resume=True)
+
+
+def test_forged_tick_announcements_are_refused():
+    m = LockstepMerger(service(), timeout_s=1.0)
+    assert m.check_tick(0, [0, 1], n_robots=2) is None
+    m.on_tick(0, [0, 1], now=0.0)
+    assert "outside [0, 2)" in m.check_tick(1, [0, 5], n_robots=2)
+    assert "not within 1000 ticks" in m.check_tick(10**9, [0], n_robots=2)
+    assert "not within" in m.check_tick(-3, [0], n_robots=2)

@@ -10,7 +10,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from swarm.protocol import SCHEMA_VERSION, Cmd, Keys, Kind, Tick, Update, decode, encode
+from swarm.protocol import SCHEMA_VERSION, Cmd, Keys, Kind, Obs, Tick, Update, decode, encode
 from swarm.transport import ZenohArgs, open_session
 from tests.conftest import SCENARIOS, free_endpoint, processes_of, read_json
 
@@ -69,6 +69,8 @@ def test_garbage_on_every_key_is_dropped_and_counted_while_learning_goes_on(proc
         encode(Update(0, 10**6, 1, 0, ((1, 1, 50.0, 1, False),))),  # reward out of bounds
     ]
     bad_robot_inputs = [b"\x93\x01\x01", msgpack.packb([SCHEMA_VERSION, int(Kind.OBS), "x"])]
+    bad_obs = [encode(Obs(10**9, 0, 0, 1.0, 1.0, 0.0, 0.0, 2.0, 2.0, (0,) * 7, (0.5,) * 7))]
+    bad_ticks = [b"\xc1", encode(Tick(10**12, 0, (0,))), encode(Tick(60, 0, (0, 99)))]
     with observer(endpoint) as s:
         wait_for_tick(s, keys, 50)
         for data in bad_cmds:
@@ -78,13 +80,16 @@ def test_garbage_on_every_key_is_dropped_and_counted_while_learning_goes_on(proc
         for data in bad_robot_inputs:
             s.put(keys.obs(0), data)
             s.put(keys.delta("shared"), data)
-        s.put(keys.tick, b"\xc1")
+        for data in bad_obs:
+            s.put(keys.obs(0), data)
+        for data in bad_ticks:
+            s.put(keys.tick, data)
     assert launcher.wait(timeout=180) == 0, (tmp_path / "up.out").read_text()
     summary = read_json(tmp_path / "summary.json")
     assert summary["world"]["rejected"] == len(bad_cmds)
     assert summary["world"]["rejected_by_sender"] == {keys.cmd(0): len(bad_cmds)}
-    assert summary["qserver"]["rejected"] == len(bad_updates) + 1
-    assert summary["robots"]["0"]["rejected"] == 2 * len(bad_robot_inputs)
+    assert summary["qserver"]["rejected"] == len(bad_updates) + len(bad_ticks)
+    assert summary["robots"]["0"]["rejected"] == 2 * len(bad_robot_inputs) + len(bad_obs)
     assert all(summary["robots"][r]["rejected"] == len(bad_robot_inputs) for r in ("1", "2"))
     sent = sum(r["updates_sent"] for r in summary["robots"].values())
     assert sent == summary["qserver"]["updates_applied"] and summary["world"]["ticks"] == 600

@@ -13,7 +13,7 @@ import numpy as np
 import zenoh
 
 from swarm.config import Scenario
-from swarm.protocol import Cmd, Config, Episode, Keys, Tick, encode
+from swarm.protocol import NO_ACTION, Action, Cmd, Config, Episode, Keys, Tick, encode
 from swarm.runtime import Node, liveliness_put, write_json
 from swarm.transport import ZenohArgs, open_session
 from world.core import EpisodeRecord, StepResult, World
@@ -114,6 +114,9 @@ class WorldNode(Node):
             return
         if cmd.robot != self.keys.robot_of(key) or not 0 <= cmd.robot < self.scenario.n_robots:
             self.reject(key, f"command of robot {cmd.robot} on the key of another")
+            return
+        if not NO_ACTION <= cmd.action < len(Action):
+            self.reject(key, f"action {cmd.action} outside [{NO_ACTION}, {len(Action)})")
             return
         if self.lockstep and cmd.tick != self.world.tick:
             self.stats.stale_commands += 1
