@@ -237,25 +237,28 @@ class LockstepMerger:
         for robots in self.expected.values():
             robots.discard(robot)
 
-    def merge_ready(self, now: float) -> list[int]:
-        """Merge every tick that is complete or overdue, in tick order; returns the ticks merged."""
-        merged = []
-        while self.next_tick is not None and self.next_tick in self.expected:
-            t = self.next_tick
-            batches = self.pending.get(t, {})
-            complete = self.expected[t] <= set(batches)
-            if not complete and now < self.deadline[t]:
-                break
-            self.incomplete_ticks += not complete
-            for robot in sorted(batches):
-                for upd in batches[robot]:
-                    self.service.apply(upd)
-            self.pending.pop(t, None)
-            del self.expected[t], self.deadline[t]
-            self.service.merged_tick = t
-            self.next_tick = t + 1
-            merged.append(t)
-        return merged
+    def merge_next(self, now: float) -> int | None:
+        """Merge the next tick if it is complete or overdue; returns it, or None.
+
+        One tick at a time, so that every merged tick gets its own delta: robots acting with a
+        sync delay then see exactly the ticks they are due, whatever the timing.
+        """
+        t = self.next_tick
+        if t is None or t not in self.expected:
+            return None
+        batches = self.pending.get(t, {})
+        complete = self.expected[t] <= set(batches)
+        if not complete and now < self.deadline[t]:
+            return None
+        self.incomplete_ticks += not complete
+        for robot in sorted(batches):
+            for upd in batches[robot]:
+                self.service.apply(upd)
+        self.pending.pop(t, None)
+        del self.expected[t], self.deadline[t]
+        self.service.merged_tick = t
+        self.next_tick = t + 1
+        return t
 
     def next_deadline(self) -> float | None:
         return self.deadline.get(self.next_tick) if self.next_tick is not None else None

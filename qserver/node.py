@@ -127,7 +127,7 @@ class QNode(Node):
             self.handle(self.inbox.get(wake - time.monotonic()))
             now = time.monotonic()
             if self.merger is not None:
-                if self.merger.merge_ready(now):
+                while self.merger.merge_next(now) is not None:
                     self.publish_deltas()
             elif now >= next_delta:
                 self.publish_deltas()
@@ -141,8 +141,8 @@ class QNode(Node):
 
     def finish(self) -> None:
         """Merge what is still pending, publish it (robots wait for their acks), save."""
-        if self.merger is not None:
-            self.merger.merge_ready(float("inf"))
+        while self.merger is not None and self.merger.merge_next(math.inf) is not None:
+            self.publish_deltas()
         self.publish_deltas()
         self.publish_stats()
         self.save()

@@ -26,6 +26,7 @@ from swarm.protocol import (
     Status,
     Table,
     Transition,
+    Update,
 )
 from swarm.qlearning import N_ACTIONS, greedy, q_update
 
@@ -72,6 +73,12 @@ class Learner:
         """Server version the replica reflects (the last delta or table applied)."""
         self.merged_tick = -1
         """Lockstep: the last tick the Q service had merged in what the replica holds."""
+        self.pending: list[Delta] = []
+        """Deltas received and not yet applied (lockstep applies them only when they are due)."""
+        self.batch: list[Transition] = []
+        self.batch_age = 0
+        self.seq = 0
+        """Sequence number of the last non-empty batch sent."""
         self.stats = RobotStats()
         self._prev: tuple[int, int, int, float] | None = None  # episode, state, action, distance
         lrn = scenario.learning
@@ -81,6 +88,27 @@ class Learner:
         )
 
     # --- the table replica ------------------------------------------------------------------
+
+    def needed_tick(self, tick: int) -> int:
+        """Lockstep: acting at `tick` uses the table merged up to this tick."""
+        return tick - 1 - self.scenario.learning.sync_delay_ticks
+
+    def has_table_for(self, tick: int) -> bool:
+        """Lockstep: whether the deltas needed to act at `tick` are here."""
+        have = max([self.merged_tick, *(d.tick for d in self.pending)])
+        return have >= self.needed_tick(tick)
+
+    def sync(self, tick: int | None) -> bool:
+        """Apply the pending deltas due to act at `tick` (all of them if None), in version order.
+
+        False if a version was missed: the caller pulls the whole table.
+        """
+        need = None if tick is None else self.needed_tick(tick)
+        due = sorted(
+            (d for d in self.pending if need is None or d.tick <= need), key=lambda d: d.version
+        )
+        self.pending = [d for d in self.pending if need is not None and d.tick > need]
+        return all(self.apply_delta(d) for d in due)
 
     def apply_delta(self, delta: Delta) -> bool:
         """Overwrite the entries the server changed; False if a version was missed (pull the table)."""
@@ -111,6 +139,7 @@ class Learner:
             raise ValueError("table holds non-finite values")
         self.replica[:] = values.reshape(self.replica.shape)
         self.version = table.version
+        self.pending = [d for d in self.pending if d.version > table.version]
         self.merged_tick = max(self.merged_tick, table.tick)
         self.stats.table_pulls += 1
 
@@ -154,6 +183,7 @@ class Learner:
             r = self.reward(status, distance, d0)
             terminal = status in (Status.REACHED, Status.COLLISION)
             transition = (s0, a0, r, state, terminal)
+            self.batch.append(transition)
             self.stats.reward_sum += r
             if self.scenario.learning.local_updates:
                 q_update(
@@ -170,6 +200,23 @@ class Learner:
         self._prev = (obs.episode, state, action, distance)
         speed, turn = self.motion(obs, Action(action))
         return Cmd(self.robot, obs.tick, action, speed, turn), transition
+
+    def outgoing(self, tick: int, lockstep: bool, flush: bool = False) -> Update | None:
+        """The batch to send now, if any: in lockstep one per tick (empty ones too, so the Q
+        service can close the tick); otherwise every `learning.batch_ticks` ticks, or on `flush`."""
+        self.batch_age += 1
+        due = flush or self.batch_age >= self.scenario.learning.batch_ticks
+        if not lockstep and (not self.batch or not due):
+            return None
+        seq = 0
+        if self.batch:
+            self.seq += 1
+            seq = self.seq
+            self.stats.updates_sent += len(self.batch)
+        update = Update(self.robot, seq, tick, self.version, tuple(self.batch))
+        self.batch = []
+        self.batch_age = 0
+        return update
 
     def _count_outcome(self, status: Status) -> None:
         name = {

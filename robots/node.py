@@ -23,7 +23,6 @@ from swarm.protocol import (
     Obs,
     ProtocolError,
     Table,
-    Update,
     decode,
     encode,
 )
@@ -113,12 +112,8 @@ class RobotNode(Node):
         self.links = IRLinks(self)
         self.qserver_alive = False
         self.world_alive = False
-        self.pending_deltas: list[Delta] = []
         self.waiting: tuple[Obs, float] | None = None
         self.last_tick = -1
-        self.batch: list = []
-        self.batch_age = 0
-        self.seq = 0
         self.acked = 0
         self.unacked: OrderedDict[int, bytes] = OrderedDict()
         self.dropped_overflow = 0
@@ -151,7 +146,6 @@ class RobotNode(Node):
                 self.reject(self.keys.table(self.table_id), str(exc))
                 continue
             self._take_acks(table.acks)
-            self.pending_deltas = [d for d in self.pending_deltas if d.version > table.version]
             return True
         return False
 
@@ -168,25 +162,17 @@ class RobotNode(Node):
             self.resends += 1
 
     def send_update(self, tick: int, flush: bool = False) -> None:
-        """Send the batch (lockstep: every tick, an empty marker too, so the merge can close the tick)."""
-        self.batch_age += 1
-        due = flush or self.batch_age >= self.scenario.learning.batch_ticks
-        if not self.lockstep and (not self.batch or not due):
+        """Publish the learner's batch, keeping non-empty ones until they are acknowledged."""
+        update = self.learner.outgoing(tick, self.lockstep, flush)
+        if update is None:
             return
-        seq = 0
-        if self.batch:
-            self.seq += 1
-            seq = self.seq
-        payload = encode(Update(self.robot, seq, tick, self.learner.version, tuple(self.batch)))
-        if seq:
-            self.learner.stats.updates_sent += len(self.batch)
-            self.unacked[seq] = payload
+        payload = encode(update)
+        if update.seq:
+            self.unacked[update.seq] = payload
             if len(self.unacked) > self.scenario.learning.max_unacked:
                 self.unacked.popitem(last=False)
                 self.dropped_overflow += 1
         self.pub_update.put(payload)
-        self.batch = []
-        self.batch_age = 0
 
     # --- inbox ------------------------------------------------------------------------------
 
@@ -208,7 +194,7 @@ class RobotNode(Node):
         delta = self.receive(sample, Delta)
         if delta is not None:
             self._take_acks(delta.acks)
-            self.pending_deltas.append(delta)
+            self.learner.pending.append(delta)
 
     def _on_ir(self, sample: zenoh.Sample) -> None:
         msg = self.receive(sample, Motion)
@@ -233,43 +219,29 @@ class RobotNode(Node):
 
     def ready(self, obs: Obs, deadline: float) -> bool:
         """Lockstep: act only on the table merged up to tick t-1-sync_delay (or when waiting is over)."""
-        if not self.lockstep or not self.qserver_alive:
-            return True
-        need = obs.tick - 1 - self.scenario.learning.sync_delay_ticks
-        have = max([self.learner.merged_tick, *(d.tick for d in self.pending_deltas)])
-        if have >= need:
+        if not self.lockstep or not self.qserver_alive or self.learner.has_table_for(obs.tick):
             return True
         if time.monotonic() >= deadline:
             self.learner.stats.stale_acts += 1
-            log.warning("tick %d: acting without table tick %d (have %d)", obs.tick, need, have)
+            log.warning(
+                "tick %d: acting without the table of tick %d",
+                obs.tick,
+                self.learner.needed_tick(obs.tick),
+            )
             return True
         return False
 
     def apply_deltas(self, obs: Obs) -> None:
-        need = obs.tick - 1 - self.scenario.learning.sync_delay_ticks
-        due = sorted(
-            (d for d in self.pending_deltas if not self.lockstep or d.tick <= need),
-            key=lambda d: d.version,
-        )
-        self.pending_deltas = [d for d in self.pending_deltas if self.lockstep and d.tick > need]
-        for delta in due:
-            if not self.learner.apply_delta(delta):
-                log.info(
-                    "missed a table version (%d -> %d): pulling the table",
-                    self.learner.version,
-                    delta.base_version,
-                )
-                if not self.pull_table():
-                    break
+        if not self.learner.sync(obs.tick if self.lockstep else None):
+            log.info("missed a table version after %d: pulling the table", self.learner.version)
+            self.pull_table()
 
     def act(self, obs: Obs) -> None:
         self.last_tick = obs.tick
         self.waiting = None
         self.apply_deltas(obs)
         self.pos = (obs.x, obs.y)
-        cmd, transition = self.learner.step(obs, self.links.neighbours(obs.tick))
-        if transition is not None:
-            self.batch.append(transition)
+        cmd, _ = self.learner.step(obs, self.links.neighbours(obs.tick))
         self.pub_cmd.put(encode(cmd))  # first: the world waits for it
         self.send_update(obs.tick)
         self.links.broadcast(Motion(self.robot, obs.tick, obs.x, obs.y, obs.heading, obs.speed))
@@ -287,7 +259,7 @@ class RobotNode(Node):
 
     def drain(self) -> None:
         """On stop: send what is batched and wait (bounded) until the Q service acknowledged it."""
-        if self.batch:
+        if self.learner.batch:
             self.send_update(self.last_tick, flush=True)
         deadline = time.monotonic() + ACK_WAIT_S
         self.stopping = False
@@ -306,7 +278,7 @@ class RobotNode(Node):
             "pid": os.getpid(),
             "cpu_s": round(time.process_time(), 3),
             **s,
-            "seq": self.seq,
+            "seq": self.learner.seq,
             "acked": self.acked,
             "unacked": len(self.unacked),
             "dropped_overflow": self.dropped_overflow,

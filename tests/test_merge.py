@@ -90,9 +90,9 @@ def test_lockstep_merges_a_tick_in_robot_id_order_once_complete():
     m.on_tick(0, [0, 1], now=0.0)
     # robot 1 arrives first, but robot 0's update must be applied first
     m.on_update(Update(1, 1, 0, 0, ((0, 0, -0.1, 0, False),)))
-    assert m.merge_ready(0.1) == [] and q.totals()["version"] == 0
+    assert m.merge_next(0.1) is None and q.totals()["version"] == 0
     m.on_update(Update(0, 1, 0, 0, ((0, 0, -0.1, 0, False),)))
-    assert m.merge_ready(0.2) == [0] and q.merged_tick == 0
+    assert m.merge_next(0.2) == 0 and q.merged_tick == 0
     # robot 0 first: -0.04; then robot 1 on top (max of row 0 is now 0): -0.04 + 0.4 * (-0.1 + 0.04)
     assert q.tables[SHARED_TABLE][0, 0] == pytest.approx(-0.064)
     assert dict(q.robots[1].staleness) == {1: 1}
@@ -103,12 +103,12 @@ def test_lockstep_deadline_and_lost_robots():
     m = LockstepMerger(q, timeout_s=1.0)
     m.on_tick(0, [0, 1], now=0.0)
     m.on_update(Update(0, 0, 0, 0, ()))
-    assert m.merge_ready(0.5) == []
-    assert m.merge_ready(1.5) == [0] and m.incomplete_ticks == 1
+    assert m.merge_next(0.5) is None
+    assert m.merge_next(1.5) == 0 and m.incomplete_ticks == 1
     m.on_tick(1, [0, 1], now=1.5)
     m.on_update(Update(0, 0, 1, 0, ()))
     m.on_robot_lost(1)
-    assert m.merge_ready(1.6) == [1]
+    assert m.merge_next(1.6) == 1
     m.on_update(Update(1, 1, 0, 0, ((0, 0, 0.0, 1, False),)))  # a late batch is applied at once
     assert m.late_batches == 1 and q.totals()["updates_applied"] == 1
 

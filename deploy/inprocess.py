@@ -1,0 +1,85 @@
+"""The lockstep swarm in one process: the same world, learner and merge cores, wired without zenoh.
+
+It follows the multi-process lockstep tick by tick (tests/test_inprocess.py checks that a run
+gives the same table, outcomes and counters as `swarm up` with the same seed), so long studies
+can run many cells quickly. What it cannot reproduce is timing: no late commands, no staleness
+other than `learning.sync_delay_ticks`, and every IR broadcast of a tick is heard by the next.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from qserver.merge import LockstepMerger, QService
+from robots.learner import Learner
+from robots.node import ROBOT_STREAM, link_range
+from swarm.config import Scenario
+from swarm.protocol import SHARED_TABLE, Motion
+from world.core import EpisodeRecord, World
+from world.node import WORLD_STREAM
+
+
+@dataclass
+class InProcessRun:
+    """What a run leaves: the cores themselves, for their counters and tables."""
+
+    world: World
+    learners: list[Learner]
+    service: QService
+    ticks: int
+    episodes: int
+
+    @property
+    def records(self) -> list[EpisodeRecord]:
+        return self.world.records
+
+
+def run_lockstep(scenario: Scenario, ticks: int = 0, episodes: int = 0) -> InProcessRun:
+    """Run until `ticks` ticks or `episodes` episodes (at least one of them non-zero)."""
+    if not ticks and not episodes:
+        raise ValueError("give ticks or episodes")
+    world = World(scenario, np.random.default_rng([scenario.seed, WORLD_STREAM]))
+    learners = [
+        Learner(scenario, i, np.random.default_rng([scenario.seed, ROBOT_STREAM, i]))
+        for i in range(scenario.n_robots)
+    ]
+    service = QService(scenario)
+    merger = LockstepMerger(service, timeout_s=math.inf)
+    for i in range(scenario.n_robots):
+        world.join(i)
+    heard: dict[int, Motion] = {}
+    reach = link_range(scenario)
+    done_ticks = done_episodes = 0
+    result = world.reset()
+    while True:
+        merger.on_tick(world.tick, sorted(result.obs), now=0.0)
+        commands, broadcasts = {}, {}
+        for robot in sorted(result.obs):
+            obs, learner = result.obs[robot], learners[robot]
+            learner.sync(obs.tick)
+            neighbours = {
+                j: m
+                for j, m in heard.items()
+                if j != robot and math.hypot(m.x - obs.x, m.y - obs.y) <= reach
+            }
+            commands[robot], _ = learner.step(obs, neighbours)
+            merger.on_update(learner.outgoing(obs.tick, lockstep=True))
+            broadcasts[robot] = Motion(robot, obs.tick, obs.x, obs.y, obs.heading, obs.speed)
+        heard = broadcasts
+        while merger.merge_next(math.inf) is not None:
+            for delta in service.take_deltas():
+                for learner in learners:
+                    if delta.table in (SHARED_TABLE, learner.robot):
+                        learner.pending.append(delta)
+        done_ticks += 1
+        if result.episode_over:
+            done_episodes += 1
+            if episodes and done_episodes >= episodes:
+                break
+        if ticks and done_ticks >= ticks:
+            break
+        result = world.reset() if result.episode_over else world.step(commands)
+    return InProcessRun(world, learners, service, done_ticks, done_episodes)

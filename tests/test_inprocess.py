@@ -1,0 +1,51 @@
+"""The in-process runner reproduces the multi-process lockstep swarm exactly, for the same seed."""
+
+import csv
+import dataclasses
+
+import numpy as np
+import pytest
+
+from deploy.inprocess import run_lockstep
+from swarm.config import load_scenario
+from tests.conftest import SCENARIOS, free_endpoint, read_json
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize(
+    "extra", [{}, {"learning": {"sync_delay_ticks": 2}}], ids=["sync", "delay2"]
+)
+def test_in_process_run_equals_the_multi_process_swarm(procs, tmp_path, extra):
+    path = SCENARIOS / "crossing3.toml"
+    if extra:
+        path = tmp_path / "delayed.toml"
+        path.write_text(
+            (SCENARIOS / "crossing3.toml").read_text() + "\n[learning]\nsync_delay_ticks = 2\n"
+        )
+    result = procs.run(
+        "up", str(path), "--ticks", "500", "--seed", "3", "--swarm", procs.swarm,
+        "--listen", free_endpoint(), "--run-dir", str(tmp_path / "run"), "--quiet",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    run = run_lockstep(load_scenario(path).replace(seed=3), ticks=500)
+
+    with np.load(tmp_path / "run" / "qtable.npz") as z:
+        assert np.array_equal(z["values"][0], run.service.tables[-1])
+    with (tmp_path / "run" / "episodes.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    expected = [{k: str(v) for k, v in dataclasses.asdict(r).items()} for r in run.records]
+    assert rows == expected and rows
+    summary = read_json(tmp_path / "run" / "summary.json")
+    for learner in run.learners:
+        mine = summary["robots"][str(learner.robot)]
+        for key in (
+            "ticks",
+            "episodes",
+            "reached",
+            "collisions",
+            "updates_sent",
+            "explored",
+            "reward_sum",
+        ):
+            assert mine[key] == getattr(learner.stats, key), key
+    assert summary["qserver"]["updates_applied"] == run.service.totals()["updates_applied"]
