@@ -37,8 +37,14 @@ class InProcessRun:
         return self.world.records
 
 
-def run_lockstep(scenario: Scenario, ticks: int = 0, episodes: int = 0) -> InProcessRun:
-    """Run until `ticks` ticks or `episodes` episodes (at least one of them non-zero)."""
+def run_lockstep(
+    scenario: Scenario,
+    ticks: int = 0,
+    episodes: int = 0,
+    tables: dict[int, np.ndarray] | None = None,
+) -> InProcessRun:
+    """Run until `ticks` ticks or `episodes` episodes (at least one of them non-zero), starting
+    from `tables` (table id -> values, as a Q service loads them) if given."""
     if not ticks and not episodes:
         raise ValueError("give ticks or episodes")
     world = World(scenario, np.random.default_rng([scenario.seed, WORLD_STREAM]))
@@ -47,6 +53,10 @@ def run_lockstep(scenario: Scenario, ticks: int = 0, episodes: int = 0) -> InPro
         for i in range(scenario.n_robots)
     ]
     service = QService(scenario)
+    if tables is not None:
+        service.restore(tables, dict.fromkeys(tables, 0), {}, [])
+        for learner in learners:
+            learner.load_table(service.snapshot(service.table_of(learner.robot)))
     merger = LockstepMerger(service, timeout_s=math.inf)
     for i in range(scenario.n_robots):
         world.join(i)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import csv
 import ctypes
 import json
 import math
@@ -17,6 +18,7 @@ import os
 import shlex
 import signal
 import socket
+import statistics
 import subprocess
 import sys
 import threading
@@ -28,8 +30,8 @@ from pathlib import Path
 
 from rich.console import Console
 
-from swarm.cli import scenario_from_args, stop_condition
-from swarm.config import Scenario
+from swarm.cli import override, scenario_from_args, stop_condition
+from swarm.config import ConfigError, Scenario
 from swarm.protocol import Episode, Keys, ProtocolError, QStats, decode
 from swarm.runtime import Inbox, write_json
 from swarm.transport import DEFAULT_ENDPOINT, TransportError, ZenohArgs, open_session
@@ -92,16 +94,23 @@ class Progress:
         )
 
 
-def default_run_dir(scenario: Scenario) -> Path:
+def default_run_dir(scenario: Scenario, kind: str) -> Path:
     stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
-    return Path("runs") / f"{scenario.name}-{scenario.clock.mode}-{stamp}"
+    what = "eval" if kind == "eval" else scenario.clock.mode
+    return Path("runs") / f"{scenario.name}-{what}-{stamp}"
 
 
 def commands(
-    ns: argparse.Namespace, scenario: Scenario, run_dir: Path, endpoint: str
+    ns: argparse.Namespace,
+    scenario: Scenario,
+    run_dir: Path,
+    endpoint: str,
+    qserver_args: tuple[str, ...] = (),
 ) -> list[Child]:
     common = ["--swarm", ns.swarm, "--connect", endpoint, "--mode", ns.zenoh_mode]
     world = ["world", str(ns.scenario), "--run-dir", str(run_dir), *common]
+    for *_, text in ns.overrides:
+        world += ["--set", text]
     for flag, value in (
         ("--robots", ns.robots),
         ("--clock", ns.clock),
@@ -114,7 +123,7 @@ def commands(
     specs = [
         ("router", ["router", "--swarm", ns.swarm, "--listen", endpoint]),
         ("world", world),
-        ("qserver", ["qserver", "--run-dir", str(run_dir), *common]),
+        ("qserver", ["qserver", "--run-dir", str(run_dir), *common, *qserver_args]),
         *(
             (f"robot-{i}", ["robot", str(i), "--run-dir", str(run_dir), *common])
             for i in range(scenario.n_robots)
@@ -203,15 +212,60 @@ def connect_observer(router: Child, endpoint: str):
         raise
 
 
-def up(ns: argparse.Namespace) -> int:
+def evaluate(ns: argparse.Namespace) -> int:
+    """`swarm eval`: the same swarm, greedy on a frozen table, with jittered starts and goals."""
+    if not ns.table.is_file():
+        raise ConfigError(f"{ns.table}: --table: no such file")
+    if ns.jitter < 0 or ns.heading_jitter < 0:
+        raise ConfigError("--jitter and --heading-jitter must be >= 0")
+    ns.overrides = [
+        *ns.overrides,
+        override("learning.frozen=true"),
+        override(f"episode.start_jitter={ns.jitter!r}"),
+        override(f"episode.heading_jitter_deg={ns.heading_jitter!r}"),
+    ]
+    if ns.ticks is None and ns.episodes is None:
+        ns.episodes = 100
+    return up(ns, qserver_args=("--table", str(ns.table.resolve())), kind="eval")
+
+
+def eval_block(run_dir: Path, scenario: Scenario) -> dict:
+    """Rates over every robot-episode of the run, from episodes.csv."""
+    try:
+        with (run_dir / "episodes.csv").open(encoding="utf-8") as f:
+            rows = list(csv.DictReader(f))
+    except OSError:
+        rows = []
+    n = len(rows)
+    reached = [r for r in rows if r["outcome"] == "reached"]
+    rate = lambda outcome: sum(r["outcome"] == outcome for r in rows) / n if n else None  # noqa: E731
+    mean = lambda xs: statistics.fmean(xs) if xs else None  # noqa: E731
+    return {
+        "episodes": len({r["episode"] for r in rows}),
+        "robot_episodes": n,
+        "success_rate": rate("reached"),
+        "collision_rate": rate("collision"),
+        "timeout_rate": rate("timeout"),
+        "mean_time_to_goal": mean([int(r["ticks"]) * scenario.clock.tick_s for r in reached]),
+        "mean_path_ratio": mean(
+            [
+                float(r["path_length"]) / float(r["straight_distance"])
+                for r in reached
+                if float(r["straight_distance"]) > 0
+            ]
+        ),
+    }
+
+
+def up(ns: argparse.Namespace, qserver_args: tuple[str, ...] = (), kind: str = "up") -> int:
     scenario = scenario_from_args(ns)
     ticks, episodes = stop_condition(ns, scenario)
     endpoint = ns.listen or DEFAULT_ENDPOINT
     check_port_free(endpoint)
-    run_dir = ns.run_dir or default_run_dir(scenario)
+    run_dir = ns.run_dir or default_run_dir(scenario, kind)
     run_dir.mkdir(parents=True, exist_ok=True)
     write_json(run_dir / "scenario.json", scenario.to_dict())
-    children = commands(ns, scenario, run_dir, endpoint)
+    children = commands(ns, scenario, run_dir, endpoint, qserver_args)
     console.print(
         f"[bold]swarm {ns.swarm!r}: {scenario.name}, {scenario.n_robots} robots, {scenario.clock.mode}[/bold] -> {run_dir}"
     )
@@ -245,7 +299,9 @@ def up(ns: argparse.Namespace) -> int:
         code = c.proc.returncode if c.proc is not None else None
         if c.killed or (code not in (0, None) and c.name not in failed):
             failed.append(c.name)
-    summary = write_summary(run_dir, scenario, children)
+    summary = write_summary(
+        run_dir, scenario, children, eval_block(run_dir, scenario) if kind == "eval" else None
+    )
     report(summary, failed, run_dir)
     if interrupted:
         return 130
@@ -318,7 +374,9 @@ def _read(path: Path) -> dict:
         return {}
 
 
-def write_summary(run_dir: Path, scenario: Scenario, children: list[Child]) -> dict:
+def write_summary(
+    run_dir: Path, scenario: Scenario, children: list[Child], evaluation: dict | None
+) -> dict:
     world, q = _read(run_dir / "world.json"), _read(run_dir / "qserver.json")
     pids = {c.name: c.proc.pid if c.proc else None for c in children}
     codes = {c.name: c.proc.returncode if c.proc else None for c in children}
@@ -349,6 +407,8 @@ def write_summary(run_dir: Path, scenario: Scenario, children: list[Child]) -> d
         "robots": robots,
         "router": {"pid": pids["router"], "exit_code": codes["router"]},
     }
+    if evaluation is not None:
+        summary["eval"] = evaluation
     write_json(run_dir / "summary.json", summary)
     return summary
 

@@ -80,7 +80,8 @@ class Learner:
         self.seq = 0
         """Sequence number of the last non-empty batch sent."""
         self.stats = RobotStats()
-        self._prev: tuple[int, int, int, float] | None = None  # episode, state, action, distance
+        self._prev: tuple[int, int, int, float, int] | None = None
+        """The decision in force: episode, state, action, distance at decision, ticks held."""
         lrn = scenario.learning
         self.reward_bounds = (
             min(lrn.reward_collision, lrn.reward_away, lrn.reward_reached, 0.0),
@@ -167,37 +168,39 @@ class Learner:
     def step(self, obs: Obs, neighbours: Mapping[int, Motion]) -> tuple[Cmd, Transition | None]:
         """Learn from the last action's outcome and choose the next one.
 
-        Returns the command for this tick and the transition to send to the Q service (None on
-        the first tick of an episode).
+        An action is held for `learning.action_ticks` ticks; the transition of a decision is
+        made at the next decision or when the episode ends for the robot. Returns the command
+        for this tick and that transition (None on ticks without one).
         """
+        lrn = self.scenario.learning
         status = Status(obs.status)
-        state = self.encoder.encode(obs, neighbours)
-        distance = math.hypot(obs.goal_x - obs.x, obs.goal_y - obs.y)
         prev = self._prev if self._prev is not None and self._prev[0] == obs.episode else None
         if prev is None:
             self.stats.episodes += 1
         self.stats.ticks += 1
+        if prev is not None and not status.finished and prev[4] < lrn.action_ticks:
+            self._prev = (*prev[:4], prev[4] + 1)
+            speed, turn = self.motion(obs, Action(prev[2]))
+            return Cmd(self.robot, obs.tick, prev[2], speed, turn), None
+        state = self.encoder.encode(obs, neighbours)
+        distance = math.hypot(obs.goal_x - obs.x, obs.goal_y - obs.y)
         transition: Transition | None = None
         if prev is not None:
-            _, s0, a0, d0 = prev
+            _, s0, a0, d0, _ = prev
             r = self.reward(status, distance, d0)
             terminal = status in (Status.REACHED, Status.COLLISION)
             transition = (s0, a0, r, state, terminal)
-            self.batch.append(transition)
             self.stats.reward_sum += r
-            if self.scenario.learning.local_updates:
-                q_update(
-                    self.replica,
-                    transition,
-                    self.scenario.learning.alpha,
-                    self.scenario.learning.gamma,
-                )
+            if not lrn.frozen:
+                self.batch.append(transition)
+                if lrn.local_updates:
+                    q_update(self.replica, transition, lrn.alpha, lrn.gamma)
         if status.finished:
             self._count_outcome(status)
             self._prev = None
             return Cmd(self.robot, obs.tick, NO_ACTION, 0.0, 0.0), transition
         action = self.choose(state)
-        self._prev = (obs.episode, state, action, distance)
+        self._prev = (obs.episode, state, action, distance, 1)
         speed, turn = self.motion(obs, Action(action))
         return Cmd(self.robot, obs.tick, action, speed, turn), transition
 
@@ -234,7 +237,8 @@ class Learner:
 
     def choose(self, state: int) -> int:
         """Epsilon-greedy; always draws twice so the random stream does not depend on the table."""
-        explore = self.rng.random() < self.scenario.learning.epsilon
+        lrn = self.scenario.learning
+        explore = self.rng.random() < lrn.epsilon and not lrn.frozen
         random_action = int(self.rng.integers(N_ACTIONS))
         if explore:
             self.stats.explored += 1

@@ -219,7 +219,12 @@ class RobotNode(Node):
 
     def ready(self, obs: Obs, deadline: float) -> bool:
         """Lockstep: act only on the table merged up to tick t-1-sync_delay (or when waiting is over)."""
-        if not self.lockstep or not self.qserver_alive or self.learner.has_table_for(obs.tick):
+        if (
+            not self.lockstep
+            or not self.qserver_alive
+            or self.scenario.learning.frozen
+            or self.learner.has_table_for(obs.tick)
+        ):
             return True
         if time.monotonic() >= deadline:
             self.learner.stats.stale_acts += 1

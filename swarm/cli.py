@@ -5,9 +5,10 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import tomllib
 from pathlib import Path
 
-from swarm.config import ConfigError, Scenario, load_scenario
+from swarm.config import SECTIONS, ConfigError, Scenario, load_scenario
 from swarm.log import setup_logging
 from swarm.protocol import Keys
 from swarm.runtime import Inbox
@@ -45,6 +46,15 @@ def add_scenario_args(p: argparse.ArgumentParser, clock_flags: tuple[str, ...]) 
         help="clock mode (default: the scenario's)",
     )
     p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        type=override,
+        metavar="SECTION.FIELD=VALUE",
+        help="change one scenario field, VALUE in TOML syntax (e.g. learning.epsilon=0.05)",
+    )
+    p.add_argument(
         "--seed", type=non_negative, help="seed of every random stream (default: the scenario's)"
     )
     p.add_argument(
@@ -56,8 +66,29 @@ def add_scenario_args(p: argparse.ArgumentParser, clock_flags: tuple[str, ...]) 
     p.add_argument("--run-dir", type=Path, help="where logs, the table and metrics go")
 
 
+def override(text: str) -> tuple[str, str, object, str]:
+    """`section.field=value` with a TOML value, for --set: (section, field, value, text)."""
+    key, eq, value = text.partition("=")
+    section, dot, name = key.strip().partition(".")
+    if not eq or not dot or not section or not name:
+        raise argparse.ArgumentTypeError(f"expected SECTION.FIELD=VALUE, got {text!r}")
+    try:
+        parsed = tomllib.loads(f"v = {value.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        raise argparse.ArgumentTypeError(
+            f"{key}: {value!r} is not a TOML value (strings need quotes)"
+        ) from None
+    return section, name, parsed, text
+
+
 def scenario_from_args(ns: argparse.Namespace) -> Scenario:
     scenario = load_scenario(ns.scenario, robots=ns.robots)
+    for section, name, value, _ in ns.overrides:
+        if section not in SECTIONS:
+            raise ConfigError(
+                f"--set {section}.{name}: no section {section!r} (one of {', '.join(SECTIONS)})"
+            )
+        scenario = scenario.replace(**{section: {name: value}}, source=f"--set {section}.{name}")
     changes: dict = {}
     if ns.clock:
         changes["clock"] = {"mode": ns.clock}
@@ -112,6 +143,35 @@ def parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("up", help="start a whole swarm: router, world, Q service and every robot")
     add_scenario_args(p, ("--mode", "--clock"))
+    add_launch_args(p)
+
+    p = sub.add_parser(
+        "eval", help="evaluate a saved table greedily (frozen, epsilon 0) in a whole swarm"
+    )
+    add_scenario_args(p, ("--mode", "--clock"))
+    add_launch_args(p)
+    p.add_argument(
+        "--table", type=Path, required=True, help="the table to evaluate (qtable.npz of a run)"
+    )
+    p.add_argument(
+        "--jitter",
+        type=float,
+        default=0.1,
+        metavar="M",
+        help="start/goal jitter in metres (default: %(default)s)",
+    )
+    p.add_argument(
+        "--heading-jitter",
+        type=float,
+        default=10.0,
+        metavar="DEG",
+        help="start heading jitter (default: %(default)s)",
+    )
+    return ap
+
+
+def add_launch_args(p: argparse.ArgumentParser) -> None:
+    """Flags of the commands that launch a whole swarm."""
     p.add_argument(
         "--swarm", default="default", help="swarm name; namespaces every key (default: %(default)s)"
     )
@@ -128,7 +188,6 @@ def parser() -> argparse.ArgumentParser:
         help="zenoh mode of world, Q service and robots",
     )
     p.add_argument("--quiet", action="store_true", help="no progress display")
-    return ap
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -150,10 +209,10 @@ def run(ns: argparse.Namespace) -> int:
         Keys(ns.swarm)  # validate the name before opening anything
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
-    if ns.command == "up":
-        from deploy.launcher import up
+    if ns.command in ("up", "eval"):
+        from deploy.launcher import evaluate, up
 
-        return up(ns)
+        return up(ns) if ns.command == "up" else evaluate(ns)
     run_dir: Path | None = getattr(ns, "run_dir", None)
     name = {"robot": f"robot-{getattr(ns, 'id', '')}"}.get(ns.command, ns.command)
     setup_logging(name, run_dir / f"{name}.log" if run_dir else None, ns.log_level)

@@ -21,6 +21,10 @@ import numpy as np
 Vec2 = tuple[float, float]
 
 
+SECTIONS = ("arena", "robot", "learning", "clock", "episode", "run")
+"""The scenario's tables of settings (what `--set SECTION.FIELD=VALUE` may change)."""
+
+
 class ConfigError(ValueError):
     """A scenario or config value is wrong; the message names the source, the field and why."""
 
@@ -79,6 +83,10 @@ class LearningConfig:
     """State encoder name (see swarm.encoders.ENCODERS); 'paper' is the 5-bit occupancy pattern."""
     sharing: Literal["shared", "independent"] = "shared"
     """One score base for all robots, or one table per robot (the no-sharing baseline)."""
+    action_ticks: int = 1
+    """Ticks an action is held before the next decision (1: decide every tick, as the paper)."""
+    frozen: bool = False
+    """Greedy evaluation: epsilon 0, the replica never changes and no transition is sent."""
     local_updates: bool = True
     """Robots also apply their own transitions to their replica at once (the server stays authoritative)."""
     sync_delay_ticks: int = 0
@@ -246,7 +254,7 @@ class Scenario:
             del d["robots"]  # regenerated from the seed, identically
         return d
 
-    def replace(self, **sections: Any) -> Scenario:
+    def replace(self, source: str = "override", **sections: Any) -> Scenario:
         """Copy with some top-level fields or section fields changed, validated again."""
         d = self.to_dict()
         for key, value in sections.items():
@@ -254,7 +262,7 @@ class Scenario:
                 d.setdefault(key, {}).update(value)
             else:
                 d[key] = value
-        return scenario_from_dict(d, source="override")
+        return scenario_from_dict(d, source=source)
 
 
 def _strip_none(value: Any) -> Any:
@@ -491,6 +499,7 @@ def _validate(s: Scenario, source: str) -> None:
         lrn.sync_delay_ticks,
     )
     check(lrn.batch_ticks >= 1, "learning.batch_ticks", "a positive integer", lrn.batch_ticks)
+    check(lrn.action_ticks >= 1, "learning.action_ticks", "a positive integer", lrn.action_ticks)
     check(lrn.max_unacked >= 1, "learning.max_unacked", "a positive integer", lrn.max_unacked)
     check(ep.max_ticks >= 1, "episode.max_ticks", "a positive integer", ep.max_ticks)
     check(ep.start_jitter >= 0, "episode.start_jitter", "a non-negative number", ep.start_jitter)

@@ -216,3 +216,42 @@ def test_run_process_left_running_is_detected(procs):
     assert p.pid in left
     assert p.wait(timeout=10) == -9 or p.returncode is not None
     procs.started.clear()
+
+
+def test_eval_runs_the_frozen_table_greedily_and_sends_no_update(procs, tmp_path):
+    assert up(procs, tmp_path / "train").returncode == 0
+    table = tmp_path / "train" / "qtable.npz"
+    result = procs.run(
+        "eval", CROSSING, "--table", str(table), "--episodes", "5", "--swarm", procs.swarm,
+        "--listen", free_endpoint(), "--run-dir", str(tmp_path / "eval"), "--quiet",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    s = read_json(tmp_path / "eval" / "summary.json")
+    ev = s["eval"]
+    assert ev["episodes"] == 5 and ev["robot_episodes"] == 15
+    rates = ev["success_rate"] + ev["collision_rate"] + ev["timeout_rate"]
+    assert rates == pytest.approx(1.0)
+    assert s["qserver"]["updates_received"] == 0
+    assert all(r["updates_sent"] == 0 and r["explored"] == 0 for r in s["robots"].values())
+    with np.load(table) as a, np.load(tmp_path / "eval" / "qtable.npz") as b:
+        assert np.array_equal(a["values"], b["values"]) and np.count_nonzero(a["values"])
+    scenario = read_json(tmp_path / "eval" / "scenario.json")
+    assert scenario["learning"]["frozen"] and scenario["episode"]["start_jitter"] == 0.1
+
+
+def test_set_overrides_reach_every_process(procs, tmp_path):
+    result = procs.run(
+        "up", CROSSING, "--ticks", "100", "--set", "learning.epsilon=1.0", "--swarm", procs.swarm,
+        "--listen", free_endpoint(), "--run-dir", str(tmp_path), "--quiet",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    s = read_json(tmp_path / "summary.json")
+    for r in s[
+        "robots"
+    ].values():  # epsilon 1: every decision explores (a final obs is no decision)
+        finals = r["reached"] + r["collisions"] + r["timeouts"]
+        assert r["explored"] == r["ticks"] - finals > 0
+    result = procs.run("up", CROSSING, "--set", "learning.alpha=7", "--swarm", procs.swarm)
+    assert (
+        result.returncode == 2 and "--set learning.alpha: learning.alpha: expected" in result.stderr
+    )
