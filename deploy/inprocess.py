@@ -2,8 +2,8 @@
 
 It follows the multi-process lockstep tick by tick (tests/test_inprocess.py checks that a run
 gives the same table, outcomes and counters as `swarm up` with the same seed), so long studies
-can run many cells quickly. What it cannot reproduce is timing: no late commands, no staleness
-other than `learning.sync_delay_ticks`, and every IR broadcast of a tick is heard by the next.
+can run many cells quickly. What it cannot reproduce is timing: no late commands and no
+staleness other than `learning.sync_delay_ticks`.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import numpy as np
 
 from qserver.merge import LockstepMerger, QService
 from robots.learner import Learner
-from robots.node import ROBOT_STREAM, link_range
+from robots.node import ROBOT_STREAM
 from swarm.config import Scenario
 from swarm.protocol import SHARED_TABLE, Motion
 from world.core import EpisodeRecord, World
@@ -60,25 +60,20 @@ def run_lockstep(
     merger = LockstepMerger(service, timeout_s=math.inf)
     for i in range(scenario.n_robots):
         world.join(i)
-    heard: dict[int, Motion] = {}
-    reach = link_range(scenario)
     done_ticks = done_episodes = 0
     result = world.reset()
     while True:
         merger.on_tick(world.tick, sorted(result.obs), now=0.0)
-        commands, broadcasts = {}, {}
+        broadcasts = {
+            r: Motion(r, o.tick, o.x, o.y, o.heading, o.speed) for r, o in result.obs.items()
+        }
+        commands = {}
         for robot in sorted(result.obs):
             obs, learner = result.obs[robot], learners[robot]
             learner.sync(obs.tick)
-            neighbours = {
-                j: m
-                for j, m in heard.items()
-                if j != robot and math.hypot(m.x - obs.x, m.y - obs.y) <= reach
-            }
+            neighbours = {j: broadcasts[j] for j in sorted(obs.ir_peers)}
             commands[robot], _ = learner.step(obs, neighbours)
             merger.on_update(learner.outgoing(obs.tick, lockstep=True))
-            broadcasts[robot] = Motion(robot, obs.tick, obs.x, obs.y, obs.heading, obs.speed)
-        heard = broadcasts
         while merger.merge_next(math.inf) is not None:
             for delta in service.take_deltas():
                 for learner in learners:

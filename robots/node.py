@@ -37,18 +37,19 @@ ACK_WAIT_S = 5.0
 log = logging.getLogger("robot")
 
 
-def link_range(scenario: Scenario) -> float:
-    """Centre-to-centre distance within which two robots' IR links hear each other."""
-    return scenario.robot.ir_range + 2 * scenario.robot.radius
-
-
 class IRLinks:
-    """The robot's IR receivers: subscribes to the 3 x 3 spatial cells around it and keeps the
-    latest broadcast of each robot within link range."""
+    """The robot's IR receivers and transmitter.
 
-    def __init__(self, node: RobotNode) -> None:
+    Broadcasts go on a key naming the sender's spatial cell (cells as wide as the link range);
+    the robot listens to the cells within `margin` of its own, so every robot in range is heard.
+    A margin of 2 keeps a cell subscribed long before a neighbour's broadcast needs it.
+    """
+
+    def __init__(self, node: RobotNode, margin: int, lazy: bool) -> None:
         self.node = node
-        self.range = link_range(node.scenario)
+        self.range = node.scenario.robot.link_range
+        self.margin = margin
+        self.lazy = lazy
         self.cell: tuple[int, int] | None = None
         self.subs: dict[tuple[int, int], zenoh.Subscriber] = {}
         self.heard: dict[int, Motion] = {}
@@ -58,11 +59,12 @@ class IRLinks:
         return (math.floor(x / self.range), math.floor(y / self.range))
 
     def move_to(self, x: float, y: float) -> tuple[int, int]:
-        """Listen to the 3 x 3 cells around (x, y); a move re-declares only the cells it changes."""
+        """Listen to the cells around (x, y); a move re-declares only the cells it changes."""
         cell = self.cell_of(x, y)
         if cell != self.cell:
             cx, cy = cell
-            wanted = {(cx + dx, cy + dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)}
+            span = range(-self.margin, self.margin + 1)
+            wanted = {(cx + dx, cy + dy) for dx in span for dy in span}
             for c in set(self.subs) - wanted:
                 self.subs.pop(c).undeclare()
             for c in sorted(wanted - set(self.subs)):
@@ -75,19 +77,33 @@ class IRLinks:
         key = self.node.keys.motion(self.move_to(motion.x, motion.y), motion.robot)
         pub = self.pubs.get(key)
         if pub is None:
-            pub = self.pubs[key] = LazyPublisher(self.node.session, key)
+            pub = self.pubs[key] = LazyPublisher(self.node.session, key, lazy=self.lazy)
             if len(self.pubs) > 4:
                 self.pubs.popitem(last=False)[1].undeclare()
         pub.send(lambda: motion)
 
-    def hear(self, msg: Motion, x: float, y: float) -> None:
-        if msg.robot != self.node.robot and math.hypot(msg.x - x, msg.y - y) <= self.range:
+    def hear(self, msg: Motion) -> None:
+        if msg.robot != self.node.robot:
             self.heard[msg.robot] = msg
 
-    def neighbours(self, tick: int) -> dict[int, Motion]:
-        """Broadcasts heard from the last two ticks (older ones are forgotten)."""
-        self.heard = {r: m for r, m in self.heard.items() if m.tick >= tick - 2}
-        return dict(sorted(self.heard.items()))
+    def neighbours(self, obs: Obs, exact: bool) -> dict[int, Motion] | None:
+        """Broadcasts of robots within range of `obs`.
+
+        `exact` (lockstep, for encoders that use them): this tick's broadcast of every robot the
+        IR receivers pick up (`obs.ir_peers`), or None while one is missing. Otherwise the
+        latest of the last two ticks.
+        """
+        self.heard = {r: m for r, m in self.heard.items() if m.tick >= obs.tick - 2}
+        if exact:
+            found = {r: self.heard.get(r) for r in obs.ir_peers}
+            if any(m is None or m.tick != obs.tick for m in found.values()):
+                return None
+            return dict(sorted(found.items()))
+        return {
+            r: m
+            for r, m in sorted(self.heard.items())
+            if math.hypot(m.x - obs.x, m.y - obs.y) <= self.range
+        }
 
     def close(self) -> None:
         for s in self.subs.values():
@@ -109,7 +125,9 @@ class RobotNode(Node):
         )
         self.lockstep = scenario.clock.mode == "lockstep"
         self.table_id = robot if scenario.learning.sharing == "independent" else SHARED_TABLE
-        self.links = IRLinks(self)
+        exact = self.lockstep and self.learner.encoder.uses_neighbours
+        self.exact_links = exact
+        self.links = IRLinks(self, margin=2 if exact else 1, lazy=not exact)
         self.qserver_alive = False
         self.world_alive = False
         self.waiting: tuple[Obs, float] | None = None
@@ -118,7 +136,6 @@ class RobotNode(Node):
         self.unacked: OrderedDict[int, bytes] = OrderedDict()
         self.dropped_overflow = 0
         self.resends = 0
-        self.pos = (math.nan, math.nan)
         self.pub_cmd = self.publisher(keys.cmd(robot), lockstep=True)
         self.pub_update = self.publisher(keys.update(robot), lockstep=True)
         self.subscribe(keys.obs(robot), "obs", self._on_obs)
@@ -187,7 +204,12 @@ class RobotNode(Node):
         why = self.learner.check(obs)
         if why:
             self.reject(str(sample.key_expr), why)
-        elif obs.tick != self.last_tick:  # not `>`: a forged future tick must not stall the robot
+        elif obs.tick != self.last_tick and (
+            self.waiting is None or self.waiting[0].tick != obs.tick
+        ):
+            # `!=`, not `>`: a forged future tick must not stall the robot. The broadcast goes
+            # out at once: it depends on nothing, and neighbours may be waiting for it.
+            self.links.broadcast(Motion(self.robot, obs.tick, obs.x, obs.y, obs.heading, obs.speed))
             self.waiting = (obs, time.monotonic() + self.scenario.clock.q_wait_s)
 
     def _on_delta(self, sample: zenoh.Sample) -> None:
@@ -199,7 +221,7 @@ class RobotNode(Node):
     def _on_ir(self, sample: zenoh.Sample) -> None:
         msg = self.receive(sample, Motion)
         if msg is not None:
-            self.links.hear(msg, *self.pos)
+            self.links.hear(msg)
 
     def _on_qserver(self, sample: zenoh.Sample) -> None:
         was, self.qserver_alive = self.qserver_alive, liveliness_put(sample)
@@ -218,20 +240,25 @@ class RobotNode(Node):
         log.info("world %s", "up" if self.world_alive else "gone: waiting for it")
 
     def ready(self, obs: Obs, deadline: float) -> bool:
-        """Lockstep: act only on the table merged up to tick t-1-sync_delay (or when waiting is over)."""
-        if (
-            not self.lockstep
-            or not self.qserver_alive
+        """Lockstep: act only on the table merged up to tick t-1-sync_delay and, for encoders
+        that use them, with this tick's broadcasts of the robots in IR range; at the deadline,
+        act anyway and count it."""
+        if not self.lockstep:
+            return True
+        table = (
+            not self.qserver_alive
             or self.scenario.learning.frozen
             or self.learner.has_table_for(obs.tick)
-        ):
+        )
+        heard = not self.exact_links or self.links.neighbours(obs, exact=True) is not None
+        if table and heard:
             return True
         if time.monotonic() >= deadline:
             self.learner.stats.stale_acts += 1
             log.warning(
-                "tick %d: acting without the table of tick %d",
+                "tick %d: acting without %s",
                 obs.tick,
-                self.learner.needed_tick(obs.tick),
+                "the broadcasts of robots in range" if table else "the table of the tick before",
             )
             return True
         return False
@@ -245,11 +272,12 @@ class RobotNode(Node):
         self.last_tick = obs.tick
         self.waiting = None
         self.apply_deltas(obs)
-        self.pos = (obs.x, obs.y)
-        cmd, _ = self.learner.step(obs, self.links.neighbours(obs.tick))
+        neighbours = self.links.neighbours(obs, exact=self.exact_links)
+        if neighbours is None:  # a broadcast did not come in time (counted as a stale act)
+            neighbours = self.links.neighbours(obs, exact=False)
+        cmd, _ = self.learner.step(obs, neighbours)
         self.pub_cmd.put(encode(cmd))  # first: the world waits for it
         self.send_update(obs.tick)
-        self.links.broadcast(Motion(self.robot, obs.tick, obs.x, obs.y, obs.heading, obs.speed))
 
     def run(self) -> None:
         while not self.stopping:

@@ -62,6 +62,11 @@ class RobotConfig:
     ir_range: float = 0.5
     """IR sensing and link range in metres, measured from the robot's edge."""
 
+    @property
+    def link_range(self) -> float:
+        """Centre-to-centre distance within which two robots' IR links hear each other."""
+        return self.ir_range + 2 * self.radius
+
 
 @dataclass(frozen=True)
 class LearningConfig:

@@ -3,44 +3,129 @@
 The encoder is part of the shared contract (robots and the Q service must agree on the number
 of states), so it lives in `swarm/`. Each encoder sees only what a robot senses: its observation
 and the motion broadcasts it heard over its IR links.
+
+`paper` is the reference method: one occupancy bit per sector. The others are richer readings
+of the same sensing, for studies (never a silent change of the reference):
+
+| name | per sector | times | states (5 sectors) |
+|---|---|---|---|
+| paper | free / occupied | | 32 |
+| goal | free / occupied | goal bearing: ahead, left, right, behind | 128 |
+| bands | free / far / near (nearer than half the IR range) | | 243 |
+| motion | free / occupied / a robot approaching (from its broadcast) | | 243 |
+| motion_goal | as motion | goal bearing | 972 |
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping
 from typing import Protocol
 
 from swarm.config import Scenario
-from swarm.protocol import Motion, Obs
+from swarm.protocol import IR_FREE, Motion, Obs
 
 
 class Encoder(Protocol):
     """Maps an observation (and the neighbours heard) to a state in range(n_states)."""
 
     n_states: int
+    uses_neighbours: bool
 
     def encode(self, obs: Obs, neighbours: Mapping[int, Motion]) -> int: ...
 
 
-class PaperEncoder:
-    """The paper's state: one occupancy bit per IR sector (robot or obstacle), 2**n_sensors states.
+GOAL_BINS = 4
+"""Goal bearing relative to the heading: ahead (within 45 degrees), left, right, behind."""
 
-    Bit i is sensor i of `robot.sensor_angles_deg` (bit 0 is the first, 90 degrees by default).
-    """
 
-    def __init__(self, scenario: Scenario) -> None:
-        self.n_sensors = len(scenario.robot.sensor_angles_deg)
-        self.n_states = 1 << self.n_sensors
+def goal_bin(obs: Obs) -> int:
+    bearing = math.remainder(
+        math.atan2(obs.goal_y - obs.y, obs.goal_x - obs.x) - obs.heading, math.tau
+    )
+    if abs(bearing) <= math.pi / 4:
+        return 0
+    if abs(bearing) >= 3 * math.pi / 4:
+        return 3
+    return 1 if bearing > 0 else 2
+
+
+class SectorEncoder:
+    """A digit per IR sector (base `radix`), optionally times the goal bearing bin."""
+
+    radix = 2
+    uses_neighbours = False
+
+    def __init__(self, scenario: Scenario, with_goal: bool) -> None:
+        robot = scenario.robot
+        self.angles = [math.radians(a) for a in robot.sensor_angles_deg]
+        self.half_width = math.radians(robot.sensor_half_width_deg)
+        self.ir_range = robot.ir_range
+        self.with_goal = with_goal
+        self.n_sector_states = self.radix ** len(self.angles)
+        self.n_states = self.n_sector_states * (GOAL_BINS if with_goal else 1)
+
+    def digits(self, obs: Obs, neighbours: Mapping[int, Motion]) -> list[int]:
+        return [1 if kind != IR_FREE else 0 for kind in obs.ir_kind]
 
     def encode(self, obs: Obs, neighbours: Mapping[int, Motion]) -> int:
         state = 0
-        for i, kind in enumerate(obs.ir_kind):
-            if kind:
-                state |= 1 << i
+        for i, digit in enumerate(self.digits(obs, neighbours)):
+            state += digit * self.radix**i
+        if self.with_goal:
+            state += self.n_sector_states * goal_bin(obs)
         return state
 
 
-ENCODERS: dict[str, Callable[[Scenario], Encoder]] = {"paper": PaperEncoder}
+class PaperEncoder(SectorEncoder):
+    """The paper's state: bit i set when IR sector i reads a robot or an obstacle."""
+
+    def __init__(self, scenario: Scenario) -> None:
+        super().__init__(scenario, with_goal=False)
+
+
+class BandsEncoder(SectorEncoder):
+    """Per sector: free, something far, something nearer than half the IR range."""
+
+    radix = 3
+
+    def digits(self, obs: Obs, neighbours: Mapping[int, Motion]) -> list[int]:
+        return [
+            0 if kind == IR_FREE else 2 if dist < self.ir_range / 2 else 1
+            for kind, dist in zip(obs.ir_kind, obs.ir_dist, strict=True)
+        ]
+
+
+class MotionEncoder(SectorEncoder):
+    """Per sector: free, occupied, or holding a robot whose broadcast says it is approaching."""
+
+    radix = 3
+    uses_neighbours = True
+
+    def digits(self, obs: Obs, neighbours: Mapping[int, Motion]) -> list[int]:
+        digits = [1 if kind != IR_FREE else 0 for kind in obs.ir_kind]
+        vx, vy = obs.speed * math.cos(obs.heading), obs.speed * math.sin(obs.heading)
+        for m in neighbours.values():
+            dx, dy = m.x - obs.x, m.y - obs.y
+            closing = (m.speed * math.cos(m.heading) - vx) * dx + (
+                m.speed * math.sin(m.heading) - vy
+            ) * dy
+            if closing >= 0:
+                continue
+            bearing = math.atan2(dy, dx) - obs.heading
+            for i, angle in enumerate(self.angles):
+                if abs(math.remainder(bearing - angle, math.tau)) <= self.half_width:
+                    digits[i] = 2
+        return digits
+
+
+ENCODERS: dict[str, Callable[[Scenario], Encoder]] = {
+    "paper": PaperEncoder,
+    "goal": lambda s: SectorEncoder(s, with_goal=True),
+    "bands": lambda s: BandsEncoder(s, with_goal=False),
+    "motion": lambda s: MotionEncoder(s, with_goal=False),
+    "motion_goal": lambda s: MotionEncoder(s, with_goal=True),
+}
 
 
 def make_encoder(scenario: Scenario) -> Encoder:

@@ -107,6 +107,7 @@ class Obs:
     goal_y: float
     ir_kind: tuple[int, ...]
     ir_dist: tuple[float, ...]
+    ir_peers: tuple[int, ...]
 
 
 @dataclass(frozen=True, slots=True)

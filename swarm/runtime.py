@@ -93,10 +93,12 @@ def fetch_scenario(
 
 class LazyPublisher:
     """A publisher for lossy, observer-facing traffic that skips encoding and sending while no
-    subscriber matches its key (zenoh would drop such a sample anyway)."""
+    subscriber matches its key (zenoh would drop such a sample anyway). Not `lazy` when a
+    subscriber must not miss a sample to a late matching notice."""
 
-    def __init__(self, session: zenoh.Session, key: str) -> None:
+    def __init__(self, session: zenoh.Session, key: str, lazy: bool = True) -> None:
         self._pub = session.declare_publisher(key)
+        self.lazy = lazy
         self.matched = self._pub.matching_status.matching
         self._listener = self._pub.declare_matching_listener(self._on_matching)
 
@@ -105,7 +107,7 @@ class LazyPublisher:
 
     def send(self, make: Callable[[], Any]) -> None:
         """Encode and send the message `make()` builds, if anyone listens."""
-        if self.matched:
+        if self.matched or not self.lazy:
             self._pub.put(encode(make()))
 
     def undeclare(self) -> None:

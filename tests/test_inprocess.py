@@ -13,15 +13,15 @@ from tests.conftest import SCENARIOS, free_endpoint, read_json
 
 @pytest.mark.integration
 @pytest.mark.parametrize(
-    "extra", [{}, {"learning": {"sync_delay_ticks": 2}}], ids=["sync", "delay2"]
+    "extra",
+    ["", "sync_delay_ticks = 2", 'encoder = "motion_goal"\naction_ticks = 3'],
+    ids=["reference", "delay2", "motion-encoder"],
 )
 def test_in_process_run_equals_the_multi_process_swarm(procs, tmp_path, extra):
     path = SCENARIOS / "crossing3.toml"
     if extra:
-        path = tmp_path / "delayed.toml"
-        path.write_text(
-            (SCENARIOS / "crossing3.toml").read_text() + "\n[learning]\nsync_delay_ticks = 2\n"
-        )
+        path = tmp_path / "variant.toml"
+        path.write_text((SCENARIOS / "crossing3.toml").read_text() + f"\n[learning]\n{extra}\n")
     result = procs.run(
         "up", str(path), "--ticks", "500", "--seed", "3", "--swarm", procs.swarm,
         "--listen", free_endpoint(), "--run-dir", str(tmp_path / "run"), "--quiet",

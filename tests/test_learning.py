@@ -36,7 +36,7 @@ def test_transition_checks():
 
 
 def obs(tick, x, status=Status.RUNNING, kinds=(0, 0, 0, 0, 0), episode=0, heading=0.0):
-    return Obs(tick, episode, int(status), x, 1.0, heading, 0.5, 3.0, 1.0, kinds, (0.5,) * 5)
+    return Obs(tick, episode, int(status), x, 1.0, heading, 0.5, 3.0, 1.0, kinds, (0.5,) * 5, ())
 
 
 def test_rewards_follow_the_paper():
@@ -96,7 +96,7 @@ def test_actions_move_as_documented():
 def test_observations_that_cannot_come_from_this_world_are_named():
     lrn = Learner(SCENARIO, 0, np.random.default_rng(0))
     assert lrn.check(obs(0, 1.0)) is None
-    bad_len = Obs(0, 0, 0, 1.0, 1.0, 0.0, 0.0, 3.0, 1.0, (0,) * 7, (0.5,) * 7)
+    bad_len = Obs(0, 0, 0, 1.0, 1.0, 0.0, 0.0, 3.0, 1.0, (0,) * 7, (0.5,) * 7, ())
     assert "7 IR kinds" in lrn.check(bad_len)
     assert "IR kinds" in lrn.check(obs(0, 1.0, kinds=(0, 9, 0, 0, 0)))
     assert "status 4" in lrn.check(obs(0, 1.0, status=Status.FAILED))

@@ -69,7 +69,7 @@ def test_garbage_on_every_key_is_dropped_and_counted_while_learning_goes_on(proc
         encode(Update(0, 10**6, 1, 0, ((1, 1, 50.0, 1, False),))),  # reward out of bounds
     ]
     bad_robot_inputs = [b"\x93\x01\x01", msgpack.packb([SCHEMA_VERSION, int(Kind.OBS), "x"])]
-    bad_obs = [encode(Obs(10**9, 0, 0, 1.0, 1.0, 0.0, 0.0, 2.0, 2.0, (0,) * 7, (0.5,) * 7))]
+    bad_obs = [encode(Obs(10**9, 0, 0, 1.0, 1.0, 0.0, 0.0, 2.0, 2.0, (0,) * 7, (0.5,) * 7, ()))]
     bad_ticks = [b"\xc1", encode(Tick(10**12, 0, (0,))), encode(Tick(60, 0, (0, 99)))]
     with observer(endpoint) as s:
         wait_for_tick(s, keys, 50)

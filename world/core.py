@@ -425,6 +425,8 @@ class World:
             owner,
             self._segments,
         )
+        gaps = np.hypot(*(poses[:, None, :2] - poses[None, :, :2]).transpose(2, 0, 1))
+        linked = (gaps <= rc.link_range) & ~np.eye(len(ids), dtype=bool)
         obs = {}
         for k, i in enumerate(ids):
             r = self._robots[i]
@@ -440,6 +442,7 @@ class World:
                 goal_y=r.goal[1],
                 ir_kind=tuple(kinds[k].tolist()),
                 ir_dist=tuple(dists[k].tolist()),
+                ir_peers=tuple(ids[j] for j in np.flatnonzero(linked[k]).tolist()),
             )
         return obs
 

@@ -1,0 +1,73 @@
+"""State encoders: the paper's bits, and the richer readings of the same sensing."""
+
+import math
+
+import pytest
+
+from swarm.config import scenario_from_dict
+from swarm.encoders import ENCODERS, goal_bin, make_encoder
+from swarm.protocol import Motion, Obs
+
+
+def scenario(encoder):
+    return scenario_from_dict(
+        {
+            "name": "t",
+            "robots": [{"start": [1, 1], "goal": [3, 1]}],
+            "learning": {"encoder": encoder},
+        },
+        source="test",
+    )
+
+
+def obs(kinds=(0, 0, 0, 0, 0), dists=(0.5,) * 5, heading=0.0, goal=(3.0, 1.0), speed=0.5):
+    return Obs(0, 0, 0, 1.0, 1.0, heading, speed, goal[0], goal[1], kinds, dists, ())
+
+
+@pytest.mark.parametrize(
+    ("name", "n"),
+    [("paper", 32), ("goal", 128), ("bands", 243), ("motion", 243), ("motion_goal", 972)],
+)
+def test_state_counts(name, n):
+    assert make_encoder(scenario(name)).n_states == n
+
+
+def test_every_state_is_in_range():
+    for name in ENCODERS:
+        enc = make_encoder(scenario(name))
+        for kinds in [(0,) * 5, (2, 1, 2, 1, 2), (1,) * 5]:
+            for heading in (0.0, 2.0, -2.5, math.pi):
+                assert 0 <= enc.encode(obs(kinds, (0.1,) * 5, heading), {}) < enc.n_states
+
+
+def test_paper_bits_follow_the_sector_order():
+    enc = make_encoder(scenario("paper"))
+    assert enc.encode(obs((1, 0, 0, 0, 0)), {}) == 1  # 90 degrees (left) is bit 0
+    assert enc.encode(obs((0, 0, 2, 0, 0)), {}) == 4  # ahead is bit 2
+    assert enc.encode(obs((0, 0, 0, 0, 1)), {}) == 16  # -90 degrees (right) is bit 4
+
+
+def test_goal_bins():
+    assert goal_bin(obs(goal=(3.0, 1.0))) == 0  # ahead
+    assert goal_bin(obs(goal=(1.0, 3.0))) == 1  # left
+    assert goal_bin(obs(goal=(1.0, -1.0))) == 2  # right
+    assert goal_bin(obs(goal=(-1.0, 1.0))) == 3  # behind
+    enc = make_encoder(scenario("goal"))
+    assert enc.encode(obs((1, 0, 0, 0, 0), goal=(1.0, 3.0)), {}) == 1 + 32 * 1
+
+
+def test_bands_split_near_from_far():
+    enc = make_encoder(scenario("bands"))
+    assert enc.encode(obs((0, 0, 1, 0, 0), (0.5, 0.5, 0.4, 0.5, 0.5)), {}) == 1 * 9
+    assert enc.encode(obs((0, 0, 1, 0, 0), (0.5, 0.5, 0.1, 0.5, 0.5)), {}) == 2 * 9
+
+
+def test_motion_marks_only_approaching_robots_in_their_sector():
+    enc = make_encoder(scenario("motion"))
+    ahead = obs((0, 0, 2, 0, 0))
+    coming = {7: Motion(7, 0, 1.5, 1.0, math.pi, 0.5)}  # ahead, driving towards us
+    leaving = {7: Motion(7, 0, 1.5, 1.0, 0.0, 0.9)}  # ahead, driving away faster than we follow
+    assert enc.encode(ahead, coming) == 2 * 9
+    assert enc.encode(ahead, leaving) == 1 * 9
+    left = {7: Motion(7, 0, 1.0, 1.5, -math.pi / 2, 0.5)}  # on our left, coming down at us
+    assert enc.encode(obs((2, 0, 0, 0, 0)), left) == 2
