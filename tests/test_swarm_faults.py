@@ -186,3 +186,22 @@ def test_realtime_swarm_up_balances_its_accounts(procs, tmp_path):
     assert s["mode"] == "realtime" and s["world"]["ticks"] == 100
     sent = sum(r["updates_sent"] for r in s["robots"].values())
     assert sent > 0 and sent == s["qserver"]["updates_applied"]
+
+
+def test_ctrl_c_stops_the_whole_swarm_cleanly(procs, tmp_path):
+    endpoint = free_endpoint()
+    launcher = procs.start(
+        "up", CROSSING, "--ticks", "100000", "--swarm", procs.swarm, "--listen", endpoint,
+        "--run-dir", str(tmp_path), "--quiet", log=tmp_path / "up.out",
+    )  # fmt: skip
+    with observer(endpoint) as s:
+        wait_for_tick(s, Keys(procs.swarm), 30)
+    launcher.send_signal(signal.SIGINT)
+    assert launcher.wait(timeout=60) == 130
+    summary = read_json(tmp_path / "summary.json")
+    assert 30 <= summary["world"]["ticks"] < 100000
+    assert all(summary[p]["exit_code"] == 0 for p in ("world", "qserver", "router"))
+    assert all(r["exit_code"] == 0 and r["unacked"] == 0 for r in summary["robots"].values())
+    sent = sum(r["updates_sent"] for r in summary["robots"].values())
+    assert sent == summary["qserver"]["updates_applied"]
+    assert processes_of(procs.swarm) == []
