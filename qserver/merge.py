@@ -61,10 +61,7 @@ class QService:
         self.independent = scenario.learning.sharing == "independent"
         lrn = scenario.learning
         self.alpha, self.gamma = lrn.alpha, lrn.gamma
-        self.reward_bounds = (
-            min(lrn.reward_collision, lrn.reward_away, lrn.reward_reached, 0.0),
-            max(lrn.reward_collision, lrn.reward_away, lrn.reward_reached, 0.0),
-        )
+        self.reward_bounds = lrn.reward_bounds
         ids = range(scenario.n_robots) if self.independent else [SHARED_TABLE]
         self.tables = {t: np.zeros((self.n_states, N_ACTIONS)) for t in ids}
         self.versions = dict.fromkeys(ids, 0)

@@ -82,11 +82,6 @@ class Learner:
         self.stats = RobotStats()
         self._prev: tuple[int, int, int, float, int] | None = None
         """The decision in force: episode, state, action, distance at decision, ticks held."""
-        lrn = scenario.learning
-        self.reward_bounds = (
-            min(lrn.reward_collision, lrn.reward_away, lrn.reward_reached, 0.0),
-            max(lrn.reward_collision, lrn.reward_away, lrn.reward_reached, 0.0),
-        )
 
     # --- the table replica ------------------------------------------------------------------
 

@@ -119,27 +119,11 @@ def parser() -> argparse.ArgumentParser:
     p = sub.add_parser("qserver", help="the Q-table service (the shared score base)")
     p.add_argument("--scenario", type=Path, help="scenario file (default: ask the world)")
     p.add_argument("--table", type=Path, help="start from this saved table (.npz)")
-    p.add_argument("--run-dir", type=Path, help="where the table checkpoint and counters go")
-    p.add_argument(
-        "--wait",
-        type=float,
-        default=30.0,
-        metavar="S",
-        help="seconds to wait for the world's config",
-    )
-    add_zenoh_args(p)
+    add_process_args(p, "the table checkpoint and counters")
 
     p = sub.add_parser("robot", help="one robot")
     p.add_argument("id", type=non_negative, help="robot id (0-based index in the scenario)")
-    p.add_argument("--run-dir", type=Path, help="where the robot's counters go")
-    p.add_argument(
-        "--wait",
-        type=float,
-        default=30.0,
-        metavar="S",
-        help="seconds to wait for the world's config",
-    )
-    add_zenoh_args(p)
+    add_process_args(p, "the robot's counters")
 
     p = sub.add_parser("up", help="start a whole swarm: router, world, Q service and every robot")
     add_scenario_args(p, ("--mode", "--clock"))
@@ -168,6 +152,19 @@ def parser() -> argparse.ArgumentParser:
         help="start heading jitter (default: %(default)s)",
     )
     return ap
+
+
+def add_process_args(p: argparse.ArgumentParser, keeps: str) -> None:
+    """Flags of a process that takes its scenario from the world."""
+    p.add_argument("--run-dir", type=Path, help=f"where {keeps} go")
+    p.add_argument(
+        "--wait",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="seconds to wait for the world's config",
+    )
+    add_zenoh_args(p)
 
 
 def add_launch_args(p: argparse.ArgumentParser) -> None:

@@ -105,6 +105,12 @@ class LearningConfig:
     max_unacked: int = 4096
     """Update batches a robot keeps for resending until the Q service acknowledges them."""
 
+    @property
+    def reward_bounds(self) -> tuple[float, float]:
+        """The smallest and largest reward of one step (0 included: a step may earn nothing)."""
+        rewards = (self.reward_collision, self.reward_away, self.reward_reached, 0.0)
+        return min(rewards), max(rewards)
+
 
 @dataclass(frozen=True)
 class ClockConfig:

@@ -18,6 +18,14 @@ pytestmark = pytest.mark.integration
 CROSSING = str(SCENARIOS / "crossing3.toml")
 
 
+def start_up(procs, run_dir, endpoint, ticks):
+    """`swarm up` of the crossing in the background, logging to run_dir/up.out."""
+    return procs.start(
+        "up", CROSSING, "--ticks", str(ticks), "--swarm", procs.swarm, "--listen", endpoint,
+        "--run-dir", str(run_dir), "--quiet", log=run_dir / "up.out",
+    )  # fmt: skip
+
+
 def observer(endpoint):
     return open_session(ZenohArgs("peer", (endpoint,), ("tcp/127.0.0.1:0",), connect_timeout_s=30))
 
@@ -38,20 +46,7 @@ def wait_for_tick(session, keys, tick, timeout=60.0):
 
 def test_garbage_on_every_key_is_dropped_and_counted_while_learning_goes_on(procs, tmp_path):
     endpoint = free_endpoint()
-    launcher = procs.start(
-        "up",
-        CROSSING,
-        "--ticks",
-        "600",
-        "--swarm",
-        procs.swarm,
-        "--listen",
-        endpoint,
-        "--run-dir",
-        str(tmp_path),
-        "--quiet",
-        log=tmp_path / "up.out",
-    )
+    launcher = start_up(procs, tmp_path, endpoint, ticks=600)
     keys = Keys(procs.swarm)
     bad_cmds = [
         b"\x00\xff garbage",
@@ -106,20 +101,7 @@ def test_garbage_on_every_key_is_dropped_and_counted_while_learning_goes_on(proc
 
 def test_a_killed_robot_is_marked_failed_and_the_swarm_goes_on(procs, tmp_path):
     endpoint = free_endpoint()
-    launcher = procs.start(
-        "up",
-        CROSSING,
-        "--ticks",
-        "500",
-        "--swarm",
-        procs.swarm,
-        "--listen",
-        endpoint,
-        "--run-dir",
-        str(tmp_path),
-        "--quiet",
-        log=tmp_path / "up.out",
-    )
+    launcher = start_up(procs, tmp_path, endpoint, ticks=500)
     with observer(endpoint) as s:
         wait_for_tick(s, Keys(procs.swarm), 20)
         (victim,) = [p for p in processes_of(procs.swarm) if p.cmdline()[3:5] == ["robot", "1"]]
@@ -190,10 +172,7 @@ def test_realtime_swarm_up_balances_its_accounts(procs, tmp_path):
 
 def test_ctrl_c_stops_the_whole_swarm_cleanly(procs, tmp_path):
     endpoint = free_endpoint()
-    launcher = procs.start(
-        "up", CROSSING, "--ticks", "100000", "--swarm", procs.swarm, "--listen", endpoint,
-        "--run-dir", str(tmp_path), "--quiet", log=tmp_path / "up.out",
-    )  # fmt: skip
+    launcher = start_up(procs, tmp_path, endpoint, ticks=100000)
     with observer(endpoint) as s:
         wait_for_tick(s, Keys(procs.swarm), 30)
     launcher.send_signal(signal.SIGINT)
