@@ -129,6 +129,8 @@ def parser() -> argparse.ArgumentParser:
     add_scenario_args(p, ("--mode", "--clock"))
     add_launch_args(p)
 
+    add_study_parser(sub)
+
     p = sub.add_parser(
         "eval", help="evaluate a saved table greedily (frozen, epsilon 0) in a whole swarm"
     )
@@ -152,6 +154,16 @@ def parser() -> argparse.ArgumentParser:
         help="start heading jitter (default: %(default)s)",
     )
     return ap
+
+
+def add_study_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("study", help="run a sweep of training runs and greedy evaluations")
+    p.add_argument("study", type=Path, help="study TOML file (deploy/studies/*.toml)")
+    p.add_argument("--quick", action="store_true", help="the study's [quick] sizes: a few minutes")
+    p.add_argument(
+        "--jobs", type=positive, default=2, help="runs in parallel (default: %(default)s)"
+    )
+    p.add_argument("--run-dir", type=Path, help="where the results go")
 
 
 def add_process_args(p: argparse.ArgumentParser, keeps: str) -> None:
@@ -203,9 +215,13 @@ def main(argv: list[str] | None = None) -> int:
 
 def run(ns: argparse.Namespace) -> int:
     try:
-        Keys(ns.swarm)  # validate the name before opening anything
+        Keys(getattr(ns, "swarm", "study"))  # validate the name before opening anything
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
+    if ns.command == "study":
+        from deploy.study import main as study_main
+
+        return study_main(ns)
     if ns.command in ("up", "eval"):
         from deploy.launcher import evaluate, up
 

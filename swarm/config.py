@@ -329,7 +329,7 @@ def scenario_from_dict(raw: dict[str, Any], source: str) -> Scenario:
         )
     raw = dict(raw)
     obstacles = raw.pop("obstacles", [])
-    scenario = _build(Scenario, {**raw, "obstacles": []}, source, "")
+    scenario = build_dataclass(Scenario, {**raw, "obstacles": []}, source, "")
     parsed = tuple(
         _obstacle(o, source, f"obstacles[{i}]")
         for i, o in enumerate(_list(obstacles, source, "obstacles"))
@@ -359,9 +359,9 @@ def _obstacle(raw: Any, source: str, where: str) -> CircleObstacle | BoxObstacle
     raw = dict(raw)
     kind = raw.pop("kind", None)
     if kind == "circle":
-        return _build(CircleObstacle, raw, source, where)
+        return build_dataclass(CircleObstacle, raw, source, where)
     if kind == "box":
-        return _build(BoxObstacle, raw, source, where)
+        return build_dataclass(BoxObstacle, raw, source, where)
     raise ConfigError(f"{source}: {where}.kind: expected 'circle' or 'box', got {_show(kind)}")
 
 
@@ -370,7 +370,7 @@ def _show(value: Any) -> str:
     return text if len(text) <= 60 else text[:57] + "..."
 
 
-def _build(cls: type, raw: Any, source: str, where: str) -> Any:
+def build_dataclass(cls: type, raw: Any, source: str, where: str) -> Any:
     """Instantiate dataclass `cls` from `raw`, checking names and types of every field."""
     if not isinstance(raw, dict):
         raise ConfigError(f"{source}: {where or cls.__name__}: expected a table, got {_show(raw)}")
@@ -425,7 +425,7 @@ def _convert(hint: Any, value: Any, source: str, path: str) -> Any:
             for i, (a, v) in enumerate(zip(args, items, strict=True))
         )
     if dataclasses.is_dataclass(hint):
-        return _build(hint, value, source, path)
+        return build_dataclass(hint, value, source, path)
     if hint is bool:
         if not isinstance(value, bool):
             raise ConfigError(f"{source}: {path}: expected true or false, got {_show(value)}")

@@ -1,0 +1,484 @@
+"""`swarm study STUDY.toml`: a sweep of training runs and greedy evaluations, several seeds per
+cell, into a results table, learning curves, plots and a short report.
+
+A study file names a base scenario, the seeds, the training and evaluation episodes, and axes
+whose values multiply into cells (`field = "learning.sharing"`, or `field = "robots"`). Cells
+run in lockstep, in parallel on `--jobs` processes, with the in-process runner (identical to the
+multi-process swarm, see deploy/inprocess.py) or, with `runner = "swarm"`, as real `swarm up` and
+`swarm eval` process trees. The report says which runner produced each cell.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import itertools
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+import tomllib
+import uuid
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from datetime import UTC, datetime
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any, Literal
+
+from deploy import metrics
+from swarm.config import SECTIONS, ConfigError, Scenario, build_dataclass, load_scenario
+from swarm.runtime import write_json
+
+
+@dataclass(frozen=True)
+class Axis:
+    """One swept setting."""
+
+    field: str
+    """`SECTION.FIELD` of the scenario, or `robots` (the number of robots)."""
+    values: tuple[Any, ...]
+    """Its values, in TOML types."""
+
+
+@dataclass(frozen=True)
+class Quick:
+    """What --quick shrinks."""
+
+    seeds: tuple[int, ...] = (0, 1)
+    """Seeds of every cell."""
+    episodes: int = 20
+    """Training episodes."""
+    eval_episodes: int = 5
+    """Greedy evaluation episodes."""
+
+
+@dataclass(frozen=True)
+class Study:
+    """A sweep: the base scenario, what varies, and how long each run trains and evaluates."""
+
+    name: str
+    """Short name, used in the run directory name."""
+    scenario: str
+    """Base scenario file, relative to the study file."""
+    seeds: tuple[int, ...] = (0, 1, 2, 3)
+    """Seeds of every cell."""
+    episodes: int = 400
+    """Training episodes per run."""
+    eval_episodes: int = 100
+    """Greedy evaluation episodes per run (frozen table, jittered starts)."""
+    window: int = 50
+    """Episodes in the moving window of the learning curves."""
+    target: float = 0.9
+    """Success rate whose first crossing (moving window) counts as learnt."""
+    jitter: float = 0.1
+    """Start and goal jitter of the evaluation, metres."""
+    runner: Literal["inprocess", "swarm"] = "inprocess"
+    """In one process (fast, identical), or as real process trees."""
+    description: str = ""
+    """What the study asks."""
+    quick: Quick = field(default_factory=Quick)
+    """The --quick sizes."""
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One run: a setting of every axis and a seed."""
+
+    label: str
+    base: str
+    settings: tuple[tuple[str, Any], ...]
+    seed: int
+    scenario: dict
+    episodes: int
+    eval_episodes: int
+    window: int
+    target: float
+    jitter: float
+    runner: str
+
+
+def load_study(path: Path) -> tuple[Study, tuple[Axis, ...]]:
+    try:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such study file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    raw.setdefault("name", path.stem)
+    axes_raw = raw.pop("axes", [])
+    study = build_dataclass(Study, raw, str(path), "")
+    if not isinstance(axes_raw, list):
+        raise ConfigError(f"{path}: axes: expected an array of tables")
+    axes = []
+    for i, a in enumerate(axes_raw):
+        if not isinstance(a, dict) or set(a) != {"field", "values"}:
+            raise ConfigError(f"{path}: axes[{i}]: expected a table with field and values")
+        name, values = a["field"], a["values"]
+        if name != "robots" and name.partition(".")[0] not in SECTIONS:
+            raise ConfigError(
+                f"{path}: axes[{i}].field: expected SECTION.FIELD or robots, got {name!r}"
+            )
+        if not isinstance(values, list) or not values:
+            raise ConfigError(f"{path}: axes[{i}].values: expected a non-empty array")
+        axes.append(Axis(name, tuple(values)))
+    return study, tuple(axes)
+
+
+def scenario_for(
+    base: Path, settings: tuple[tuple[str, Any], ...], seed: int, source: str
+) -> Scenario:
+    robots = dict(settings).get("robots")
+    scenario = load_scenario(base, robots=robots)
+    for name, value in settings:
+        if name != "robots":
+            section, _, key = name.partition(".")
+            scenario = scenario.replace(source=f"{source}: {name}", **{section: {key: value}})
+    return scenario.replace(seed=seed)
+
+
+def cells(study: Study, axes: tuple[Axis, ...], base: Path, quick: bool, source: str) -> list[Cell]:
+    seeds = study.quick.seeds if quick else study.seeds
+    episodes = study.quick.episodes if quick else study.episodes
+    eval_episodes = study.quick.eval_episodes if quick else study.eval_episodes
+    out = []
+    for combo in itertools.product(*(a.values for a in axes)):
+        settings = tuple(zip((a.field for a in axes), combo, strict=True))
+        label = ", ".join(f"{k.rpartition('.')[2]}={v}" for k, v in settings) or "base"
+        for seed in seeds:
+            scenario = scenario_for(base, settings, seed, source)
+            out.append(
+                Cell(
+                    label,
+                    str(base),
+                    settings,
+                    seed,
+                    scenario.to_dict(),
+                    episodes,
+                    eval_episodes,
+                    study.window,
+                    study.target,
+                    study.jitter,
+                    study.runner,
+                )
+            )
+    return out
+
+
+def eval_scenario(scenario: Scenario, jitter: float) -> Scenario:
+    return scenario.replace(
+        learning={"frozen": True},
+        episode={
+            "start_jitter": max(scenario.episode.start_jitter, jitter),
+            "heading_jitter_deg": 10.0,
+        },
+    )
+
+
+def run_cell(cell: Cell) -> dict:
+    """Train, then evaluate greedily; the row of the results table and the learning curve."""
+    from swarm.config import scenario_from_dict
+
+    scenario = scenario_from_dict(cell.scenario, source=cell.label)
+    started = time.perf_counter()
+    if cell.runner == "swarm":
+        train, evaluation, counters = _run_swarm(cell, scenario)
+    else:
+        train, evaluation, counters = _run_inprocess(cell, scenario)
+    curve = metrics.episode_rates(train)
+    success = [e["reached"] for e in curve]
+    final = metrics.episode_rates(evaluation)
+    n_eval = max(1, len(final))
+    return {
+        "label": cell.label,
+        "seed": cell.seed,
+        "runner": cell.runner,
+        "robots": scenario.n_robots,
+        **{k: v for k, v in cell.settings},
+        "train_episodes": len(curve),
+        "episodes_to_target": metrics.episodes_to(success, cell.target, cell.window),
+        "wall_s": round(time.perf_counter() - started, 2),
+        "greedy_success": sum(e["reached"] for e in final) / n_eval,
+        "greedy_collision": sum(e["collision"] for e in final) / n_eval,
+        "greedy_timeout": sum(e["timeout"] for e in final) / n_eval,
+        **counters,
+        "curve": curve,
+    }
+
+
+def _run_inprocess(cell: Cell, scenario: Scenario) -> tuple[list, list, dict]:
+    from deploy.inprocess import run_lockstep
+
+    run = run_lockstep(scenario, episodes=cell.episodes)
+    tables = {t: v.copy() for t, v in run.service.tables.items()}
+    ev = run_lockstep(
+        eval_scenario(scenario, cell.jitter), episodes=cell.eval_episodes, tables=tables
+    )
+    staleness: dict[int, int] = {}
+    for c in run.service.robots.values():
+        for k, v in c.staleness.items():
+            staleness[k] = staleness.get(k, 0) + v
+    sent = sum(learner.stats.updates_sent for learner in run.learners)
+    counters = _counters(sent, run.service.totals()["updates_applied"], staleness)
+    return (
+        [(r.episode, r.outcome) for r in run.records],
+        [(r.episode, r.outcome) for r in ev.records],
+        counters,
+    )
+
+
+def _run_swarm(cell: Cell, scenario: Scenario) -> tuple[list, list, dict]:
+    """The same cell as real process trees: `swarm up`, then `swarm eval` on its table."""
+    settings = []
+    for name, value in cell.settings:
+        settings += (
+            ["--robots", str(value)]
+            if name == "robots"
+            else ["--set", f"{name}={json.dumps(value)}"]
+        )
+    with tempfile.TemporaryDirectory(prefix="study-") as tmp:
+        runs = []
+        for kind, extra in (
+            ("up", ["--episodes", str(cell.episodes)]),
+            ("eval", ["--episodes", str(cell.eval_episodes), "--jitter", str(cell.jitter)]),
+        ):
+            run_dir = Path(tmp) / kind
+            if kind == "eval":
+                extra += ["--table", str(Path(tmp) / "up" / "qtable.npz")]
+            cmd = [
+                sys.executable, "-m", "swarm", kind, cell.base, *settings, "--seed", str(cell.seed),
+                "--swarm", f"study-{uuid.uuid4().hex[:10]}", "--listen", _free_endpoint(),
+                "--run-dir", str(run_dir), "--quiet", *extra,
+            ]  # fmt: skip
+            done = subprocess.run(
+                cmd, capture_output=True, text=True, start_new_session=True, timeout=3600
+            )
+            if done.returncode != 0:
+                raise RuntimeError(
+                    f"{cell.label} seed {cell.seed}: `{' '.join(cmd)}` failed: {done.stderr[-2000:]}"
+                )
+            with (run_dir / "episodes.csv").open(encoding="utf-8") as f:
+                runs.append([(int(r["episode"]), r["outcome"]) for r in csv.DictReader(f)])
+        summary = json.loads((Path(tmp) / "up" / "summary.json").read_text())
+    sent = sum(r.get("updates_sent", 0) for r in summary["robots"].values())
+    staleness: dict[int, int] = {}
+    for r in summary["qserver"].get("per_robot", {}).values():
+        for k, v in r["staleness"].items():
+            staleness[int(k)] = staleness.get(int(k), 0) + v
+    return runs[0], runs[1], _counters(sent, summary["qserver"]["updates_applied"], staleness)
+
+
+def _counters(sent: int, applied: int, staleness: dict[int, int]) -> dict:
+    return {
+        "updates_sent": sent,
+        "updates_applied": applied,
+        "updates_lost": sent - applied,
+        "staleness_p50": metrics.histogram_quantile(staleness, 0.5),
+        "staleness_p95": metrics.histogram_quantile(staleness, 0.95),
+    }
+
+
+def _free_endpoint() -> str:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+# --- writing the results --------------------------------------------------------------------------
+
+
+def write_outputs(
+    study: Study, axes: tuple[Axis, ...], rows: list[dict], run_dir: Path, study_path: Path
+) -> None:
+    fields = [k for k in rows[0] if k != "curve"]
+    with (run_dir / "results.csv").open("w", newline="", encoding="utf-8") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r[k] for k in fields})
+    with (run_dir / "curves.csv").open("w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f)
+        w.writerow(
+            ["label", "seed", "episode", "success", "collision", "timeout", "success_window"]
+        )
+        for r in rows:
+            window = metrics.moving_mean([e["reached"] for e in r["curve"]], study.window)
+            for i, (e, m) in enumerate(zip(r["curve"], window, strict=True)):
+                w.writerow(
+                    [
+                        r["label"],
+                        r["seed"],
+                        i,
+                        e["reached"],
+                        e["collision"],
+                        e["timeout"],
+                        round(m, 4),
+                    ]
+                )
+    plot_curves(rows, study.window, run_dir / "curves.png")
+    plot_final(rows, run_dir / "greedy.png")
+    (run_dir / "report.md").write_text(report(study, axes, rows, study_path), encoding="utf-8")
+
+
+def by_label(rows: list[dict]) -> dict[str, list[dict]]:
+    out: dict[str, list[dict]] = {}
+    for r in rows:
+        out.setdefault(r["label"], []).append(r)
+    return out
+
+
+def plot_curves(rows: list[dict], window: int, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for label, group in by_label(rows).items():
+        curves = [metrics.moving_mean([e["reached"] for e in r["curve"]], window) for r in group]
+        n = min(len(c) for c in curves)
+        med = [statistics.median(c[i] for c in curves) for i in range(n)]
+        lo = [min(c[i] for c in curves) for i in range(n)]
+        hi = [max(c[i] for c in curves) for i in range(n)]
+        (line,) = ax.plot(range(1, n + 1), med, label=f"{label} (median of {len(curves)})")
+        ax.fill_between(range(1, n + 1), lo, hi, color=line.get_color(), alpha=0.15)
+    ax.set_xlabel("training episode")
+    ax.set_ylabel(f"success rate (moving window of {window})")
+    ax.set_ylim(0, 1)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_final(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = by_label(rows)
+    fig, ax = plt.subplots(figsize=(max(5, 1.4 * len(groups)), 4))
+    for i, group in enumerate(groups.values()):
+        for j, key in enumerate(("greedy_success", "greedy_collision")):
+            xs = [r[key] for r in group]
+            x = i + (j - 0.5) * 0.35
+            ax.bar(
+                x,
+                statistics.median(xs),
+                width=0.33,
+                color=("tab:green", "tab:red")[j],
+                alpha=0.6,
+                label=("success", "collision")[j] if i == 0 else None,
+            )
+            ax.scatter([x] * len(xs), xs, color="black", s=8, zorder=3)
+    ax.set_xticks(range(len(groups)), list(groups), rotation=20, ha="right", fontsize=8)
+    ax.set_ylabel("greedy evaluation rate (bars: median, dots: seeds)")
+    ax.set_ylim(0, 1)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _fmt(s: dict, pct: bool = True) -> str:
+    if s["median"] is None:
+        return "–"
+    f = (lambda v: f"{v:.0%}") if pct else (lambda v: f"{v:g}")
+    return f"{f(s['median'])} [{f(s['min'])}–{f(s['max'])}]"
+
+
+def report(study: Study, axes: tuple[Axis, ...], rows: list[dict], study_path: Path) -> str:
+    groups = by_label(rows)
+    out = [
+        f"# Study: {study.name}",
+        "",
+        study.description,
+        "",
+        f"Study file `{study_path}`, base scenario `{study.scenario}`; seeds {sorted({r['seed'] for r in rows})}; "
+        f"{rows[0]['train_episodes']} training episodes and a greedy evaluation of the frozen table per run. "
+        f"Values are medians over seeds with [min–max]. Episodes to {study.target:.0%}: first episode where the "
+        f"success rate over the last {study.window} training episodes reaches it (– if never; n = seeds that did).",
+        "",
+        "| cell | runner | greedy success | greedy collision | episodes to target (n) | wall s | staleness p50/p95 | updates lost |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for label, g in groups.items():
+        ep = metrics.spread(r["episodes_to_target"] for r in g)
+        stale = f"{metrics.spread(r['staleness_p50'] for r in g)['median']}/{metrics.spread(r['staleness_p95'] for r in g)['median']}"
+        out.append(
+            f"| {label} | {g[0]['runner']} | {_fmt(metrics.spread(r['greedy_success'] for r in g))} | "
+            f"{_fmt(metrics.spread(r['greedy_collision'] for r in g))} | {_fmt(ep, pct=False)} ({ep['n']}/{len(g)}) | "
+            f"{metrics.spread(r['wall_s'] for r in g)['median']:.1f} | {stale} | {sum(r['updates_lost'] for r in g)} |"
+        )
+    out += speedups(axes, rows)
+    out += ["", "![learning curves](curves.png)", "", "![greedy evaluation](greedy.png)", ""]
+    return "\n".join(out)
+
+
+def speedups(axes: tuple[Axis, ...], rows: list[dict]) -> list[str]:
+    """Episodes-to-target of independent tables over that of the shared one, per other setting."""
+    if not any(a.field == "learning.sharing" for a in axes):
+        return []
+    lines = [
+        "",
+        "## Speed-up of sharing",
+        "",
+        "| setting | independent / shared (median episodes to target) |",
+        "|---|---|",
+    ]
+    others = [a.field for a in axes if a.field != "learning.sharing"]
+    keyed: dict[tuple, dict[str, list]] = {}
+    for r in rows:
+        key = tuple((f, r.get(f)) for f in others)
+        keyed.setdefault(key, {}).setdefault(r["learning.sharing"], []).append(
+            r["episodes_to_target"]
+        )
+    for key, got in keyed.items():
+        shared = metrics.spread(got.get("shared", []))["median"]
+        indep = metrics.spread(got.get("independent", []))["median"]
+        ratio = (
+            f"{indep / shared:.2f}" if shared and indep else "– (a side never reached the target)"
+        )
+        lines.append(f"| {', '.join(f'{k}={v}' for k, v in key) or 'all'} | {ratio} |")
+    return lines
+
+
+def main(ns: argparse.Namespace) -> int:
+    study_path: Path = ns.study
+    study, axes = load_study(study_path)
+    base = (study_path.parent / study.scenario).resolve()
+    todo = cells(study, axes, base, ns.quick, str(study_path))
+    stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+    run_dir = (
+        ns.run_dir or Path("runs") / f"study-{study.name}{'-quick' if ns.quick else ''}-{stamp}"
+    )
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_json(
+        run_dir / "study.json",
+        {"study": asdict(study), "axes": [asdict(a) for a in axes], "quick": ns.quick},
+    )
+    write_json(run_dir / "cells.json", {"cells": [asdict(c) for c in todo]})
+    print(
+        f"study {study.name}: {len(todo)} runs ({len(todo) // max(1, len(study.quick.seeds if ns.quick else study.seeds))} cells) on {ns.jobs} jobs -> {run_dir}",
+        file=sys.stderr,
+    )
+    rows = []
+    started = time.perf_counter()
+    with ProcessPoolExecutor(max_workers=ns.jobs, mp_context=get_context("spawn")) as pool:
+        for row in pool.map(run_cell, todo):
+            rows.append(row)
+            print(
+                f"  [{len(rows)}/{len(todo)}] {row['label']} seed {row['seed']}: greedy success {row['greedy_success']:.0%}, collision {row['greedy_collision']:.0%} ({row['wall_s']:.0f} s)",
+                file=sys.stderr,
+            )
+    write_outputs(study, axes, rows, run_dir, study_path)
+    print(
+        f"done in {time.perf_counter() - started:.0f} s: {run_dir / 'report.md'}", file=sys.stderr
+    )
+    return 0

@@ -1,0 +1,95 @@
+"""Study metrics against hand-computed logs, and a tiny sweep end to end with both runners."""
+
+import csv
+import json
+import subprocess
+import sys
+
+import pytest
+
+from deploy import metrics
+from tests.conftest import ROOT, SCENARIOS
+
+
+def test_episode_rates_and_windows_from_a_scripted_log():
+    log = [
+        (0, "reached"),
+        (0, "collision"),
+        (1, "reached"),
+        (1, "reached"),
+        (2, "timeout"),
+        (2, "reached"),
+    ]
+    rates = metrics.episode_rates(log)
+    assert [r["reached"] for r in rates] == [0.5, 1.0, 0.5]
+    assert [r["collision"] for r in rates] == [0.5, 0.0, 0.0]
+    assert [r["timeout"] for r in rates] == [0.0, 0.0, 0.5]
+    assert metrics.moving_mean([0, 1, 1, 0, 1], 2) == [0, 0.5, 1, 0.5, 0.5]
+    assert metrics.episodes_to([0, 1, 1, 1, 1], 0.9, 3) == 4  # the first full window at 1.0
+    assert metrics.episodes_to([1, 1, 0, 1], 0.9, 2) == 2
+    assert metrics.episodes_to([0.5] * 10, 0.9, 3) is None
+
+
+def test_spread_and_histogram_quantiles():
+    assert metrics.spread([3, None, 1, 2]) == {"median": 2, "min": 1, "max": 3, "n": 3}
+    assert metrics.spread([None]) == {"median": None, "min": None, "max": None, "n": 0}
+    hist = {0: 5, 1: 3, 4: 2}
+    assert metrics.histogram_quantile(hist, 0.5) == 0
+    assert metrics.histogram_quantile(hist, 0.8) == 1
+    assert metrics.histogram_quantile(hist, 0.95) == 4
+    assert metrics.histogram_quantile({}, 0.5) is None
+
+
+STUDY = """
+name = "tiny"
+scenario = "{scenario}"
+seeds = [5]
+episodes = 4
+eval_episodes = 2
+window = 2
+runner = "{runner}"
+
+[[axes]]
+field = "learning.sharing"
+values = ["shared", "independent"]
+"""
+
+
+def run_study(tmp_path, runner):
+    path = tmp_path / f"{runner}.toml"
+    path.write_text(STUDY.format(scenario=SCENARIOS / "crossing3.toml", runner=runner))
+    out = tmp_path / runner
+    done = subprocess.run(
+        [sys.executable, "-m", "swarm", "study", str(path), "--run-dir", str(out)],
+        cwd=ROOT, capture_output=True, text=True, timeout=300, start_new_session=True,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    with (out / "results.csv").open() as f:
+        return out, list(csv.DictReader(f))
+
+
+@pytest.mark.integration
+def test_a_tiny_study_runs_end_to_end_and_both_runners_agree(procs, tmp_path):
+    out, rows = run_study(tmp_path, "inprocess")
+    assert [r["learning.sharing"] for r in rows] == ["shared", "independent"]
+    assert all(r["runner"] == "inprocess" and r["train_episodes"] == "4" for r in rows)
+    assert all(r["updates_lost"] == "0" for r in rows)
+    for name in ("curves.png", "greedy.png", "report.md", "curves.csv", "cells.json", "study.json"):
+        assert (out / name).stat().st_size > 0
+    report = (out / "report.md").read_text()
+    assert "| sharing=shared | inprocess |" in report and "Speed-up of sharing" in report
+    assert (out / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    cells = json.loads((out / "cells.json").read_text())["cells"]
+    assert cells[1]["scenario"]["learning"]["sharing"] == "independent" and cells[0]["seed"] == 5
+
+    _, swarm_rows = run_study(tmp_path, "swarm")
+    same = (
+        "greedy_success",
+        "greedy_collision",
+        "greedy_timeout",
+        "updates_sent",
+        "updates_applied",
+    )
+    for a, b in zip(rows, swarm_rows, strict=True):
+        assert b["runner"] == "swarm"
+        assert {k: a[k] for k in same} == {k: b[k] for k in same}
