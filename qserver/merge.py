@@ -51,8 +51,10 @@ class RobotCounters:
 class QService:
     """The score base: one Q-table shared by all robots, or one per robot (`independent`).
 
-    Applies the Q-learning update itself, batch by batch, in the order it is given them.
-    Values are in reward units; versions count applied batches per table.
+    Merges batch by batch, in the order it is given them, by `learning.merge`: the Q-learning
+    update of each transition (`q_learning`), the robots' own TD deltas (`td_delta`), or into
+    each robot's own table, averaged into the shared one every `average_ticks` (`average`).
+    Values are in reward units; versions count applied batches (averagings, for `average`).
     """
 
     def __init__(self, scenario: Scenario) -> None:
@@ -60,9 +62,13 @@ class QService:
         self.n_states = make_encoder(scenario).n_states
         self.independent = scenario.learning.sharing == "independent"
         lrn = scenario.learning
+        self.merge = lrn.merge
         self.alpha, self.gamma = lrn.alpha, lrn.gamma
         self.reward_bounds = lrn.reward_bounds
-        ids = range(scenario.n_robots) if self.independent else [SHARED_TABLE]
+        robots = list(range(scenario.n_robots))
+        self.published = robots if self.independent else [SHARED_TABLE]
+        """The tables robots follow (deltas, queries); `average` also keeps one per robot."""
+        ids = self.published + (robots if self.merge == "average" else [])
         self.tables = {t: np.zeros((self.n_states, N_ACTIONS)) for t in ids}
         self.versions = dict.fromkeys(ids, 0)
         self.seqs: dict[int, SeqTracker] = {}
@@ -89,7 +95,8 @@ class QService:
             self.seqs[r].above.add(seq)
 
     def table_of(self, robot: int) -> int:
-        return robot if self.independent else SHARED_TABLE
+        """The table a robot's batches go into."""
+        return robot if self.independent or self.merge == "average" else SHARED_TABLE
 
     def check(self, upd: Update) -> str | None:
         """Why this batch is refused as a whole, or None."""
@@ -101,6 +108,14 @@ class QService:
             why = check_transition(t, self.n_states, self.reward_bounds)
             if why:
                 return why
+        if self.merge == "td_delta":
+            if len(upd.deltas) != len(upd.transitions):
+                return f"{len(upd.deltas)} TD deltas for {len(upd.transitions)} transitions"
+            bound = self.alpha * (self.reward_bounds[1] - self.reward_bounds[0]) / (1 - self.gamma)
+            if any(abs(d) > bound for d in upd.deltas):
+                return f"a TD delta beyond the largest possible, {bound:g}"
+        elif upd.deltas:
+            return f"TD deltas with merge = {self.merge!r}"
         return None
 
     def apply(self, upd: Update) -> str | None:
@@ -124,22 +139,45 @@ class QService:
         tracker.add(upd.seq)
         tid = self.table_of(upd.robot)
         table, changed = self.tables[tid], self._changed[tid]
-        for t in upd.transitions:
-            q_update(table, t, self.alpha, self.gamma)
+        for i, t in enumerate(upd.transitions):
+            if self.merge == "td_delta":
+                table[t[0], t[1]] += upd.deltas[i]
+            else:
+                q_update(table, t, self.alpha, self.gamma)
             changed.add((t[0], t[1]))
-        self.versions[tid] += 1
         c.updates_applied += n
-        c.staleness[max(0, self.versions[tid] - 1 - upd.version)] += n
+        if self.merge == "average":  # staleness in averagings the robot had not seen
+            c.staleness[max(0, self.versions[SHARED_TABLE] - upd.version)] += n
+        else:
+            self.versions[tid] += 1
+            c.staleness[max(0, self.versions[tid] - 1 - upd.version)] += n
         return None
+
+    def average(self) -> None:
+        """Federated step: the shared table becomes the mean of the robots' tables, and so do they."""
+        robots = [t for t in self.tables if t != SHARED_TABLE]
+        mean = np.mean([self.tables[r] for r in robots], axis=0)
+        for t in self.tables:
+            self.tables[t][:] = mean
+        self.versions[SHARED_TABLE] += 1
+        # Every entry: robots' replicas drifted apart from the mean everywhere they learnt.
+        self._changed[SHARED_TABLE] = {
+            (s, a) for s in range(self.n_states) for a in range(N_ACTIONS)
+        }
+
+    def due_average(self, tick: int) -> bool:
+        """Lockstep: average after merging tick `tick` every `average_ticks` ticks."""
+        return self.merge == "average" and (tick + 1) % self.scenario.learning.average_ticks == 0
 
     def acks(self, robots: Iterable[int] | None = None) -> tuple[tuple[int, int], ...]:
         ids = sorted(self.seqs) if robots is None else sorted(r for r in robots if r in self.seqs)
         return tuple((r, self.seqs[r].watermark) for r in ids)
 
     def take_deltas(self) -> list[Delta]:
-        """The changes since the last call, one delta per table (empty ones too, in lockstep)."""
+        """The changes since the last call, one delta per followed table (empty ones too)."""
         out = []
-        for tid, changed in self._changed.items():
+        for tid in self.published:
+            changed = self._changed[tid]
             table = self.tables[tid]
             entries = tuple((s, a, float(table[s, a])) for s, a in sorted(changed))
             robots = None if tid == SHARED_TABLE else [tid]
@@ -155,6 +193,9 @@ class QService:
             )
             self._published[tid] = self.versions[tid]
             changed.clear()
+        for tid, changed in self._changed.items():  # robots' own tables under `average`
+            if tid not in self.published:
+                changed.clear()
         return out
 
     def snapshot(self, tid: int) -> Table:
@@ -253,6 +294,8 @@ class LockstepMerger:
                 self.service.apply(upd)
         self.pending.pop(t, None)
         del self.expected[t], self.deadline[t]
+        if self.service.due_average(t):
+            self.service.average()
         self.service.merged_tick = t
         self.next_tick = t + 1
         return t

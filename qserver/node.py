@@ -120,6 +120,8 @@ class QNode(Node):
         next_delta = now + 1.0 / lrn.publish_hz
         next_stats = now + STATS_PERIOD_S
         next_save = now + lrn.checkpoint_s
+        average_s = lrn.average_ticks * self.scenario.clock.tick_s
+        next_average = now + average_s if self.service.merge == "average" else math.inf
         while not self.stopping:
             wake = min(next_stats, next_save, next_delta if self.merger is None else math.inf)
             if self.merger is not None and (d := self.merger.next_deadline()) is not None:
@@ -130,6 +132,9 @@ class QNode(Node):
                 while self.merger.merge_next(now) is not None:
                     self.publish_deltas()
             elif now >= next_delta:
+                if now >= next_average:
+                    self.service.average()
+                    next_average = now + average_s
                 self.publish_deltas()
                 next_delta = now + 1.0 / lrn.publish_hz
             if now >= next_stats:

@@ -28,7 +28,7 @@ from swarm.protocol import (
     Transition,
     Update,
 )
-from swarm.qlearning import N_ACTIONS, greedy, q_update
+from swarm.qlearning import N_ACTIONS, greedy, q_update, td_delta
 
 
 def wrap_angle(a: float) -> float:
@@ -76,6 +76,7 @@ class Learner:
         self.pending: list[Delta] = []
         """Deltas received and not yet applied (lockstep applies them only when they are due)."""
         self.batch: list[Transition] = []
+        self.batch_deltas: list[float] = []
         self.batch_age = 0
         self.seq = 0
         """Sequence number of the last non-empty batch sent."""
@@ -188,6 +189,10 @@ class Learner:
             self.stats.reward_sum += r
             if not lrn.frozen:
                 self.batch.append(transition)
+                if lrn.merge == "td_delta":
+                    self.batch_deltas.append(
+                        td_delta(self.replica, transition, lrn.alpha, lrn.gamma)
+                    )
                 if lrn.local_updates:
                     q_update(self.replica, transition, lrn.alpha, lrn.gamma)
         if status.finished:
@@ -211,8 +216,11 @@ class Learner:
             self.seq += 1
             seq = self.seq
             self.stats.updates_sent += len(self.batch)
-        update = Update(self.robot, seq, tick, self.version, tuple(self.batch))
+        update = Update(
+            self.robot, seq, tick, self.version, tuple(self.batch), tuple(self.batch_deltas)
+        )
         self.batch = []
+        self.batch_deltas = []
         self.batch_age = 0
         return update
 

@@ -92,6 +92,13 @@ class LearningConfig:
     """Ticks an action is held before the next decision (1: decide every tick, as the paper)."""
     frozen: bool = False
     """Greedy evaluation: epsilon 0, the replica never changes and no transition is sent."""
+    merge: Literal["q_learning", "td_delta", "average"] = "q_learning"
+    """How the Q service merges: it applies each transition's Q-learning update itself, in
+    arrival order (one table updated by all); it adds the TD deltas robots computed on their own,
+    possibly stale, replicas (Hogwild-like); or it averages the robots' own tables every
+    `average_ticks` (federated)."""
+    average_ticks: int = 100
+    """merge = "average": ticks between two averagings of the robots' tables."""
     local_updates: bool = True
     """Robots also apply their own transitions to their replica at once (the server stays authoritative)."""
     sync_delay_ticks: int = 0
@@ -511,6 +518,19 @@ def _validate(s: Scenario, source: str) -> None:
     )
     check(lrn.batch_ticks >= 1, "learning.batch_ticks", "a positive integer", lrn.batch_ticks)
     check(lrn.action_ticks >= 1, "learning.action_ticks", "a positive integer", lrn.action_ticks)
+    check(lrn.average_ticks >= 1, "learning.average_ticks", "a positive integer", lrn.average_ticks)
+    check(
+        lrn.sharing == "shared" or lrn.merge == "q_learning",
+        "learning.merge",
+        "'q_learning' with independent tables (the other merges share)",
+        lrn.merge,
+    )
+    check(
+        lrn.merge != "average" or lrn.local_updates,
+        "learning.local_updates",
+        "true with merge = 'average' (robots learn on their own tables)",
+        lrn.local_updates,
+    )
     check(lrn.max_unacked >= 1, "learning.max_unacked", "a positive integer", lrn.max_unacked)
     check(ep.max_ticks >= 1, "episode.max_ticks", "a positive integer", ep.max_ticks)
     check(ep.start_jitter >= 0, "episode.start_jitter", "a non-negative number", ep.start_jitter)

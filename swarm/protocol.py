@@ -149,6 +149,8 @@ class Update:
     tick: int
     version: int
     transitions: tuple[Transition, ...]
+    deltas: tuple[float, ...] = ()
+    """merge = "td_delta": alpha * TD error of each transition on the robot's replica; else empty."""
 
 
 @dataclass(frozen=True, slots=True)

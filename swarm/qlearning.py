@@ -9,14 +9,17 @@ from swarm.protocol import Transition
 N_ACTIONS = 4
 
 
-def q_update(table: np.ndarray, t: Transition, alpha: float, gamma: float) -> float:
-    """Apply one transition in place: Q(s,a) += alpha * (r + gamma * max Q(s',.) - Q(s,a)).
-
-    A terminal transition does not bootstrap. Returns the new Q(s, a).
-    """
+def td_delta(table: np.ndarray, t: Transition, alpha: float, gamma: float) -> float:
+    """alpha * (r + gamma * max Q(s',.) - Q(s,a)); a terminal transition does not bootstrap."""
     s, a, r, s2, terminal = t
     target = r if terminal else r + gamma * float(table[s2].max())
-    value = float(table[s, a]) + alpha * (target - float(table[s, a]))
+    return alpha * (target - float(table[s, a]))
+
+
+def q_update(table: np.ndarray, t: Transition, alpha: float, gamma: float) -> float:
+    """Apply one transition in place: Q(s,a) += td_delta. Returns the new Q(s, a)."""
+    s, a = t[0], t[1]
+    value = float(table[s, a]) + td_delta(table, t, alpha, gamma)
     table[s, a] = value
     return value
 

@@ -14,8 +14,14 @@ from tests.conftest import SCENARIOS, free_endpoint, read_json
 @pytest.mark.integration
 @pytest.mark.parametrize(
     "extra",
-    ["", "sync_delay_ticks = 2", 'encoder = "motion_goal"\naction_ticks = 3'],
-    ids=["reference", "delay2", "motion-encoder"],
+    [
+        "",
+        "sync_delay_ticks = 2",
+        'encoder = "motion_goal"\naction_ticks = 3',
+        'merge = "td_delta"\nsync_delay_ticks = 1',
+        'merge = "average"\naverage_ticks = 40',
+    ],
+    ids=["reference", "delay2", "motion-encoder", "td-delta", "average"],
 )
 def test_in_process_run_equals_the_multi_process_swarm(procs, tmp_path, extra):
     path = SCENARIOS / "crossing3.toml"
@@ -30,7 +36,10 @@ def test_in_process_run_equals_the_multi_process_swarm(procs, tmp_path, extra):
     run = run_lockstep(load_scenario(path).replace(seed=3), ticks=500)
 
     with np.load(tmp_path / "run" / "qtable.npz") as z:
-        assert np.array_equal(z["values"][0], run.service.tables[-1])
+        saved = dict(zip(z["ids"].tolist(), z["values"], strict=True))
+    assert set(saved) == set(run.service.tables)
+    for tid, values in run.service.tables.items():
+        assert np.array_equal(saved[tid], values)
     with (tmp_path / "run" / "episodes.csv").open() as f:
         rows = list(csv.DictReader(f))
     expected = [{k: str(v) for k, v in dataclasses.asdict(r).items()} for r in run.records]

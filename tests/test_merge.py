@@ -5,7 +5,7 @@ import pytest
 
 from qserver import store
 from qserver.merge import LockstepMerger, QService, SeqTracker
-from swarm.config import scenario_from_dict
+from swarm.config import ConfigError, scenario_from_dict
 from swarm.protocol import SHARED_TABLE, Update
 
 ROBOTS = [{"start": [1, 1], "goal": [3, 3]}, {"start": [3, 1], "goal": [1, 3]}]
@@ -142,3 +142,91 @@ def test_forged_tick_announcements_are_refused():
     assert "outside [0, 2)" in m.check_tick(1, [0, 5], n_robots=2)
     assert "not within 1000 ticks" in m.check_tick(10**9, [0], n_robots=2)
     assert "not within" in m.check_tick(-3, [0], n_robots=2)
+
+
+def service_with(**learning):
+    s = scenario_from_dict({"name": "t", "robots": ROBOTS, "learning": learning}, source="test")
+    return QService(s)
+
+
+def test_td_delta_merge_adds_what_robots_computed_on_their_replicas():
+    q = service_with(merge="td_delta")
+    q.tables[SHARED_TABLE][0, 1] = 1.0
+    # robot 0 computed its delta on a stale replica; the server adds it as it is (Hogwild-like)
+    assert q.apply(Update(0, 1, 0, 0, ((0, 1, -0.1, 2, False),), (0.3,))) is None
+    assert q.tables[SHARED_TABLE][0, 1] == pytest.approx(1.3)
+    assert "1 TD deltas for 2" in q.apply(Update(1, 1, 0, 0, ((0, 1, 0.0, 2, False),) * 2, (0.1,)))
+    assert "beyond the largest possible" in q.apply(
+        Update(1, 1, 0, 0, ((0, 1, 0.0, 2, False),), (99.0,))
+    )
+    assert "TD deltas with merge = 'q_learning'" in service().apply(
+        Update(0, 1, 0, 0, ((0, 1, 0.0, 2, False),), (0.1,))
+    )
+
+
+def test_learner_sends_the_td_delta_of_its_replica():
+    from robots.learner import Learner
+    from swarm.protocol import Obs, Status
+
+    s = scenario_from_dict(
+        {"name": "t", "robots": ROBOTS, "learning": {"merge": "td_delta"}}, source="test"
+    )
+    lrn = Learner(s, 0, np.random.default_rng(0))
+    o = Obs(0, 0, 0, 1.0, 1.0, 0.0, 0.5, 3.0, 3.0, (0,) * 5, (0.5,) * 5, ())
+    cmd, _ = lrn.step(o, {})
+    lrn.replica[0, cmd.action] = 0.5
+    lrn.step(
+        Obs(1, 0, int(Status.COLLISION), 1.0, 1.0, 0.0, 0.5, 3.0, 3.0, (0,) * 5, (0.5,) * 5, ()), {}
+    )
+    upd = lrn.outgoing(1, lockstep=True)
+    assert upd.deltas == (pytest.approx(0.4 * (-5.0 - 0.5)),)  # terminal: no bootstrap
+
+
+def test_average_merge_learns_apart_then_averages_into_the_shared_table():
+    q = service_with(merge="average", average_ticks=2)
+    q.apply(Update(0, 1, 0, 0, ((0, 0, 2.0, 1, True),)))  # robot 0's own table: 0.8
+    q.apply(Update(1, 1, 0, 0, ((1, 1, -5.0, 1, True),)))  # robot 1's own table: -2
+    assert q.tables[SHARED_TABLE][0, 0] == 0.0 and q.tables[0][0, 0] == pytest.approx(0.8)
+    (d,) = q.take_deltas()
+    assert d.table == SHARED_TABLE and d.entries == () and d.acks == ((0, 1), (1, 1))
+    assert not q.due_average(0) and q.due_average(1)
+    q.average()
+    for t in (SHARED_TABLE, 0, 1):
+        assert q.tables[t][0, 0] == pytest.approx(0.4) and q.tables[t][1, 1] == pytest.approx(-1.0)
+    (d,) = q.take_deltas()
+    assert len(d.entries) == q.n_states * 4 and d.version == 1
+    q.apply(Update(0, 2, 0, 0, ((0, 0, 0.0, 0, True),)))  # acted on version 0: one averaging missed
+    assert dict(q.robots[0].staleness) == {0: 1, 1: 1}
+
+
+def test_lockstep_merger_averages_on_schedule():
+    q = service_with(merge="average", average_ticks=2)
+    m = LockstepMerger(q, timeout_s=1.0)
+    for t in range(4):
+        m.on_tick(t, [0], now=0.0)
+        m.on_update(Update(0, t + 1, t, 0, ((0, 0, 2.0, 1, True),)))
+        assert m.merge_next(0.0) == t
+    assert q.versions[SHARED_TABLE] == 2  # after ticks 1 and 3
+
+
+def test_average_and_td_delta_need_sharing_and_local_updates():
+    with pytest.raises(
+        ConfigError, match=r"learning\.merge: expected .q_learning. with independent"
+    ):
+        scenario_from_dict(
+            {
+                "name": "t",
+                "robots": ROBOTS,
+                "learning": {"merge": "average", "sharing": "independent"},
+            },
+            source="t",
+        )
+    with pytest.raises(ConfigError, match=r"learning\.local_updates: expected true"):
+        scenario_from_dict(
+            {
+                "name": "t",
+                "robots": ROBOTS,
+                "learning": {"merge": "average", "local_updates": False},
+            },
+            source="t",
+        )

@@ -80,12 +80,12 @@ def test_integers_are_accepted_for_floats():
         (msgpack.packb([SCHEMA_VERSION, int(Kind.CMD), 2, 3, 1, 0.0, math.inf]), Cmd, "finite"),
         (msgpack.packb([SCHEMA_VERSION, int(Kind.CMD), 2, 3, True, 0.0, 0.0]), Cmd, "Cmd.action"),
         (
-            msgpack.packb([SCHEMA_VERSION, int(Kind.UPDATE), 1, 1, 1, 1, [[1, 2, 0.1, 3]]]),
+            msgpack.packb([SCHEMA_VERSION, int(Kind.UPDATE), 1, 1, 1, 1, [[1, 2, 0.1, 3]], []]),
             Update,
             "array of 5",
         ),
         (
-            msgpack.packb([SCHEMA_VERSION, int(Kind.UPDATE), 1, 1, 1, 1, [[1, 2, 0.1, 3, 1]]]),
+            msgpack.packb([SCHEMA_VERSION, int(Kind.UPDATE), 1, 1, 1, 1, [[1, 2, 0.1, 3, 1]], []]),
             Update,
             "true/false",
         ),
