@@ -416,11 +416,13 @@ def write_summary(
 def report(summary: dict, failed: list[str], run_dir: Path) -> None:
     w, q, robots = summary["world"], summary["qserver"], summary["robots"].values()
     sent = sum(r.get("updates_sent", 0) for r in robots)
+    dropped = sum(r.get("updates_dropped", 0) for r in robots)
     reached = sum(r.get("reached", 0) for r in robots)
     coll = sum(r.get("collisions", 0) for r in robots)
     console.print(
         f"ticks {w.get('ticks')}, episodes {w.get('episodes')}, late commands {w.get('late_commands')}; "
         f"robots reached {reached}, collided {coll}; updates sent {sent}, applied {q.get('updates_applied')}, "
+        f"dropped by injected loss {dropped}, "
         f"Q version {q.get('version')}"
     )
     if failed:

@@ -221,7 +221,8 @@ def _run_inprocess(cell: Cell, scenario: Scenario) -> tuple[list, list, dict]:
         for k, v in c.staleness.items():
             staleness[k] = staleness.get(k, 0) + v
     sent = sum(learner.stats.updates_sent for learner in run.learners)
-    counters = _counters(sent, run.service.totals()["updates_applied"], staleness)
+    dropped = sum(learner.stats.updates_dropped for learner in run.learners)
+    counters = _counters(sent, run.service.totals()["updates_applied"], dropped, staleness)
     return (
         [(r.episode, r.outcome) for r in run.records],
         [(r.episode, r.outcome) for r in ev.records],
@@ -263,18 +264,24 @@ def _run_swarm(cell: Cell, scenario: Scenario) -> tuple[list, list, dict]:
                 runs.append([(int(r["episode"]), r["outcome"]) for r in csv.DictReader(f)])
         summary = json.loads((Path(tmp) / "up" / "summary.json").read_text())
     sent = sum(r.get("updates_sent", 0) for r in summary["robots"].values())
+    dropped = sum(r.get("updates_dropped", 0) for r in summary["robots"].values())
     staleness: dict[int, int] = {}
     for r in summary["qserver"].get("per_robot", {}).values():
         for k, v in r["staleness"].items():
             staleness[int(k)] = staleness.get(int(k), 0) + v
-    return runs[0], runs[1], _counters(sent, summary["qserver"]["updates_applied"], staleness)
+    return (
+        runs[0],
+        runs[1],
+        _counters(sent, summary["qserver"]["updates_applied"], dropped, staleness),
+    )
 
 
-def _counters(sent: int, applied: int, staleness: dict[int, int]) -> dict:
+def _counters(sent: int, applied: int, dropped: int, staleness: dict[int, int]) -> dict:
     return {
         "updates_sent": sent,
         "updates_applied": applied,
-        "updates_lost": sent - applied,
+        "updates_dropped": dropped,
+        "updates_lost": sent - applied - dropped,
         "staleness_p50": metrics.histogram_quantile(staleness, 0.5),
         "staleness_p95": metrics.histogram_quantile(staleness, 0.95),
     }
@@ -405,7 +412,7 @@ def report(study: Study, axes: tuple[Axis, ...], rows: list[dict], study_path: P
         f"Values are medians over seeds with [min–max]. Episodes to {study.target:.0%}: first episode where the "
         f"success rate over the last {study.window} training episodes reaches it (– if never; n = seeds that did).",
         "",
-        "| cell | runner | greedy success | greedy collision | episodes to target (n) | wall s | staleness p50/p95 | updates lost |",
+        "| cell | runner | greedy success | greedy collision | episodes to target (n) | wall s | staleness p50/p95 | updates dropped (injected) / lost |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for label, g in groups.items():
@@ -414,7 +421,7 @@ def report(study: Study, axes: tuple[Axis, ...], rows: list[dict], study_path: P
         out.append(
             f"| {label} | {g[0]['runner']} | {_fmt(metrics.spread(r['greedy_success'] for r in g))} | "
             f"{_fmt(metrics.spread(r['greedy_collision'] for r in g))} | {_fmt(ep, pct=False)} ({ep['n']}/{len(g)}) | "
-            f"{metrics.spread(r['wall_s'] for r in g)['median']:.1f} | {stale} | {sum(r['updates_lost'] for r in g)} |"
+            f"{metrics.spread(r['wall_s'] for r in g)['median']:.1f} | {stale} | {sum(r['updates_dropped'] for r in g)} / {sum(r['updates_lost'] for r in g)} |"
         )
     out += speedups(axes, rows)
     out += ["", "![learning curves](curves.png)", "", "![greedy evaluation](greedy.png)", ""]

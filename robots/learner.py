@@ -46,6 +46,8 @@ class RobotStats:
     collisions: int = 0
     timeouts: int = 0
     updates_sent: int = 0
+    updates_dropped: int = 0
+    """Transitions of batches lost on the way by `learning.update_loss` (never resent)."""
     reward_sum: float = 0.0
     explored: int = 0
     deltas_applied: int = 0
@@ -63,10 +65,18 @@ class Learner:
     (timeout) by the world; terminal transitions do not bootstrap, truncated ones do.
     """
 
-    def __init__(self, scenario: Scenario, robot: int, rng: np.random.Generator) -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        robot: int,
+        rng: np.random.Generator,
+        loss_rng: np.random.Generator | None = None,
+    ) -> None:
         self.scenario = scenario
         self.robot = robot
         self.rng = rng
+        self.loss_rng = loss_rng or np.random.default_rng([scenario.seed, 3, robot])
+        """Draws the emulated update loss, apart from `rng` so exploration does not change."""
         self.encoder: Encoder = make_encoder(scenario)
         self.replica = np.zeros((self.encoder.n_states, N_ACTIONS))
         self.version = 0
@@ -213,9 +223,16 @@ class Learner:
             return None
         seq = 0
         if self.batch:
+            self.stats.updates_sent += len(self.batch)
+            if (
+                self.scenario.learning.update_loss
+                and self.loss_rng.random() < self.scenario.learning.update_loss
+            ):
+                self.stats.updates_dropped += len(self.batch)
+                self.batch, self.batch_deltas, self.batch_age = [], [], 0
+                return Update(self.robot, 0, tick, self.version, ()) if lockstep else None
             self.seq += 1
             seq = self.seq
-            self.stats.updates_sent += len(self.batch)
         update = Update(
             self.robot, seq, tick, self.version, tuple(self.batch), tuple(self.batch_deltas)
         )

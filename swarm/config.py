@@ -99,6 +99,9 @@ class LearningConfig:
     `average_ticks` (federated)."""
     average_ticks: int = 100
     """merge = "average": ticks between two averagings of the robots' tables."""
+    update_loss: float = 0.0
+    """Probability that an update batch is lost on its way to the Q service (emulated by the
+    robot from a seeded stream of its own, and counted; in lockstep the tick still closes)."""
     local_updates: bool = True
     """Robots also apply their own transitions to their replica at once (the server stays authoritative)."""
     sync_delay_ticks: int = 0
@@ -518,6 +521,12 @@ def _validate(s: Scenario, source: str) -> None:
     )
     check(lrn.batch_ticks >= 1, "learning.batch_ticks", "a positive integer", lrn.batch_ticks)
     check(lrn.action_ticks >= 1, "learning.action_ticks", "a positive integer", lrn.action_ticks)
+    check(
+        0 <= lrn.update_loss <= 1,
+        "learning.update_loss",
+        "a probability in [0, 1]",
+        lrn.update_loss,
+    )
     check(lrn.average_ticks >= 1, "learning.average_ticks", "a positive integer", lrn.average_ticks)
     check(
         lrn.sharing == "shared" or lrn.merge == "q_learning",

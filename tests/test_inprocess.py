@@ -20,8 +20,9 @@ from tests.conftest import SCENARIOS, free_endpoint, read_json
         'encoder = "motion_goal"\naction_ticks = 3',
         'merge = "td_delta"\nsync_delay_ticks = 1',
         'merge = "average"\naverage_ticks = 40',
+        "update_loss = 0.3",
     ],
-    ids=["reference", "delay2", "motion-encoder", "td-delta", "average"],
+    ids=["reference", "delay2", "motion-encoder", "td-delta", "average", "loss"],
 )
 def test_in_process_run_equals_the_multi_process_swarm(procs, tmp_path, extra):
     path = SCENARIOS / "crossing3.toml"
