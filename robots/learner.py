@@ -54,7 +54,22 @@ class RobotStats:
     table_pulls: int = 0
     stale_acts: int = 0
     rejected: int = 0
-    outcomes: list[str] = field(default_factory=list)
+    episodes_log: list[RobotEpisode] = field(default_factory=list)
+    """One entry per finished episode (not written to the counters file)."""
+
+
+@dataclass
+class RobotEpisode:
+    """What a robot saw of one of its episodes."""
+
+    episode: int
+    outcome: str
+    ticks: int
+    reward: float
+    table_version: int
+    """Version of its replica when the episode ended."""
+    decisions: int
+    explored: int
 
 
 class Learner:
@@ -91,6 +106,7 @@ class Learner:
         self.seq = 0
         """Sequence number of the last non-empty batch sent."""
         self.stats = RobotStats()
+        self._episode = RobotEpisode(-1, "", 0, 0.0, 0, 0, 0)
         self._prev: tuple[int, int, int, float, int] | None = None
         """The decision in force: episode, state, action, distance at decision, ticks held."""
 
@@ -183,7 +199,9 @@ class Learner:
         prev = self._prev if self._prev is not None and self._prev[0] == obs.episode else None
         if prev is None:
             self.stats.episodes += 1
+            self._episode = RobotEpisode(obs.episode, "", 0, 0.0, self.version, 0, 0)
         self.stats.ticks += 1
+        self._episode.ticks += 1
         if prev is not None and not status.finished and prev[4] < lrn.action_ticks:
             self._prev = (*prev[:4], prev[4] + 1)
             speed, turn = self.motion(obs, Action(prev[2]))
@@ -197,6 +215,7 @@ class Learner:
             terminal = status in (Status.REACHED, Status.COLLISION)
             transition = (s0, a0, r, state, terminal)
             self.stats.reward_sum += r
+            self._episode.reward += r
             if not lrn.frozen:
                 self.batch.append(transition)
                 if lrn.merge == "td_delta":
@@ -208,6 +227,8 @@ class Learner:
         if status.finished:
             self._count_outcome(status)
             self._prev = None
+            self._episode.table_version = self.version
+            self.stats.episodes_log.append(self._episode)
             return Cmd(self.robot, obs.tick, NO_ACTION, 0.0, 0.0), transition
         action = self.choose(state)
         self._prev = (obs.episode, state, action, distance, 1)
@@ -242,12 +263,11 @@ class Learner:
         return update
 
     def _count_outcome(self, status: Status) -> None:
-        name = {
+        self._episode.outcome = {
             Status.REACHED: "reached",
             Status.COLLISION: "collision",
             Status.TIMEOUT: "timeout",
         }.get(status, "failed")
-        self.stats.outcomes.append(name)
         if status is Status.REACHED:
             self.stats.reached += 1
         elif status is Status.COLLISION:
@@ -260,8 +280,10 @@ class Learner:
         lrn = self.scenario.learning
         explore = self.rng.random() < lrn.epsilon and not lrn.frozen
         random_action = int(self.rng.integers(N_ACTIONS))
+        self._episode.decisions += 1
         if explore:
             self.stats.explored += 1
+            self._episode.explored += 1
             return random_action
         return greedy(self.replica[state])
 

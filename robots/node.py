@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import logging
 import math
@@ -13,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from robots.learner import Learner
+from robots.learner import Learner, RobotEpisode
 from swarm.config import Scenario
 from swarm.protocol import (
     SHARED_TABLE,
@@ -306,7 +307,7 @@ class RobotNode(Node):
 
     def summary(self) -> dict:
         s = dataclasses.asdict(self.learner.stats)
-        s.pop("outcomes")
+        s.pop("episodes_log")
         return {
             "pid": os.getpid(),
             "cpu_s": round(time.process_time(), 3),
@@ -318,6 +319,13 @@ class RobotNode(Node):
             "resends": self.resends,
             "table_version": self.learner.version,
         }
+
+
+def write_episodes(path: Path, episodes: list[RobotEpisode]) -> None:
+    with path.open("w", newline="", encoding="utf-8") as f:
+        w = csv.DictWriter(f, fieldnames=[fd.name for fd in dataclasses.fields(RobotEpisode)])
+        w.writeheader()
+        w.writerows(dataclasses.asdict(e) for e in episodes)
 
 
 def main(robot: int, z: ZenohArgs, swarm: str, run_dir: Path | None, wait_s: float) -> int:
@@ -338,4 +346,7 @@ def main(robot: int, z: ZenohArgs, swarm: str, run_dir: Path | None, wait_s: flo
             node.close()
             if run_dir is not None:
                 write_json(run_dir / f"robot-{robot}.json", node.summary())
+                write_episodes(
+                    run_dir / f"robot-{robot}-episodes.csv", node.learner.stats.episodes_log
+                )
     return 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import time
 
 import numpy as np
@@ -74,6 +75,23 @@ def test_swarm_up_runs_a_learning_swarm_of_separate_processes(procs, tmp_path):
     with np.load(tmp_path / "qtable.npz") as z:
         assert np.count_nonzero(z["values"]) == s["qserver"]["nonzero_entries"]
     assert (tmp_path / "episodes.csv").read_text().startswith("episode,robot,outcome")
+    with (tmp_path / "robot-0-episodes.csv").open() as f:
+        mine = list(csv.DictReader(f))
+    assert (
+        len(mine)
+        == s["robots"]["0"]["reached"]
+        + s["robots"]["0"]["collisions"]
+        + s["robots"]["0"]["timeouts"]
+    )
+    assert {
+        "episode",
+        "outcome",
+        "ticks",
+        "reward",
+        "table_version",
+        "decisions",
+        "explored",
+    } <= set(mine[0])
 
 
 def test_independent_tables_learn_apart(procs, tmp_path):
