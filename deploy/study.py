@@ -14,6 +14,7 @@ import argparse
 import csv
 import itertools
 import json
+import shutil
 import statistics
 import subprocess
 import sys
@@ -29,6 +30,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from deploy import metrics
+from qserver import store
 from swarm.config import SECTIONS, ConfigError, Scenario, build_dataclass, load_scenario
 from swarm.runtime import write_json
 
@@ -98,6 +100,8 @@ class Cell:
     target: float
     jitter: float
     runner: str
+    table: str
+    """Where the trained table is saved (a qtable.npz, for `swarm eval` elsewhere)."""
 
 
 def load_study(path: Path) -> tuple[Study, tuple[Axis, ...]]:
@@ -139,7 +143,9 @@ def scenario_for(
     return scenario.replace(seed=seed)
 
 
-def cells(study: Study, axes: tuple[Axis, ...], base: Path, quick: bool, source: str) -> list[Cell]:
+def cells(
+    study: Study, axes: tuple[Axis, ...], base: Path, quick: bool, source: str, tables: Path
+) -> list[Cell]:
     seeds = study.quick.seeds if quick else study.seeds
     episodes = study.quick.episodes if quick else study.episodes
     eval_episodes = study.quick.eval_episodes if quick else study.eval_episodes
@@ -162,6 +168,7 @@ def cells(study: Study, axes: tuple[Axis, ...], base: Path, quick: bool, source:
                     study.target,
                     study.jitter,
                     study.runner,
+                    str(tables / f"{label.replace(', ', '_').replace('=', '-')}-seed{seed}.npz"),
                 )
             )
     return out
@@ -212,6 +219,7 @@ def _run_inprocess(cell: Cell, scenario: Scenario) -> tuple[list, list, dict]:
     from deploy.inprocess import run_lockstep
 
     run = run_lockstep(scenario, episodes=cell.episodes)
+    store.save(run.service, Path(cell.table))
     tables = {t: v.copy() for t, v in run.service.tables.items()}
     ev = run_lockstep(
         eval_scenario(scenario, cell.jitter), episodes=cell.eval_episodes, tables=tables
@@ -263,6 +271,7 @@ def _run_swarm(cell: Cell, scenario: Scenario) -> tuple[list, list, dict]:
             with (run_dir / "episodes.csv").open(encoding="utf-8") as f:
                 runs.append([(int(r["episode"]), r["outcome"]) for r in csv.DictReader(f)])
         summary = json.loads((Path(tmp) / "up" / "summary.json").read_text())
+        shutil.copyfile(Path(tmp) / "up" / "qtable.npz", cell.table)
     sent = sum(r.get("updates_sent", 0) for r in summary["robots"].values())
     dropped = sum(r.get("updates_dropped", 0) for r in summary["robots"].values())
     staleness: dict[int, int] = {}
@@ -460,12 +469,12 @@ def main(ns: argparse.Namespace) -> int:
     study_path: Path = ns.study
     study, axes = load_study(study_path)
     base = (study_path.parent / study.scenario).resolve()
-    todo = cells(study, axes, base, ns.quick, str(study_path))
     stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
     run_dir = (
         ns.run_dir or Path("runs") / f"study-{study.name}{'-quick' if ns.quick else ''}-{stamp}"
     )
-    run_dir.mkdir(parents=True, exist_ok=True)
+    todo = cells(study, axes, base, ns.quick, str(study_path), run_dir / "tables")
+    (run_dir / "tables").mkdir(parents=True, exist_ok=True)
     write_json(
         run_dir / "study.json",
         {"study": asdict(study), "axes": [asdict(a) for a in axes], "quick": ns.quick},

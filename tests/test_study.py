@@ -74,6 +74,10 @@ def test_a_tiny_study_runs_end_to_end_and_both_runners_agree(procs, tmp_path):
     assert [r["learning.sharing"] for r in rows] == ["shared", "independent"]
     assert all(r["runner"] == "inprocess" and r["train_episodes"] == "4" for r in rows)
     assert all(r["updates_lost"] == "0" for r in rows)
+    assert sorted(p.name for p in (out / "tables").iterdir()) == [
+        "sharing-independent-seed5.npz",
+        "sharing-shared-seed5.npz",
+    ]
     for name in ("curves.png", "greedy.png", "report.md", "curves.csv", "cells.json", "study.json"):
         assert (out / name).stat().st_size > 0
     report = (out / "report.md").read_text()
