@@ -97,3 +97,32 @@ def test_a_tiny_study_runs_end_to_end_and_both_runners_agree(procs, tmp_path):
     for a, b in zip(rows, swarm_rows, strict=True):
         assert b["runner"] == "swarm"
         assert {k: a[k] for k in same} == {k: b[k] for k in same}
+
+
+@pytest.mark.parametrize(
+    "path", sorted((ROOT / "deploy" / "studies").glob("*.toml")), ids=lambda p: p.stem
+)
+def test_shipped_studies_load_and_expand_into_valid_cells(path, tmp_path):
+    from deploy.study import cells, load_study
+
+    study, axes = load_study(path)
+    todo = cells(study, axes, (path.parent / study.scenario).resolve(), True, str(path), tmp_path)
+    n_cells = 1
+    for a in axes:
+        n_cells *= len(a.values)
+    assert len(todo) == n_cells * len(study.quick.seeds)
+
+
+def test_study_errors_name_the_field(tmp_path):
+    from deploy.study import load_study
+    from swarm.config import ConfigError
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text(
+        'name = "x"\nscenario = "s.toml"\n[[axes]]\nfield = "nosuch.thing"\nvalues = [1]\n'
+    )
+    with pytest.raises(ConfigError, match=r"axes\[0\]\.field: expected SECTION\.FIELD or robots"):
+        load_study(bad)
+    bad.write_text('name = "x"\nscenario = "s.toml"\nepisodes = "many"\n')
+    with pytest.raises(ConfigError, match="episodes: expected an integer"):
+        load_study(bad)
