@@ -364,7 +364,7 @@ def plot_curves(rows: list[dict], window: int, path: Path) -> None:
         ax.fill_between(range(1, n + 1), lo, hi, color=line.get_color(), alpha=0.15)
     ax.set_xlabel("training episode")
     ax.set_ylabel(f"success rate (moving window of {window})")
-    ax.set_ylim(0, 1)
+    ax.set_ylim(-0.02, 1.02)  # so that curves at 0 or 1 stay visible
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
