@@ -42,7 +42,3 @@ class Rejections:
             self.log.warning(
                 "dropped a message from %s (%d so far): %s", sender, self.count[sender], reason
             )
-
-    @property
-    def total(self) -> int:
-        return sum(self.count.values())
