@@ -296,12 +296,10 @@ class RobotNode(Node):
         if self.learner.batch:
             self.send_update(self.last_tick, flush=True)
         deadline = time.monotonic() + ACK_WAIT_S
-        self.stopping = False
         while self.unacked and self.qserver_alive and time.monotonic() < deadline:
             item = self.inbox.get(deadline - time.monotonic())
-            if item is not None and item[0] not in ("obs", STOP):
+            if item is not None and item[0] not in ("obs", STOP):  # acks and liveliness only
                 self.handle(item)
-        self.stopping = True
         if self.unacked:
             log.warning("%d batches not acknowledged by the Q service at exit", len(self.unacked))
 

@@ -145,7 +145,10 @@ def test_robots_learn_without_the_q_service_and_resend_when_it_comes(procs, tmp_
     qs = read_json(tmp_path / "qserver.json")
     sent = sum(r["updates_sent"] for r in stats)
     assert sent > 0 and sum(r["resends"] for r in stats) > 0
-    assert sent == qs["updates_applied"] and qs["duplicates"] == 0
+    # exactly once: a batch sent live just before its resend is dropped as a duplicate
+    # (batches of one transition here: realtime, learning.batch_ticks = 1)
+    assert sent == qs["updates_applied"]
+    assert qs["duplicates"] <= sum(r["resends"] for r in stats)
     assert all(r["unacked"] == 0 for r in stats)
 
 
