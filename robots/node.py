@@ -43,14 +43,17 @@ class IRLinks:
 
     Broadcasts go on a key naming the sender's spatial cell (cells as wide as the link range);
     the robot listens to the cells within `margin` of its own, so every robot in range is heard.
-    A margin of 2 keeps a cell subscribed long before a neighbour's broadcast needs it.
+    A margin of 2 keeps a cell subscribed long before a neighbour's broadcast needs it. A robot
+    whose state encoder ignores its neighbours does not `listen` at all: receiving broadcasts
+    it never reads would cost every robot a message per neighbour per tick.
     """
 
-    def __init__(self, node: RobotNode, margin: int, lazy: bool) -> None:
+    def __init__(self, node: RobotNode, margin: int, lazy: bool, listen: bool) -> None:
         self.node = node
         self.range = node.scenario.robot.link_range
         self.margin = margin
         self.lazy = lazy
+        self.listen = listen
         self.cell: tuple[int, int] | None = None
         self.subs: dict[tuple[int, int], zenoh.Subscriber] = {}
         self.heard: dict[int, Motion] = {}
@@ -62,7 +65,7 @@ class IRLinks:
     def move_to(self, x: float, y: float) -> tuple[int, int]:
         """Listen to the cells around (x, y); a move re-declares only the cells it changes."""
         cell = self.cell_of(x, y)
-        if cell != self.cell:
+        if cell != self.cell and self.listen:
             cx, cy = cell
             span = range(-self.margin, self.margin + 1)
             wanted = {(cx + dx, cy + dy) for dx in span for dy in span}
@@ -71,7 +74,7 @@ class IRLinks:
             for c in sorted(wanted - set(self.subs)):
                 key = self.node.keys.motion(c, "*")
                 self.subs[c] = self.node.session.declare_subscriber(key, self.node.enqueue_ir)
-            self.cell = cell
+        self.cell = cell
         return cell
 
     def broadcast(self, motion: Motion) -> None:
@@ -126,9 +129,9 @@ class RobotNode(Node):
         )
         self.lockstep = scenario.clock.mode == "lockstep"
         self.table_id = robot if scenario.learning.sharing == "independent" else SHARED_TABLE
-        exact = self.lockstep and self.learner.encoder.uses_neighbours
-        self.exact_links = exact
-        self.links = IRLinks(self, margin=2 if exact else 1, lazy=not exact)
+        listen = self.learner.encoder.uses_neighbours
+        self.exact_links = exact = self.lockstep and listen
+        self.links = IRLinks(self, margin=2 if exact else 1, lazy=not exact, listen=listen)
         self.qserver_alive = False
         self.world_alive = False
         self.waiting: tuple[Obs, float] | None = None

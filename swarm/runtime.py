@@ -31,9 +31,12 @@ class Inbox:
     def __init__(self) -> None:
         self._q: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
 
-    def handler(self, tag: str) -> Callable[[Any], None]:
+    def handler(self, tag: str) -> zenoh.handlers.Callback:
+        """A zenoh callback that enqueues `(tag, item)` on zenoh's own thread: enqueueing is
+        all it does, so it needs no Python thread of its own (zenoh's default, `indirect`,
+        starts one per subscriber and adds a thread hop to every sample)."""
         put = self._q.put
-        return lambda item: put((tag, item))
+        return zenoh.handlers.Callback(lambda item: put((tag, item)), indirect=False)
 
     def put(self, tag: str, item: Any = None) -> None:
         self._q.put((tag, item))
@@ -100,7 +103,9 @@ class LazyPublisher:
         self._pub = session.declare_publisher(key)
         self.lazy = lazy
         self.matched = self._pub.matching_status.matching
-        self._listener = self._pub.declare_matching_listener(self._on_matching)
+        self._listener = self._pub.declare_matching_listener(
+            zenoh.handlers.Callback(self._on_matching, indirect=False)
+        )
 
     def _on_matching(self, status: zenoh.MatchingStatus) -> None:
         self.matched = status.matching
