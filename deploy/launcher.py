@@ -28,11 +28,14 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 
+import zenoh
 from rich.console import Console
 
+from deploy.injector import Injector, Scheduled, describe, load_schedule
 from swarm.cli import override, scenario_from_args, stop_condition
 from swarm.config import ConfigError, Scenario
-from swarm.protocol import Episode, Keys, ProtocolError, QStats, decode
+from swarm.faults import FaultError, Target
+from swarm.protocol import Episode, Fault, Keys, ProtocolError, QStats, Tick, decode, encode
 from swarm.runtime import Inbox, write_json
 from swarm.transport import DEFAULT_ENDPOINT, TransportError, ZenohArgs, open_session
 
@@ -60,6 +63,9 @@ class Child:
     proc: subprocess.Popen | None = None
     stopped_by_us: bool = False
     killed: bool = False
+    injected: set[int] = field(default_factory=set)
+    """Pids of this child's lives that an injected fault ended (not failures)."""
+    restarts: int = 0
 
 
 @dataclass
@@ -106,9 +112,12 @@ def commands(
     run_dir: Path,
     endpoint: str,
     qserver_args: tuple[str, ...] = (),
+    hold_ticks: list[int] | None = None,
 ) -> list[Child]:
     common = ["--swarm", ns.swarm, "--connect", endpoint, "--mode", ns.zenoh_mode]
     world = ["world", str(ns.scenario), "--run-dir", str(run_dir), *common]
+    if hold_ticks:
+        world += ["--hold-at", ",".join(map(str, hold_ticks))]
     for *_, text in ns.overrides:
         world += ["--set", text]
     for flag, value in (
@@ -138,8 +147,8 @@ class Launcher:
         self.inbox = Inbox()
         self.group: int | None = None
 
-    def start(self, child: Child) -> None:
-        out = child.log.open("wb")
+    def start(self, child: Child, append: bool = False) -> None:
+        out = child.log.open("ab" if append else "wb")
         child.proc = subprocess.Popen(
             [sys.executable, "-m", "swarm", *child.argv],
             stdin=subprocess.DEVNULL,
@@ -151,12 +160,46 @@ class Launcher:
         out.close()
         if self.group is None:
             self.group = child.proc.pid
-        threading.Thread(target=self._watch, args=(child,), daemon=True).start()
+        threading.Thread(target=self._watch, args=(child, child.proc), daemon=True).start()
 
-    def _watch(self, child: Child) -> None:
-        assert child.proc is not None
-        child.proc.wait()
-        self.inbox.put("exit", child)
+    def _watch(self, child: Child, proc: subprocess.Popen) -> None:
+        proc.wait()
+        self.inbox.put("exit", (child, proc))
+
+    def child(self, name: str) -> Child:
+        for c in self.children:
+            if c.name == name:
+                return c
+        raise FaultError(f"{name}: no such process in this swarm")
+
+    def signal_process(self, name: str, sig: signal.Signals) -> str:
+        """An injected kill, pause or resume; a kill waits until the process is gone."""
+        c = self.child(name)
+        if c.proc is None or c.proc.poll() is not None:
+            raise FaultError(f"{name} is not running")
+        if sig == signal.SIGKILL:
+            c.injected.add(c.proc.pid)
+        c.proc.send_signal(sig)
+        if sig == signal.SIGKILL:
+            c.proc.wait()
+        verb = {signal.SIGKILL: "killed", signal.SIGSTOP: "paused", signal.SIGCONT: "resumed"}
+        return f"{name} (pid {c.proc.pid}) {verb[sig]}"
+
+    def restart(self, name: str) -> str:
+        """Kill the process if it still runs, then start it again; a robot resumes its
+        counters and sequence numbers, a Q service loads its checkpoint."""
+        c = self.child(name)
+        old = c.proc
+        if old is not None and old.poll() is None:
+            c.injected.add(old.pid)
+            old.send_signal(signal.SIGCONT)  # a paused process cannot die before it runs
+            old.kill()
+            old.wait()
+        if name.startswith("robot-") and "--resume" not in c.argv:
+            c.argv = [*c.argv, "--resume"]
+        self.start(c, append=True)
+        c.restarts += 1
+        return f"{name} restarted (pid {old.pid if old else None} -> {c.proc.pid})"
 
     def stop(self, names: list[str]) -> None:
         """SIGTERM these children, then wait for them; SIGKILL any that outlives the timeout."""
@@ -168,6 +211,7 @@ class Launcher:
         for c in chosen:
             c.stopped_by_us = True
             c.proc.send_signal(signal.SIGTERM)
+            c.proc.send_signal(signal.SIGCONT)  # a paused process must run to stop
         deadline = time.monotonic() + STOP_TIMEOUT_S
         for c in chosen:
             try:
@@ -262,10 +306,12 @@ def up(ns: argparse.Namespace, qserver_args: tuple[str, ...] = (), kind: str = "
     ticks, episodes = stop_condition(ns, scenario)
     endpoint = ns.listen or DEFAULT_ENDPOINT
     check_port_free(endpoint)
+    schedule = load_schedule(ns.faults, scenario.n_robots) if ns.faults else []
     run_dir = ns.run_dir or default_run_dir(scenario, kind)
     run_dir.mkdir(parents=True, exist_ok=True)
     write_json(run_dir / "scenario.json", scenario.to_dict())
-    children = commands(ns, scenario, run_dir, endpoint, qserver_args)
+    faults = Faults(schedule, run_dir, scenario.n_robots)
+    children = commands(ns, scenario, run_dir, endpoint, qserver_args, faults.hold_ticks)
     console.print(
         f"[bold]swarm {ns.swarm!r}: {scenario.name}, {scenario.n_robots} robots, {scenario.clock.mode}[/bold] -> {run_dir}"
     )
@@ -281,7 +327,7 @@ def up(ns: argparse.Namespace, qserver_args: tuple[str, ...] = (), kind: str = "
             for c in children[1:]:
                 launcher.start(c)
             interrupted = watch(
-                launcher, session, Keys(ns.swarm), ticks, episodes, ns.quiet, failed
+                launcher, session, Keys(ns.swarm), ticks, episodes, ns.quiet, failed, faults
             )
             # Robots first, so their last updates reach the Q service and get acknowledged.
             launcher.stop(["world"])
@@ -297,7 +343,8 @@ def up(ns: argparse.Namespace, qserver_args: tuple[str, ...] = (), kind: str = "
         launcher.kill_group()
     for c in children:
         code = c.proc.returncode if c.proc is not None else None
-        if c.killed or (code not in (0, None) and c.name not in failed):
+        injected = c.proc is not None and c.proc.pid in c.injected
+        if c.killed or (code not in (0, None) and not injected and c.name not in failed):
             failed.append(c.name)
     summary = write_summary(
         run_dir, scenario, children, eval_block(run_dir, scenario) if kind == "eval" else None
@@ -308,6 +355,19 @@ def up(ns: argparse.Namespace, qserver_args: tuple[str, ...] = (), kind: str = "
     return 1 if failed else 0
 
 
+@dataclass
+class Faults:
+    """What `swarm up` knows about injection: the schedule and where faults are logged."""
+
+    schedule: list[Scheduled]
+    run_dir: Path
+    n_robots: int
+
+    @property
+    def hold_ticks(self) -> list[int]:
+        return sorted({s.at_tick for s in self.schedule if s.at_tick is not None})
+
+
 def watch(
     launcher: Launcher,
     session,
@@ -316,34 +376,62 @@ def watch(
     episodes: int,
     quiet: bool,
     failed: list[str],
+    faults: Faults,
 ) -> bool:
-    """Show progress until the world finishes; True if interrupted. Records early deaths in `failed`."""
+    """Show progress and carry out faults until the world finishes; True if interrupted.
+    Records unexpected deaths in `failed`."""
     progress = Progress()
     inbox = launcher.inbox
-    subs = [
+    injector = Injector(
+        session, keys, faults.n_robots, faults.run_dir, launcher.signal_process, launcher.restart
+    )
+
+    def on_tick(sample) -> None:
+        injector.last_tick = sample
+
+    decls = [
         session.declare_subscriber(keys.episode, inbox.handler("episode")),
         session.declare_subscriber(keys.qstats, inbox.handler("qstats")),
+        session.declare_subscriber(keys.tick, zenoh.handlers.Callback(on_tick, indirect=False)),
+        session.declare_queryable(keys.launcher, inbox.handler("inject")),
+        session.declare_queryable(keys.hold, inbox.handler("hold")),
     ]
+    timed = deque(s for s in faults.schedule if s.at_s is not None)
+    by_tick: dict[int, list[Fault]] = {}
+    for s in faults.schedule:
+        if s.at_tick is not None:
+            by_tick.setdefault(s.at_tick, []).append(s.fault)
     total = episodes or 0
     period = 0.5 if console.is_terminal else 5.0
     next_print = math.inf if quiet else time.monotonic() + period
     try:
         while True:
-            item = inbox.get(None if quiet else next_print - time.monotonic())
+            due = injector.started + timed[0].at_s if timed else math.inf
+            wake = min(next_print, due)
+            item = inbox.get(None if wake == math.inf else wake - time.monotonic())
+            while timed and time.monotonic() >= injector.started + timed[0].at_s:
+                scheduled_fault(injector, timed.popleft().fault)
             if item is not None:
                 tag, payload = item
                 if tag == "exit":
-                    if payload.name == "world":
-                        if payload.proc.returncode != 0:
+                    child, proc = payload
+                    if proc is not child.proc or proc.pid in child.injected:
+                        continue  # an earlier life, or a death we injected
+                    if child.name == "world":
+                        if proc.returncode != 0:
                             failed.append("world")
                         break
-                    if not payload.stopped_by_us:
+                    if not child.stopped_by_us:
                         console.print(
-                            f"[red]{payload.name} exited unexpectedly with code {payload.proc.returncode}; see {payload.log}[/red]"
+                            f"[red]{child.name} exited unexpectedly with code {proc.returncode}; see {child.log}[/red]"
                         )
-                        failed.append(payload.name)
-                        if payload.name in ("router", "qserver"):
+                        failed.append(child.name)
+                        if child.name in ("router", "qserver"):
                             break
+                elif tag == "inject":
+                    answer_inject(injector, payload)
+                elif tag == "hold":
+                    answer_hold(injector, payload, by_tick)
                 elif tag in ("episode", "qstats"):
                     try:
                         msg = decode(
@@ -360,11 +448,55 @@ def watch(
     except KeyboardInterrupt:
         return True
     finally:
-        for s in subs:
-            s.undeclare()
+        for d in decls:
+            d.undeclare()
+        injector.close()
         if not quiet:
             console.file.write(progress.line(total) + "\n")
     return False
+
+
+def scheduled_fault(injector: Injector, fault: Fault, tick: int | None = None) -> None:
+    try:
+        result = injector.inject(fault, "schedule", tick)
+        console.print(f"fault: {describe(fault)}: {result}", markup=False)
+    except FaultError as exc:
+        console.print(f"[red]fault {describe(fault)} failed: {exc}[/red]")
+
+
+def answer_inject(injector: Injector, query: zenoh.Query) -> None:
+    """`swarm inject`: carry out the fault in the query; the reply says what happened."""
+    try:
+        if query.payload is None:
+            raise FaultError("no fault in the query")
+        fault = decode(query.payload.to_bytes(), Fault)
+        result = injector.inject(fault, "inject")
+        console.print(f"fault: {describe(fault)}: {result}", markup=False)
+        query.reply(query.key_expr, result.encode())
+    except (ProtocolError, FaultError) as exc:
+        query.reply_err(f"refused: {exc}".encode())
+    finally:
+        query.drop()
+
+
+def answer_hold(injector: Injector, query: zenoh.Query, by_tick: dict[int, list[Fault]]) -> None:
+    """The world holds at a scheduled tick until its faults are carried out; the reply names
+    the robots killed, which the world marks failed at this very tick (lockstep replays)."""
+    try:
+        held = decode(query.payload.to_bytes(), Tick) if query.payload is not None else None
+    except ProtocolError:
+        held = None
+    killed = []
+    if held is not None:
+        for fault in by_tick.pop(held.tick, []):
+            scheduled_fault(injector, fault, held.tick)
+            target = Target.parse(fault.target)
+            if fault.action in ("kill", "restart") and target.robot is not None:
+                killed.append(target.robot)
+        query.reply(query.key_expr, encode(Tick(held.tick, held.episode, tuple(killed))))
+    else:
+        query.reply_err(b"refused: expected a Tick")
+    query.drop()
 
 
 def _read(path: Path) -> dict:
@@ -372,6 +504,19 @@ def _read(path: Path) -> dict:
         return json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return {}
+
+
+def _journal_totals(path: Path) -> dict:
+    """A robot's exact update counters from its journal (its counters file may be up to a
+    second old if the robot was killed)."""
+    try:
+        with path.open(encoding="utf-8") as f:
+            rows = list(csv.DictReader(f))
+    except OSError:
+        return {}
+    if not rows:
+        return {}
+    return {k: int(rows[-1][k]) for k in ("updates_sent", "updates_dropped")}
 
 
 def write_summary(
@@ -382,7 +527,7 @@ def write_summary(
     codes = {c.name: c.proc.returncode if c.proc else None for c in children}
     robots = {}
     for i in range(scenario.n_robots):
-        r = _read(run_dir / f"robot-{i}.json")
+        r = _read(run_dir / f"robot-{i}.json") | _journal_totals(run_dir / f"robot-{i}-updates.csv")
         robots[str(i)] = {
             "pid": pids.get(f"robot-{i}"),
             "exit_code": codes.get(f"robot-{i}"),

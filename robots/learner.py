@@ -47,7 +47,8 @@ class RobotStats:
     timeouts: int = 0
     updates_sent: int = 0
     updates_dropped: int = 0
-    """Transitions of batches lost on the way by `learning.update_loss` (never resent)."""
+    """Transitions of batches lost on the way by `learning.update_loss` or an injected link
+    fault (never resent)."""
     reward_sum: float = 0.0
     explored: int = 0
     deltas_applied: int = 0
@@ -235,9 +236,14 @@ class Learner:
         speed, turn = self.motion(obs, Action(action))
         return Cmd(self.robot, obs.tick, action, speed, turn), transition
 
-    def outgoing(self, tick: int, lockstep: bool, flush: bool = False) -> Update | None:
+    def outgoing(
+        self, tick: int, lockstep: bool, flush: bool = False, lost: bool = False
+    ) -> Update | None:
         """The batch to send now, if any: in lockstep one per tick (empty ones too, so the Q
-        service can close the tick); otherwise every `learning.batch_ticks` ticks, or on `flush`."""
+        service can close the tick); otherwise every `learning.batch_ticks` ticks, or on `flush`.
+
+        A batch lost on the way (`lost`, an injected link fault, or `learning.update_loss`) is
+        counted in `updates_dropped` and takes no sequence number, so nothing waits for it."""
         self.batch_age += 1
         due = flush or self.batch_age >= self.scenario.learning.batch_ticks
         if not lockstep and (not self.batch or not due):
@@ -245,7 +251,7 @@ class Learner:
         seq = 0
         if self.batch:
             self.stats.updates_sent += len(self.batch)
-            if (
+            if lost or (
                 self.scenario.learning.update_loss
                 and self.loss_rng.random() < self.scenario.learning.update_loss
             ):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 import logging
 import math
 import os
@@ -34,6 +35,23 @@ ROBOT_STREAM = 2
 """Spawn key of the robots' random streams (with the robot id)."""
 ACK_WAIT_S = 5.0
 """How long a stopping robot waits for the Q service to acknowledge what it sent."""
+SNAPSHOT_S = 1.0
+"""How often a robot rewrites its counters file, which a restarted robot (`--resume`) continues."""
+RESUMED = (
+    "ticks",
+    "episodes",
+    "reached",
+    "collisions",
+    "timeouts",
+    "reward_sum",
+    "explored",
+    "deltas_applied",
+    "table_pulls",
+    "stale_acts",
+    "rejected",
+)
+"""Counters a restarted robot takes over from its last counters file (the update counters come
+exactly from its journal instead)."""
 
 log = logging.getLogger("robot")
 
@@ -81,7 +99,12 @@ class IRLinks:
         key = self.node.keys.motion(self.move_to(motion.x, motion.y), motion.robot)
         pub = self.pubs.get(key)
         if pub is None:
-            pub = self.pubs[key] = LazyPublisher(self.node.session, key, lazy=self.lazy)
+            pub = self.pubs[key] = LazyPublisher(
+                self.node.session,
+                key,
+                lazy=self.lazy,
+                through=lambda k, deliver: self.node.through("ir", k, deliver),
+            )
             if len(self.pubs) > 4:
                 self.pubs.popitem(last=False)[1].undeclare()
         pub.send(lambda: motion)
@@ -119,7 +142,14 @@ class IRLinks:
 class RobotNode(Node):
     """Acts on every observation; keeps learning on its replica when the Q service is away."""
 
-    def __init__(self, scenario: Scenario, robot: int, session: zenoh.Session, keys: Keys) -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        robot: int,
+        session: zenoh.Session,
+        keys: Keys,
+        files: RobotFiles | None = None,
+    ) -> None:
         self.scenario = scenario
         super().__init__(session, log)
         self.robot = robot
@@ -140,13 +170,30 @@ class RobotNode(Node):
         self.unacked: OrderedDict[int, bytes] = OrderedDict()
         self.dropped_overflow = 0
         self.resends = 0
-        self.pub_cmd = self.publisher(keys.cmd(robot), lockstep=True)
+        self.restarts = 0
+        self.files = files
+        self._snapshot_at = 0.0
+        if files is not None and files.resume:
+            self.restarts = files.take_over(self) + 1
+        self.pub_cmd = self.publisher(keys.cmd(robot), lockstep=True, link="cmd")
         self.pub_update = self.publisher(keys.update(robot), lockstep=True)
-        self.subscribe(keys.obs(robot), "obs", self._on_obs)
-        self.subscribe(keys.delta(self.table_id), "delta", self._on_delta)
-        self.enqueue_ir = self.on("ir", self._on_ir)
+        self.subscribe(keys.obs(robot), "obs", self._on_obs, link="obs")
+        # In lockstep a lost delta would stall the robot until its deadline and a pull would
+        # fetch a table of the moment: q-link loss drops only the robot's own batches there.
+        self.subscribe(
+            keys.delta(self.table_id),
+            "delta",
+            self._on_delta,
+            link="q",
+            droppable=not self.lockstep,
+        )
+        self.enqueue_ir = self.on("ir", self._on_ir, link="ir")
+        self.accept_faults(keys.control(robot), scenario.seed, f"robot:{robot}", log)
         self.watch(keys.alive("qserver"), "qserver", self._on_qserver)
         self.watch(keys.alive("world"), "world", self._on_world)
+        # Before the world can see it: a restarted robot learns from the acknowledgements which
+        # sequence numbers its earlier life used, so none is sent twice.
+        self.pull_table()
         self.announce(keys.alive("robot", robot))
 
     def close(self) -> None:
@@ -157,6 +204,8 @@ class RobotNode(Node):
 
     def pull_table(self) -> bool:
         """Fetch the whole table (on start, after a missed delta); False if nobody answered."""
+        if not self.through("q", self.keys.table(self.table_id), lambda: None):
+            return False  # the query is lost to an injected fault
         for reply in self.session.get(self.keys.table(self.table_id), timeout=2.0):
             if reply.ok is None:
                 continue
@@ -174,17 +223,32 @@ class RobotNode(Node):
         for robot, seq in acks:
             if robot == self.robot and seq > self.acked:
                 self.acked = seq
+                self.learner.seq = max(self.learner.seq, seq)
                 while self.unacked and next(iter(self.unacked)) <= seq:
                     self.unacked.popitem(last=False)
 
     def resend_unacked(self) -> None:
+        key = self.keys.update(self.robot)
         for payload in self.unacked.values():
-            self.pub_update.put(payload)
-            self.resends += 1
+            if self.through("q", key, lambda p=payload: self.pub_update.put(p)):
+                self.resends += 1
 
     def send_update(self, tick: int, flush: bool = False) -> None:
-        """Publish the learner's batch, keeping non-empty ones until they are acknowledged."""
-        update = self.learner.outgoing(tick, self.lockstep, flush)
+        """Publish the learner's batch, keeping non-empty ones until they are acknowledged.
+
+        An injected fault on the `q` link decides first: a lost batch is counted and not sent
+        (in lockstep its tick is still closed with an empty batch), a delayed one goes later.
+        """
+        key = self.keys.update(self.robot)
+        # Only a batch with transitions can be lost or held back: an empty lockstep batch
+        # just closes the tick.
+        delay = self.link_faults.fate("q", key) if self.link_faults and self.learner.batch else 0.0
+        stats = self.learner.stats
+        dropped = stats.updates_dropped
+        update = self.learner.outgoing(tick, self.lockstep, flush, lost=delay is None)
+        if self.files is not None and (stats.updates_dropped > dropped or (update and update.seq)):
+            lost = stats.updates_dropped - dropped
+            self.files.journal(self.learner, tick, lost or len(update.transitions), bool(lost))
         if update is None:
             return
         payload = encode(update)
@@ -193,7 +257,10 @@ class RobotNode(Node):
             if len(self.unacked) > self.scenario.learning.max_unacked:
                 self.unacked.popitem(last=False)
                 self.dropped_overflow += 1
-        self.pub_update.put(payload)
+        if delay:
+            self.delayer.later(delay, lambda: self.pub_update.put(payload))
+        else:
+            self.pub_update.put(payload)
 
     # --- inbox ------------------------------------------------------------------------------
 
@@ -282,6 +349,12 @@ class RobotNode(Node):
         cmd, _ = self.learner.step(obs, neighbours)
         self.pub_cmd.put(encode(cmd))  # first: the world waits for it
         self.send_update(obs.tick)
+        if self.files is not None:
+            self.files.episodes(self.learner.stats.episodes_log)
+            now = time.monotonic()
+            if now >= self._snapshot_at:
+                self._snapshot_at = now + SNAPSHOT_S
+                self.files.counters(self.summary())
 
     def run(self) -> None:
         while not self.stopping:
@@ -318,18 +391,102 @@ class RobotNode(Node):
             "unacked": len(self.unacked),
             "dropped_overflow": self.dropped_overflow,
             "resends": self.resends,
+            "restarts": self.restarts,
             "table_version": self.learner.version,
+            **(self.link_faults.counters() if self.link_faults else {}),
+            "delayed_discarded_at_exit": self.delayer.discarded,
         }
 
 
-def write_episodes(path: Path, episodes: list[RobotEpisode]) -> None:
-    with path.open("w", newline="", encoding="utf-8") as f:
-        w = csv.DictWriter(f, fieldnames=[fd.name for fd in dataclasses.fields(RobotEpisode)])
-        w.writeheader()
-        w.writerows(dataclasses.asdict(e) for e in episodes)
+class RobotFiles:
+    """What a robot keeps in the run directory while it runs, so that a killed robot loses
+    nothing already sent and a restarted one (`resume`) continues its counters:
+
+    - `robot-<id>.json`: its counters, rewritten every `SNAPSHOT_S` and on exit;
+    - `robot-<id>-episodes.csv`: one row per finished episode, appended as it ends;
+    - `robot-<id>-updates.csv`: one row per batch sent or lost, with the running totals
+      (appended and flushed before the batch leaves, so the totals are exact after a kill).
+    """
+
+    EPISODE_FIELDS = tuple(fd.name for fd in dataclasses.fields(RobotEpisode))
+    JOURNAL_FIELDS = ("seq", "tick", "transitions", "lost", "updates_sent", "updates_dropped")
+
+    def __init__(self, run_dir: Path, robot: int, resume: bool) -> None:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        self.counters_path = run_dir / f"robot-{robot}.json"
+        self.resume = resume
+        mode = "a" if resume else "w"
+        self._episodes_f = (run_dir / f"robot-{robot}-episodes.csv").open(
+            mode, newline="", encoding="utf-8"
+        )
+        self._journal_path = run_dir / f"robot-{robot}-updates.csv"
+        self._last_journal = self._read_last_journal() if resume else None
+        self._journal_f = self._journal_path.open(mode, newline="", encoding="utf-8")
+        self._episodes = csv.DictWriter(self._episodes_f, fieldnames=self.EPISODE_FIELDS)
+        self._journal = csv.writer(self._journal_f)
+        if self._episodes_f.tell() == 0:
+            self._episodes.writeheader()
+        if self._journal_f.tell() == 0:
+            self._journal.writerow(self.JOURNAL_FIELDS)
+        self._written = 0
+
+    def _read_last_journal(self) -> dict[str, str] | None:
+        try:
+            with self._journal_path.open(encoding="utf-8") as f:
+                rows = list(csv.DictReader(f))
+        except FileNotFoundError:
+            return None
+        return rows[-1] if rows else None
+
+    def take_over(self, node: RobotNode) -> int:
+        """Load the counters of the robot's earlier life into `node`; its restart count."""
+        try:
+            old = json.loads(self.counters_path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            old = {}
+        except ValueError as exc:
+            raise SystemExit(f"error: {self.counters_path}: not a counters file: {exc}") from None
+        stats = node.learner.stats
+        for name in RESUMED:
+            if name in old:
+                setattr(stats, name, type(getattr(stats, name))(old[name]))
+        node.resends = int(old.get("resends", 0))
+        node.dropped_overflow = int(old.get("dropped_overflow", 0))
+        if self._last_journal is not None:
+            stats.updates_sent = int(self._last_journal["updates_sent"])
+            stats.updates_dropped = int(self._last_journal["updates_dropped"])
+            node.learner.seq = int(self._last_journal["seq"] or 0)
+        return int(old.get("restarts", 0))
+
+    def journal(self, learner: Learner, tick: int, transitions: int, lost: bool) -> None:
+        s = learner.stats
+        self._journal.writerow(
+            [learner.seq, tick, transitions, int(lost), s.updates_sent, s.updates_dropped]
+        )
+        self._journal_f.flush()
+
+    def episodes(self, log: list[RobotEpisode]) -> None:
+        if len(log) > self._written:
+            self._episodes.writerows(dataclasses.asdict(e) for e in log[self._written :])
+            self._written = len(log)
+            self._episodes_f.flush()
+
+    def counters(self, summary: dict) -> None:
+        write_json(self.counters_path, summary)
+
+    def close(self) -> None:
+        self._episodes_f.close()
+        self._journal_f.close()
 
 
-def main(robot: int, z: ZenohArgs, swarm: str, run_dir: Path | None, wait_s: float) -> int:
+def main(
+    robot: int,
+    z: ZenohArgs,
+    swarm: str,
+    run_dir: Path | None,
+    wait_s: float,
+    resume: bool = False,
+) -> int:
     keys = Keys(swarm)
     with open_session(z) as session:
         scenario = fetch_scenario(session, keys, wait_s, log)
@@ -337,17 +494,23 @@ def main(robot: int, z: ZenohArgs, swarm: str, run_dir: Path | None, wait_s: flo
             raise SystemExit(
                 f"error: robot id {robot}: scenario {scenario.name!r} has robots 0..{scenario.n_robots - 1}"
             )
-        node = RobotNode(scenario, robot, session, keys)
+        files = None if run_dir is None else RobotFiles(run_dir, robot, resume)
+        node = RobotNode(scenario, robot, session, keys, files)
         node.inbox.stop_on_signals()
         try:
-            log.info("robot %d of %s (%s mode)", robot, scenario.name, scenario.clock.mode)
+            log.info(
+                "robot %d of %s (%s mode)%s",
+                robot,
+                scenario.name,
+                scenario.clock.mode,
+                f", restart {node.restarts}" if node.restarts else "",
+            )
             node.run()
             node.drain()
         finally:
             node.close()
-            if run_dir is not None:
-                write_json(run_dir / f"robot-{robot}.json", node.summary())
-                write_episodes(
-                    run_dir / f"robot-{robot}-episodes.csv", node.learner.stats.episodes_log
-                )
+            if files is not None:
+                files.episodes(node.learner.stats.episodes_log)
+                files.counters(node.summary())
+                files.close()
     return 0

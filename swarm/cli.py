@@ -9,6 +9,15 @@ import tomllib
 from pathlib import Path
 
 from swarm.config import SECTIONS, ConfigError, Scenario, load_scenario
+from swarm.faults import (
+    LINK_ACTIONS,
+    LINKS,
+    PARTITION_LINKS,
+    PROCESS_ACTIONS,
+    FaultError,
+    Target,
+    make_fault,
+)
 from swarm.log import setup_logging
 from swarm.protocol import Keys
 from swarm.runtime import Inbox
@@ -114,6 +123,13 @@ def parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("world", help="the world: physics, sensors, episodes, the clock")
     add_scenario_args(p, ("--clock",))
+    p.add_argument(
+        "--hold-at",
+        type=tick_list,
+        default=frozenset(),
+        metavar="T,T,...",
+        help="ticks at which to wait for the launcher's scheduled faults (set by swarm up)",
+    )
     add_zenoh_args(p)
 
     p = sub.add_parser("qserver", help="the Q-table service (the shared score base)")
@@ -123,7 +139,14 @@ def parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("robot", help="one robot")
     p.add_argument("id", type=non_negative, help="robot id (0-based index in the scenario)")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="a restart: continue the counters this robot left in --run-dir",
+    )
     add_process_args(p, "the robot's counters")
+
+    add_inject_parser(sub)
 
     p = sub.add_parser("up", help="start a whole swarm: router, world, Q service and every robot")
     add_scenario_args(p, ("--mode", "--clock"))
@@ -166,6 +189,41 @@ def add_study_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--run-dir", type=Path, help="where the results go")
 
 
+def add_inject_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "inject",
+        help="inject a fault into a running swarm",
+        description="Process faults (kill, pause, resume, restart) are carried out by the swarm's "
+        "`swarm up` launcher; link faults (latency, loss, partition, heal) by the robot itself, "
+        "through the launcher when there is one (which logs them), else directly.",
+    )
+    p.add_argument("action", choices=PROCESS_ACTIONS + LINK_ACTIONS, help="what to inject")
+    p.add_argument("target", help="robot:<id>, qserver or world")
+    p.add_argument("--ms", type=float, default=0.0, help="latency: delay in milliseconds")
+    p.add_argument("--jitter", type=float, default=0.0, help="latency: +- uniform jitter in ms")
+    p.add_argument("--p", type=float, default=1.0, help="loss: probability (default: 1)")
+    p.add_argument(
+        "--link",
+        action="append",
+        choices=(*LINKS, "all"),
+        help="the robot's links to act on (repeatable; default: all)",
+    )
+    p.add_argument(
+        "--from", dest="peer", default="", choices=tuple(PARTITION_LINKS), help="partition: from"
+    )
+    add_zenoh_args(p, default_mode="client")
+
+
+def tick_list(text: str) -> frozenset[int]:
+    try:
+        ticks = frozenset(int(t) for t in text.split(",") if t)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected ticks like 100,250") from None
+    if any(t < 0 for t in ticks):
+        raise argparse.ArgumentTypeError(f"{text!r}: ticks must be >= 0")
+    return ticks
+
+
 def add_process_args(p: argparse.ArgumentParser, keeps: str) -> None:
     """Flags of a process that takes its scenario from the world."""
     p.add_argument("--run-dir", type=Path, help=f"where {keeps} go")
@@ -197,6 +255,12 @@ def add_launch_args(p: argparse.ArgumentParser) -> None:
         help="zenoh mode of world, Q service and robots",
     )
     p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.add_argument(
+        "--faults",
+        type=Path,
+        metavar="FILE",
+        help="TOML schedule of faults to inject ([[fault]] at = TICK or at_s = S, ...)",
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -230,6 +294,8 @@ def run(ns: argparse.Namespace) -> int:
     name = {"robot": f"robot-{getattr(ns, 'id', '')}"}.get(ns.command, ns.command)
     setup_logging(name, run_dir / f"{name}.log" if run_dir else None, ns.log_level)
     z = zenoh_args(ns)
+    if ns.command == "inject":
+        return inject(ns, z)
     if ns.command == "router":
         return run_router(z, ns.swarm)
     if ns.command == "world":
@@ -237,7 +303,7 @@ def run(ns: argparse.Namespace) -> int:
 
         scenario = scenario_from_args(ns)
         ticks, episodes = stop_condition(ns, scenario)
-        return world_main(scenario, z, ns.swarm, run_dir, ticks, episodes)
+        return world_main(scenario, z, ns.swarm, run_dir, ticks, episodes, ns.hold_at)
     if ns.command == "qserver":
         from qserver.node import main as q_main
 
@@ -247,7 +313,40 @@ def run(ns: argparse.Namespace) -> int:
         return q_main(z, ns.swarm, run_dir, ns.table, scenario, ns.wait)
     from robots.node import main as robot_main
 
-    return robot_main(ns.id, z, ns.swarm, run_dir, ns.wait)
+    return robot_main(ns.id, z, ns.swarm, run_dir, ns.wait, ns.resume)
+
+
+def inject(ns: argparse.Namespace, z) -> int:
+    """`swarm inject`: checked before anything is sent; a refused fault changes nothing."""
+    from deploy.injector import NoLauncher, ask_launcher, forward
+
+    try:
+        fault = make_fault(
+            ns.action,
+            ns.target,
+            tuple(ns.link or ("all",)),
+            ns.ms,
+            ns.jitter,
+            ns.p if ns.action == "loss" else 0.0,
+            ns.peer,
+        )
+    except FaultError as exc:
+        raise ConfigError(str(exc)) from None
+    keys = Keys(ns.swarm)
+    with open_session(z) as session:
+        try:
+            try:
+                answer = ask_launcher(session, keys, fault, timeout_s=10.0)
+            except NoLauncher:
+                target = Target.parse(fault.target)
+                if fault.action in PROCESS_ACTIONS or target.robot is None:
+                    raise
+                answer = forward(session, keys, target.robot, fault)
+        except FaultError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 1
+    print(answer)
+    return 0
 
 
 def run_router(z, swarm: str) -> int:

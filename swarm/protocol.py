@@ -42,6 +42,7 @@ class Kind(IntEnum):
     CONFIG = 9
     EPISODE = 10
     QSTATS = 11
+    FAULT = 12
 
 
 class Status(IntEnum):
@@ -240,9 +241,37 @@ class QStats:
     version: int
 
 
+@dataclass(frozen=True, slots=True)
+class Fault:
+    """`swarm inject` -> launcher, launcher -> a robot's control key: one fault to inject
+    (swarm/faults.py says what each action does; unused fields are 0 or empty)."""
+
+    KIND: ClassVar[Kind] = Kind.FAULT
+    action: str
+    target: str
+    links: tuple[str, ...]
+    delay_ms: float
+    jitter_ms: float
+    loss: float
+    peer: str
+
+
 MESSAGES: dict[Kind, type] = {
     cls.KIND: cls
-    for cls in (Obs, Cmd, Motion, Update, Delta, Table, Tick, State, Config, Episode, QStats)
+    for cls in (
+        Obs,
+        Cmd,
+        Motion,
+        Update,
+        Delta,
+        Table,
+        Tick,
+        State,
+        Config,
+        Episode,
+        QStats,
+        Fault,
+    )
 }
 
 
@@ -323,6 +352,14 @@ def _checker(hint: Any) -> Any:
             return v
 
         return check_bool
+    if hint is str:
+
+        def check_str(v: Any, where: str) -> str:
+            if type(v) is not str:
+                raise ProtocolError(f"{where}: expected a string, got {_show(v)}")
+            return v
+
+        return check_str
     if hint is bytes:
 
         def check_bytes(v: Any, where: str) -> bytes:
@@ -423,6 +460,20 @@ class Keys:
     @property
     def qstats(self) -> str:
         return f"{self.root}/q/stats"
+
+    def control(self, robot: int | str) -> str:
+        """A robot's fault-injection queryable (link faults act in its own transport stage)."""
+        return f"{self.root}/control/robot/{robot}"
+
+    @property
+    def launcher(self) -> str:
+        """The queryable of the `swarm up` launcher that owns the processes (`swarm inject`)."""
+        return f"{self.root}/control/launcher"
+
+    @property
+    def hold(self) -> str:
+        """The launcher's queryable where the world waits at a tick with scheduled faults."""
+        return f"{self.root}/control/hold"
 
     def alive(self, role: str, robot: int | str | None = None) -> str:
         """Liveliness token of a process: `alive/world`, `alive/qserver`, `alive/robot/<id>`."""

@@ -19,8 +19,9 @@ from typing import Any
 import zenoh
 
 from swarm.config import ConfigError, Scenario, scenario_from_dict
+from swarm.faults import Delayer, FaultError, LinkFaults, check_fault
 from swarm.log import Rejections
-from swarm.protocol import Config, Keys, ProtocolError, decode, encode
+from swarm.protocol import Config, Fault, Keys, ProtocolError, decode, encode
 
 STOP = "stop"
 
@@ -99,9 +100,18 @@ class LazyPublisher:
     subscriber matches its key (zenoh would drop such a sample anyway). Not `lazy` when a
     subscriber must not miss a sample to a late matching notice."""
 
-    def __init__(self, session: zenoh.Session, key: str, lazy: bool = True) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key: str,
+        lazy: bool = True,
+        through: Callable[[str, Callable[[], None]], bool] | None = None,
+    ) -> None:
         self._pub = session.declare_publisher(key)
+        self.key = key
         self.lazy = lazy
+        self._through = through
+        """The link stage (`Node.through`) each send crosses, if any."""
         self.matched = self._pub.matching_status.matching
         self._listener = self._pub.declare_matching_listener(
             zenoh.handlers.Callback(self._on_matching, indirect=False)
@@ -113,11 +123,32 @@ class LazyPublisher:
     def send(self, make: Callable[[], Any]) -> None:
         """Encode and send the message `make()` builds, if anyone listens."""
         if self.matched or not self.lazy:
-            self._pub.put(encode(make()))
+            payload = encode(make())
+            if self._through is None:
+                self._pub.put(payload)
+            else:
+                self._through(self.key, lambda: self._pub.put(payload))
 
     def undeclare(self) -> None:
         self._listener.undeclare()
         self._pub.undeclare()
+
+
+class LinkPublisher:
+    """A publisher whose puts cross the injected faults of one link (`Node.through`)."""
+
+    def __init__(self, node: Node, link: str, pub: zenoh.Publisher) -> None:
+        self.node = node
+        self.link = link
+        self.pub = pub
+        self.key = str(pub.key_expr)
+
+    def put(self, payload: bytes) -> bool:
+        """Send now, later or never, as the link's faults say; False if the fault dropped it."""
+        return self.node.through(self.link, self.key, lambda: self.pub.put(payload))
+
+    def undeclare(self) -> None:
+        self.pub.undeclare()
 
 
 class Node:
@@ -132,14 +163,81 @@ class Node:
         self.rejections = Rejections(log)
         self._handlers: dict[str, Callable[[Any], None]] = {}
         self._decls: list[Any] = []
+        self.link_faults: LinkFaults | None = None
+        """Injected link faults, for processes that accept them (`accept_faults`)."""
+        self.delayer = Delayer()
 
-    def on(self, tag: str, handler: Callable[[Any], None]) -> Callable[[Any], None]:
-        """Handle inbox items tagged `tag`; returns the callback that enqueues them."""
+    def on(
+        self,
+        tag: str,
+        handler: Callable[[Any], None],
+        link: str | None = None,
+        droppable: bool = True,
+    ) -> zenoh.handlers.Callback:
+        """Handle inbox items tagged `tag`; returns the callback that enqueues them, through
+        the faults of `link` if given (delays only, unless `droppable`)."""
         self._handlers[tag] = handler
-        return self.inbox.handler(tag)
+        if link is None:
+            return self.inbox.handler(tag)
+        put = self.inbox.put
 
-    def subscribe(self, key: str, tag: str, handler: Callable[[zenoh.Sample], None]) -> None:
-        self._decls.append(self.session.declare_subscriber(key, self.on(tag, handler)))
+        def arrive(sample: zenoh.Sample) -> None:
+            self.through(link, str(sample.key_expr), lambda: put(tag, sample), droppable)
+
+        return zenoh.handlers.Callback(arrive, indirect=False)
+
+    def through(
+        self, link: str, key: str, deliver: Callable[[], None], droppable: bool = True
+    ) -> bool:
+        """Deliver a message on `key` now, later or never, as the faults injected on `link`
+        say; False if it was dropped."""
+        faults = self.link_faults
+        if faults is None or not faults.faults:
+            deliver()
+            return True
+        delay = faults.fate(link, key, droppable)
+        if delay is None:
+            return False
+        if delay:
+            self.delayer.later(delay, deliver)
+        else:
+            deliver()
+        return True
+
+    def accept_faults(self, key: str, seed: int, target: str, log: logging.Logger) -> None:
+        """Serve `key`, on which `swarm inject` (through the launcher) sets this process's link
+        faults; the reply says what is in force, or why the fault was refused."""
+        self.link_faults = faults = LinkFaults(seed)
+
+        def answer(query: zenoh.Query) -> None:
+            try:
+                if query.payload is None:
+                    raise ProtocolError("no fault in the query")
+                fault = decode(query.payload.to_bytes(), Fault)
+                check_fault(fault, None)
+                if fault.target != target:
+                    raise FaultError(f"this is {target}, not {fault.target}")
+                if fault.action not in ("latency", "loss", "partition", "heal"):
+                    raise FaultError(f"{fault.action}: not a link fault")
+            except (ProtocolError, FaultError) as exc:
+                query.reply_err(f"refused: {exc}".encode())
+                return
+            now = faults.apply(fault)
+            log.warning("injected %s: %s", fault.action, now)
+            query.reply(query.key_expr, now.encode())
+
+        self.serve(key, answer)
+
+    def subscribe(
+        self,
+        key: str,
+        tag: str,
+        handler: Callable[[zenoh.Sample], None],
+        link: str | None = None,
+        droppable: bool = True,
+    ) -> None:
+        callback = self.on(tag, handler, link, droppable)
+        self._decls.append(self.session.declare_subscriber(key, callback))
 
     def watch(self, key: str, tag: str, handler: Callable[[zenoh.Sample], None]) -> None:
         """Liveliness of `key` (with history): the handler gets PUT and DELETE samples."""
@@ -159,16 +257,20 @@ class Node:
         callback = answer if inline else self.on(f"query {key}", answer)
         self._decls.append(self.session.declare_queryable(key, callback))
 
-    def publisher(self, key: str, *, lockstep: bool = False) -> zenoh.Publisher:
-        """`lockstep` traffic is never dropped (congestion BLOCK) and skips batching (express)."""
+    def publisher(
+        self, key: str, *, lockstep: bool = False, link: str | None = None
+    ) -> zenoh.Publisher | LinkPublisher:
+        """`lockstep` traffic is never dropped (congestion BLOCK) and skips batching (express);
+        with `link`, puts cross that link's injected faults."""
         if lockstep:
             pub = self.session.declare_publisher(
                 key, congestion_control=zenoh.CongestionControl.BLOCK, express=True
             )
         else:
             pub = self.session.declare_publisher(key)
-        self._decls.append(pub)
-        return pub
+        wrapped = pub if link is None else LinkPublisher(self, link, pub)
+        self._decls.append(wrapped)
+        return wrapped
 
     def lazy_publisher(self, key: str) -> LazyPublisher:
         pub = LazyPublisher(self.session, key)
@@ -200,6 +302,7 @@ class Node:
         self.rejections(sender, reason)
 
     def close(self) -> None:
+        self.delayer.close()
         for d in reversed(self._decls):
             d.undeclare()
         self._decls.clear()

@@ -15,6 +15,7 @@ from swarm.protocol import (
     Config,
     Delta,
     Episode,
+    Fault,
     Keys,
     Kind,
     Motion,
@@ -41,6 +42,7 @@ SAMPLES = [
     Config({"name": "x", "robots": [{"start": [1, 1], "goal": [2, 2]}]}),
     Episode(4, 100, 90, 2, 1, 0, 0),
     QStats(10, 9, 1, 0, 5),
+    Fault("latency", "robot:3", ("cmd", "q"), 200.0, 50.0, 0.0, ""),
 ]
 
 

@@ -152,6 +152,7 @@ def test_lockstep_runs_with_the_same_seed_are_identical(procs, tmp_path):
             "table_pulls",
             "run_s",
             "cpu_s",
+            "command_latency_ms",
         }
         clean = lambda d: {k: v for k, v in d.items() if k not in drop}  # noqa: E731
         return clean(s["world"]), clean(s["qserver"]), {k: clean(v) for k, v in s["robots"].items()}

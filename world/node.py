@@ -13,7 +13,18 @@ import numpy as np
 import zenoh
 
 from swarm.config import Scenario
-from swarm.protocol import NO_ACTION, Action, Cmd, Config, Episode, Keys, Tick, encode
+from swarm.protocol import (
+    NO_ACTION,
+    Action,
+    Cmd,
+    Config,
+    Episode,
+    Keys,
+    ProtocolError,
+    Tick,
+    decode,
+    encode,
+)
 from swarm.runtime import Node, liveliness_put, write_json
 from swarm.transport import ZenohArgs, open_session
 from world.core import EpisodeRecord, StepResult, World
@@ -21,7 +32,60 @@ from world.core import EpisodeRecord, StepResult, World
 WORLD_STREAM = 1
 """Spawn key of the world's random stream (robots use 2, with their id)."""
 
+HOLD_S = 60.0
+"""How long the world waits at a scheduled tick for the launcher to carry out its faults."""
+
 log = logging.getLogger("world")
+
+
+class CommandLatency:
+    """Per robot: seconds from the world publishing a tick's observations to that robot's
+    command for the tick arriving (the robot's whole round trip, injected delays included).
+
+    Kept as histograms with bins 1 % wide from 10 us to 100 s, so a long run costs no memory.
+    """
+
+    EDGES = np.geomspace(1e-5, 100.0, 1621)
+    RECENT = 4096
+    """Ticks whose send times are kept, for commands that arrive ticks late."""
+
+    def __init__(self, n_robots: int) -> None:
+        self.counts = np.zeros((n_robots, len(self.EDGES) + 1), dtype=np.int64)
+        self.worst = np.zeros(n_robots)
+        self._ticks = np.full(self.RECENT, -1, dtype=np.int64)
+        self._times = np.zeros(self.RECENT)
+
+    def sent(self, tick: int, now: float) -> None:
+        self._ticks[tick % self.RECENT] = tick
+        self._times[tick % self.RECENT] = now
+
+    def arrived(self, robot: int, tick: int, now: float) -> None:
+        """The first command of `robot` for `tick` (later ones for the same tick count too)."""
+        i = tick % self.RECENT
+        if self._ticks[i] == tick:
+            self.add(robot, now - self._times[i])
+
+    def add(self, robot: int, seconds: float) -> None:
+        self.counts[robot, int(np.searchsorted(self.EDGES, seconds))] += 1
+        self.worst[robot] = max(self.worst[robot], seconds)
+
+    def percentile(self, robot: int, q: float) -> float:
+        """Upper edge of the bin holding the q-th percentile, in seconds."""
+        cum = np.cumsum(self.counts[robot])
+        i = int(np.searchsorted(cum, q / 100.0 * cum[-1]))
+        return float(self.EDGES[min(i, len(self.EDGES) - 1)])
+
+    def summary(self) -> dict[str, dict[str, float]]:
+        return {
+            str(robot): {
+                "n": int(self.counts[robot].sum()),
+                "p50": round(1000 * self.percentile(robot, 50), 3),
+                "p99": round(1000 * self.percentile(robot, 99), 3),
+                "max": round(1000 * self.worst[robot], 3),
+            }
+            for robot in range(len(self.counts))
+            if self.counts[robot].any()
+        }
 
 
 @dataclasses.dataclass
@@ -38,15 +102,24 @@ class WorldStats:
     """Observations answered by a command in time (lockstep) or sent (realtime)."""
     run_s: float = 0.0
     """Wall-clock seconds from the first tick to the end of the run."""
+    holds: int = 0
+    """Ticks at which the world waited for the launcher to carry out scheduled faults."""
 
 
 class WorldNode(Node):
     """Publishes observations, collects commands and steps the world core."""
 
     def __init__(
-        self, scenario: Scenario, session: zenoh.Session, keys: Keys, run_dir: Path | None
+        self,
+        scenario: Scenario,
+        session: zenoh.Session,
+        keys: Keys,
+        run_dir: Path | None,
+        hold_at: frozenset[int] = frozenset(),
     ) -> None:
         super().__init__(session, log)
+        self.hold_at = hold_at
+        self.latency = CommandLatency(scenario.n_robots)
         self.scenario = scenario
         self.keys = keys
         self.world = World(scenario, np.random.default_rng([scenario.seed, WORLD_STREAM]))
@@ -96,12 +169,13 @@ class WorldNode(Node):
             self.stats.joins += 1
             self.world.join(robot)
         elif robot in self.alive:
-            log.warning(
-                "robot %d failed (liveliness token vanished); it stays as an obstacle", robot
-            )
-            self.alive.discard(robot)
-            self.stats.failures += 1
-            self.world.fail(robot)
+            self.fail(robot, "liveliness token vanished")
+
+    def fail(self, robot: int, why: str) -> None:
+        log.warning("robot %d failed (%s); it stays as an obstacle", robot, why)
+        self.alive.discard(robot)
+        self.stats.failures += 1
+        self.world.fail(robot)
 
     def _on_qserver(self, sample: zenoh.Sample) -> None:
         self.qserver_alive = liveliness_put(sample)
@@ -121,7 +195,9 @@ class WorldNode(Node):
         if self.lockstep and cmd.tick != self.world.tick:
             self.stats.stale_commands += 1
             return
-        self.cmds[cmd.robot] = (cmd, time.monotonic())
+        now = time.monotonic()
+        self.latency.arrived(cmd.robot, cmd.tick, now)
+        self.cmds[cmd.robot] = (cmd, now)
 
     # --- the clock --------------------------------------------------------------------------
 
@@ -144,9 +220,33 @@ class WorldNode(Node):
                 return
             self.handle(self.inbox.get(left))
 
+    def hold(self) -> None:
+        """Wait until the launcher has carried out the faults scheduled for this tick; robots
+        it killed fail now, not when their token's loss arrives, so lockstep runs replay."""
+        self.stats.holds += 1
+        held = Tick(self.world.tick, self.world.episode, ())
+        for reply in self.session.get(self.keys.hold, payload=encode(held), timeout=HOLD_S):
+            if reply.ok is None:
+                continue
+            try:
+                done = decode(reply.ok.payload.to_bytes(), Tick)
+            except ProtocolError as exc:
+                self.reject(self.keys.hold, str(exc))
+                continue
+            for robot in done.robots:
+                if robot in self.alive:
+                    self.fail(robot, "killed by a scheduled fault")
+            return
+        log.warning("tick %d: no launcher answered on %s; going on", held.tick, self.keys.hold)
+
     def publish(self, result: StepResult) -> None:
         world = self.world
-        self.pub_tick.put(encode(Tick(world.tick, world.episode, tuple(sorted(result.obs)))))
+        if world.tick in self.hold_at:
+            self.hold()
+        # Only robots still alive are expected to act (one killed at a hold is not).
+        acting = tuple(sorted(r for r in result.obs if r in self.alive))
+        self.pub_tick.put(encode(Tick(world.tick, world.episode, acting)))
+        self.latency.sent(world.tick, time.monotonic())
         for robot, obs in result.obs.items():
             self.pub_obs[robot].put(encode(obs))
         self.pub_state.send(lambda: world.state(result.events))
@@ -247,15 +347,22 @@ class WorldNode(Node):
             "cpu_s": round(time.process_time(), 3),
             **dataclasses.asdict(self.stats),
             "rejected_by_sender": dict(self.rejections.count),
+            "command_latency_ms": self.latency.summary(),
         }
 
 
 def main(
-    scenario: Scenario, z: ZenohArgs, swarm: str, run_dir: Path | None, ticks: int, episodes: int
+    scenario: Scenario,
+    z: ZenohArgs,
+    swarm: str,
+    run_dir: Path | None,
+    ticks: int,
+    episodes: int,
+    hold_at: frozenset[int] = frozenset(),
 ) -> int:
     keys = Keys(swarm)
     with open_session(z) as session:
-        node = WorldNode(scenario, session, keys, run_dir)
+        node = WorldNode(scenario, session, keys, run_dir, hold_at)
         node.inbox.stop_on_signals()
         try:
             node.wait_for_start()

@@ -1,0 +1,208 @@
+"""Fault injection: the link stage and schedules as pure code, then `swarm inject` and
+`--faults` on real swarms (real signals, real zenoh)."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from deploy.injector import load_schedule
+from swarm.config import ConfigError
+from swarm.faults import Delayer, FaultError, LinkFaults, check_fault, make_fault
+from swarm.protocol import Keys
+from tests.conftest import SCENARIOS, free_endpoint, processes_of, read_json
+from tests.test_swarm_faults import observer, wait_for_tick
+
+CROSSING = str(SCENARIOS / "crossing3.toml")
+
+
+# --- the link stage ----------------------------------------------------------------------------
+
+
+def test_link_faults_combine_and_heal():
+    f = LinkFaults(seed=1)
+    f.apply(make_fault("latency", "robot:0", ("cmd",), delay_ms=50, jitter_ms=10))
+    f.apply(make_fault("loss", "robot:0", ("cmd", "q"), loss=0.25))
+    assert f.describe() == "cmd: 50±10 ms, loss 0.25; q: 0±0 ms, loss 0.25"
+    f.apply(make_fault("partition", "robot:0", peer="world"))
+    assert f.faults["obs"].loss == 1.0 and f.faults["cmd"].loss == 1.0
+    assert f.faults["cmd"].delay_ms == 50
+    f.apply(make_fault("heal", "robot:0"))
+    assert f.faults == {} and f.fate("cmd", "k") == 0.0
+
+
+def test_fates_depend_only_on_seed_key_and_number():
+    def fates(seed):
+        f = LinkFaults(seed)
+        f.apply(make_fault("loss", "robot:0", ("q",), loss=0.3))
+        f.apply(make_fault("latency", "robot:0", ("q",), delay_ms=20, jitter_ms=5))
+        return [f.fate("q", "a") for _ in range(2000)]
+
+    a, b = fates(3), fates(3)
+    assert a == b and a != fates(4)
+    lost = sum(x is None for x in a) / len(a)
+    assert 0.25 < lost < 0.35
+    delays = [x for x in a if x is not None]
+    assert min(delays) >= 0.015 and max(delays) <= 0.025
+
+
+def test_an_undroppable_message_is_only_delayed():
+    f = LinkFaults(0)
+    f.apply(make_fault("loss", "robot:0", ("q",), loss=1.0))
+    assert all(f.fate("q", "k", droppable=False) == 0.0 for _ in range(100))
+    assert all(f.fate("q", "k") is None for _ in range(100))
+    assert f.dropped["q"] == 100
+
+
+def test_the_delayer_runs_in_due_order_and_discards_at_close():
+    d = Delayer()
+    out: list[int] = []
+    done = threading.Event()
+    d.later(0.04, lambda: (out.append(2), done.set()))
+    d.later(0.01, lambda: out.append(1))
+    d.later(60.0, lambda: out.append(3))
+    assert done.wait(5.0)
+    d.close()
+    assert out == [1, 2] and d.discarded == 1
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "n_robots", "says"),
+    [
+        ({"action": "explode", "target": "robot:0"}, 3, "action 'explode'"),
+        ({"action": "kill", "target": "robot:x"}, 3, "robot:<id>"),
+        ({"action": "kill", "target": "robot:7"}, 3, "no such robot"),
+        ({"action": "latency", "target": "robot:0", "delay_ms": -5}, 3, "--ms -5"),
+        ({"action": "latency", "target": "robot:0", "jitter_ms": -1}, 3, "--jitter -1"),
+        ({"action": "loss", "target": "robot:0", "loss": 1.5}, 3, "--p 1.5"),
+        ({"action": "loss", "target": "qserver", "loss": 0.5}, 3, "not qserver"),
+        ({"action": "partition", "target": "robot:0", "peer": "moon"}, 3, "--from 'moon'"),
+        ({"action": "latency", "target": "robot:0", "links": ("wifi",)}, 3, "link 'wifi'"),
+    ],
+)
+def test_bad_faults_are_refused_with_what_is_wrong(kwargs, n_robots, says):
+    with pytest.raises(FaultError, match=says.replace("(", r"\(")):
+        check_fault(make_fault(**kwargs), n_robots)
+
+
+def test_bad_schedules_name_the_entry_and_field(tmp_path):
+    path = tmp_path / "f.toml"
+    cases = {
+        '[[fault]]\naction = "kill"\ntarget = "robot:0"\n': "exactly one of at",
+        '[[fault]]\nat = -1\naction = "kill"\ntarget = "robot:0"\n': "fault[0].at",
+        '[[fault]]\nat = 5\naction = "kill"\ntarget = "robot:0"\nspeed = 3\n': "'speed'",
+        '[[fault]]\nat = 5\naction = "kill"\ntarget = "robot:0"\n'
+        '[[fault]]\nat = 6\naction = "kill"\ntarget = "robot:9"\n': "fault[1]: target",
+        "[[fault]\n": "not valid TOML",
+    }
+    for text, says in cases.items():
+        path.write_text(text)
+        with pytest.raises(ConfigError, match=says.replace("[", r"\[").replace("]", r"\]")):
+            load_schedule(path, 3)
+    path.write_text('[[fault]]\nat_s = 2\naction = "loss"\ntarget = "robot:1"\nlink = "q"\n')
+    (entry,) = load_schedule(path, 3)
+    assert entry.at_s == 2.0 and entry.fault.loss == 1.0 and entry.fault.links == ("q",)
+
+
+# --- on a running swarm ------------------------------------------------------------------------
+
+SCHEDULE = """
+[[fault]]
+at = 20
+action = "latency"
+target = "robot:1"
+link = "cmd"
+ms = 15
+[[fault]]
+at = 30
+action = "loss"
+target = "robot:0"
+link = "q"
+p = 0.5
+[[fault]]
+at = 60
+action = "kill"
+target = "robot:2"
+"""
+
+
+def assert_balanced(summary):
+    """For every robot: sent = applied + counted drops, and nothing left unacknowledged."""
+    per_robot = summary["qserver"]["per_robot"]
+    for rid, r in summary["robots"].items():
+        applied = per_robot.get(rid, {}).get("updates_applied", 0)
+        assert r["updates_sent"] == applied + r["updates_dropped"], rid
+        assert r["dropped_overflow"] == 0, rid
+        if r["exit_code"] == 0:  # a killed robot's last counters may predate its last acks
+            assert r["unacked"] == 0, rid
+    assert summary["qserver"]["duplicates"] == 0
+
+
+@pytest.mark.integration
+def test_a_fault_schedule_replays_identically_in_lockstep(procs, tmp_path):
+    schedule = tmp_path / "faults.toml"
+    schedule.write_text(SCHEDULE)
+    runs = []
+    for name in ("a", "b"):
+        run = tmp_path / name
+        result = procs.run(
+            "up", CROSSING, "--ticks", "150", "--seed", "5", "--faults", str(schedule),
+            "--swarm", procs.swarm, "--listen", free_endpoint(), "--run-dir", str(run), "--quiet",
+        )  # fmt: skip
+        assert result.returncode == 0, result.stderr
+        runs.append(run)
+    sums = [read_json(r / "summary.json") for r in runs]
+    for s in sums:
+        assert_balanced(s)
+        assert s["world"]["holds"] == 3 and s["world"]["failures"] == 1
+        assert s["robots"]["0"]["updates_dropped"] > 0
+        assert s["robots"]["2"]["exit_code"] == -9
+    ticks = [
+        [line.split(",")[1] for line in (r / "faults.csv").read_text().splitlines()[1:]]
+        for r in runs
+    ]
+    assert ticks[0] == ticks[1] == ["20", "30", "60"]
+    with np.load(runs[0] / "qtable.npz") as a, np.load(runs[1] / "qtable.npz") as b:
+        assert np.array_equal(a["values"], b["values"])
+    assert (runs[0] / "episodes.csv").read_text() == (runs[1] / "episodes.csv").read_text()
+    lat = sums[0]["world"]["command_latency_ms"]
+    assert lat["1"]["p50"] >= 15 > lat["0"]["p50"]
+
+
+@pytest.mark.integration
+def test_live_injection_delays_one_robot_and_restarts_another(procs, tmp_path):
+    endpoint = free_endpoint()
+    launcher = procs.start(
+        "up", CROSSING, "--mode", "realtime", "--set", "clock.tick_s=0.02", "--ticks", "500",
+        "--swarm", procs.swarm, "--listen", endpoint, "--run-dir", str(tmp_path), "--quiet",
+        log=tmp_path / "up.out",
+    )  # fmt: skip
+    z = ("--swarm", procs.swarm, "--connect", endpoint)
+    keys = Keys(procs.swarm)
+    with observer(endpoint) as s:
+        wait_for_tick(s, keys, 20)
+        bad = procs.run("inject", "kill", "robot:7", *z)
+        assert bad.returncode == 1 and "no such robot" in bad.stderr
+        bad = procs.run("inject", "latency", "robot:1", "--ms", "-5", *z)
+        assert bad.returncode == 2 and "--ms -5" in bad.stderr
+        bad = procs.run("inject", "loss", "robot:1", "--p", "1.5", *z)
+        assert bad.returncode == 2 and "--p 1.5" in bad.stderr
+        ok = procs.run("inject", "latency", "robot:1", "--ms", "60", "--link", "cmd", *z)
+        assert ok.returncode == 0 and "cmd: 60" in ok.stdout, ok.stderr
+        assert procs.run("inject", "kill", "robot:2", *z).returncode == 0
+        wait_for_tick(s, keys, 200)
+        ok = procs.run("inject", "restart", "robot:2", *z)
+        assert ok.returncode == 0 and "restarted" in ok.stdout, ok.stderr
+    assert launcher.wait(timeout=120) == 0, (tmp_path / "up.out").read_text()
+    summary = read_json(tmp_path / "summary.json")
+    assert_balanced(summary)
+    r2 = summary["robots"]["2"]
+    assert r2["restarts"] == 1 and r2["exit_code"] == 0
+    lat = summary["world"]["command_latency_ms"]
+    assert lat["1"]["p50"] >= 60 > 3 * lat["0"]["p50"]
+    log = (tmp_path / "faults.csv").read_text()
+    assert "latency robot:1" in log and "kill robot:2" in log and "restart robot:2" in log
+    assert "refused: target robot:7" in log
+    assert processes_of(procs.swarm) == [] or launcher.poll() is not None
