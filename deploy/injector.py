@@ -187,7 +187,10 @@ def forward(session: zenoh.Session, keys: Keys, robot: int, fault: Fault) -> str
     for reply in session.get(key, payload=encode(fault), timeout=CONTROL_TIMEOUT_S):
         if reply.ok is not None:
             return f"robot {robot}: {reply.ok.payload.to_string()}"
-        raise FaultError(reply.err.payload.to_string())
+        why = reply.err.payload.to_string()
+        if why == "Timeout":  # zenoh's own error reply: the queryable exists but did not answer
+            why = f"robot {robot} did not answer within {CONTROL_TIMEOUT_S:g} s (paused?)"
+        raise FaultError(why)
     raise FaultError(f"robot {robot} did not answer on {key}: is it running?")
 
 

@@ -115,6 +115,8 @@ def commands(
     hold_ticks: list[int] | None = None,
 ) -> list[Child]:
     common = ["--swarm", ns.swarm, "--connect", endpoint, "--mode", ns.zenoh_mode]
+    if ns.zenoh_config is not None:
+        common += ["--zenoh-config", str(ns.zenoh_config.resolve())]
     world = ["world", str(ns.scenario), "--run-dir", str(run_dir), *common]
     if hold_ticks:
         world += ["--hold-at", ",".join(map(str, hold_ticks))]
@@ -163,6 +165,9 @@ class Launcher:
         threading.Thread(target=self._watch, args=(child, child.proc), daemon=True).start()
 
     def _watch(self, child: Child, proc: subprocess.Popen) -> None:
+        # Ctrl-C and SIGTERM must reach the main thread: a signal the kernel hands to this
+        # thread would leave the main thread blocked on its inbox (seen with --quiet).
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
         proc.wait()
         self.inbox.put("exit", (child, proc))
 
@@ -344,7 +349,11 @@ def up(ns: argparse.Namespace, qserver_args: tuple[str, ...] = (), kind: str = "
     for c in children:
         code = c.proc.returncode if c.proc is not None else None
         injected = c.proc is not None and c.proc.pid in c.injected
-        if c.killed or (code not in (0, None) and not injected and c.name not in failed):
+        # Stopped by our SIGTERM before it could handle it (a process still starting): no failure.
+        stopped = c.stopped_by_us and code == -signal.SIGTERM
+        if c.killed or (
+            code not in (0, None) and not (injected or stopped) and c.name not in failed
+        ):
             failed.append(c.name)
     summary = write_summary(
         run_dir, scenario, children, eval_block(run_dir, scenario) if kind == "eval" else None

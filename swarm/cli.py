@@ -254,6 +254,12 @@ def add_launch_args(p: argparse.ArgumentParser) -> None:
         default="peer",
         help="zenoh mode of world, Q service and robots",
     )
+    p.add_argument(
+        "--zenoh-config",
+        type=Path,
+        metavar="FILE",
+        help="zenoh JSON5 config for world, Q service and robots (default: deploy/zenoh/<mode>.json5)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress display")
     p.add_argument(
         "--faults",

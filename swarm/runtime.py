@@ -220,7 +220,7 @@ class Node:
                 if fault.action not in ("latency", "loss", "partition", "heal"):
                     raise FaultError(f"{fault.action}: not a link fault")
             except (ProtocolError, FaultError) as exc:
-                query.reply_err(f"refused: {exc}".encode())
+                query.reply_err(str(exc).encode())
                 return
             now = faults.apply(fault)
             log.warning("injected %s: %s", fault.action, now)
