@@ -230,7 +230,9 @@ class LockstepMerger:
     """Holds each tick's batches until every robot the world served at that tick has sent its own.
 
     Then merges them in robot-id order (deterministic), or when the deadline passes. Batches of
-    ticks already merged (late) are applied at once.
+    ticks already merged (late) are applied at once, and so are those of a tick further ahead
+    than any announcement may skip to (early: the tick of a forged observation), which would
+    otherwise be held forever and stall the robot's acknowledgements.
     """
 
     def __init__(self, service: QService, timeout_s: float) -> None:
@@ -241,6 +243,8 @@ class LockstepMerger:
         self.pending: dict[int, dict[int, list[Update]]] = defaultdict(lambda: defaultdict(list))
         self.next_tick: int | None = None
         self.late_batches = 0
+        self.early_batches = 0
+        """Batches of a tick no announcement reached: too far ahead, or still held at exit."""
         self.incomplete_ticks = 0
 
     def check_tick(self, tick: int, robots: Iterable[int], n_robots: int) -> str | None:
@@ -264,6 +268,9 @@ class LockstepMerger:
     def on_update(self, upd: Update) -> str | None:
         if self.next_tick is None or upd.tick < self.next_tick:
             self.late_batches += self.next_tick is not None
+            return self.service.apply(upd)
+        if upd.tick - self.next_tick > MAX_TICK_GAP:
+            self.early_batches += 1
             return self.service.apply(upd)
         why = self.service.check(upd)
         if why:
@@ -299,6 +306,16 @@ class LockstepMerger:
         self.service.merged_tick = t
         self.next_tick = t + 1
         return t
+
+    def apply_held(self) -> None:
+        """At exit, after the last merge: apply the batches of ticks never announced, in tick and
+        robot order, so that every batch received is counted (applied, duplicate or rejected)."""
+        for tick in sorted(self.pending):
+            for robot in sorted(self.pending[tick]):
+                for upd in self.pending[tick][robot]:
+                    self.service.apply(upd)
+                    self.early_batches += 1
+        self.pending.clear()
 
     def next_deadline(self) -> float | None:
         return self.deadline.get(self.next_tick) if self.next_tick is not None else None

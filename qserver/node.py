@@ -83,13 +83,13 @@ class QNode(Node):
             super().reject(key, why)  # counted by the service
 
     def _answer(self, query: zenoh.Query) -> None:
-        chunk = str(query.key_expr).rsplit("/", 1)[-1]
-        tid = -1 if chunk == "shared" else int(chunk) if chunk.isdigit() else None
+        key = str(query.key_expr)
+        tid = self.keys.table_of(key)
         if tid in self.service.tables:
             query.reply(self.keys.table(tid), encode(self.service.snapshot(tid)))
         else:
             query.reply_err(
-                f"no table {chunk!r}: this service holds {sorted(self.service.tables)}".encode()
+                f"no table at {key!r}: this service holds {sorted(self.service.tables)}".encode()
             )
 
     def publish_deltas(self) -> None:
@@ -146,8 +146,10 @@ class QNode(Node):
 
     def finish(self) -> None:
         """Merge what is still pending, publish it (robots wait for their acks), save."""
-        while self.merger is not None and self.merger.merge_next(math.inf) is not None:
-            self.publish_deltas()
+        if self.merger is not None:
+            while self.merger.merge_next(math.inf) is not None:
+                self.publish_deltas()
+            self.merger.apply_held()
         self.publish_deltas()
         self.publish_stats()
         self.save()
@@ -168,6 +170,7 @@ class QNode(Node):
         if self.merger is not None:
             extra = {
                 "late_batches": self.merger.late_batches,
+                "early_batches": self.merger.early_batches,
                 "incomplete_ticks": self.merger.incomplete_ticks,
             }
         return {

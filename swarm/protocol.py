@@ -3,19 +3,22 @@
 A message is a MessagePack array `[SCHEMA_VERSION, KIND, field, field, ...]` with its fields in
 the order of the dataclass below (docs/PROTOCOL.md lists them). Positional arrays keep the hot
 messages small and are trivial to produce from any language. `decode` checks the version, the
-kind, the arity and the type of every field (floats must be finite) and raises `ProtocolError`
-with the reason; range checks that need the scenario (state, action, robot id) are made by the
-receiving core.
+kind, the arity and the type of every field and raises `ProtocolError` with the reason. What
+needs no scenario is checked here: floats are finite; integers (ids, ticks, sequence numbers,
+versions, counts) are non-negative and fit 64 bits, except fields marked `AtLeast` (a -1
+constant); a message holds at most `MAX_CONTAINERS` arrays and maps. Range checks that need the
+scenario (state, action, robot id) are made by the receiving core.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import reprlib
 import typing
 from dataclasses import dataclass
 from enum import IntEnum
-from typing import Any, ClassVar
+from typing import Annotated, Any, ClassVar
 
 import msgpack
 
@@ -24,6 +27,12 @@ MAX_ARRAY = 1 << 20
 """Largest array a message may hold; larger ones are refused before they are allocated."""
 MAX_BIN = 64 << 20
 """Largest binary field (a whole Q-table) in bytes."""
+MAX_CONTAINERS = 1 << 18
+"""Most arrays and maps one message may hold in all: a nested empty array is one byte on the
+wire but some 60 bytes once decoded, so this bounds what a small payload can make a receiver
+allocate (the largest real message, a Delta of every entry, holds 4 per state)."""
+INT_MAX = (1 << 63) - 1
+"""Largest integer of any field: receivers may keep them in 64-bit arrays (checkpoints)."""
 
 
 class ProtocolError(ValueError):
@@ -89,6 +98,19 @@ LOCKSTEP_NONE = -1
 """`tick` of a delta merged outside lockstep."""
 
 
+@dataclass(frozen=True, slots=True)
+class AtLeast:
+    """Marks an integer field that may go below 0, down to `value` (a -1 constant)."""
+
+    value: int
+
+
+ActionOrNone = Annotated[int, AtLeast(NO_ACTION)]
+TableId = Annotated[int, AtLeast(SHARED_TABLE)]
+MergedTick = Annotated[int, AtLeast(LOCKSTEP_NONE)]
+EventOther = Annotated[int, AtLeast(min(OTHER_OBSTACLE, OTHER_WALL, OTHER_REACHED))]
+
+
 # --- messages -----------------------------------------------------------------------------------
 
 
@@ -118,7 +140,7 @@ class Cmd:
     KIND: ClassVar[Kind] = Kind.CMD
     robot: int
     tick: int
-    action: int
+    action: ActionOrNone
     speed: float
     turn_rate: float
 
@@ -159,10 +181,10 @@ class Delta:
     """Q service -> robots: the table entries changed from `base_version` to `version`."""
 
     KIND: ClassVar[Kind] = Kind.DELTA
-    table: int
+    table: TableId
     base_version: int
     version: int
-    tick: int
+    tick: MergedTick
     entries: tuple[tuple[int, int, float], ...]
     acks: tuple[tuple[int, int], ...]
 
@@ -172,9 +194,9 @@ class Table:
     """Q service -> a querier: the whole table (float64, little-endian, row-major)."""
 
     KIND: ClassVar[Kind] = Kind.TABLE
-    table: int
+    table: TableId
     version: int
-    tick: int
+    tick: MergedTick
     n_states: int
     n_actions: int
     values: bytes
@@ -204,7 +226,7 @@ class State:
     heading: tuple[float, ...]
     status: tuple[int, ...]
     movers: tuple[float, ...]
-    events: tuple[tuple[int, int, int], ...]
+    events: tuple[tuple[int, int, EventOther], ...]
 
 
 @dataclass(frozen=True, slots=True)
@@ -287,6 +309,7 @@ def encode(msg: Any) -> bytes:
 
 def decode(data: bytes | bytearray | memoryview, expected: type[Any]) -> Any:
     """Unpack and check one message of class `expected`; raise ProtocolError saying what is wrong."""
+    budget = _Budget()
     try:
         raw = msgpack.unpackb(
             bytes(data),
@@ -296,15 +319,19 @@ def decode(data: bytes | bytearray | memoryview, expected: type[Any]) -> Any:
             max_map_len=MAX_ARRAY,
             max_bin_len=MAX_BIN,
             max_str_len=1 << 20,
+            list_hook=budget,
+            object_hook=budget,
         )
+    except ProtocolError:
+        raise
     except Exception as exc:  # msgpack raises several unrelated types for garbage
         raise ProtocolError(f"not MessagePack: {type(exc).__name__}: {exc}") from None
     if not isinstance(raw, list) or len(raw) < 2:
         raise ProtocolError("expected an array [schema_version, kind, ...]")
     version, kind = raw[0], raw[1]
-    if version != SCHEMA_VERSION:
+    if type(version) is not int or version != SCHEMA_VERSION:
         raise ProtocolError(f"schema version {_show(version)}, this build speaks {SCHEMA_VERSION}")
-    if kind != expected.KIND:
+    if type(kind) is not int or kind != expected.KIND:
         raise ProtocolError(
             f"kind {_show(kind)}, expected {int(expected.KIND)} ({expected.__name__})"
         )
@@ -319,18 +346,40 @@ def decode(data: bytes | bytearray | memoryview, expected: type[Any]) -> Any:
     return expected(*checked)
 
 
+class _Budget:
+    """Counts the arrays and maps msgpack builds (its hooks see each one) and stops at
+    MAX_CONTAINERS."""
+
+    def __init__(self) -> None:
+        self.left = MAX_CONTAINERS
+
+    def __call__(self, obj: Any) -> Any:
+        self.left -= 1
+        if self.left < 0:
+            raise ProtocolError(f"more than {MAX_CONTAINERS} arrays and maps in one message")
+        return obj
+
+
+_REPR = reprlib.Repr()
+_REPR.maxlevel, _REPR.maxlist, _REPR.maxdict, _REPR.maxstring = 2, 4, 4, 40
+
+
 def _show(value: Any) -> str:
-    text = repr(value)
+    """A short repr, cheap even for a huge value."""
+    text = _REPR.repr(value)
     return text if len(text) <= 40 else text[:37] + "..."
 
 
 def _checker(hint: Any) -> Any:
     origin, args = typing.get_origin(hint), typing.get_args(hint)
-    if hint is int:
+    if hint is int or origin is Annotated:
+        low = next((m.value for m in args[1:] if isinstance(m, AtLeast)), 0)
 
         def check_int(v: Any, where: str) -> int:
             if type(v) is not int:
                 raise ProtocolError(f"{where}: expected an integer, got {_show(v)}")
+            if not low <= v <= INT_MAX:
+                raise ProtocolError(f"{where}: {v} outside [{low}, 2**63)")
             return v
 
         return check_int
@@ -402,7 +451,7 @@ _FIELDS: dict[type, tuple[str, ...]] = {
     cls: tuple(f.name for f in dataclasses.fields(cls)) for cls in MESSAGES.values()
 }
 _CHECKS: dict[type, list[Any]] = {
-    cls: [_checker(typing.get_type_hints(cls)[n]) for n in _FIELDS[cls]]
+    cls: [_checker(typing.get_type_hints(cls, include_extras=True)[n]) for n in _FIELDS[cls]]
     for cls in MESSAGES.values()
 }
 
@@ -481,11 +530,25 @@ class Keys:
 
     def robot_of(self, key: str) -> int | None:
         """The robot id in a `.../robot/<id>/...`, `.../update/<id>` or `alive/robot/<id>` key."""
-        parts = str(key).split("/")
+        parts = str(key).removeprefix(self.root + "/").split("/")
         for i, p in enumerate(parts[:-1]):
-            if p in ("robot", "update") and parts[i + 1].isdigit():
-                return int(parts[i + 1])
+            if p in ("robot", "update"):
+                return parse_id(parts[i + 1])
         return None
+
+    def table_of(self, key: str) -> int | None:
+        """The table id of a `q/table/<chunk>` or `q/delta/<chunk>` key."""
+        chunk = str(key).rsplit("/", 1)[-1]
+        return SHARED_TABLE if chunk == "shared" else parse_id(chunk)
+
+
+def parse_id(chunk: str) -> int | None:
+    """The id a key chunk spells, or None. Only the canonical spelling (ASCII digits, no leading
+    zero, at most 19) counts, so one id has one key: `07`, a Unicode digit or a 5000-digit
+    chunk (beyond what `int()` converts) names no robot."""
+    if len(chunk) <= 19 and chunk.isascii() and chunk.isdigit() and chunk == str(int(chunk)):
+        return int(chunk)
+    return None
 
 
 def _table_chunk(table: int | str) -> str:

@@ -95,6 +95,29 @@ class Procs:
         return sorted(set(leftovers))
 
 
+def pytest_addoption(parser: pytest.Parser) -> None:
+    group = parser.getgroup("swarm")
+    group.addoption(
+        "--fuzz-messages",
+        type=int,
+        default=10_000,
+        help="messages tests/test_fuzz.py sends to the running swarm (default: %(default)s)",
+    )
+    group.addoption(
+        "--fuzz-seed", type=int, default=1, help="seed of the fuzz messages (default: %(default)s)"
+    )
+
+
+@pytest.fixture
+def fuzz_messages(request) -> int:
+    return request.config.getoption("--fuzz-messages")
+
+
+@pytest.fixture
+def fuzz_seed(request) -> int:
+    return request.config.getoption("--fuzz-seed")
+
+
 @pytest.fixture
 def procs(request):
     swarm = f"test{uuid.uuid4().hex[:10]}"

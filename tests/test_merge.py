@@ -230,3 +230,20 @@ def test_average_and_td_delta_need_sharing_and_local_updates():
             },
             source="t",
         )
+
+
+def test_a_batch_no_announcement_can_reach_is_not_held_forever():
+    """A forged observation's tick must not park a robot's batch (and its acks) for good."""
+    from qserver.merge import MAX_TICK_GAP
+
+    q = service()
+    m = LockstepMerger(q, timeout_s=1.0)
+    m.on_tick(0, [0, 1], now=0.0)
+    m.on_update(Update(0, 1, MAX_TICK_GAP + 1, 0, ((0, 0, 0.0, 1, False),)))
+    assert m.early_batches == 1 and q.acks() == ((0, 1),)
+    m.on_update(Update(1, 1, 5, 0, ((0, 0, 0.0, 1, False),)))  # held: tick 5 may come
+    m.on_update(Update(0, 1, 7, 0, ((0, 0, 0.0, 1, False),)))  # a resend, held as well
+    assert q.acks() == ((0, 1),)
+    m.apply_held()  # at exit: ticks 5 and 7 were never announced
+    assert q.acks() == ((0, 1), (1, 1)) and m.early_batches == 3 and not m.pending
+    assert q.totals()["duplicates"] == 1 and q.totals()["updates_applied"] == 2

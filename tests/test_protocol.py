@@ -9,8 +9,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from swarm.protocol import (
+    MAX_CONTAINERS,
     MESSAGES,
     SCHEMA_VERSION,
+    SHARED_TABLE,
     Cmd,
     Config,
     Delta,
@@ -124,3 +126,60 @@ def test_keys_namespace_everything_and_parse_robot_ids():
     assert k.robot_of(k.tick) is None
     with pytest.raises(ValueError, match="not a valid swarm name"):
         Keys("a/b")
+
+
+@pytest.mark.parametrize(
+    ("msg", "reason"),
+    [
+        (Cmd(-2, 3, 1, 0.0, 0.0), "Cmd.robot: -2 outside"),
+        (Cmd(2, 3, -2, 0.0, 0.0), r"Cmd.action: -2 outside \[-1,"),
+        (Update(2, -7, 3, 11, ()), "Update.seq"),
+        (Update(2, 1 << 63, 3, 11, ()), "Update.seq"),
+        (Update(2, 7, 3, 11, ((1, -2, 0.0, 3, False),)), "Update.transitions"),
+        (Delta(-2, 0, 1, 3, (), ()), "Delta.table"),
+        (Delta(-1, 0, 1, -2, (), ()), "Delta.tick"),
+        (Delta(-1, 0, 1, 3, (), ((0, -1),)), "Delta.acks"),
+        (Tick(-1, 0, (0,)), "Tick.tick"),
+        (Obs(3, -1, 0, 1.0, 2.0, 0.5, 0.25, 3.0, 3.5, (0,) * 5, (0.5,) * 5, ()), "Obs.episode"),
+        (State(3, 1, (0,), (1.0,), (1.0,), (0.0,), (0,), (), ((1, 0, -4),)), "State.events"),
+    ],
+)
+def test_integers_out_of_their_range_are_refused(msg, reason):
+    """Ids, ticks, sequence numbers and counts are non-negative 64-bit integers; -1 only where a
+    constant needs it (Cmd.action, Delta.table and .tick; the events' `other` down to -3)."""
+    with pytest.raises(ProtocolError, match=reason):
+        decode(encode(msg), type(msg))
+
+
+def test_version_and_kind_must_be_integers():
+    fields = [2, 3, 1, 0.0, 0.0]
+    for head in ([1.0, int(Kind.CMD)], [True, int(Kind.CMD)], [SCHEMA_VERSION, 2.0]):
+        with pytest.raises(ProtocolError, match=r"schema version|kind"):
+            decode(msgpack.packb([*head, *fields]), Cmd)
+
+
+def test_nested_empty_arrays_cannot_claim_unbounded_memory():
+    """One byte per empty array on the wire: the count of arrays is bounded, not only each length."""
+    data = b"\x92\x01" + b"\xdd" + MAX_CONTAINERS.to_bytes(4, "big") + b"\x90" * MAX_CONTAINERS
+    with pytest.raises(ProtocolError, match=f"more than {MAX_CONTAINERS} arrays"):
+        decode(data, Update)
+
+
+def test_huge_values_are_shown_short():
+    with pytest.raises(ProtocolError) as err:
+        decode(msgpack.packb([SCHEMA_VERSION, int(Kind.CMD), [0] * 100_000, 3, 1, 0.0, 0.0]), Cmd)
+    assert len(str(err.value)) < 100
+
+
+@pytest.mark.parametrize("chunk", ["07", "-1", "+1", "1.0", "²", "٣", "9" * 5000, "x", ""])
+def test_only_the_canonical_spelling_of_an_id_names_a_robot(chunk):
+    k = Keys("t1")
+    assert k.robot_of(k.cmd(chunk)) is None
+    assert k.robot_of(k.alive("robot", chunk)) is None
+    assert k.table_of(k.table(chunk)) is None
+
+
+def test_ids_are_parsed_after_the_swarm_name():
+    k = Keys("robot")
+    assert k.robot_of(k.cmd(3)) == 3 and k.robot_of(k.tick) is None
+    assert k.table_of(k.table("shared")) == SHARED_TABLE and k.table_of(k.delta(4)) == 4

@@ -1,0 +1,704 @@
+"""Hostile and broken input: thousands of random and mutated messages on every key the swarm
+listens on while it learns; nothing crashes, nothing invalid is applied, everything is counted.
+
+Each message is decidably refused, so the test knows which counter of which receiver it lands in:
+
+- Garbage, refused by `decode` and counted in `rejected` by each process that listens (world
+  and Q service also by key, in `rejected_by_sender`): random bytes; MessagePack of the wrong
+  shape; a wrong schema version, kind, arity or field type; NaN and infinities; negative or
+  beyond-64-bit integers; huge arrays (lying headers, over the limit, nested-array bombs, a bad
+  item at the end of a long array); real messages with flipped bits, cut short, a byte more or
+  less.
+- Valid MessagePack that the receiver refuses by what it knows, counted in `rejected`: commands
+  and batches of a robot on a key naming another (or naming none: `99`, `x`, `01`, `١`, `²`);
+  actions, states and rewards out of range; a sequence number that does not fit the batch's
+  size; TD deltas the merge does not use; Tick announcements of unknown robots, of a merged
+  tick or of one too far ahead; observations no world sends (IR arrays, kinds, statuses).
+- A valid batch of robot r with a forged sequence number already acknowledged to r: the Q
+  service's `duplicates` of r, never applied.
+- A valid command for a tick the world has passed or will never reach: `stale_commands`.
+- Anything on the launcher's keys (episode, Q stats): it only displays, counts nothing, and
+  must survive.
+
+A valid message the receiver cannot tell from a real one (a plausible observation, Tick, Delta or
+broadcast, a batch with the next sequence number) is not sent: nothing on the wire says who sent
+a message, so such forgeries are for zenoh access control to stop. Beside the messages come
+liveliness tokens of robots that do not exist (`01` would alias robot 1) and table queries for
+ids that name no table, which must get an error reply.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import signal
+import threading
+import typing
+from collections import Counter
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from subprocess import Popen
+from typing import Annotated, Any
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from swarm.config import Scenario, scenario_from_dict
+from swarm.encoders import make_encoder
+from swarm.protocol import (
+    INT_MAX,
+    MAX_ARRAY,
+    MAX_CONTAINERS,
+    MESSAGES,
+    SCHEMA_VERSION,
+    SHARED_TABLE,
+    AtLeast,
+    Cmd,
+    Delta,
+    Episode,
+    Fault,
+    Keys,
+    Motion,
+    Obs,
+    ProtocolError,
+    QStats,
+    Status,
+    Tick,
+    Update,
+    decode,
+    encode,
+)
+from swarm.qlearning import N_ACTIONS
+from tests.conftest import SCENARIOS, free_endpoint, processes_of, read_json
+from tests.test_swarm_faults import observer
+
+pytestmark = pytest.mark.integration
+ROUND = 250
+"""Messages sent between two waits for the swarm to merge one more tick: the fuzz runs while
+the swarm learns, and no receiver is buried under a backlog."""
+WAIT_S = 60.0
+ODD_IDS = ("99", "x", "01", "١", "²")
+"""Key chunks where `*` subscriptions take a robot id: out of range, not a number, robot 1
+spelt otherwise (with a zero, in Arabic-Indic digits), a digit `int()` does not take."""
+BLOCK = {"congestion_control": zenoh.CongestionControl.BLOCK, "priority": zenoh.Priority.DATA}
+"""Nothing sent is dropped by zenoh, and the closing queries queue behind the messages."""
+
+
+@dataclass(frozen=True)
+class Target:
+    """A key the swarm listens on, the message it expects there and who counts what it refuses."""
+
+    key: str
+    cls: type
+    robot: int | None = None
+    """The robot whose key it is, if its id is canonical and in range."""
+    world: bool = False
+    qserver: bool = False
+    robots: tuple[int, ...] = ()
+
+
+@dataclass
+class Expected:
+    """What the run directory must say once the fuzz is over."""
+
+    world: Counter[str] = field(default_factory=Counter)
+    qserver: Counter[str] = field(default_factory=Counter)
+    robots: Counter[int] = field(default_factory=Counter)
+    duplicates: Counter[int] = field(default_factory=Counter)
+    """Forged-sequence transitions, by robot."""
+    stale_commands: int = 0
+    sent: Counter[str] = field(default_factory=Counter)
+    """Messages by family."""
+
+    def refused(self, t: Target) -> None:
+        if t.world:
+            self.world[t.key] += 1
+        if t.qserver:
+            self.qserver[t.key] += 1
+        for r in t.robots:
+            self.robots[r] += 1
+
+
+def targets(keys: Keys, scenario: Scenario) -> list[Target]:
+    """Every key some process of this swarm subscribes to, with a concrete key matching each `*`."""
+    n = scenario.n_robots
+    ids = [(str(i), i) for i in range(n)] + [(c, None) for c in ODD_IDS]
+    everyone = tuple(range(n))
+    return [
+        *(Target(keys.cmd(c), Cmd, r, world=True) for c, r in ids),
+        *(Target(keys.update(c), Update, r, qserver=True) for c, r in ids),
+        Target(keys.tick, Tick, qserver=True),
+        *(Target(keys.obs(i), Obs, i, robots=(i,)) for i in range(n)),
+        Target(keys.delta(SHARED_TABLE), Delta, robots=everyone),
+        *(Target(keys.motion(ir_cell(scenario), c), Motion, r, robots=everyone) for c, r in ids),
+        Target(keys.episode, Episode),
+        Target(keys.qstats, QStats),
+    ]
+
+
+def ir_cell(scenario: Scenario) -> tuple[int, int]:
+    """The IR cell every robot listens to wherever it is: the arena's centre cell, when the
+    cells around it (two either way, as robots whose encoder reads broadcasts listen to in
+    lockstep) cover the arena."""
+    size = scenario.robot.link_range
+    w, h = scenario.arena.width, scenario.arena.height
+    cx, cy = math.floor(w / 2 / size), math.floor(h / 2 / size)
+    assert max(cx, math.floor(w / size) - cx, cy, math.floor(h / size) - cy) <= 2
+    return cx, cy
+
+
+class View:
+    """What the test sees of the swarm: the Q service's deltas and stats, the world's episodes,
+    and (until `fuzz_begins`) real messages of every kind, to mutate. Every wait ends as soon as
+    `swarm up` exits (a process crashed), saying which one."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, launcher: Popen, run_dir: Path) -> None:
+        self.cond = threading.Condition()
+        self.run_dir = run_dir
+        self.launcher_exited = False
+        threading.Thread(target=self._watch, args=(launcher,), daemon=True).start()
+        self.merged_tick = -1
+        self.acks: dict[int, int] = {}
+        self.stats: QStats | None = None
+        self.episodes = 0
+        self.real: dict[type, list[bytes]] = {}
+        root = keys.root
+        self._subs = [
+            session.declare_subscriber(keys.delta(SHARED_TABLE), self._handler(Delta)),
+            session.declare_subscriber(keys.qstats, self._handler(QStats)),
+            session.declare_subscriber(keys.episode, self._handler(Episode)),
+        ]
+        self._capture = [
+            session.declare_subscriber(key, self._handler(cls))
+            for key, cls in (
+                (keys.cmd("*"), Cmd),
+                (keys.update("*"), Update),
+                (keys.tick, Tick),
+                (keys.obs("*"), Obs),
+                (f"{root}/ir/**", Motion),
+            )
+        ]
+
+    def _handler(self, cls: type) -> Callable[[zenoh.Sample], None]:
+        def on_sample(sample: zenoh.Sample) -> None:
+            data = sample.payload.to_bytes()
+            try:
+                msg = decode(data, cls)
+            except ProtocolError:
+                return  # our own fuzz
+            with self.cond:
+                if self._capture and len(self.real.setdefault(cls, [])) < 64:
+                    self.real[cls].append(data)
+                if cls is Delta:
+                    self.merged_tick = max(self.merged_tick, msg.tick)
+                    self.acks.update(msg.acks)
+                elif cls is QStats:
+                    self.stats = msg
+                elif cls is Episode:
+                    self.episodes += 1
+                self.cond.notify_all()
+
+        return on_sample
+
+    def fuzz_begins(self) -> None:
+        """Stop capturing: from now on our own messages would be captured too."""
+        for s in self._capture:
+            s.undeclare()
+        with self.cond:
+            self._capture = []
+
+    def _watch(self, launcher: Popen) -> None:
+        launcher.wait()
+        with self.cond:
+            self.launcher_exited = True
+            self.cond.notify_all()
+
+    def wait(self, what: str, ready: Callable[[], bool], timeout: float = WAIT_S) -> None:
+        with self.cond:
+            done = self.cond.wait_for(lambda: self.launcher_exited or ready(), timeout)
+            stopped = self.launcher_exited
+        assert done and not stopped, (
+            f"{'the swarm stopped' if stopped else 'timed out'} waiting for {what}"
+            + crashes(self.run_dir)
+        )
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+
+
+class Fuzzer:
+    """Makes the messages: each comes with the verdict its receivers must reach."""
+
+    def __init__(
+        self, rng: np.random.Generator, scenario: Scenario, view: View, expected: Expected
+    ) -> None:
+        self.rng = rng
+        self.n_robots = scenario.n_robots
+        self.n_sensors = len(scenario.robot.sensor_angles_deg)
+        self.n_states = make_encoder(scenario).n_states
+        self.bounds = scenario.learning.reward_bounds
+        self.view = view
+        self.expected = expected
+        Family = tuple[str, float, Callable[[Target], bytes | None]]
+        garbage: list[Family] = [
+            ("random bytes", 12, self.random_bytes),
+            ("wrong shape", 8, self.wrong_shape),
+            ("wrong version", 7, self.wrong_version),
+            ("wrong kind", 6, self.wrong_kind),
+            ("wrong arity", 6, self.wrong_arity),
+            ("wrong type", 7, self.wrong_type),
+            ("NaN/inf", 8, self.non_finite),
+            ("integer out of range", 8, self.int_out_of_range),
+            ("huge", 1, self.huge),
+            ("mutated real message", 12, self.mutant),
+        ]
+        valid: list[Family] = [
+            ("out of range", 14, self.out_of_range),
+            ("forged sequence number", 6, self.forged_seq),
+            ("stale command", 4, self.stale_command),
+        ]
+        self.families = garbage + valid
+        self.n_garbage = len(garbage)
+        """The first families, which `decode` refuses: garbage for any key."""
+        self.weights = np.array([w for _, w, _ in self.families], dtype=float)
+
+    def send(self, session: zenoh.Session, target: Target) -> None:
+        """One message to `target`, of a family that applies to it, and what it must count as."""
+        name, payload = self.make(target, len(self.families))
+        session.put(target.key, payload, **BLOCK)
+        self.expected.sent[name] += 1
+
+    def make(self, target: Target, families: int) -> tuple[str, bytes]:
+        """A message of one of the first `families` families that applies to `target`."""
+        p = self.weights[:families] / self.weights[:families].sum()
+        while True:
+            name, _, make = self.families[self.rng.choice(families, p=p)]
+            payload = make(target)
+            if payload is not None:
+                return name, payload
+
+    # --- garbage: refused by `decode` itself ----------------------------------------------------
+
+    def garbage(self, target: Target, payload: bytes) -> bytes | None:
+        """`payload` if `decode` refuses it (then every receiver counts it), else None."""
+        try:
+            decode(payload, target.cls)
+        except ProtocolError:
+            self.expected.refused(target)
+            return payload
+        return None
+
+    def random_bytes(self, t: Target) -> bytes | None:
+        return self.garbage(t, self.rng.bytes(int(self.rng.choice([0, 1, 2, 8, 64, 1024]))))
+
+    def wrong_shape(self, t: Target) -> bytes | None:
+        return self.garbage(t, msgpack.packb(self.junk(0)))
+
+    def wrong_version(self, t: Target) -> bytes | None:
+        raw = self.valid_raw(t.cls)
+        raw[0] = self.pick([0, 2, 255, -1, 2**32, 1.0, True, "1", None, [1]])
+        return self.garbage(t, msgpack.packb(raw))
+
+    def wrong_kind(self, t: Target) -> bytes | None:
+        other = self.pick([c for c in MESSAGES.values() if c is not t.cls])
+        return self.garbage(t, msgpack.packb(self.valid_raw(other)))
+
+    def wrong_arity(self, t: Target) -> bytes | None:
+        raw = self.valid_raw(t.cls)
+        if self.rng.random() < 0.5 and len(raw) > 2:
+            del raw[int(self.rng.integers(2, len(raw)))]
+        else:
+            raw.append(self.junk(1))
+        return self.garbage(t, msgpack.packb(raw))
+
+    def wrong_type(self, t: Target) -> bytes | None:
+        raw = self.valid_raw(t.cls)
+        path, hint = self.pick(list(nodes(t.cls, raw)) or [((2,), None)])
+        wrong = (
+            [None, "7", b"\x07", [], {}, True, 0.5]
+            if low_of(hint) is not None
+            else [None, "x", [1], {}]
+        )
+        set_at(raw, path, self.pick(wrong))
+        return self.garbage(t, msgpack.packb(raw))
+
+    def non_finite(self, t: Target) -> bytes | None:
+        raw = self.valid_raw(t.cls)
+        floats = [p for p, hint in nodes(t.cls, raw) if hint is float]
+        if not floats:
+            return None
+        set_at(raw, self.pick(floats), self.pick([math.nan, math.inf, -math.inf]))
+        return self.garbage(t, msgpack.packb(raw))
+
+    def int_out_of_range(self, t: Target) -> bytes | None:
+        raw = self.valid_raw(t.cls)
+        ints = [(p, low_of(h)) for p, h in nodes(t.cls, raw) if low_of(h) is not None]
+        if not ints:
+            return None
+        path, low = self.pick(ints)
+        k = int(self.rng.integers(1, 1000))
+        set_at(raw, path, self.pick([low - k, -(2**63), INT_MAX + k, 2**64 - 1]))
+        return self.garbage(t, msgpack.packb(raw))
+
+    def huge(self, t: Target) -> bytes | None:
+        """Lying array headers, arrays over the limit, nested-array bombs, and long arrays whose
+        last item is wrong (all of it is decoded before it is refused)."""
+        raw = self.valid_raw(t.cls)
+        head = msgpack.packb(raw[:2])[1:]  # [version, kind] without the outer array header
+        kind = self.pick(["header"] * 3 + ["over"] * 2 + ["bomb"] + ["tail"] * 2)
+        if kind == "header":
+            return self.garbage(t, b"\x93" + head + b"\xdd\xff\xff\xff\xff" + b"\x00" * 16)
+        if kind == "over":
+            return self.garbage(t, msgpack.packb([*raw[:2], [0] * (MAX_ARRAY + 1)]))
+        if kind == "bomb":
+            bomb = b"\xdd" + MAX_CONTAINERS.to_bytes(4, "big") + b"\x90" * MAX_CONTAINERS
+            return self.garbage(t, b"\x93" + head + bomb)
+        arrays = [(p, h) for p, h in nodes(t.cls, raw) if item_of(h) is not None]
+        if not arrays:
+            raw.append(list(range(50_000)))  # wrong arity, and long
+        else:
+            path, hint = self.pick(arrays)
+            item = self.value(item_of(hint))
+            set_at(raw, path, [item] * 20_000 + [None])
+        return self.garbage(t, msgpack.packb(raw))
+
+    def mutant(self, t: Target) -> bytes | None:
+        real = self.view.real.get(t.cls) or [msgpack.packb(self.valid_raw(t.cls))]
+        data = bytearray(self.pick(real))
+        op = self.pick(["flip", "flip", "cut", "insert", "delete"])
+        i = int(self.rng.integers(len(data)))
+        if op == "flip":
+            for j in self.rng.integers(len(data), size=int(self.rng.integers(1, 4))):
+                data[j] ^= 1 << int(self.rng.integers(8))
+        elif op == "cut":
+            del data[i:]
+        elif op == "insert":
+            data.insert(i, int(self.rng.integers(256)))
+        else:
+            del data[i]
+        return self.garbage(t, bytes(data))
+
+    # --- valid MessagePack the receiver refuses by what it knows ---------------------------------
+
+    def out_of_range(self, t: Target) -> bytes | None:
+        make = {Cmd: self.bad_cmd, Update: self.bad_update, Tick: self.bad_tick, Obs: self.bad_obs}
+        if t.cls not in make:
+            return None
+        msg = make[t.cls](t)
+        decode(encode(msg), t.cls)  # valid on the wire: only the receiver can refuse it
+        self.expected.refused(t)
+        return encode(msg)
+
+    def bad_cmd(self, t: Target) -> Cmd:
+        robot, action = self.other_robot(t.robot), self.action()
+        if t.robot is not None and self.rng.random() < 0.5:
+            robot, action = t.robot, int(self.rng.integers(N_ACTIONS, 2**40))
+        return Cmd(robot, self.tick(), action, 0.1, 0.0)
+
+    def bad_update(self, t: Target) -> Update:
+        transitions = self.transitions()
+        if t.robot is None or self.rng.random() < 0.25:
+            return Update(self.other_robot(t.robot), 1, self.tick(), 0, transitions)
+        case = self.pick(["state", "next", "action", "reward", "seq0", "empty", "deltas"])
+        s, a, r, s2, done = transitions[0]
+        seq = int(self.rng.integers(1, 2**40))
+        big = int(self.rng.integers(self.n_states, 2**40))
+        bad = {
+            "state": (big, a, r, s2, done),
+            "next": (s, a, r, big, done),
+            "action": (s, int(self.rng.integers(N_ACTIONS, 2**40)), r, s2, done),
+            "reward": (
+                s,
+                a,
+                self.pick([self.bounds[0] - 1e-6, self.bounds[1] + 0.5, 1e300]),
+                s2,
+                done,
+            ),
+        }
+        if case in bad:
+            transitions = (*transitions[1:], bad[case])
+        elif case == "seq0":
+            seq = 0
+        elif case == "empty":
+            transitions = ()
+        deltas = (0.0,) * len(transitions) if case == "deltas" else ()  # merge = "q_learning"
+        return Update(t.robot, seq, self.tick(), 0, transitions, deltas)
+
+    def bad_tick(self, t: Target) -> Tick:
+        robots = list(self.rng.choice(self.n_robots, size=int(self.rng.integers(1, 4))))
+        case = self.pick(["robots", "merged", "ahead"])
+        merged = self.view.merged_tick
+        if case == "robots":
+            robots.append(int(self.rng.integers(self.n_robots, 2**40)))
+        tick = {
+            "robots": self.tick(),
+            "merged": int(self.rng.integers(0, merged + 1)),
+            "ahead": merged + int(self.rng.integers(10**6, 2**40)),
+        }[case]
+        return Tick(tick, 0, tuple(int(r) for r in robots))
+
+    def bad_obs(self, t: Target) -> Obs:
+        n = self.n_sensors
+        kinds, dists, status = [0] * n, [0.5] * n, int(Status.RUNNING)
+        case = self.pick(["kinds", "dists", "kind", "status"])
+        if case == "kinds":
+            kinds = [0] * self.pick([0, n - 1, n + 1, 10_000])
+        elif case == "dists":
+            dists = [0.5] * self.pick([0, n + 1])
+        elif case == "kind":
+            kinds[int(self.rng.integers(n))] = int(self.rng.integers(3, 2**40))
+        else:
+            status = self.pick([int(Status.FAILED), int(Status.ABSENT), 6, 2**40])
+        return Obs(
+            self.tick(), 0, status, 1.0, 1.0, 0.0, 0.0, 2.0, 2.0, tuple(kinds), tuple(dists), ()
+        )
+
+    # --- valid messages of a robot, counted as what they are -------------------------------------
+
+    def forged_seq(self, t: Target) -> bytes | None:
+        """A batch of robot r with a sequence number the Q service already acknowledged to r."""
+        mark = self.view.acks.get(t.robot, 0) if t.cls is Update else 0
+        if mark < 1:
+            return None
+        transitions = self.transitions()
+        seq = int(self.rng.integers(1, mark + 1))
+        upd = Update(t.robot, seq, self.tick(), int(self.rng.integers(0, 2**40)), transitions)
+        self.expected.duplicates[t.robot] += len(transitions)
+        return encode(upd)
+
+    def stale_command(self, t: Target) -> bytes | None:
+        """A valid command of robot r for a tick the world has passed (it has announced every
+        tick the Q service merged) or will never reach."""
+        if t.cls is not Cmd or t.robot is None or self.view.merged_tick < 1:
+            return None
+        tick = self.pick(
+            [
+                int(self.rng.integers(0, self.view.merged_tick)),
+                self.view.merged_tick + int(self.rng.integers(10**6, 2**40)),
+            ]
+        )
+        self.expected.stale_commands += 1
+        return encode(Cmd(t.robot, tick, self.action(), 0.1, 0.0))
+
+    # --- helpers -------------------------------------------------------------------------------
+
+    def pick(self, options: list) -> Any:
+        return options[int(self.rng.integers(len(options)))]
+
+    def tick(self) -> int:
+        """A tick already merged, coming soon, or too far ahead to be announced."""
+        merged = max(0, self.view.merged_tick)
+        return self.pick(
+            [
+                int(self.rng.integers(0, merged + 1)),
+                merged + int(self.rng.integers(1, 50)),
+                merged + int(self.rng.integers(10**6, 2**40)),
+            ]
+        )
+
+    def action(self) -> int:
+        return int(self.rng.integers(-1, N_ACTIONS))
+
+    def other_robot(self, robot: int | None) -> int:
+        """A robot id that is not `robot`: another robot, or one that does not exist."""
+        choices = [r for r in range(self.n_robots) if r != robot] + [self.n_robots, 2**40]
+        return self.pick(choices)
+
+    def transitions(self) -> tuple:
+        lo, hi = self.bounds
+        return tuple(
+            (
+                int(self.rng.integers(self.n_states)),
+                int(self.rng.integers(N_ACTIONS)),
+                float(self.rng.uniform(lo, hi)),
+                int(self.rng.integers(self.n_states)),
+                bool(self.rng.integers(2)),
+            )
+            for _ in range(int(self.rng.integers(1, 5)))
+        )
+
+    def junk(self, depth: int) -> Any:
+        """A random MessagePack value (nested up to depth 3)."""
+        kind = int(self.rng.integers(8 if depth < 3 else 6))
+        size = int(self.rng.integers(0, 5))
+        return [
+            lambda: None,
+            lambda: bool(self.rng.integers(2)),
+            lambda: self.pick([0, 1, -1, 2**31, -(2**63), 2**64 - 1, int(self.rng.integers(1000))]),
+            lambda: self.pick([0.0, -1.5, math.nan, math.inf, 1e308, float(self.rng.normal())]),
+            lambda: "".join(chr(int(c)) for c in self.rng.integers(32, 0x2FF, size=size)),
+            lambda: self.rng.bytes(size),
+            lambda: [self.junk(depth + 1) for _ in range(size)],
+            lambda: {self.junk(3): self.junk(depth + 1) for _ in range(size)},
+        ][kind]()
+
+    def valid_raw(self, cls: type) -> list:
+        """A random message of `cls` that `decode` accepts, as the MessagePack array it is sent as."""
+        hints = typing.get_type_hints(cls, include_extras=True)
+        return [
+            SCHEMA_VERSION,
+            int(cls.KIND),
+            *(self.value(hints[f.name]) for f in dataclasses.fields(cls)),
+        ]
+
+    def value(self, hint: Any) -> Any:
+        origin, args = typing.get_origin(hint), typing.get_args(hint)
+        if hint is int or origin is Annotated:
+            return int(self.rng.integers(low_of(hint), 1000))
+        if hint is float:
+            return float(self.rng.normal(0.0, 2.0))
+        if hint is bool:
+            return bool(self.rng.integers(2))
+        if hint is str:
+            return "fuzz"
+        if hint is bytes:
+            return self.rng.bytes(int(self.rng.integers(0, 32)))
+        if hint is dict:
+            return {"name": "fuzz"}
+        if item_of(hint) is not None:
+            return [self.value(args[0]) for _ in range(int(self.rng.integers(0, 4)))]
+        return [self.value(a) for a in args]
+
+
+def low_of(hint: Any) -> int | None:
+    """The smallest value an integer field takes, or None for other types."""
+    if hint is int:
+        return 0
+    if typing.get_origin(hint) is Annotated:
+        return next(m.value for m in typing.get_args(hint)[1:] if isinstance(m, AtLeast))
+    return None
+
+
+def item_of(hint: Any) -> Any:
+    """The item type of a variable-length array field, or None."""
+    args = typing.get_args(hint)
+    return args[0] if typing.get_origin(hint) is tuple and args[-1] is Ellipsis else None
+
+
+def nodes(cls: type, raw: list) -> Iterator[tuple[tuple, Any]]:
+    """(path into `raw`, type hint) of every field of a message and of every item in it."""
+    hints = typing.get_type_hints(cls, include_extras=True)
+
+    def walk(hint: Any, value: Any, path: tuple) -> Iterator[tuple[tuple, Any]]:
+        yield path, hint
+        if typing.get_origin(hint) is tuple:
+            items = item_of(hint)
+            args = typing.get_args(hint) if items is None else (items,) * len(value)
+            for i, (h, v) in enumerate(zip(args, value, strict=True)):
+                yield from walk(h, v, (*path, i))
+
+    for i, f in enumerate(dataclasses.fields(cls)):
+        yield from walk(hints[f.name], raw[i + 2], (i + 2,))
+
+
+def crashes(run_dir: Path) -> str:
+    """The end of every process log that holds a traceback."""
+    logs = [p for p in sorted(run_dir.glob("*.out")) if "Traceback" in p.read_text()]
+    return "".join(f"\n--- {p.name}:\n" + p.read_text()[-3000:] for p in logs)
+
+
+def set_at(raw: list, path: tuple, value: Any) -> None:
+    for i in path[:-1]:
+        raw = raw[i]
+    raw[path[-1]] = value
+
+
+def test_fuzz_every_key_while_the_swarm_learns(procs, tmp_path, fuzz_messages, fuzz_seed):
+    endpoint = free_endpoint()
+    launcher = procs.start(
+        "up", str(SCENARIOS / "crossing3.toml"), "--ticks", "0", "--set", 'learning.encoder="motion"',
+        "--swarm", procs.swarm, "--listen", endpoint, "--run-dir", str(tmp_path), "--quiet",
+        log=tmp_path / "up.out",
+    )  # fmt: skip
+    keys = Keys(procs.swarm)
+    expected = Expected()
+    with observer(endpoint) as session:
+        view = View(session, keys, launcher, tmp_path)
+        view.wait("the Q service", lambda: view.stats is not None)  # so scenario.json is written
+        scenario = scenario_from_dict(read_json(tmp_path / "scenario.json"), source="scenario.json")
+        view.wait("a batch of every robot", lambda: len(view.acks) == scenario.n_robots)
+        view.fuzz_begins()
+        fuzzer = Fuzzer(np.random.default_rng(fuzz_seed), scenario, view, expected)
+        every = targets(keys, scenario)
+        for start in range(0, fuzz_messages, ROUND):
+            tick = view.merged_tick
+            for i in range(start, min(start + ROUND, fuzz_messages)):
+                fuzzer.send(session, every[i % len(every)])
+            view.wait("the swarm to merge a tick", lambda t=tick: view.merged_tick > t)
+        forge_ids_and_ask(session, keys, fuzzer, scenario.n_robots)
+        (reply,) = session.get(keys.config, timeout=10, **BLOCK)
+        assert reply.ok is not None  # answered on our link: all we sent is in the world's inbox
+        applied, episodes, tick = view.stats.updates_applied, view.episodes, view.merged_tick
+        want = expected.qserver.total()
+        view.wait(f"{want} rejections by the Q service", lambda: view.stats.rejected >= want)
+        view.wait(
+            "learning after the fuzz: ticks (robots act on later observations than our "
+            "messages, so their inboxes are read), an episode, applied updates",
+            lambda: (
+                view.merged_tick >= tick + 3
+                and view.episodes > episodes
+                and view.stats.updates_applied > applied
+            ),
+        )
+        view.close()
+        (world,) = [p for p in processes_of(procs.swarm) if p.cmdline()[3] == "world"]
+        world.send_signal(signal.SIGTERM)  # ends the run; the launcher stops the others
+        code = launcher.wait(timeout=120)
+        assert code == 0, (tmp_path / "up.out").read_text() + crashes(tmp_path)
+    print(f"fuzz: {expected.sent.total()} messages, seed {fuzz_seed}: {dict(expected.sent)}")
+    assert expected.sent.total() == fuzz_messages
+    check_run(tmp_path, scenario, expected)
+
+
+def forge_ids_and_ask(session: zenoh.Session, keys: Keys, fuzzer: Fuzzer, n_robots: int) -> None:
+    """Liveliness of robots that do not exist comes and goes. Table queries for ids that name no
+    table, and garbage to the fault-injection queryables (every robot's, the launcher's): each
+    gets exactly one reply, an error."""
+    tokens = [session.liveliness().declare_token(keys.alive("robot", c)) for c in ODD_IDS]
+    asks = [(keys.table(c), None) for c in (*ODD_IDS, "-1", "٣", "9" * 5000, "0", "shared-")]
+    control = [*((keys.control(i), Fault) for i in range(n_robots)), (keys.launcher, Fault)]
+    for key, cls in [*control, (keys.hold, Tick)]:
+        asks += [(key, fuzzer.make(Target(key, cls), fuzzer.n_garbage)[1]) for _ in range(20)]
+    pending = [(key, session.get(key, payload=data, timeout=10, **BLOCK)) for key, data in asks]
+    for key, replies in pending:
+        got = list(replies)
+        assert len(got) == 1 and got[0].ok is None, key
+    for t in tokens:
+        t.undeclare()
+
+
+def check_run(run_dir: Path, scenario: Scenario, expected: Expected) -> None:
+    """Nothing crashed, every message is counted where it belongs, the table is sound."""
+    s = read_json(run_dir / "summary.json")
+    w, q, robots = s["world"], s["qserver"], s["robots"]
+    assert [w["exit_code"], q["exit_code"], s["router"]["exit_code"]] == [0, 0, 0]
+    assert all(r["exit_code"] == 0 for r in robots.values())
+    assert w["rejected_by_sender"] == dict(expected.world)
+    assert w["rejected"] == expected.world.total()
+    stale = expected.stale_commands
+    assert stale <= w["stale_commands"] <= stale + w["late_commands"]  # late: real, then stale
+    assert w["joins"] == scenario.n_robots and w["failures"] == 0  # no forged id passed for one
+    assert q["rejected_by_sender"] == dict(expected.qserver)
+    assert q["rejected"] == expected.qserver.total()
+    assert {int(r): robots[r]["rejected"] for r in robots} == {
+        r: expected.robots[r] for r in range(scenario.n_robots)
+    }
+    sent = sum(r["updates_sent"] for r in robots.values())
+    assert q["updates_applied"] == sent  # every real batch once, no forged one
+    assert q["duplicates"] == expected.duplicates.total()
+    assert q["updates_received"] == sent + expected.duplicates.total()
+    for r, c in q["per_robot"].items():
+        assert c["duplicates"] == expected.duplicates[int(r)]
+        assert c["updates_applied"] == robots[r]["updates_sent"]
+    assert all(r["unacked"] == 0 and r["dropped_overflow"] == 0 for r in robots.values())
+    lo, hi = scenario.learning.reward_bounds
+    gamma = scenario.learning.gamma
+    with np.load(run_dir / "qtable.npz") as z:
+        values = z["values"]
+    assert np.all(np.isfinite(values))
+    assert values.min() >= lo / (1 - gamma) and values.max() <= hi / (1 - gamma)
+    assert np.count_nonzero(values) > 0
