@@ -6,6 +6,7 @@ the updates of tick t are merged together in robot-id order before robots act at
 
 from __future__ import annotations
 
+import dataclasses
 from collections import defaultdict
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -74,6 +75,9 @@ class QService:
         self.seqs: dict[int, SeqTracker] = {}
         self.robots: dict[int, RobotCounters] = defaultdict(RobotCounters)
         self.rejected_messages = 0
+        self.durable: dict[int, int] | None = None
+        """Per robot, the sequence watermark of the last checkpoint, once the service keeps
+        checkpoints: acknowledgements then say only what a crash cannot lose."""
         self.merged_tick = LOCKSTEP_NONE
         self._changed: dict[int, set[tuple[int, int]]] = {t: set() for t in ids}
         self._published = dict(self.versions)
@@ -84,8 +88,10 @@ class QService:
         versions: dict[int, int],
         watermarks: dict[int, int],
         above: list[tuple[int, int]],
+        counters: dict[int, dict] | None = None,
     ) -> None:
-        """Start from saved tables (and, when resuming the same run, what each robot had applied)."""
+        """Start from saved tables (and, when resuming the same run, what each robot had applied
+        and the counters that go with it)."""
         for tid, values in tables.items():
             self.tables[tid][:] = values
             self.versions[tid] = versions[tid]
@@ -93,6 +99,23 @@ class QService:
         self.seqs = {r: SeqTracker(m) for r, m in watermarks.items()}
         for r, seq in above:
             self.seqs[r].above.add(seq)
+        for r, c in (counters or {}).items():
+            staleness = defaultdict(int, {int(k): v for k, v in c.pop("staleness", {}).items()})
+            self.robots[r] = RobotCounters(**c, staleness=staleness)
+
+    def counters(self) -> dict[int, dict]:
+        """Per-robot counters as plain data (for checkpoints)."""
+        return {
+            r: {
+                **{f.name: getattr(c, f.name) for f in dataclasses.fields(c)},
+                "staleness": {str(k): v for k, v in c.staleness.items()},
+            }
+            for r, c in self.robots.items()
+        }
+
+    def mark_durable(self) -> None:
+        """What is applied now is checkpointed: acknowledge it."""
+        self.durable = {r: t.watermark for r, t in self.seqs.items()}
 
     def table_of(self, robot: int) -> int:
         """The table a robot's batches go into."""
@@ -170,8 +193,13 @@ class QService:
         return self.merge == "average" and (tick + 1) % self.scenario.learning.average_ticks == 0
 
     def acks(self, robots: Iterable[int] | None = None) -> tuple[tuple[int, int], ...]:
-        ids = sorted(self.seqs) if robots is None else sorted(r for r in robots if r in self.seqs)
-        return tuple((r, self.seqs[r].watermark) for r in ids)
+        """(robot, watermark): what robots may stop keeping for a resend (durable, if the
+        service keeps checkpoints)."""
+        marks = (
+            {r: t.watermark for r, t in self.seqs.items()} if self.durable is None else self.durable
+        )
+        ids = sorted(marks) if robots is None else sorted(r for r in robots if r in marks)
+        return tuple((r, marks[r]) for r in ids)
 
     def take_deltas(self) -> list[Delta]:
         """The changes since the last call, one delta per followed table (empty ones too)."""

@@ -111,8 +111,11 @@ class QNode(Node):
         )
 
     def save(self) -> None:
+        """Checkpoint, then acknowledge what the checkpoint holds (robots keep the rest)."""
         if self.checkpoint is not None:
             store.save(self.service, self.checkpoint)
+            self.service.mark_durable()
+            self.publish_deltas()
 
     def run(self) -> None:
         lrn = self.scenario.learning
@@ -150,9 +153,8 @@ class QNode(Node):
             while self.merger.merge_next(math.inf) is not None:
                 self.publish_deltas()
             self.merger.apply_held()
-        self.publish_deltas()
+        self.save()  # publishes the last deltas, with every batch acknowledged
         self.publish_stats()
-        self.save()
 
     def summary(self) -> dict:
         t = self.service.totals()
@@ -208,6 +210,8 @@ def _serve(
         if checkpoint is not None and checkpoint.exists():
             store.load(node.service, checkpoint, resume=True)
             log.info("resumed from %s (version %d)", checkpoint, node.service.totals()["version"])
+        if checkpoint is not None:
+            node.service.mark_durable()  # what was loaded, or nothing yet
         elif table is not None:
             store.load(node.service, table, resume=False)
             log.info("starting from table %s", table)

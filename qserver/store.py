@@ -39,6 +39,7 @@ def save(service: QService, path: Path) -> None:
                 [(r, q) for r in robots for q in sorted(service.seqs[r].above)], dtype=np.int64
             ).reshape(-1, 2),
             meta=np.array(json.dumps(meta)),
+            counters=np.array(json.dumps(service.counters())),
         )
         f.flush()
         os.fsync(f.fileno())
@@ -52,6 +53,7 @@ def load(service: QService, path: Path, resume: bool) -> None:
         with np.load(path, allow_pickle=False) as z:
             ids, values, versions = z["ids"], z["values"], z["versions"]
             robots, marks, above = z["seq_robots"], z["seq_marks"], z["seq_above"]
+            counters = json.loads(str(z["counters"])) if "counters" in z.files else {}
     except FileNotFoundError:
         raise
     except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as exc:
@@ -70,9 +72,12 @@ def load(service: QService, path: Path, resume: bool) -> None:
         )
     if not np.all(np.isfinite(values)):
         raise CheckpointError(f"{path}: holds non-finite values; refusing to start")
+    if not isinstance(counters, dict) or not all(isinstance(c, dict) for c in counters.values()):
+        raise CheckpointError(f"{path}: damaged counters; refusing to start")
     service.restore(
         {t: values[i] for i, t in enumerate(ids.tolist())},
         {t: int(versions[i]) for i, t in enumerate(ids.tolist())},
         dict(zip(robots.tolist(), marks.tolist(), strict=True)) if resume else {},
         [tuple(p) for p in above.tolist()] if resume else [],
+        {int(r): c for r, c in counters.items()} if resume else None,
     )

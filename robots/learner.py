@@ -134,6 +134,27 @@ class Learner:
         self.pending = [d for d in self.pending if need is not None and d.tick > need]
         return all(self.apply_delta(d) for d in due)
 
+    def check_delta(self, delta: Delta) -> str | None:
+        """Why this delta cannot come from the Q service of this scenario, or None."""
+        low, high = self.value_bounds
+        # Summed TD deltas of several robots may overshoot a bound; the Q-learning merge may not.
+        bounded = self.scenario.learning.merge == "q_learning"
+        for s, a, value in delta.entries:
+            if not (0 <= s < self.replica.shape[0] and 0 <= a < N_ACTIONS):
+                return f"entry ({s}, {a}) outside the {self.replica.shape[0]} x {N_ACTIONS} table"
+            if bounded and not low <= value <= high:
+                return f"value {value:g} outside [{low:g}, {high:g}]"
+        if delta.base_version > delta.version:
+            return f"base version {delta.base_version} after version {delta.version}"
+        return None
+
+    @property
+    def value_bounds(self) -> tuple[float, float]:
+        """Bounds no Q-value of this scenario's rewards can leave: reward bounds / (1 - gamma)."""
+        low, high = self.scenario.learning.reward_bounds
+        k = 1.0 / (1.0 - self.scenario.learning.gamma)
+        return min(0.0, low * k), max(0.0, high * k)
+
     def apply_delta(self, delta: Delta) -> bool:
         """Overwrite the entries the server changed; False if a version was missed (pull the table)."""
         if delta.version <= self.version:
@@ -141,8 +162,7 @@ class Learner:
         if delta.base_version != self.version:
             return False
         for s, a, value in delta.entries:
-            if 0 <= s < self.replica.shape[0] and 0 <= a < N_ACTIONS:
-                self.replica[s, a] = value
+            self.replica[s, a] = value
         self.version = delta.version
         self.merged_tick = max(self.merged_tick, delta.tick)
         self.stats.deltas_applied += 1

@@ -109,9 +109,15 @@ class IRLinks:
                 self.pubs.popitem(last=False)[1].undeclare()
         pub.send(lambda: motion)
 
-    def hear(self, msg: Motion) -> None:
+    def hear(self, msg: Motion, key: str) -> str | None:
+        """Keep a neighbour's broadcast; or why it is refused."""
+        if msg.robot != self.node.keys.robot_of_ir(key):
+            return f"broadcast of robot {msg.robot} on the key of another"
+        if not 0 <= msg.robot < self.node.scenario.n_robots:
+            return f"robot {msg.robot} is not in the scenario"
         if msg.robot != self.node.robot:
             self.heard[msg.robot] = msg
+        return None
 
     def neighbours(self, obs: Obs, exact: bool) -> dict[int, Motion] | None:
         """Broadcasts of robots within range of `obs`.
@@ -120,7 +126,7 @@ class IRLinks:
         IR receivers pick up (`obs.ir_peers`), or None while one is missing. Otherwise the
         latest of the last two ticks.
         """
-        self.heard = {r: m for r, m in self.heard.items() if m.tick >= obs.tick - 2}
+        self.heard = {r: m for r, m in self.heard.items() if abs(m.tick - obs.tick) <= 2}
         if exact:
             found = {r: self.heard.get(r) for r in obs.ir_peers}
             if any(m is None or m.tick != obs.tick for m in found.values()):
@@ -193,7 +199,7 @@ class RobotNode(Node):
         self.watch(keys.alive("world"), "world", self._on_world)
         # Before the world can see it: a restarted robot learns from the acknowledgements which
         # sequence numbers its earlier life used, so none is sent twice.
-        self.pull_table()
+        self.pull_table(resume=True)
         self.announce(keys.alive("robot", robot))
 
     def close(self) -> None:
@@ -202,7 +208,7 @@ class RobotNode(Node):
 
     # --- the Q service ----------------------------------------------------------------------
 
-    def pull_table(self) -> bool:
+    def pull_table(self, resume: bool = False) -> bool:
         """Fetch the whole table (on start, after a missed delta); False if nobody answered."""
         if not self.through("q", self.keys.table(self.table_id), lambda: None):
             return False  # the query is lost to an injected fault
@@ -215,15 +221,21 @@ class RobotNode(Node):
             except (ProtocolError, ValueError) as exc:
                 self.reject(self.keys.table(self.table_id), str(exc))
                 continue
-            self._take_acks(table.acks)
+            self._take_acks(table.acks, resume)
             return True
         return False
 
-    def _take_acks(self, acks: tuple[tuple[int, int], ...]) -> None:
+    def _take_acks(self, acks: tuple[tuple[int, int], ...], resume: bool = False) -> None:
+        """Forget the batches acknowledged; with `resume` (the table pulled before the robot
+        announced itself) also continue the sequence numbers an earlier life used. Only then:
+        a forged acknowledgement in a delta must not make the robot skip numbers."""
         for robot, seq in acks:
-            if robot == self.robot and seq > self.acked:
-                self.acked = seq
+            if robot != self.robot:
+                continue
+            if resume:
                 self.learner.seq = max(self.learner.seq, seq)
+            if seq > self.acked and seq <= self.learner.seq:
+                self.acked = seq
                 while self.unacked and next(iter(self.unacked)) <= seq:
                     self.unacked.popitem(last=False)
 
@@ -285,14 +297,19 @@ class RobotNode(Node):
 
     def _on_delta(self, sample: zenoh.Sample) -> None:
         delta = self.receive(sample, Delta)
-        if delta is not None:
-            self._take_acks(delta.acks)
-            self.learner.pending.append(delta)
+        if delta is None:
+            return
+        why = self.learner.check_delta(delta)
+        if why:
+            self.reject(str(sample.key_expr), why)
+            return
+        self._take_acks(delta.acks)
+        self.learner.pending.append(delta)
 
     def _on_ir(self, sample: zenoh.Sample) -> None:
         msg = self.receive(sample, Motion)
-        if msg is not None:
-            self.links.hear(msg)
+        if msg is not None and (why := self.links.hear(msg, str(sample.key_expr))):
+            self.reject(str(sample.key_expr), why)
 
     def _on_qserver(self, sample: zenoh.Sample) -> None:
         was, self.qserver_alive = self.qserver_alive, liveliness_put(sample)

@@ -110,8 +110,9 @@ class LearningConfig:
     """Realtime: a robot sends its transitions to the Q service every this many ticks."""
     publish_hz: float = 20.0
     """Realtime: rate at which the Q service publishes table changes."""
-    checkpoint_s: float = 30.0
-    """Seconds between periodic table checkpoints of the Q service."""
+    checkpoint_s: float = 1.0
+    """Seconds between checkpoints of the Q service; robots keep their batches for a resend
+    until a checkpoint holds them."""
     max_unacked: int = 4096
     """Update batches a robot keeps for resending until the Q service acknowledges them."""
 

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from swarm.protocol import Fault
+from swarm.protocol import Fault, parse_id
 
 LINKS = ("ir", "cmd", "obs", "q")
 PROCESS_ACTIONS = ("kill", "pause", "resume", "restart")
@@ -55,8 +55,9 @@ class Target:
         role, sep, rest = text.partition(":")
         if role in ("qserver", "world") and not sep:
             return cls(role)
-        if role == "robot" and sep and rest.isdigit():
-            return cls("robot", int(rest))
+        robot = parse_id(rest) if role == "robot" and sep else None
+        if robot is not None:
+            return cls("robot", robot)
         raise FaultError(f"target {text!r}: expected robot:<id>, qserver or world")
 
     def __str__(self) -> str:

@@ -536,6 +536,10 @@ class Keys:
                 return parse_id(parts[i + 1])
         return None
 
+    def robot_of_ir(self, key: str) -> int | None:
+        """The sender id of an IR broadcast key `ir/<cx>/<cy>/<id>`."""
+        return parse_id(str(key).rsplit("/", 1)[-1])
+
     def table_of(self, key: str) -> int | None:
         """The table id of a `q/table/<chunk>` or `q/delta/<chunk>` key."""
         chunk = str(key).rsplit("/", 1)[-1]

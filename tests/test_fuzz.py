@@ -16,7 +16,8 @@ Each message is decidably refused, so the test knows which counter of which rece
   tick or of one too far ahead; observations no world sends (IR arrays, kinds, statuses).
 - A valid batch of robot r with a forged sequence number already acknowledged to r: the Q
   service's `duplicates` of r, never applied.
-- A valid command for a tick the world has passed or will never reach: `stale_commands`.
+- A valid command for a tick the world has passed: `stale_commands`; for one it has not reached
+  yet: `rejected`.
 - Anything on the launcher's keys (episode, Q stats): it only displays, counts nothing, and
   must survive.
 
@@ -472,16 +473,15 @@ class Fuzzer:
 
     def stale_command(self, t: Target) -> bytes | None:
         """A valid command of robot r for a tick the world has passed (it has announced every
-        tick the Q service merged) or will never reach."""
+        tick the Q service merged): stale; or for one it has not reached: refused."""
         if t.cls is not Cmd or t.robot is None or self.view.merged_tick < 1:
             return None
-        tick = self.pick(
-            [
-                int(self.rng.integers(0, self.view.merged_tick)),
-                self.view.merged_tick + int(self.rng.integers(10**6, 2**40)),
-            ]
-        )
-        self.expected.stale_commands += 1
+        if self.pick([True, False]):
+            tick = int(self.rng.integers(0, self.view.merged_tick))
+            self.expected.stale_commands += 1
+        else:
+            tick = self.view.merged_tick + int(self.rng.integers(10**6, 2**40))
+            self.expected.refused(t)
         return encode(Cmd(t.robot, tick, self.action(), 0.1, 0.0))
 
     # --- helpers -------------------------------------------------------------------------------

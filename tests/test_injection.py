@@ -74,6 +74,8 @@ def test_the_delayer_runs_in_due_order_and_discards_at_close():
         ({"action": "explode", "target": "robot:0"}, 3, "action 'explode'"),
         ({"action": "kill", "target": "robot:x"}, 3, "robot:<id>"),
         ({"action": "kill", "target": "robot:7"}, 3, "no such robot"),
+        ({"action": "kill", "target": "robot:²"}, 3, "robot:<id>"),
+        ({"action": "kill", "target": "robot:01"}, 3, "robot:<id>"),
         ({"action": "latency", "target": "robot:0", "delay_ms": -5}, 3, "--ms -5"),
         ({"action": "latency", "target": "robot:0", "jitter_ms": -1}, 3, "--jitter -1"),
         ({"action": "loss", "target": "robot:0", "loss": 1.5}, 3, "--p 1.5"),

@@ -100,3 +100,14 @@ def test_observations_that_cannot_come_from_this_world_are_named():
     assert "7 IR kinds" in lrn.check(bad_len)
     assert "IR kinds" in lrn.check(obs(0, 1.0, kinds=(0, 9, 0, 0, 0)))
     assert "status 4" in lrn.check(obs(0, 1.0, status=Status.FAILED))
+
+
+def test_deltas_that_cannot_come_from_the_q_service_are_named():
+    lrn = Learner(SCENARIO, 0, np.random.default_rng(0))
+    low, high = lrn.value_bounds  # rewards -5 .. 2, gamma 0.9
+    assert (low, high) == pytest.approx((-50.0, 20.0))
+    assert lrn.check_delta(Delta(-1, 0, 1, 0, ((0, 1, high),), ())) is None
+    assert "outside the 32 x 4" in lrn.check_delta(Delta(-1, 0, 1, 0, ((32, 0, 0.0),), ()))
+    assert "outside the 32 x 4" in lrn.check_delta(Delta(-1, 0, 1, 0, ((0, 4, 0.0),), ()))
+    assert "value 21" in lrn.check_delta(Delta(-1, 0, 1, 0, ((0, 0, 21.0),), ()))
+    assert "base version 5" in lrn.check_delta(Delta(-1, 5, 1, 0, (), ()))

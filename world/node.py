@@ -192,6 +192,9 @@ class WorldNode(Node):
         if not NO_ACTION <= cmd.action < len(Action):
             self.reject(key, f"action {cmd.action} outside [{NO_ACTION}, {len(Action)})")
             return
+        if cmd.tick > self.world.tick:
+            self.reject(key, f"command for tick {cmd.tick}, ahead of the world's {self.world.tick}")
+            return
         if self.lockstep and cmd.tick != self.world.tick:
             self.stats.stale_commands += 1
             return
