@@ -23,6 +23,7 @@ import subprocess
 import sys
 import threading
 import time
+import uuid
 from collections import deque
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -30,16 +31,24 @@ from pathlib import Path
 
 from rich.console import Console
 
-from swarm.cli import override, scenario_from_args, stop_condition
+from swarm.cli import (
+    override,
+    scenario_from_args,
+    serve_ports,
+    stop_condition,
+    web_viewer_url,
+)
 from swarm.config import ConfigError, Scenario
 from swarm.protocol import Episode, Keys, ProtocolError, QStats, decode
-from swarm.runtime import Inbox, write_json
+from swarm.runtime import Inbox, liveliness_put, write_json
 from swarm.transport import DEFAULT_ENDPOINT, TransportError, ZenohArgs, open_session
 
 STOP_TIMEOUT_S = 15.0
 """How long a process may take to exit after SIGTERM before it is killed."""
 ROUTER_START_S = 20.0
 """How long the launcher waits for the router it started to accept connections."""
+VIZ_START_S = 60.0
+"""How long the launcher waits for the viewer to subscribe before it starts the swarm."""
 WINDOW = 50
 """Episodes in the moving window of the progress rates."""
 
@@ -129,7 +138,19 @@ def commands(
             for i in range(scenario.n_robots)
         ),
     ]
+    if ns.viz:
+        viz = ["viz", "--run-dir", str(run_dir), *common, "--recording-id", recording_id(run_dir)]
+        specs.insert(1, ("viz", viz + [a for sink in ns.viz for a in ("--viz", str(sink))]))
     return [Child(name, argv, run_dir / f"{name}.out") for name, argv in specs]
+
+
+def recording_id(run_dir: Path) -> str:
+    """The rerun recording id of a run: every process that logs for it uses this one."""
+    return f"{run_dir.name}-{uuid.uuid5(uuid.NAMESPACE_URL, str(run_dir.resolve())).hex[:8]}"
+
+
+class LaunchError(RuntimeError):
+    """A process the swarm needs did not start; the message says which and why."""
 
 
 class Launcher:
@@ -212,6 +233,30 @@ def connect_observer(router: Child, endpoint: str):
         raise
 
 
+def wait_for_viz(launcher: Launcher, session, keys: Keys, viz: Child) -> None:
+    """Block until the viewer's liveliness token appears: its subscriptions are then in place,
+    so it sees the run from the first tick."""
+    sub = session.liveliness().declare_subscriber(
+        keys.alive("viz"), launcher.inbox.handler("viz"), history=True
+    )
+    deadline = time.monotonic() + VIZ_START_S
+    try:
+        while (left := deadline - time.monotonic()) > 0:
+            item = launcher.inbox.get(left)
+            if item is None:
+                break
+            tag, payload = item
+            if tag == "viz" and liveliness_put(payload):
+                return
+            if tag == "exit":
+                lines = payload.log.read_text(encoding="utf-8", errors="replace").strip()
+                last = lines.splitlines()[-1] if lines else "no output"
+                raise LaunchError(f"{payload.name} exited before the swarm started: {last}")
+        raise LaunchError(f"the viewer did not come up within {VIZ_START_S:g} s; see {viz.log}")
+    finally:
+        sub.undeclare()
+
+
 def evaluate(ns: argparse.Namespace) -> int:
     """`swarm eval`: the same swarm, greedy on a frozen table, with jittered starts and goals."""
     if not ns.table.is_file():
@@ -272,22 +317,35 @@ def up(ns: argparse.Namespace, qserver_args: tuple[str, ...] = (), kind: str = "
     console.print("processes (run each in its own terminal to launch by hand):")
     for c in children:
         console.print("  swarm " + shlex.join(c.argv), markup=False, soft_wrap=True)
+    for sink in ns.viz:
+        if sink.kind == "serve":
+            console.print(f"web viewer: {web_viewer_url(*serve_ports(sink))}", markup=False)
     launcher = Launcher(children)
     failed: list[str] = []
     interrupted = False
+    viz = [c for c in children if c.name == "viz"]
     try:
         launcher.start(children[0])
         with connect_observer(children[0], endpoint) as session:
-            for c in children[1:]:
+            keys = Keys(ns.swarm)
+            for c in viz:
                 launcher.start(c)
-            interrupted = watch(
-                launcher, session, Keys(ns.swarm), ticks, episodes, ns.quiet, failed
-            )
-            # Robots first, so their last updates reach the Q service and get acknowledged.
+                wait_for_viz(launcher, session, keys, c)
+            for c in children[1:]:
+                if c.proc is None:
+                    launcher.start(c)
+            interrupted = watch(launcher, session, keys, ticks, episodes, ns.quiet, failed)
+            # Robots first, so their last updates reach the Q service and get acknowledged;
+            # the viewer last, so it draws everything up to the final table.
             launcher.stop(["world"])
             launcher.stop([c.name for c in children if c.name.startswith("robot-")])
             launcher.stop(["qserver"])
+            launcher.stop(["viz"])
         launcher.stop(["router"])
+    except LaunchError as exc:
+        console.print(f"[red]error: {exc}[/red]", markup=True)
+        failed.append("viz")
+        launcher.stop([c.name for c in children])
     except KeyboardInterrupt:
         interrupted = True
         launcher.stop(["world"])
@@ -407,6 +465,13 @@ def write_summary(
         "robots": robots,
         "router": {"pid": pids["router"], "exit_code": codes["router"]},
     }
+    if "viz" in pids:
+        counters = _read(run_dir / "viz.json")
+        summary["viz"] = {
+            "pid": pids["viz"],
+            "exit_code": codes["viz"],
+            **{k: v for k, v in counters.items() if k != "pid"},
+        }
     if evaluation is not None:
         summary["eval"] = evaluation
     write_json(run_dir / "summary.json", summary)

@@ -6,7 +6,9 @@ import argparse
 import logging
 import sys
 import tomllib
+from dataclasses import dataclass
 from pathlib import Path
+from urllib.parse import quote
 
 from swarm.config import SECTIONS, ConfigError, Scenario, load_scenario
 from swarm.log import setup_logging
@@ -64,6 +66,88 @@ def add_scenario_args(p: argparse.ArgumentParser, clock_flags: tuple[str, ...]) 
         "--episodes", type=non_negative, metavar="N", help="stop after N episodes (0: no limit)"
     )
     p.add_argument("--run-dir", type=Path, help="where logs, the table and metrics go")
+
+
+@dataclass(frozen=True)
+class VizSink:
+    """Where `swarm viz` sends the view: spawn a native viewer, connect to a running one, serve
+    the web viewer, or save a recording. `target` is the URL, WEB_PORT:GRPC_PORT or file."""
+
+    kind: str
+    target: str | None = None
+
+    def __str__(self) -> str:
+        return self.kind if self.target is None else f"{self.kind}={self.target}"
+
+
+VIZ_SINKS = "spawn, connect[=URL], serve[=WEB_PORT:GRPC_PORT] or save[=FILE.rrd]"
+WEB_PORT, GRPC_PORT = 9090, 9876
+"""Ports of `--viz serve` without ports (rerun's defaults)."""
+
+
+def viz_sink(text: str) -> VizSink:
+    """A `--viz` value, checked before anything starts."""
+    kind, eq, target = text.partition("=")
+    if kind not in ("spawn", "connect", "serve", "save"):
+        raise argparse.ArgumentTypeError(f"expected {VIZ_SINKS}, got {text!r}")
+    if eq and not target:
+        raise argparse.ArgumentTypeError(f"{kind}=: nothing after '='")
+    if kind == "spawn" and eq:
+        raise argparse.ArgumentTypeError(f"spawn takes no value, got {text!r}")
+    if kind == "connect" and eq and not target.startswith(("rerun://", "rerun+http")):
+        raise argparse.ArgumentTypeError(
+            f"connect={target}: expected a rerun gRPC URL such as {grpc_url(GRPC_PORT)}"
+        )
+    sink = VizSink(kind, target or None)
+    if kind == "serve":
+        serve_ports(sink)
+    return sink
+
+
+def serve_ports(sink: VizSink) -> tuple[int, int]:
+    """(web port, gRPC port) of a serve sink."""
+    if sink.target is None:
+        return WEB_PORT, GRPC_PORT
+    web, colon, grpc = sink.target.partition(":")
+    if not colon or not web.isdigit() or not grpc.isdigit():
+        raise argparse.ArgumentTypeError(
+            f"serve={sink.target}: expected two ports WEB_PORT:GRPC_PORT, e.g. serve=9090:9876"
+        )
+    ports = int(web), int(grpc)
+    if not all(0 < p < 65536 for p in ports) or ports[0] == ports[1]:
+        raise argparse.ArgumentTypeError(
+            f"serve={sink.target}: expected two different ports in 1..65535"
+        )
+    return ports
+
+
+def check_viz_sinks(sinks: list[VizSink]) -> None:
+    """One sink of each kind: two would fight over the same port or file."""
+    kinds = [s.kind for s in sinks]
+    twice = sorted({k for k in kinds if kinds.count(k) > 1})
+    if twice:
+        raise ConfigError(f"--viz {twice[0]} given twice (one sink of each kind)")
+
+
+def grpc_url(port: int) -> str:
+    """The address a rerun gRPC server on this host serves its recordings on."""
+    return f"rerun+http://127.0.0.1:{port}/proxy"
+
+
+def web_viewer_url(web_port: int, grpc_port: int) -> str:
+    """The page of the served web viewer, already pointed at the gRPC server."""
+    return f"http://127.0.0.1:{web_port}/?url={quote(grpc_url(grpc_port), safe='')}"
+
+
+def add_viz_arg(p: argparse.ArgumentParser, default_help: str) -> None:
+    p.add_argument(
+        "--viz",
+        action="append",
+        default=[],
+        type=viz_sink,
+        metavar="SINK",
+        help=f"stream the view to rerun: {VIZ_SINKS}; repeatable ({default_help})",
+    )
 
 
 def override(text: str) -> tuple[str, str, object, str]:
@@ -128,6 +212,16 @@ def parser() -> argparse.ArgumentParser:
     p = sub.add_parser("up", help="start a whole swarm: router, world, Q service and every robot")
     add_scenario_args(p, ("--mode", "--clock"))
     add_launch_args(p)
+
+    p = sub.add_parser("viz", help="the viewer: streams the swarm to rerun, live or recorded")
+    add_viz_arg(p, "default: spawn")
+    p.add_argument(
+        "--recording-id",
+        metavar="ID",
+        help="rerun recording id; processes logging with the same id merge into one recording "
+        "(default: a new one)",
+    )
+    add_process_args(p, "the recording (--viz save without FILE) and the viewer's counters")
 
     add_study_parser(sub)
 
@@ -197,6 +291,7 @@ def add_launch_args(p: argparse.ArgumentParser) -> None:
         help="zenoh mode of world, Q service and robots",
     )
     p.add_argument("--quiet", action="store_true", help="no progress display")
+    add_viz_arg(p, "save without FILE: swarm.rrd in the run directory")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -222,6 +317,7 @@ def run(ns: argparse.Namespace) -> int:
         from deploy.study import main as study_main
 
         return study_main(ns)
+    check_viz_sinks(getattr(ns, "viz", []))
     if ns.command in ("up", "eval"):
         from deploy.launcher import evaluate, up
 
@@ -245,6 +341,12 @@ def run(ns: argparse.Namespace) -> int:
             raise ConfigError(f"{ns.table}: --table: no such file")
         scenario = load_scenario(ns.scenario) if ns.scenario else None
         return q_main(z, ns.swarm, run_dir, ns.table, scenario, ns.wait)
+    if ns.command == "viz":
+        from viz.node import main as viz_main
+
+        return viz_main(
+            z, ns.swarm, run_dir, ns.viz or [VizSink("spawn")], ns.recording_id, ns.wait
+        )
     from robots.node import main as robot_main
 
     return robot_main(ns.id, z, ns.swarm, run_dir, ns.wait)

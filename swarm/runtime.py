@@ -92,12 +92,20 @@ def fetch_scenario(
 
 
 class LazyPublisher:
-    """A publisher for lossy, observer-facing traffic that skips encoding and sending while no
+    """A publisher for observer-facing traffic that skips encoding and sending while no
     subscriber matches its key (zenoh would drop such a sample anyway). Not `lazy` when a
-    subscriber must not miss a sample to a late matching notice."""
+    subscriber must not miss a sample to a late matching notice. Lossy unless `reliable`
+    (congestion BLOCK: a sample is never dropped for a full queue)."""
 
-    def __init__(self, session: zenoh.Session, key: str, lazy: bool = True) -> None:
-        self._pub = session.declare_publisher(key)
+    def __init__(
+        self, session: zenoh.Session, key: str, lazy: bool = True, reliable: bool = False
+    ) -> None:
+        if reliable:
+            self._pub = session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK
+            )
+        else:
+            self._pub = session.declare_publisher(key)
         self.lazy = lazy
         self.matched = self._pub.matching_status.matching
         self._listener = self._pub.declare_matching_listener(self._on_matching)
@@ -165,8 +173,8 @@ class Node:
         self._decls.append(pub)
         return pub
 
-    def lazy_publisher(self, key: str) -> LazyPublisher:
-        pub = LazyPublisher(self.session, key)
+    def lazy_publisher(self, key: str, reliable: bool = False) -> LazyPublisher:
+        pub = LazyPublisher(self.session, key, reliable=reliable)
         self._decls.append(pub)
         return pub
 

@@ -11,7 +11,8 @@ FORBIDDEN = {
     "robots": {"world", "qserver"},
     "world": {"robots", "qserver"},
     "qserver": {"robots", "world"},
-    "swarm": {"robots", "world", "qserver"},
+    "swarm": {"robots", "world", "qserver", "viz"},
+    "viz": {"robots", "world", "qserver", "deploy"},
 }
 
 

@@ -58,7 +58,8 @@ class WorldNode(Node):
             self.publisher(keys.obs(i), lockstep=True) for i in range(scenario.n_robots)
         ]
         self.pub_tick = self.publisher(keys.tick, lockstep=True)
-        self.pub_state = self.lazy_publisher(keys.state)
+        # Reliable: a recording holds every tick (a full queue must not drop one).
+        self.pub_state = self.lazy_publisher(keys.state, reliable=True)
         self.pub_episode = self.publisher(keys.episode, lockstep=True)
         config = encode(Config(scenario.to_dict()))
         self.serve(keys.config, lambda q: q.reply(keys.config, config), inline=True)

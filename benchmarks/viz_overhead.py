@@ -1,0 +1,121 @@
+"""What the viewer costs a lockstep run: robot-steps per second with and without
+`--viz save=FILE.rrd`, runs alternated so both see the same machine. One JSON document goes to
+stdout (progress to stderr); the ceiling is the run without the viewer:
+
+    python benchmarks/viz_overhead.py [--scenario deploy/scenarios/random.toml] [--robots 4]
+                                      [--ticks 3000] [--repeat 3] [--output viz.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import uuid
+from importlib.metadata import version
+from pathlib import Path
+from typing import Any
+
+from echo import exit_on_sigterm, free_endpoint, start, stop
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+class BenchmarkError(RuntimeError):
+    """A run failed; the message says where its logs are."""
+
+
+def run(scenario: Path, robots: int, ticks: int, viz: bool, timeout_s: float) -> dict[str, Any]:
+    """One `swarm up` in lockstep; its logs are kept only if it fails."""
+    swarm = f"bench-{uuid.uuid4().hex[:12]}"
+    run_dir = Path(tempfile.mkdtemp(prefix="bench-viz-"))
+    argv = [sys.executable, "-m", "swarm", "up", str(scenario), "--robots", str(robots)]
+    argv += ["--mode", "lockstep", "--ticks", str(ticks), "--swarm", swarm]
+    argv += ["--listen", free_endpoint(), "--run-dir", str(run_dir), "--quiet"]
+    if viz:
+        argv += ["--viz", f"save={run_dir / 'swarm.rrd'}"]
+    with (run_dir / "up.out").open("wb") as out:
+        up = start(argv, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT)
+    try:
+        up.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        raise BenchmarkError(f"the run outlived {timeout_s:g} s; logs in {run_dir}") from None
+    finally:
+        stop([up])
+    if up.returncode != 0:
+        raise BenchmarkError(f"swarm up exited with code {up.returncode}; logs in {run_dir}")
+    summary = json.loads((run_dir / "summary.json").read_text(encoding="utf-8"))
+    world = summary["world"]
+    result = {"steps_per_s": world["robot_steps"] / world["run_s"], "ticks": world["ticks"]}
+    if viz:
+        v = summary["viz"]
+        if v["ticks"] != world["ticks"]:
+            raise BenchmarkError(
+                f"the viewer drew {v['ticks']} of {world['ticks']} ticks; logs in {run_dir}"
+            )
+        result["viz_cpu_s"] = v["cpu_s"]
+        result["rrd_mb"] = round((run_dir / "swarm.rrd").stat().st_size / 2**20, 2)
+    shutil.rmtree(run_dir)
+    return result
+
+
+def parse(argv: list[str] | None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--scenario", type=Path, default=ROOT / "deploy/scenarios/random.toml")
+    ap.add_argument("--robots", type=int, default=4)
+    ap.add_argument("--ticks", type=int, default=3000)
+    ap.add_argument("--repeat", type=int, default=3, help="pairs of runs (default: 3)")
+    ap.add_argument("--timeout", type=float, default=600.0, help="seconds per run")
+    ap.add_argument("--output", type=Path, help="also write the JSON document here")
+    ns = ap.parse_args(argv)
+    if ns.robots < 1 or ns.ticks < 1 or ns.repeat < 1:
+        ap.error("--robots, --ticks and --repeat must be at least 1")
+    return ns
+
+
+def main(argv: list[str] | None = None) -> int:
+    ns = parse(argv)
+    exit_on_sigterm()
+    runs: dict[str, list[dict[str, Any]]] = {"without": [], "with": []}
+    try:
+        for i in range(ns.repeat):
+            for label in ("without", "with"):
+                r = run(ns.scenario, ns.robots, ns.ticks, label == "with", ns.timeout)
+                runs[label].append(r)
+                print(
+                    f"pair {i + 1}, {label} viz: {r['steps_per_s']:,.0f} robot-steps/s",
+                    file=sys.stderr,
+                )
+    except BenchmarkError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    median = {k: statistics.median(r["steps_per_s"] for r in v) for k, v in runs.items()}
+    doc = {
+        "machine": {
+            "cpus": os.cpu_count(),
+            "python": platform.python_version(),
+            "zenoh": version("eclipse-zenoh"),
+            "rerun": version("rerun-sdk"),
+        },
+        "scenario": ns.scenario.name,
+        "robots": ns.robots,
+        "ticks": ns.ticks,
+        "runs": runs,
+        "median_steps_per_s": {k: round(v, 1) for k, v in median.items()},
+        "slowdown": round(1 - median["with"] / median["without"], 4),
+    }
+    text = json.dumps(doc, indent=2)
+    print(text)
+    if ns.output:
+        ns.output.write_text(text + "\n", encoding="utf-8")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,117 @@
+"""`swarm up --viz save` records the whole run: rerun accepts the file, and read back with rerun's
+own reader it agrees with the run's summary."""
+
+from __future__ import annotations
+
+import subprocess
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rerun.chunk import RrdReader
+
+from swarm.protocol import IR_FREE, IR_OBSTACLE, IR_ROBOT
+from tests.conftest import SCENARIOS, free_endpoint, read_json
+
+pytestmark = pytest.mark.integration
+
+
+def read_rrd(path: Path) -> dict[str, list[dict]]:
+    """Every row of every temporal or static chunk, by entity path."""
+    rows: dict[str, list[dict]] = defaultdict(list)
+    for chunk in RrdReader(str(path)).stream():
+        record = chunk.to_record_batch()
+        if "log_time" in record.schema.names:  # nanosecond timestamps; not needed here
+            record = record.drop_columns(["log_time"])
+        batch = record.to_pydict()
+        n = len(batch["rerun.controls.RowId"])
+        rows[chunk.entity_path] += [{k: v[i] for k, v in batch.items()} for i in range(n)]
+    return rows
+
+
+def by_tick(rows: list[dict], component: str) -> dict[int, list]:
+    return {r["tick"]: r[component] for r in rows if r.get(component) is not None}
+
+
+@pytest.mark.timeout(120)
+def test_saved_recording_matches_the_run(procs, tmp_path):
+    rrd = tmp_path / "view.rrd"
+    out = procs.run(
+        "up",
+        str(SCENARIOS / "dynamic8.toml"),
+        "--episodes",
+        "3",
+        "--swarm",
+        procs.swarm,
+        "--listen",
+        free_endpoint(),
+        "--run-dir",
+        str(tmp_path),
+        "--quiet",
+        "--viz",
+        f"save={rrd}",
+        timeout=100,
+    )
+    assert out.returncode == 0, out.stderr
+    summary = read_json(tmp_path / "summary.json")
+    assert summary["viz"]["exit_code"] == 0
+    verify = subprocess.run(
+        ["rerun", "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=60
+    )
+    assert verify.returncode == 0, verify.stderr
+
+    [recording] = RrdReader(str(rrd)).recordings()
+    assert recording.recording_id == summary["viz"]["recording_id"]
+    rows = read_rrd(rrd)
+
+    # Robots: one batched entity, a row for every tick the world ran, every robot in it.
+    positions = by_tick(rows["/swarm/robots"], "Points2D:positions")
+    ticks = summary["world"]["ticks"]
+    assert sorted(positions) == list(range(ticks))
+    ids = by_tick(rows["/swarm/robots"], "Points2D:class_ids")
+    assert set().union(*map(set, ids.values())) == set(range(summary["n_robots"]))
+    assert len(positions[0]) == summary["n_robots"]  # all start together
+    for tick, xy in positions.items():
+        assert len(xy) == len(ids[tick])
+        assert all(0 <= x <= 4 and 0 <= y <= 4 for x, y in xy)
+
+    # Obstacles, static: the scenario's three discs and two boxes; moving ones every tick.
+    [discs] = rows["/swarm/obstacles/discs"]
+    assert len(discs["Points2D:positions"]) == 3
+    [boxes] = rows["/swarm/obstacles/boxes"]
+    assert len(boxes["LineStrips2D:strips"]) == 2
+    movers = by_tick(rows["/swarm/movers"], "Points2D:positions")
+    assert sorted(movers) == list(range(ticks)) and all(len(m) == 2 for m in movers.values())
+
+    # IR sectors: five per observed robot, each coloured by what it senses; some see things.
+    kinds = by_tick(rows["/swarm/ir"], "LineStrips2D:class_ids")
+    strips = by_tick(rows["/swarm/ir"], "LineStrips2D:strips")
+    assert len(kinds[0]) == 5 * summary["n_robots"] and len(strips[0]) == len(kinds[0])
+    seen = {k for ks in kinds.values() for k in ks}
+    assert seen <= {IR_FREE, IR_OBSTACLE, IR_ROBOT} and IR_OBSTACLE in seen
+
+    # Events: as many collision and arrival log lines as the robots counted.
+    robots = summary["robots"].values()
+    texts = [r["TextLog:text"] for r in rows["/events"] if r.get("TextLog:text")]
+    lines = [t for batch in texts for t in batch]
+    collided = sum(r["collisions"] for r in robots)
+    assert collided > 0
+    assert sum(" collided with " in t for t in lines) == collided
+    assert sum(t.endswith("reached its target") for t in lines) == sum(r["reached"] for r in robots)
+    assert sum(t.startswith("episode ") and " ended after " in t for t in lines) == 3
+    assert summary["viz"]["collision_events"] == collided
+    markers = by_tick(rows["/swarm/events"], "Points2D:labels")
+    assert any(label.startswith("collision") for ls in markers.values() for label in ls)
+
+    # The Q-table heatmap: its last version is the table the Q service saved.
+    tables = [r for r in rows["/q/table/shared"] if r.get("Tensor:data")]
+    assert tables
+    saved = np.load(tmp_path / "qtable.npz")
+    assert saved["ids"].tolist() == [-1]  # the one shared table
+    last = tables[-1]["Tensor:data"][0]
+    assert last["names"] == ["state", "action"]
+    assert last["shape"] == list(saved["values"][0].shape)
+    np.testing.assert_allclose(np.reshape(last["buffer"], last["shape"]), saved["values"][0])
+    versions = by_tick(rows["/q/version/shared"], "Scalars:scalars")
+    assert max(v for vs in versions.values() for v in vs) == summary["qserver"]["version"]

@@ -1,0 +1,1 @@
+"""The viewer process (`swarm viz`): streams a running swarm to rerun, live or to a recording."""

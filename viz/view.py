@@ -1,0 +1,800 @@
+"""The viewer's pure core: protocol messages in, rerun archetypes out, batched over ticks.
+
+No zenoh here: viz/node.py feeds it decoded messages, so tests drive it with hand-made ones and
+read the recording back. Every kind of thing on the map is one entity for the whole swarm (one
+Points2D holds every robot of a tick, one LineStrips2D every IR sector), and ticks are buffered
+and sent as columns (`send_columns`) a few times a second: logging each tick with `log` cost
+about 2 ms a tick for three robots here, columns a few hundredths of that (docs/PERFORMANCE.md).
+Entity paths are listed in docs/VISUALIZATION.md.
+"""
+
+from __future__ import annotations
+
+import colorsys
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from swarm.config import BoxObstacle, CircleObstacle, Scenario
+from swarm.encoders import make_encoder
+from swarm.protocol import (
+    EVENT_COLLISION,
+    EVENT_REACHED,
+    IR_FREE,
+    IR_OBSTACLE,
+    IR_ROBOT,
+    OTHER_OBSTACLE,
+    OTHER_WALL,
+    SHARED_TABLE,
+    Delta,
+    Episode,
+    Obs,
+    QStats,
+    State,
+    Status,
+    Table,
+    Update,
+)
+from swarm.qlearning import N_ACTIONS
+
+APP_ID = "zenoh-swarm"
+TRAIL_TICKS = 30
+"""Length of a robot's trail, in ticks."""
+WINDOW = 50
+"""Episodes in the moving window of the swarm's outcome rates."""
+LAG_TICKS = 2
+"""A tick is drawn once the State of a tick this much later arrived, so that the robots'
+observations and updates of that tick, sent on other keys, are in."""
+TABLE_PERIOD_S = 0.5
+"""Shortest wall-clock time between two logged Q-tables (the table changes every tick)."""
+PAUSE_S = 3.0
+"""A process that is alive but has not sent what it owes for this long shows as paused."""
+ARC_POINTS = 7
+"""Points on the arc of a drawn IR sector."""
+
+IR_COLOURS = {
+    IR_FREE: (200, 200, 200, 255),
+    IR_OBSTACLE: (255, 150, 0, 220),
+    IR_ROBOT: (230, 30, 60, 220),
+}
+EVENT_COLOURS = {EVENT_COLLISION: (230, 20, 20, 140), EVENT_REACHED: (30, 200, 60, 140)}
+GREY = (130, 130, 130, 255)
+"""Robots whose process failed or never joined (they stand as obstacles)."""
+
+
+def robot_colours(n: int) -> np.ndarray:
+    """A stable, well-spread colour per robot id (golden-ratio hues), RGBA uint8 (n, 4)."""
+    rgb = [colorsys.hsv_to_rgb((i * 0.618033988749895) % 1.0, 0.7, 0.95) for i in range(n)]
+    return np.array([[*(round(255 * c) for c in col), 255] for col in rgb], dtype=np.uint8)
+
+
+def blueprint(scenario: Scenario) -> rrb.Blueprint:
+    """The default layout: the map large, time series and the Q-table beside it, events below."""
+    table = "shared" if scenario.learning.sharing == "shared" else "0"
+    return rrb.Blueprint(
+        rrb.Vertical(
+            rrb.Horizontal(
+                rrb.Spatial2DView(name="map", origin="/swarm"),
+                rrb.Vertical(
+                    rrb.TimeSeriesView(
+                        name="swarm outcomes (last 50 episodes)", origin="/learning"
+                    ),
+                    rrb.TimeSeriesView(name="Q updates / s", origin="/q/updates_per_s"),
+                    rrb.Tabs(
+                        rrb.TimeSeriesView(name="reward", origin="/robots/reward"),
+                        rrb.TimeSeriesView(name="action", origin="/robots/action"),
+                        rrb.TimeSeriesView(name="table version", origin="/q/version"),
+                        rrb.TimeSeriesView(name="staleness", origin="/q/staleness"),
+                    ),
+                    rrb.TensorView(
+                        name="Q-table (states x actions)",
+                        origin=f"/q/table/{table}",
+                        slice_selection=rrb.TensorSliceSelection(width=0, height=1),
+                        scalar_mapping=rrb.TensorScalarMapping(colormap="viridis"),
+                    ),
+                    rrb.Tabs(
+                        rrb.TextDocumentView(name="processes", origin="/processes"),
+                        rrb.TextDocumentView(name="robots", origin="/robots/summary"),
+                    ),
+                ),
+                column_shares=[3, 2],
+            ),
+            rrb.TextLogView(name="events", origin="/events"),
+            row_shares=[4, 1],
+        ),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(state="collapsed", timeline="tick"),
+    )
+
+
+@dataclass
+class RobotTally:
+    """One robot's outcomes as the viewer saw them."""
+
+    reached: int = 0
+    collisions: int = 0
+    timeouts: int = 0
+    reward: float = 0.0
+    last_obs: int = -1
+    """Tick of its last observation: it owes an update for it."""
+    owed_since: float | None = None
+    """Wall time of the first observation it has not answered with an update yet."""
+    finished: int = -1
+    """Episode whose outcome was counted last."""
+
+
+@dataclass
+class Liveness:
+    """A process's liveliness token and what it last sent."""
+
+    up: bool = True
+    since: float = 0.0
+    heard: float | None = None
+    shown: str = ""
+
+
+@dataclass
+class Counters:
+    """What the viewer counts about itself (viz.json)."""
+
+    ticks: int = 0
+    """Ticks drawn (one State each)."""
+    observations: int = 0
+    updates: int = 0
+    deltas: int = 0
+    tables_logged: int = 0
+    collision_events: int = 0
+    reached_events: int = 0
+    late: int = 0
+    """Observations or updates that came after their tick was drawn (not shown)."""
+    table_gaps: int = 0
+    """Deltas that did not follow the version held (the adapter then pulls the table)."""
+
+
+@dataclass
+class _Rows:
+    """Column buffers of one entity: the ticks (and wall times) of its rows and their lengths."""
+
+    ticks: list[int] = field(default_factory=list)
+    walls: list[float] = field(default_factory=list)
+    lengths: list[int] = field(default_factory=list)
+    parts: dict[str, list[np.ndarray]] = field(default_factory=dict)
+
+    def add(self, tick: int, wall: float, length: int, **parts: np.ndarray) -> None:
+        self.ticks.append(tick)
+        self.walls.append(wall)
+        self.lengths.append(length)
+        for name, value in parts.items():
+            self.parts.setdefault(name, []).append(value)
+
+    def joined(self, name: str) -> np.ndarray:
+        return np.concatenate(self.parts[name])
+
+
+class SwarmView:
+    """Draws one swarm into a rerun recording.
+
+    Feed it messages with the `on_*` methods (any order within a tick, the wall-clock time of
+    arrival with those that need one) and call `flush(now)` a few times a second; `close()`
+    sends everything that is left. `wall_clock` adds a `wall` timeline (realtime runs).
+    """
+
+    def __init__(self, scenario: Scenario, rec: rr.RecordingStream, wall_clock: bool) -> None:
+        self.scenario = scenario
+        self.rec = rec
+        self.wall_clock = wall_clock
+        self.n = scenario.n_robots
+        robot = scenario.robot
+        self.radius = robot.radius
+        self.colours = robot_colours(self.n)
+        self.counters = Counters()
+        # Sector outlines in the robot's frame, as angles: centre, arc, centre.
+        half = math.radians(robot.sensor_half_width_deg)
+        centres = np.radians(np.asarray(robot.sensor_angles_deg, dtype=float))
+        self._arc = centres[:, None] + np.linspace(-half, half, ARC_POINTS)[None, :]
+        self._states: dict[int, tuple[State, float]] = {}
+        self._obs: dict[int, dict[int, Obs]] = {}
+        self._updates: dict[int, tuple[float, dict[int, tuple[float, int, int]]]] = {}
+        """Per tick: wall time of the first update, and each robot's (reward, action, staleness)."""
+        self._drawn = -1
+        """Last tick drawn."""
+        self._latest = -1
+        """Latest tick whose State arrived."""
+        self._latest_wall = 0.0
+        self._episode = -1
+        self._markers: list[tuple[float, float, int, str]] = []
+        self._trail = np.zeros((self.n, TRAIL_TICKS, 2))
+        self._in_trail = np.zeros(self.n, dtype=bool)
+        self.tally = [RobotTally() for _ in range(self.n)]
+        self._tally_changed = False
+        self._outcomes: deque[tuple[float, float, float]] = deque(maxlen=WINDOW)
+        self._episode_rows: list[tuple[int, float, tuple[float, float, float]]] = []
+        self._q_rows: list[tuple[int, float, float]] = []
+        self._last_qstats: tuple[float, int] | None = None
+        self._text: list[tuple[int, float, str, str]] = []
+        self.n_states = make_encoder(scenario).n_states
+        ids = range(self.n) if scenario.learning.sharing == "independent" else [SHARED_TABLE]
+        self.tables = {tid: np.zeros((self.n_states, N_ACTIONS)) for tid in ids}
+        self.versions = dict.fromkeys(ids, 0)
+        self._table_logged: dict[int, int] = dict.fromkeys(ids, -1)
+        self._table_at = -math.inf
+        self.processes: dict[str, Liveness] = {}
+        self._processes_changed = False
+        self._static()
+
+    # --- what does not change -----------------------------------------------------------------
+
+    def _static(self) -> None:
+        s, rec = self.scenario, self.rec
+        w, h = s.arena.width, s.arena.height
+        rec.log(
+            "swarm/arena",
+            rr.LineStrips2D([[(0, 0), (w, 0), (w, h), (0, h), (0, 0)]], colors=[(90, 90, 90)]),
+            static=True,
+        )
+        discs = [o for o in s.obstacles if isinstance(o, CircleObstacle)]
+        if discs:
+            rec.log(
+                "swarm/obstacles/discs",
+                rr.Points2D(
+                    [o.center for o in discs],
+                    radii=[o.radius for o in discs],
+                    colors=[(110, 110, 120)],
+                ),
+                static=True,
+            )
+        boxes = [o for o in s.obstacles if isinstance(o, BoxObstacle)]
+        if boxes:
+            rec.log(
+                "swarm/obstacles/boxes",
+                rr.LineStrips2D(
+                    [_box_outline(b) for b in boxes], colors=[(110, 110, 120)], radii=0.01
+                ),
+                static=True,
+            )
+        rec.log(
+            "swarm",
+            rr.AnnotationContext(
+                [rr.ClassDescription(info=(i, f"robot {i}")) for i in range(self.n)]
+            ),
+            static=True,
+        )
+        rec.log(
+            "swarm/ir",
+            rr.AnnotationContext(
+                [
+                    (IR_FREE, "free", IR_COLOURS[IR_FREE]),
+                    (IR_OBSTACLE, "obstacle", IR_COLOURS[IR_OBSTACLE]),
+                    (IR_ROBOT, "robot", IR_COLOURS[IR_ROBOT]),
+                ]
+            ),
+            static=True,
+        )
+        rec.log("swarm/ir", rr.LineStrips2D.from_fields(show_labels=False), static=True)
+        rec.log("swarm/targets", rr.Boxes2D.from_fields(show_labels=False), static=True)
+        names = [f"robot {i}" for i in range(self.n)]
+        colours = [tuple(int(v) for v in c[:3]) for c in self.colours]
+        for path in ("robots/reward", "robots/action"):
+            rec.log(path, rr.SeriesPoints(names=names, colors=colours, marker_sizes=2), static=True)
+        rec.log(
+            "learning/outcomes",
+            rr.SeriesLines(
+                names=["success", "collision", "timeout"],
+                colors=[(30, 200, 60), (230, 20, 20), (150, 150, 150)],
+            ),
+            static=True,
+        )
+
+    # --- messages in ------------------------------------------------------------------------
+
+    def on_state(self, state: State, wall: float) -> None:
+        if state.tick <= self._drawn:
+            self.counters.late += 1
+            return
+        self._states[state.tick] = (state, wall)
+        if state.tick > self._latest:
+            self._latest, self._latest_wall = state.tick, wall
+        self._heard("world", wall)
+
+    def on_obs(self, robot: int, obs: Obs, wall: float) -> None:
+        self.counters.observations += 1
+        if obs.tick <= self._drawn:
+            self.counters.late += 1
+            return
+        self._obs.setdefault(obs.tick, {})[robot] = obs
+        t = self.tally[robot]
+        t.last_obs = max(t.last_obs, obs.tick)
+        if t.owed_since is None:
+            t.owed_since = wall
+
+    def on_update(self, upd: Update, wall: float) -> None:
+        """An update batch: the robot's reward and action, and how stale its table was."""
+        self.counters.updates += 1
+        t = self.tally[upd.robot]
+        if upd.tick >= t.last_obs:
+            t.owed_since = None
+        if not upd.transitions:
+            return
+        if upd.tick <= self._drawn:
+            self.counters.late += 1
+            return
+        reward = sum(tr[2] for tr in upd.transitions)
+        t.reward += reward
+        tid = upd.robot if SHARED_TABLE not in self.versions else SHARED_TABLE
+        stale = max(0, self.versions[tid] - upd.version)
+        _, row = self._updates.setdefault(upd.tick, (wall, {}))
+        row[upd.robot] = (reward, upd.transitions[-1][1], stale)
+
+    def on_delta(self, delta: Delta, wall: float) -> bool:
+        """Apply a table delta; False if it does not follow the version held (pull the table)."""
+        self.counters.deltas += 1
+        self._heard("qserver", wall)
+        if delta.table not in self.tables or delta.version <= self.versions[delta.table]:
+            return True
+        if delta.base_version != self.versions[delta.table]:
+            self.counters.table_gaps += 1
+            return False
+        table = self.tables[delta.table]
+        for s, a, value in delta.entries:
+            if 0 <= s < self.n_states and 0 <= a < N_ACTIONS:
+                table[s, a] = value
+        self.versions[delta.table] = delta.version
+        return True
+
+    def on_table(self, table: Table) -> None:
+        """A whole table (pulled on a gap or on start)."""
+        values = np.frombuffer(table.values, dtype="<f8")
+        if (
+            table.table not in self.tables
+            or (table.n_states, table.n_actions) != (self.n_states, N_ACTIONS)
+            or values.size != self.n_states * N_ACTIONS
+        ):
+            raise ValueError(
+                f"table {table.table} of {table.n_states} x {table.n_actions}: this scenario's "
+                f"tables are {sorted(self.tables)} of {self.n_states} x {N_ACTIONS}"
+            )
+        if table.version >= self.versions[table.table]:
+            self.tables[table.table] = values.reshape(self.n_states, N_ACTIONS).copy()
+            self.versions[table.table] = table.version
+
+    def on_qstats(self, q: QStats, wall: float) -> None:
+        self._heard("qserver", wall)
+        if self._last_qstats is not None and wall > self._last_qstats[0]:
+            rate = (q.updates_applied - self._last_qstats[1]) / (wall - self._last_qstats[0])
+            self._q_rows.append((max(self._latest, 0), wall, rate))
+        self._last_qstats = (wall, q.updates_applied)
+
+    def on_episode(self, e: Episode, wall: float) -> None:
+        n = max(1, e.reached + e.collisions + e.timeouts + e.failed)
+        self._outcomes.append((e.reached / n, e.collisions / n, e.timeouts / n))
+        rates = tuple(float(np.mean([o[i] for o in self._outcomes])) for i in range(3))
+        self._episode_rows.append((e.tick, wall, rates))
+        self._text.append(
+            (
+                e.tick,
+                wall,
+                f"episode {e.episode} ended after {e.ticks} ticks: {e.reached} reached, "
+                f"{e.collisions} collided, {e.timeouts} timed out, {e.failed} failed",
+                "INFO",
+            )
+        )
+
+    def on_alive(self, name: str, up: bool, wall: float) -> None:
+        """A liveliness token appeared or vanished (`name`: world, qserver, robot N, viz)."""
+        p = self.processes.setdefault(name, Liveness(up=up, since=wall))
+        p.up, p.since = up, wall
+        self._processes_changed = True
+
+    def _heard(self, name: str, wall: float) -> None:
+        p = self.processes.get(name)
+        if p is not None:
+            p.heard = wall
+
+    # --- rows out -----------------------------------------------------------------------------
+
+    def flush(self, now: float, final: bool = False) -> None:
+        """Send every tick that is complete (all of them if `final`), and what changed."""
+        cutoff = math.inf if final else self._latest - LAG_TICKS
+        ready = sorted(t for t in self._states if t <= cutoff)
+        if ready:
+            self._draw([self._states.pop(t) for t in ready])
+            self._drawn = ready[-1]
+        for tick in [t for t in self._obs if t <= self._drawn]:
+            del self._obs[tick]
+        self._send_updates(cutoff)
+        self._send_rates()
+        self._send_text()
+        self._send_processes(now)
+        self._send_tally()
+        if final or now - self._table_at >= TABLE_PERIOD_S:
+            self._send_tables()
+            self._table_at = now
+
+    def close(self, now: float) -> None:
+        self.flush(now, final=True)
+
+    def _times(self, ticks: list[int], walls: list[float]) -> list[rr.TimeColumn]:
+        cols = [rr.TimeColumn("tick", sequence=np.asarray(ticks, dtype=np.int64))]
+        if self.wall_clock:
+            cols.append(rr.TimeColumn("wall", timestamp=np.asarray(walls, dtype=np.float64)))
+        return cols
+
+    def _at(self, tick: int, wall: float) -> None:
+        self.rec.set_time("tick", sequence=tick)
+        if self.wall_clock:
+            self.rec.set_time("wall", timestamp=wall)
+
+    def _draw(self, states: list[tuple[State, float]]) -> None:
+        """The map of each tick: robots, headings, targets, trails, IR sectors, links, events.
+
+        Plain lists per tick, numpy once for all the ticks: per-tick array work cost more than
+        everything else the viewer does."""
+        ticks, walls, counts = [], [], []
+        ids: list[int] = []
+        xs: list[float] = []
+        ys: list[float] = []
+        hs: list[float] = []
+        status: list[int] = []
+        movers: list[float] = []
+        trails: list[np.ndarray] = []
+        seen_counts, seen_ids = [], []
+        obs_xyh: list[tuple[float, float, float]] = []
+        goals: list[tuple[float, float]] = []
+        kinds: list[int] = []
+        dists: list[float] = []
+        link_counts: list[int] = []
+        link_ends: list[tuple[float, float, float, float]] = []
+        events = _Rows()
+        for state, wall in states:
+            tick, k = state.tick, len(state.ids)
+            ticks.append(tick)
+            walls.append(wall)
+            counts.append(k)
+            ids += state.ids
+            xs += state.x
+            ys += state.y
+            hs += state.heading
+            status += state.status
+            movers += state.movers
+            markers_changed = False
+            if state.episode != self._episode:
+                self._episode = state.episode
+                self._in_trail[:] = False
+                markers_changed, self._markers = bool(self._markers), []
+            trails.append(self._follow(state))
+            obs = self._obs.get(tick, {})
+            self._tally_outcomes(state.episode, obs)
+            index = dict(zip(state.ids, range(k), strict=True))
+            seen = [r for r in sorted(obs) if r in index]
+            seen_counts.append(len(seen))
+            seen_ids += seen
+            n_links = 0
+            for r in seen:
+                m = obs[r]
+                obs_xyh.append((m.x, m.y, m.heading))
+                goals.append((m.goal_x, m.goal_y))
+                kinds += m.ir_kind
+                dists += m.ir_dist
+                a = index[r]
+                for peer in m.ir_peers:
+                    b = index.get(peer)
+                    if b is not None and (peer > r or peer not in obs):
+                        link_ends.append((state.x[a], state.y[a], state.x[b], state.y[b]))
+                        n_links += 1
+            link_counts.append(n_links)
+            if state.events:
+                self._events(state, wall, index)
+                markers_changed = True
+            if markers_changed:
+                m = self._markers
+                events.add(
+                    tick,
+                    wall,
+                    len(m),
+                    pos=np.array([(x, y) for x, y, _, _ in m]).reshape(-1, 2),
+                    colours=np.array(
+                        [EVENT_COLOURS[k] for _, _, k, _ in m], dtype=np.uint8
+                    ).reshape(-1, 4),
+                    labels=np.array([label for *_, label in m], dtype=str),
+                )
+            self.counters.ticks += 1
+        times = self._times(ticks, walls)
+        send = self.rec.send_columns
+        pos = np.column_stack([xs, ys]).reshape(-1, 2)
+        robot_ids = np.asarray(ids, dtype=np.int64)
+        colours = self.colours[robot_ids]
+        stood = np.isin(np.asarray(status), (Status.FAILED, Status.ABSENT))
+        colours[stood] = GREY
+        total = len(ids)
+        send(
+            "swarm/robots",
+            times,
+            rr.Points2D.columns(
+                positions=pos,
+                radii=np.full(total, self.radius, dtype=np.float32),
+                colors=colours,
+                class_ids=robot_ids,
+            ).partition(counts),
+        )
+        heading = np.asarray(hs, dtype=float)
+        vec = 2 * self.radius * np.column_stack([np.cos(heading), np.sin(heading)])
+        send(
+            "swarm/headings",
+            times,
+            rr.Arrows2D.columns(origins=pos, vectors=vec, colors=colours).partition(counts),
+        )
+        send(
+            "swarm/trails",
+            times,
+            rr.LineStrips2D.columns(
+                strips=np.concatenate(trails),
+                colors=colours,
+                radii=np.full(total, self.radius / 5, dtype=np.float32),
+            ).partition(counts),
+        )
+        self._send_observed(times, seen_counts, seen_ids, obs_xyh, goals, kinds, dists)
+        send(
+            "swarm/links",
+            times,
+            rr.LineStrips2D.columns(
+                strips=np.asarray(link_ends, dtype=float).reshape(-1, 2, 2),
+                colors=np.tile(
+                    np.array([[60, 140, 255, 200]], dtype=np.uint8), (len(link_ends), 1)
+                ),
+                radii=np.full(len(link_ends), self.radius / 8, dtype=np.float32),
+            ).partition(link_counts),
+        )
+        n_movers = len(self.scenario.moving_obstacles)
+        if n_movers:
+            radii = np.array([m.radius for m in self.scenario.moving_obstacles], dtype=np.float32)
+            send(
+                "swarm/movers",
+                times,
+                rr.Points2D.columns(
+                    positions=np.reshape(movers, (-1, 2)),
+                    radii=np.tile(radii, len(ticks)),
+                    colors=np.tile(
+                        np.array([[150, 110, 80, 255]], dtype=np.uint8), (len(ticks) * n_movers, 1)
+                    ),
+                ).partition([n_movers] * len(ticks)),
+            )
+        if events.ticks:
+            send(
+                "swarm/events",
+                self._times(events.ticks, events.walls),
+                rr.Points2D.columns(
+                    positions=events.joined("pos"),
+                    radii=np.full(sum(events.lengths), self.radius * 1.6, dtype=np.float32),
+                    colors=events.joined("colours"),
+                    labels=events.joined("labels").tolist(),
+                ).partition(events.lengths),
+            )
+
+    def _follow(self, state: State) -> np.ndarray:
+        """Move the trails on by one tick; the trails (k, TRAIL_TICKS, 2) of the state's robots."""
+        ids = np.asarray(state.ids, dtype=np.int64)
+        pos = np.column_stack([state.x, state.y]).reshape(-1, 2)
+        self._trail[:, :-1] = self._trail[:, 1:]
+        self._trail[ids, -1] = pos
+        fresh = ~self._in_trail[ids]
+        self._trail[ids[fresh]] = pos[fresh][:, None, :]
+        self._in_trail[ids] = True
+        return self._trail[ids]
+
+    def _send_observed(
+        self,
+        times: list[rr.TimeColumn],
+        counts: list[int],
+        ids: list[int],
+        xyh: list[tuple[float, float, float]],
+        goals: list[tuple[float, float]],
+        kinds: list[int],
+        dists: list[float],
+    ) -> None:
+        """Targets and IR sectors of the robots observed at each tick."""
+        robot_ids = np.asarray(ids, dtype=np.int64)
+        tolerance = self.scenario.episode.goal_tolerance
+        self.rec.send_columns(
+            "swarm/targets",
+            times,
+            rr.Boxes2D.columns(
+                centers=np.asarray(goals, dtype=float).reshape(-1, 2),
+                half_sizes=np.full((len(ids), 2), tolerance, dtype=np.float32),
+                colors=self.colours[robot_ids],
+                radii=np.full(len(ids), self.radius / 6, dtype=np.float32),
+                class_ids=robot_ids,
+            ).partition(counts),
+        )
+        here = np.asarray(xyh, dtype=float).reshape(-1, 3)
+        sectors = self._arc.shape[0]
+        reach = self.radius + np.asarray(dists, dtype=float).reshape(-1, sectors)
+        angle = here[:, 2, None, None] + self._arc[None]
+        arc = here[:, None, None, :2] + reach[..., None, None] * np.stack(
+            [np.cos(angle), np.sin(angle)], axis=-1
+        )
+        centre = np.broadcast_to(here[:, None, None, :2], (*arc.shape[:2], 1, 2))
+        wedges = np.concatenate([centre, arc, centre], axis=2).reshape(-1, ARC_POINTS + 2, 2)
+        self.rec.send_columns(
+            "swarm/ir",
+            times,
+            rr.LineStrips2D.columns(
+                strips=wedges,
+                class_ids=np.asarray(kinds, dtype=np.int64),
+                radii=np.full(len(wedges), self.radius / 10, dtype=np.float32),
+            ).partition([c * sectors for c in counts]),
+        )
+
+    def _events(self, state: State, wall: float, index: dict[int, int]) -> None:
+        """Markers and log lines of the tick's collisions and targets reached."""
+        for kind, robot, other in state.events:
+            if robot not in index:
+                continue
+            x, y = state.x[index[robot]], state.y[index[robot]]
+            if kind == EVENT_COLLISION:
+                self.counters.collision_events += 1
+                what = {OTHER_OBSTACLE: "an obstacle", OTHER_WALL: "a wall"}.get(
+                    other, f"robot {other}"
+                )
+                label, text, level = "collision", f"robot {robot} collided with {what}", "WARN"
+            elif kind == EVENT_REACHED:
+                self.counters.reached_events += 1
+                label, text, level = "reached", f"robot {robot} reached its target", "INFO"
+            else:
+                continue
+            self._markers.append((float(x), float(y), kind, f"{label} {robot}"))
+            self._text.append(
+                (state.tick, wall, f"episode {state.episode}, tick {state.tick}: {text}", level)
+            )
+
+    def _tally_outcomes(self, episode: int, obs: dict[int, Obs]) -> None:
+        for robot, o in obs.items():
+            t = self.tally[robot]
+            if o.status == Status.RUNNING or t.finished == episode:
+                continue
+            t.finished = episode
+            if o.status == Status.REACHED:
+                t.reached += 1
+            elif o.status == Status.COLLISION:
+                t.collisions += 1
+            elif o.status == Status.TIMEOUT:
+                t.timeouts += 1
+            self._tally_changed = True
+
+    def _send_updates(self, cutoff: float) -> None:
+        ticks = sorted(t for t in self._updates if t <= min(cutoff, self._drawn))
+        if not ticks:
+            return
+        walls = []
+        reward = np.full((len(ticks), self.n), np.nan)
+        action = np.full((len(ticks), self.n), np.nan)
+        stale = np.full(len(ticks), np.nan)
+        for k, tick in enumerate(ticks):
+            wall, row = self._updates.pop(tick)
+            walls.append(wall)
+            for robot, (r, a, _) in row.items():
+                reward[k, robot], action[k, robot] = r, a
+            stale[k] = np.mean([s for *_, s in row.values()])
+        times = self._times(ticks, walls)
+        self.rec.send_columns("robots/reward", times, rr.Scalars.columns(scalars=reward))
+        self.rec.send_columns("robots/action", times, rr.Scalars.columns(scalars=action))
+        self.rec.send_columns("q/staleness", times, rr.Scalars.columns(scalars=stale))
+        for tick in [t for t in self._updates if t <= self._drawn]:  # came too late
+            self.counters.late += len(self._updates.pop(tick)[1])
+
+    def _send_rates(self) -> None:
+        if self._episode_rows:
+            ticks, walls, rates = zip(*self._episode_rows, strict=True)
+            self.rec.send_columns(
+                "learning/outcomes",
+                self._times(list(ticks), list(walls)),
+                rr.Scalars.columns(scalars=np.array(rates)),
+            )
+            self._episode_rows = []
+        if self._q_rows:
+            ticks, walls, rates = zip(*self._q_rows, strict=True)
+            self.rec.send_columns(
+                "q/updates_per_s",
+                self._times(list(ticks), list(walls)),
+                rr.Scalars.columns(scalars=np.array(rates)),
+            )
+            self._q_rows = []
+
+    def _send_text(self) -> None:
+        if self._text:
+            ticks, walls, texts, levels = zip(*self._text, strict=True)
+            self.rec.send_columns(
+                "events",
+                self._times(list(ticks), list(walls)),
+                rr.TextLog.columns(text=list(texts), level=list(levels)),
+            )
+            self._text = []
+
+    def _send_tables(self) -> None:
+        for tid, table in self.tables.items():
+            version = self.versions[tid]
+            if version == self._table_logged[tid]:
+                continue
+            self._table_logged[tid] = version
+            self._at(max(self._drawn, 0), self._latest_wall)
+            chunk = "shared" if tid == SHARED_TABLE else str(tid)
+            self.rec.log(
+                f"q/table/{chunk}",
+                rr.Tensor(table.copy(), dim_names=("state", "action")),
+            )
+            self.rec.log(f"q/version/{chunk}", rr.Scalars(float(version)))
+            self.counters.tables_logged += 1
+
+    def _send_processes(self, now: float) -> None:
+        world = self.processes.get("world")
+        running = world is not None and world.up
+        for name, p in self.processes.items():
+            shown = self._status(name, p, now, running)
+            if shown != p.shown:
+                if p.shown:
+                    self._text.append(
+                        (
+                            max(self._drawn, 0),
+                            now,
+                            f"{name}: {shown}",
+                            "WARN" if shown != "alive" else "INFO",
+                        )
+                    )
+                p.shown = shown
+                self._processes_changed = True
+        if not self._processes_changed:
+            return
+        self._processes_changed = False
+        lines = ["| process | status |", "|---|---|"]
+        lines += [
+            f"| {name} | {p.shown} |" for name, p in sorted(self.processes.items(), key=_order)
+        ]
+        self._at(max(self._drawn, 0), now)
+        self.rec.log("processes", rr.TextDocument("\n".join(lines), media_type="text/markdown"))
+        self._send_text()
+
+    def _status(self, name: str, p: Liveness, now: float, running: bool) -> str:
+        """alive, paused (alive but silent while it owes something), failed or stopped."""
+        if not p.up:
+            return "failed" if running and name != "world" else "stopped"
+        if name.startswith("robot "):
+            t = self.tally[int(name.split()[1])]
+            owes = t.owed_since is not None and not self.scenario.learning.frozen
+            if owes and now - t.owed_since > PAUSE_S:
+                return "paused"
+        elif p.heard is not None and now - p.heard > PAUSE_S and name in ("world", "qserver"):
+            return "paused"
+        return "alive"
+
+    def _send_tally(self) -> None:
+        if not self._tally_changed:
+            return
+        self._tally_changed = False
+        lines = ["| robot | reached | collided | timed out | reward |", "|---|---|---|---|---|"]
+        lines += [
+            f"| {i} | {t.reached} | {t.collisions} | {t.timeouts} | {t.reward:.1f} |"
+            for i, t in enumerate(self.tally)
+        ]
+        self._at(max(self._drawn, 0), self._latest_wall)
+        self.rec.log(
+            "robots/summary", rr.TextDocument("\n".join(lines), media_type="text/markdown")
+        )
+
+
+def _order(item: tuple[str, Liveness]) -> tuple[int, int]:
+    name = item[0]
+    if name.startswith("robot "):
+        return (2, int(name.split()[1]))
+    return ({"world": 0, "qserver": 1, "viz": 3}.get(name, 4), 0)
+
+
+def _box_outline(box: BoxObstacle) -> list[tuple[float, float]]:
+    a = math.radians(box.angle_deg)
+    c, s = math.cos(a), math.sin(a)
+    hw, hh = box.size[0] / 2, box.size[1] / 2
+    corners = [(-hw, -hh), (hw, -hh), (hw, hh), (-hw, hh), (-hw, -hh)]
+    return [(box.center[0] + x * c - y * s, box.center[1] + x * s + y * c) for x, y in corners]
