@@ -344,6 +344,9 @@ def run(ns: argparse.Namespace) -> int:
     if ns.command == "viz":
         from viz.node import main as viz_main
 
+        if run_dir is None and any(s.kind == "save" and s.target is None for s in ns.viz):
+            raise ConfigError("--viz save: give a file (save=FILE.rrd) or --run-dir")
+
         return viz_main(
             z, ns.swarm, run_dir, ns.viz or [VizSink("spawn")], ns.recording_id, ns.wait
         )

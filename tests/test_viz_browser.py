@@ -39,7 +39,7 @@ def wait_for_line(path: Path, needle: str, deadline: float) -> str:
     raise AssertionError(f"{path} never said {needle!r}")
 
 
-@pytest.mark.timeout(150)
+@pytest.mark.timeout(170)
 def test_served_web_viewer_draws_the_robots(procs, tmp_path):
     scenario = SCENARIOS / "crossing3.toml"
     n = load_scenario(scenario).n_robots
@@ -65,7 +65,7 @@ def test_served_web_viewer_draws_the_robots(procs, tmp_path):
     url = line.split("web viewer at ", 1)[1].strip()
     assert url.startswith(f"http://127.0.0.1:{web}/?url=")
     shot = tmp_path / "viewer.png"
-    counts = webviewer.capture_rendered(url, shot, robot_colours(n), timeout_s=90)
+    counts = webviewer.capture_rendered(url, shot, robot_colours(n), timeout_s=90, size=(1200, 800))
     assert min(counts) >= 30, f"robot colours in the screenshot {shot}: {counts} pixels"
     os.kill(up.pid, signal.SIGINT)
     assert up.wait(timeout=40) == 130

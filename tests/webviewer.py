@@ -62,10 +62,12 @@ def capture_rendered(
     """Load `url`, screenshot it until every colour covers `min_pixels` pixels (then `hold_s`
     seconds more of live view), save the last screenshot to `path` and return its pixel
     counts (the last ones on a timeout)."""
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
     from playwright.sync_api import sync_playwright
 
     deadline = time.monotonic() + timeout_s
     counts = [0] * len(colours)
+    png = b""
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=str(CHROMIUM), args=ARGS, headless=True)
         try:
@@ -73,16 +75,21 @@ def capture_rendered(
             page.goto(url, wait_until="load", timeout=timeout_s * 1000)
             page.wait_for_selector("canvas", timeout=timeout_s * 1000)
             while True:
-                png = page.screenshot()
+                left_ms = max(1000.0, (deadline - time.monotonic()) * 1000)
+                try:  # a busy machine renders a frame slowly: that is not a failure yet
+                    png = page.screenshot(timeout=left_ms)
+                except PlaywrightTimeout:
+                    break
                 counts = colour_pixels(png, colours)
                 if min(counts) >= min_pixels or time.monotonic() > deadline:
                     break
                 page.wait_for_timeout(1000)  # the wasm viewer renders in its own time
             if hold_s and min(counts) >= min_pixels:
                 page.wait_for_timeout(hold_s * 1000)
-                png = page.screenshot()
+                png = page.screenshot(timeout=timeout_s * 1000)
                 counts = colour_pixels(png, colours)
         finally:
             browser.close()
-    path.write_bytes(png)
+    if png:
+        path.write_bytes(png)
     return counts
