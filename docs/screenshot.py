@@ -8,6 +8,7 @@ rendered in headless Chromium (tests/webviewer.py), then the run is stopped.
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import subprocess
 import sys
@@ -40,7 +41,7 @@ def main() -> int:
     web, grpc = free_port(), free_port()
     argv = [sys.executable, "-m", "swarm", "up", str(ns.scenario), "--mode", "realtime"]
     argv += ["--ticks", "1000000", "--swarm", f"shot-{uuid.uuid4().hex[:8]}"]
-    argv += ["--listen", free_endpoint(), "--run-dir", str(run_dir), "--quiet"]
+    argv += ["--listen", free_endpoint(), "--run-dir", str(run_dir)]
     argv += ["--viz", f"serve={web}:{grpc}"]
     up = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL, start_new_session=True)
     try:
@@ -56,7 +57,11 @@ def main() -> int:
         print(f"{ns.out}: robot colour pixels {counts}")
     finally:
         up.send_signal(signal.SIGINT)
-        up.wait(timeout=60)
+        try:
+            up.wait(timeout=60)
+        except subprocess.TimeoutExpired:  # its children die with it (PR_SET_PDEATHSIG)
+            os.killpg(up.pid, signal.SIGKILL)
+            up.wait()
     return 0
 
 
