@@ -210,11 +210,11 @@ def _serve(
         if checkpoint is not None and checkpoint.exists():
             store.load(node.service, checkpoint, resume=True)
             log.info("resumed from %s (version %d)", checkpoint, node.service.totals()["version"])
-        if checkpoint is not None:
-            node.service.mark_durable()  # what was loaded, or nothing yet
         elif table is not None:
             store.load(node.service, table, resume=False)
             log.info("starting from table %s", table)
+        if checkpoint is not None:
+            node.service.mark_durable()  # what was loaded, or nothing yet
         node.start()
         log.info(
             "serving %s table(s) of %d states", scenario.learning.sharing, node.service.n_states

@@ -96,9 +96,10 @@ def fetch_scenario(
 
 
 class LazyPublisher:
-    """A publisher for lossy, observer-facing traffic that skips encoding and sending while no
+    """A publisher for observer-facing traffic that skips encoding and sending while no
     subscriber matches its key (zenoh would drop such a sample anyway). Not `lazy` when a
-    subscriber must not miss a sample to a late matching notice."""
+    subscriber must not miss a sample to a late matching notice. Lossy unless `reliable`
+    (congestion BLOCK: a sample is never dropped for a full queue)."""
 
     def __init__(
         self,
@@ -106,8 +107,14 @@ class LazyPublisher:
         key: str,
         lazy: bool = True,
         through: Callable[[str, Callable[[], None]], bool] | None = None,
+        reliable: bool = False,
     ) -> None:
-        self._pub = session.declare_publisher(key)
+        if reliable:
+            self._pub = session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK
+            )
+        else:
+            self._pub = session.declare_publisher(key)
         self.key = key
         self.lazy = lazy
         self._through = through
@@ -272,8 +279,8 @@ class Node:
         self._decls.append(wrapped)
         return wrapped
 
-    def lazy_publisher(self, key: str) -> LazyPublisher:
-        pub = LazyPublisher(self.session, key)
+    def lazy_publisher(self, key: str, reliable: bool = False) -> LazyPublisher:
+        pub = LazyPublisher(self.session, key, reliable=reliable)
         self._decls.append(pub)
         return pub
 

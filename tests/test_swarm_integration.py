@@ -134,6 +134,23 @@ def test_the_same_swarm_started_one_process_at_a_time(procs, tmp_path):
     assert read_json(tmp_path / "world.json")["ticks"] == int(TICKS)
 
 
+def differences(a, b, path=""):
+    """The paths where two nested values differ, with both values (a readable failure)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return [
+            d
+            for k in sorted(set(a) | set(b))
+            for d in differences(a.get(k), b.get(k), f"{path}/{k}")
+        ]
+    if isinstance(a, tuple | list) and isinstance(b, tuple | list) and len(a) == len(b):
+        return [
+            d
+            for i, (x, y) in enumerate(zip(a, b, strict=False))
+            for d in differences(x, y, f"{path}[{i}]")
+        ]
+    return [] if a == b else [f"{path}: {a!r} != {b!r}"]
+
+
 def test_lockstep_runs_with_the_same_seed_are_identical(procs, tmp_path):
     runs = []
     for name in ("a", "b"):
@@ -153,11 +170,13 @@ def test_lockstep_runs_with_the_same_seed_are_identical(procs, tmp_path):
             "run_s",
             "cpu_s",
             "command_latency_ms",
+            "incomplete_ticks",  # ticks merged at their deadline, e.g. the last one at exit
         }
         clean = lambda d: {k: v for k, v in d.items() if k not in drop}  # noqa: E731
         return clean(s["world"]), clean(s["qserver"]), {k: clean(v) for k, v in s["robots"].items()}
 
-    assert comparable(runs[0]) == comparable(runs[1])
+    a, b = comparable(runs[0]), comparable(runs[1])
+    assert a == b, differences(a, b)
     with np.load(runs[0] / "qtable.npz") as a, np.load(runs[1] / "qtable.npz") as b:
         assert np.array_equal(a["values"], b["values"]) and np.count_nonzero(a["values"]) > 0
     assert (runs[0] / "episodes.csv").read_text() == (runs[1] / "episodes.csv").read_text()
