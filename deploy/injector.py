@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import signal
+import threading
 import time
 import tomllib
 from collections.abc import Callable
@@ -21,12 +22,36 @@ import zenoh
 
 from swarm.config import ConfigError
 from swarm.faults import FaultError, Target, check_fault, make_fault
-from swarm.protocol import Fault, Keys, ProtocolError, Tick, decode, encode
+from swarm.protocol import Delta, Fault, Keys, ProtocolError, Tick, decode, encode
 
 CONTROL_TIMEOUT_S = 3.0
 """How long a robot may take to answer a link fault."""
 FIELDS = ("action", "target", "link", "ms", "jitter", "p", "from")
 """Options of a scheduled fault, named as `swarm inject`'s flags."""
+
+
+class MergeWatch:
+    """The latest tick the Q service has merged, from its deltas: before a scheduled process
+    fault at tick t the launcher waits until tick t-1 is merged, so the batches a robot sent
+    before the fault are in (a lockstep run then replays whatever the timing)."""
+
+    def __init__(self) -> None:
+        self.tick = -1
+        self._cond = threading.Condition()
+
+    def on_delta(self, sample: zenoh.Sample) -> None:
+        try:
+            tick = decode(sample.payload.to_bytes(), Delta).tick
+        except ProtocolError:
+            return
+        with self._cond:
+            if tick > self.tick:
+                self.tick = tick
+                self._cond.notify_all()
+
+    def wait_for(self, tick: int, timeout_s: float) -> bool:
+        with self._cond:
+            return self._cond.wait_for(lambda: self.tick >= tick, timeout_s)
 
 
 class NoLauncher(FaultError):

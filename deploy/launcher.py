@@ -32,7 +32,7 @@ from pathlib import Path
 import zenoh
 from rich.console import Console
 
-from deploy.injector import Injector, Scheduled, describe, load_schedule
+from deploy.injector import Injector, MergeWatch, Scheduled, describe, load_schedule
 from swarm.cli import (
     override,
     scenario_from_args,
@@ -41,7 +41,7 @@ from swarm.cli import (
     web_viewer_url,
 )
 from swarm.config import ConfigError, Scenario
-from swarm.faults import FaultError, Target
+from swarm.faults import PROCESS_ACTIONS, FaultError, Target
 from swarm.protocol import Episode, Fault, Keys, ProtocolError, QStats, Tick, decode, encode
 from swarm.runtime import Inbox, liveliness_put, write_json
 from swarm.transport import DEFAULT_ENDPOINT, TransportError, ZenohArgs, open_session
@@ -52,6 +52,8 @@ ROUTER_START_S = 20.0
 """How long the launcher waits for the router it started to accept connections."""
 VIZ_START_S = 60.0
 """How long the launcher waits for the viewer to subscribe before it starts the swarm."""
+HOLD_MERGE_S = 10.0
+"""How long a scheduled process fault waits for the Q service to merge the tick before it."""
 WINDOW = 50
 """Episodes in the moving window of the progress rates."""
 
@@ -457,9 +459,13 @@ def watch(
     def on_tick(sample) -> None:
         injector.last_tick = sample
 
+    merges = MergeWatch()
     decls = [
         session.declare_subscriber(keys.episode, inbox.handler("episode")),
         session.declare_subscriber(keys.qstats, inbox.handler("qstats")),
+        session.declare_subscriber(
+            keys.delta("*"), zenoh.handlers.Callback(merges.on_delta, indirect=False)
+        ),
         session.declare_subscriber(keys.tick, zenoh.handlers.Callback(on_tick, indirect=False)),
         session.declare_queryable(keys.launcher, inbox.handler("inject")),
         session.declare_queryable(keys.hold, inbox.handler("hold")),
@@ -499,7 +505,7 @@ def watch(
                 elif tag == "inject":
                     answer_inject(injector, payload)
                 elif tag == "hold":
-                    answer_hold(injector, payload, by_tick)
+                    answer_hold(injector, payload, by_tick, merges)
                 elif tag in ("episode", "qstats"):
                     try:
                         msg = decode(
@@ -547,7 +553,9 @@ def answer_inject(injector: Injector, query: zenoh.Query) -> None:
         query.drop()
 
 
-def answer_hold(injector: Injector, query: zenoh.Query, by_tick: dict[int, list[Fault]]) -> None:
+def answer_hold(
+    injector: Injector, query: zenoh.Query, by_tick: dict[int, list[Fault]], merges: MergeWatch
+) -> None:
     """The world holds at a scheduled tick until its faults are carried out; the reply names
     the robots killed, which the world marks failed at this very tick (lockstep replays)."""
     try:
@@ -556,7 +564,14 @@ def answer_hold(injector: Injector, query: zenoh.Query, by_tick: dict[int, list[
         held = None
     killed = []
     if held is not None:
-        for fault in by_tick.pop(held.tick, []):
+        due = by_tick.pop(held.tick, [])
+        if any(f.action in PROCESS_ACTIONS for f in due) and not merges.wait_for(
+            held.tick - 1, HOLD_MERGE_S
+        ):
+            console.print(
+                f"[yellow]tick {held.tick}: the Q service has not merged the tick before[/yellow]"
+            )
+        for fault in due:
             scheduled_fault(injector, fault, held.tick)
             target = Target.parse(fault.target)
             if fault.action in ("kill", "restart") and target.robot is not None:
