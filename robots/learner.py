@@ -134,6 +134,11 @@ class Learner:
         self.pending = [d for d in self.pending if need is not None and d.tick > need]
         return all(self.apply_delta(d) for d in due)
 
+    def world_lost(self) -> None:
+        """The world vanished: a world that comes back starts new episodes, so no transition
+        may span the gap."""
+        self._prev = None
+
     def check_delta(self, delta: Delta) -> str | None:
         """Why this delta cannot come from the Q service of this scenario, or None."""
         low, high = self.value_bounds

@@ -326,6 +326,9 @@ class RobotNode(Node):
     def _on_world(self, sample: zenoh.Sample) -> None:
         self.world_alive = liveliness_put(sample)
         log.info("world %s", "up" if self.world_alive else "gone: waiting for it")
+        if not self.world_alive:
+            self.learner.world_lost()
+            self.waiting = None
 
     def ready(self, obs: Obs, deadline: float) -> bool:
         """Lockstep: act only on the table merged up to tick t-1-sync_delay and, for encoders

@@ -13,7 +13,7 @@ from swarm.config import ConfigError
 from swarm.faults import Delayer, FaultError, LinkFaults, check_fault, make_fault
 from swarm.protocol import Keys
 from tests.conftest import SCENARIOS, free_endpoint, processes_of, read_json
-from tests.test_swarm_faults import observer, wait_for_tick
+from tests.test_swarm_faults import observer, start_up, wait_for_tick
 
 CROSSING = str(SCENARIOS / "crossing3.toml")
 
@@ -208,3 +208,23 @@ def test_live_injection_delays_one_robot_and_restarts_another(procs, tmp_path):
     assert "latency robot:1" in log and "kill robot:2" in log and "restart robot:2" in log
     assert "refused: target robot:7" in log
     assert processes_of(procs.swarm) == [] or launcher.poll() is not None
+
+
+@pytest.mark.integration
+def test_a_killed_world_is_waited_for_and_a_restarted_one_resumes_the_swarm(procs, tmp_path):
+    endpoint = free_endpoint()
+    launcher = start_up(procs, tmp_path, endpoint, ticks=1500)
+    z = ("--swarm", procs.swarm, "--connect", endpoint)
+    keys = Keys(procs.swarm)
+    with observer(endpoint) as s:
+        wait_for_tick(s, keys, 60)
+        assert procs.run("inject", "kill", "world", *z).returncode == 0
+        robots = [p for p in processes_of(procs.swarm) if "robot" in p.cmdline()]
+        assert len(robots) == 3  # waiting, not gone
+        assert procs.run("inject", "restart", "world", *z).returncode == 0
+        wait_for_tick(s, keys, 1550)  # the new world goes on after the ticks already merged
+    assert launcher.wait(timeout=120) == 0, (tmp_path / "up.out").read_text()
+    summary = read_json(tmp_path / "summary.json")
+    assert_balanced(summary)
+    assert summary["world"]["ticks"] == 1500  # the restarted world's own count
+    assert all(r["exit_code"] == 0 for r in summary["robots"].values())

@@ -109,7 +109,10 @@ def test_independent_tables_learn_apart(procs, tmp_path):
     per_robot = s["qserver"]["per_robot"]
     for rid, r in s["robots"].items():
         assert per_robot[rid]["updates_applied"] == r["updates_sent"]
-        assert set(per_robot[rid]["staleness"]) == {"0"}  # nobody else writes a robot's own table
+        # Nobody else writes a robot's own table: it acts on the latest version, unless a
+        # deadline passed under load (it acted without the table, or its batch came late).
+        if r["stale_acts"] == 0 and s["qserver"]["late_batches"] == 0:
+            assert set(per_robot[rid]["staleness"]) == {"0"}, (rid, per_robot[rid], r)
     with np.load(tmp_path / "run" / "qtable.npz") as z:
         assert sorted(z["ids"].tolist()) == [0, 1, 2]
         assert not np.array_equal(z["values"][0], z["values"][1])

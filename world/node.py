@@ -15,12 +15,14 @@ import zenoh
 from swarm.config import Scenario
 from swarm.protocol import (
     NO_ACTION,
+    SHARED_TABLE,
     Action,
     Cmd,
     Config,
     Episode,
     Keys,
     ProtocolError,
+    Table,
     Tick,
     decode,
     encode,
@@ -224,6 +226,24 @@ class WorldNode(Node):
                 return
             self.handle(self.inbox.get(left))
 
+    def continue_ticks(self) -> None:
+        """Lockstep: a world that (re)starts while the Q service has merged ticks of an earlier
+        world continues after them, so the merge's tick order and the robots' table versions
+        stay valid (a restarted world resumes the swarm; its episodes start anew)."""
+        table = SHARED_TABLE if self.scenario.learning.sharing == "shared" else 0
+        for reply in self.session.get(self.keys.table(table), timeout=2.0):
+            if reply.ok is None:
+                continue
+            try:
+                merged = decode(reply.ok.payload.to_bytes(), Table).tick
+            except ProtocolError as exc:
+                self.reject(self.keys.table(table), str(exc))
+                continue
+            if merged > self.world.tick:
+                log.info("the Q service has merged up to tick %d: continuing after it", merged)
+                self.world.tick = merged
+            return
+
     def hold(self) -> None:
         """Wait until the launcher has carried out the faults scheduled for this tick; robots
         it killed fail now, not when their token's loss arrives, so lockstep runs replay."""
@@ -370,6 +390,8 @@ def main(
         node.inbox.stop_on_signals()
         try:
             node.wait_for_start()
+            if node.lockstep and node.qserver_alive:
+                node.continue_ticks()
             log.info("running %s in %s mode", scenario.name, scenario.clock.mode)
             node.run(ticks, episodes)
             log.info("done after %d ticks, %d episodes", node.stats.ticks, node.stats.episodes)
