@@ -355,6 +355,10 @@ def eval_block(run_dir: Path, scenario: Scenario) -> dict:
 
 
 def up(ns: argparse.Namespace, qserver_args: tuple[str, ...] = (), kind: str = "up") -> int:
+    # Ctrl-C and SIGTERM both stop the swarm in order and write the summary, even when the
+    # launcher was started in the background (where a shell makes it ignore SIGINT).
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
     scenario = scenario_from_args(ns)
     ticks, episodes = stop_condition(ns, scenario)
     endpoint = ns.listen or DEFAULT_ENDPOINT
@@ -495,13 +499,21 @@ def watch(
                         if proc.returncode != 0:
                             failed.append("world")
                         break
-                    if not child.stopped_by_us:
+                    if child.stopped_by_us:
+                        continue
+                    if child.name == "router":
+                        # Peers that know each other keep talking; the rest rejoin a new router.
                         console.print(
-                            f"[red]{child.name} exited unexpectedly with code {proc.returncode}; see {child.log}[/red]"
+                            f"[yellow]the router exited with code {proc.returncode}: restarting it; see {child.log}[/yellow]"
                         )
-                        failed.append(child.name)
-                        if child.name in ("router", "qserver"):
-                            break
+                        launcher.restart("router")
+                        continue
+                    console.print(
+                        f"[red]{child.name} exited unexpectedly with code {proc.returncode}; see {child.log}[/red]"
+                    )
+                    failed.append(child.name)
+                    if child.name == "qserver":
+                        break
                 elif tag == "inject":
                     answer_inject(injector, payload)
                 elif tag == "hold":

@@ -292,7 +292,7 @@ def add_inject_parser(sub: argparse._SubParsersAction) -> None:
         "through the launcher when there is one (which logs them), else directly.",
     )
     p.add_argument("action", choices=PROCESS_ACTIONS + LINK_ACTIONS, help="what to inject")
-    p.add_argument("target", help="robot:<id>, qserver or world")
+    p.add_argument("target", help="robot:<id>, qserver, world or router")
     p.add_argument("--ms", type=float, default=0.0, help="latency: delay in milliseconds")
     p.add_argument("--jitter", type=float, default=0.0, help="latency: +- uniform jitter in ms")
     p.add_argument("--p", type=float, default=1.0, help="loss: probability (default: 1)")

@@ -45,7 +45,7 @@ class FaultError(ValueError):
 
 @dataclass(frozen=True)
 class Target:
-    """Who a fault acts on: `robot:<id>`, `qserver` or `world`."""
+    """Who a fault acts on: `robot:<id>`, `qserver`, `world` or `router`."""
 
     role: str
     robot: int | None = None
@@ -53,12 +53,12 @@ class Target:
     @classmethod
     def parse(cls, text: str) -> Target:
         role, sep, rest = text.partition(":")
-        if role in ("qserver", "world") and not sep:
+        if role in ("qserver", "world", "router") and not sep:
             return cls(role)
         robot = parse_id(rest) if role == "robot" and sep else None
         if robot is not None:
             return cls("robot", robot)
-        raise FaultError(f"target {text!r}: expected robot:<id>, qserver or world")
+        raise FaultError(f"target {text!r}: expected robot:<id>, qserver, world or router")
 
     def __str__(self) -> str:
         return self.role if self.robot is None else f"{self.role}:{self.robot}"

@@ -228,3 +228,24 @@ def test_a_killed_world_is_waited_for_and_a_restarted_one_resumes_the_swarm(proc
     assert_balanced(summary)
     assert summary["world"]["ticks"] == 1500  # the restarted world's own count
     assert all(r["exit_code"] == 0 for r in summary["robots"].values())
+
+
+@pytest.mark.integration
+def test_a_dead_router_is_restarted_and_the_swarm_goes_on(procs, tmp_path):
+    endpoint = free_endpoint()
+    launcher = procs.start(
+        "up", CROSSING, "--mode", "realtime", "--set", "clock.tick_s=0.02", "--ticks", "400",
+        "--swarm", procs.swarm, "--listen", endpoint, "--run-dir", str(tmp_path), "--quiet",
+        log=tmp_path / "up.out",
+    )  # fmt: skip
+    keys = Keys(procs.swarm)
+    with observer(endpoint) as s:
+        wait_for_tick(s, keys, 50)
+        (router,) = [p for p in processes_of(procs.swarm) if "router" in p.cmdline()]
+        router.kill()
+        wait_for_tick(s, keys, 300)
+    assert launcher.wait(timeout=120) == 0, (tmp_path / "up.out").read_text()
+    summary = read_json(tmp_path / "summary.json")
+    assert summary["router"]["pid"] != router.pid and summary["router"]["exit_code"] == 0
+    assert "restarting it" in (tmp_path / "up.out").read_text()
+    assert_balanced(summary)
