@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import threading
 import time
 from pathlib import Path
 
@@ -32,6 +33,8 @@ class QNode(Node):
         self.keys = keys
         self.checkpoint = checkpoint
         self.service = QService(scenario)
+        self._writing: threading.Thread | None = None
+        self._handlers["saved"] = self._on_saved
         self.merger = (
             LockstepMerger(self.service, scenario.clock.merge_timeout_s)
             if scenario.clock.mode == "lockstep"
@@ -110,12 +113,38 @@ class QNode(Node):
             )
         )
 
-    def save(self) -> None:
-        """Checkpoint, then acknowledge what the checkpoint holds (robots keep the rest)."""
-        if self.checkpoint is not None:
-            store.save(self.service, self.checkpoint)
-            self.service.mark_durable()
-            self.publish_deltas()
+    def save(self, wait: bool = False) -> None:
+        """Checkpoint, then acknowledge what the checkpoint holds (robots keep the rest).
+
+        The file is written (and fsynced) on a thread of its own, so a slow disk never holds up
+        the merge; the acknowledgements follow when it is on disk. One write at a time.
+        """
+        if self.checkpoint is None or (self._writing is not None and not wait):
+            return
+        if self._writing is not None:
+            self._writing.join()
+        arrays = store.snapshot(self.service)
+        marks = {r: t.watermark for r, t in self.service.seqs.items()}
+        path = self.checkpoint
+
+        def write() -> None:
+            store.write(arrays, path)
+            self.inbox.put("saved", (thread, marks))
+
+        thread = threading.Thread(target=write, name="checkpoint", daemon=True)
+        self._writing = thread
+        thread.start()
+        if wait:
+            thread.join()
+            self._on_saved((thread, marks))
+
+    def _on_saved(self, done: tuple[threading.Thread, dict[int, int]]) -> None:
+        thread, marks = done
+        if thread is self._writing:
+            self._writing = None
+        durable = self.service.durable or {}
+        self.service.durable = {r: max(m, durable.get(r, 0)) for r, m in marks.items()}
+        self.publish_deltas()
 
     def run(self) -> None:
         lrn = self.scenario.learning
@@ -153,7 +182,7 @@ class QNode(Node):
             while self.merger.merge_next(math.inf) is not None:
                 self.publish_deltas()
             self.merger.apply_held()
-        self.save()  # publishes the last deltas, with every batch acknowledged
+        self.save(wait=True)  # publishes the last deltas, with every batch acknowledged
         self.publish_stats()
 
     def summary(self) -> dict:

@@ -16,10 +16,8 @@ class CheckpointError(RuntimeError):
     """A checkpoint that cannot be used; the message names the file and the reason."""
 
 
-def save(service: QService, path: Path) -> None:
-    """Write to a temporary file, fsync, then rename over `path`: a crash leaves the old or the new."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+def snapshot(service: QService) -> dict[str, np.ndarray]:
+    """Everything a checkpoint holds, copied, so that writing it may take its time elsewhere."""
     ids = sorted(service.tables)
     robots = sorted(service.seqs)
     meta = {
@@ -27,23 +25,33 @@ def save(service: QService, path: Path) -> None:
         "encoder": service.scenario.learning.encoder,
         "sharing": service.scenario.learning.sharing,
     }
+    return {
+        "ids": np.array(ids, dtype=np.int64),
+        "values": np.stack([service.tables[t] for t in ids]),
+        "versions": np.array([service.versions[t] for t in ids], dtype=np.int64),
+        "seq_robots": np.array(robots, dtype=np.int64),
+        "seq_marks": np.array([service.seqs[r].watermark for r in robots], dtype=np.int64),
+        "seq_above": np.array(
+            [(r, q) for r in robots for q in sorted(service.seqs[r].above)], dtype=np.int64
+        ).reshape(-1, 2),
+        "meta": np.array(json.dumps(meta)),
+        "counters": np.array(json.dumps(service.counters())),
+    }
+
+
+def write(arrays: dict[str, np.ndarray], path: Path) -> None:
+    """Write to a temporary file, fsync, then rename over `path`: a crash leaves the old or the new."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     with tmp.open("wb") as f:
-        np.savez(
-            f,
-            ids=np.array(ids, dtype=np.int64),
-            values=np.stack([service.tables[t] for t in ids]),
-            versions=np.array([service.versions[t] for t in ids], dtype=np.int64),
-            seq_robots=np.array(robots, dtype=np.int64),
-            seq_marks=np.array([service.seqs[r].watermark for r in robots], dtype=np.int64),
-            seq_above=np.array(
-                [(r, q) for r in robots for q in sorted(service.seqs[r].above)], dtype=np.int64
-            ).reshape(-1, 2),
-            meta=np.array(json.dumps(meta)),
-            counters=np.array(json.dumps(service.counters())),
-        )
+        np.savez(f, **arrays)
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def save(service: QService, path: Path) -> None:
+    write(snapshot(service), path)
 
 
 def load(service: QService, path: Path, resume: bool) -> None:
