@@ -285,7 +285,16 @@ class LockstepMerger:
 
     def on_tick(self, tick: int, robots: Iterable[int], now: float) -> None:
         if self.next_tick is None:
-            self.next_tick = tick
+            # The first announcement heard: batches held for ticks just before it (whose Tick
+            # went by before this service's subscription reached the world) are merged first.
+            held = [t for t in self.pending if tick - MAX_TICK_GAP <= t < tick]
+            self.next_tick = min([tick, *held])
+            for old in sorted(t for t in self.pending if t < self.next_tick):
+                for robot in sorted(self.pending[old]):
+                    for upd in self.pending[old][robot]:
+                        self.late_batches += 1
+                        self.service.apply(upd)
+                del self.pending[old]
         for missing in range(self.next_tick, tick):  # a lost Tick: merge what came, without waiting
             self.expected.setdefault(missing, set())
             self.deadline.setdefault(missing, now)
@@ -294,10 +303,13 @@ class LockstepMerger:
             self.deadline[tick] = now + self.timeout_s
 
     def on_update(self, upd: Update) -> str | None:
-        if self.next_tick is None or upd.tick < self.next_tick:
-            self.late_batches += self.next_tick is not None
+        """Hold a batch for its tick's merge (also before any announcement: the first Tick may
+        come after the first batches), or apply it now if its tick is merged already or
+        further ahead than an announcement may skip to."""
+        if self.next_tick is not None and upd.tick < self.next_tick:
+            self.late_batches += 1
             return self.service.apply(upd)
-        if upd.tick - self.next_tick > MAX_TICK_GAP:
+        if self.next_tick is not None and upd.tick - self.next_tick > MAX_TICK_GAP:
             self.early_batches += 1
             return self.service.apply(upd)
         why = self.service.check(upd)

@@ -113,6 +113,19 @@ def test_lockstep_deadline_and_lost_robots():
     assert m.late_batches == 1 and q.totals()["updates_applied"] == 1
 
 
+def test_batches_before_the_first_tick_heard_are_merged_in_their_own_tick():
+    """The Q service's subscription may reach the world after its first Tick went out."""
+    q = service()
+    m = LockstepMerger(q, timeout_s=1.0)
+    m.on_update(Update(1, 1, 0, 0, ((0, 0, -0.1, 0, False),)))
+    m.on_update(Update(0, 1, 0, 0, ((0, 0, -0.1, 0, False),)))
+    assert q.totals()["version"] == 0  # held, not applied out of order
+    m.on_tick(1, [0, 1], now=0.0)
+    assert m.merge_next(0.0) == 0 and q.merged_tick == 0 and m.late_batches == 0
+    assert q.tables[SHARED_TABLE][0, 0] == pytest.approx(-0.064)  # robot 0 first, as in a tick
+    assert m.merge_next(0.0) is None  # tick 1 waits for its batches
+
+
 def test_checkpoint_round_trip_and_damage_is_refused(tmp_path):
     q = service()
     q.apply(Update(0, 1, 0, 0, ((1, 1, 2.0, 1, True),)))
