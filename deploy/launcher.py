@@ -467,13 +467,14 @@ def watch(
     decls = [
         session.declare_subscriber(keys.episode, inbox.handler("episode")),
         session.declare_subscriber(keys.qstats, inbox.handler("qstats")),
-        session.declare_subscriber(
-            keys.delta("*"), zenoh.handlers.Callback(merges.on_delta, indirect=False)
-        ),
         session.declare_subscriber(keys.tick, zenoh.handlers.Callback(on_tick, indirect=False)),
         session.declare_queryable(keys.launcher, inbox.handler("inject")),
         session.declare_queryable(keys.hold, inbox.handler("hold")),
     ]
+    if any(s.at_tick is not None and s.fault.action in PROCESS_ACTIONS for s in faults.schedule):
+        # Only then: decoding every delta costs the launcher a little CPU each tick.
+        callback = zenoh.handlers.Callback(merges.on_delta, indirect=False)
+        decls.append(session.declare_subscriber(keys.delta("*"), callback))
     timed = deque(s for s in faults.schedule if s.at_s is not None)
     by_tick: dict[int, list[Fault]] = {}
     for s in faults.schedule:

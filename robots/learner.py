@@ -5,6 +5,7 @@ Pure: no zenoh. The adapter in robots/node.py feeds it observations and table de
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -153,7 +154,7 @@ class Learner:
             return f"base version {delta.base_version} after version {delta.version}"
         return None
 
-    @property
+    @functools.cached_property
     def value_bounds(self) -> tuple[float, float]:
         """Bounds no Q-value of this scenario's rewards can leave: reward bounds / (1 - gamma)."""
         low, high = self.scenario.learning.reward_bounds

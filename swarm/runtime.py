@@ -189,6 +189,10 @@ class Node:
         put = self.inbox.put
 
         def arrive(sample: zenoh.Sample) -> None:
+            faults = self.link_faults
+            if faults is None or not faults.faults:  # the common case, on every sample
+                put(tag, sample)
+                return
             self.through(link, str(sample.key_expr), lambda: put(tag, sample), droppable)
 
         return zenoh.handlers.Callback(arrive, indirect=False)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import bisect
 import csv
 import dataclasses
 import logging
@@ -47,15 +48,15 @@ class CommandLatency:
     Kept as histograms with bins 1 % wide from 10 us to 100 s, so a long run costs no memory.
     """
 
-    EDGES = np.geomspace(1e-5, 100.0, 1621)
+    EDGES = np.geomspace(1e-5, 100.0, 1621).tolist()
     RECENT = 4096
     """Ticks whose send times are kept, for commands that arrive ticks late."""
 
     def __init__(self, n_robots: int) -> None:
-        self.counts = np.zeros((n_robots, len(self.EDGES) + 1), dtype=np.int64)
-        self.worst = np.zeros(n_robots)
-        self._ticks = np.full(self.RECENT, -1, dtype=np.int64)
-        self._times = np.zeros(self.RECENT)
+        self.counts = [[0] * (len(self.EDGES) + 1) for _ in range(n_robots)]
+        self.worst = [0.0] * n_robots
+        self._ticks = [-1] * self.RECENT
+        self._times = [0.0] * self.RECENT
 
     def sent(self, tick: int, now: float) -> None:
         self._ticks[tick % self.RECENT] = tick
@@ -68,25 +69,25 @@ class CommandLatency:
             self.add(robot, now - self._times[i])
 
     def add(self, robot: int, seconds: float) -> None:
-        self.counts[robot, int(np.searchsorted(self.EDGES, seconds))] += 1
+        self.counts[robot][bisect.bisect_left(self.EDGES, seconds)] += 1
         self.worst[robot] = max(self.worst[robot], seconds)
 
     def percentile(self, robot: int, q: float) -> float:
         """Upper edge of the bin holding the q-th percentile, in seconds."""
         cum = np.cumsum(self.counts[robot])
         i = int(np.searchsorted(cum, q / 100.0 * cum[-1]))
-        return float(self.EDGES[min(i, len(self.EDGES) - 1)])
+        return self.EDGES[min(i, len(self.EDGES) - 1)]
 
     def summary(self) -> dict[str, dict[str, float]]:
         return {
             str(robot): {
-                "n": int(self.counts[robot].sum()),
+                "n": sum(self.counts[robot]),
                 "p50": round(1000 * self.percentile(robot, 50), 3),
                 "p99": round(1000 * self.percentile(robot, 99), 3),
                 "max": round(1000 * self.worst[robot], 3),
             }
             for robot in range(len(self.counts))
-            if self.counts[robot].any()
+            if any(self.counts[robot])
         }
 
 
