@@ -46,9 +46,9 @@ class QNode(Node):
         self.pub_stats = self.publisher(keys.qstats)
         self.subscribe(keys.update("*"), "update", self._on_update)
         self.serve(f"{keys.root}/q/table/*", self._answer)
+        self.watch(keys.alive("robot", "*"), "robot", self._on_robot)
         if self.merger is not None:
             self.subscribe(keys.tick, "tick", self._on_tick)
-            self.watch(keys.alive("robot", "*"), "robot", self._on_robot)
 
     def start(self) -> None:
         """Announce the service only once the table is loaded, so robots pull the right one."""
@@ -70,7 +70,10 @@ class QNode(Node):
 
     def _on_robot(self, sample: zenoh.Sample) -> None:
         robot = self.keys.robot_of(str(sample.key_expr))
-        if robot is not None and not liveliness_put(sample):
+        if robot is None or liveliness_put(sample):
+            return
+        log.warning("robot %d gone (liveliness token vanished)", robot)
+        if self.merger is not None:
             self.merger.on_robot_lost(robot)
 
     def _on_update(self, sample: zenoh.Sample) -> None:
