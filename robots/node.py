@@ -258,12 +258,15 @@ class RobotNode(Node):
         stats = self.learner.stats
         dropped = stats.updates_dropped
         update = self.learner.outgoing(tick, self.lockstep, flush, lost=delay is None)
-        if self.files is not None and (stats.updates_dropped > dropped or (update and update.seq)):
+        if update is None and stats.updates_dropped == dropped:
+            return
+        payload = b"" if update is None else encode(update)
+        if self.files is not None and (stats.updates_dropped > dropped or update.seq):
             lost = stats.updates_dropped - dropped
-            self.files.journal(self.learner, tick, lost or len(update.transitions), bool(lost))
+            sent = b"" if lost else payload
+            self.files.journal(self.learner, tick, lost or len(update.transitions), sent)
         if update is None:
             return
-        payload = encode(update)
         if update.seq:
             self.unacked[update.seq] = payload
             if len(self.unacked) > self.scenario.learning.max_unacked:
@@ -429,7 +432,15 @@ class RobotFiles:
     """
 
     EPISODE_FIELDS = tuple(fd.name for fd in dataclasses.fields(RobotEpisode))
-    JOURNAL_FIELDS = ("seq", "tick", "transitions", "lost", "updates_sent", "updates_dropped")
+    JOURNAL_FIELDS = (
+        "seq",
+        "tick",
+        "transitions",
+        "lost",
+        "updates_sent",
+        "updates_dropped",
+        "payload",
+    )
 
     def __init__(self, run_dir: Path, robot: int, resume: bool) -> None:
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -440,7 +451,7 @@ class RobotFiles:
             mode, newline="", encoding="utf-8"
         )
         self._journal_path = run_dir / f"robot-{robot}-updates.csv"
-        self._last_journal = self._read_last_journal() if resume else None
+        self._old_journal = self._read_journal() if resume else []
         self._journal_f = self._journal_path.open(mode, newline="", encoding="utf-8")
         self._episodes = csv.DictWriter(self._episodes_f, fieldnames=self.EPISODE_FIELDS)
         self._journal = csv.writer(self._journal_f)
@@ -450,13 +461,12 @@ class RobotFiles:
             self._journal.writerow(self.JOURNAL_FIELDS)
         self._written = 0
 
-    def _read_last_journal(self) -> dict[str, str] | None:
+    def _read_journal(self) -> list[dict[str, str]]:
         try:
             with self._journal_path.open(encoding="utf-8") as f:
-                rows = list(csv.DictReader(f))
+                return list(csv.DictReader(f))
         except FileNotFoundError:
-            return None
-        return rows[-1] if rows else None
+            return []
 
     def take_over(self, node: RobotNode) -> int:
         """Load the counters of the robot's earlier life into `node`; its restart count."""
@@ -472,17 +482,26 @@ class RobotFiles:
                 setattr(stats, name, type(getattr(stats, name))(old[name]))
         node.resends = int(old.get("resends", 0))
         node.dropped_overflow = int(old.get("dropped_overflow", 0))
-        if self._last_journal is not None:
-            stats.updates_sent = int(self._last_journal["updates_sent"])
-            stats.updates_dropped = int(self._last_journal["updates_dropped"])
-            node.learner.seq = int(self._last_journal["seq"] or 0)
+        if self._old_journal:
+            last = self._old_journal[-1]
+            stats.updates_sent = int(last["updates_sent"])
+            stats.updates_dropped = int(last["updates_dropped"])
+            node.learner.seq = int(last["seq"] or 0)
+        # The batches of the earlier life, kept for a resend until the Q service acknowledges
+        # them (the table pulled next trims what it already holds): a robot killed with
+        # unacknowledged batches in memory loses none of them.
+        keep = node.scenario.learning.max_unacked
+        for row in self._old_journal[-keep:]:
+            if row.get("payload"):
+                node.unacked[int(row["seq"])] = bytes.fromhex(row["payload"])
+        self._old_journal = []
         return int(old.get("restarts", 0))
 
-    def journal(self, learner: Learner, tick: int, transitions: int, lost: bool) -> None:
+    def journal(self, learner: Learner, tick: int, transitions: int, payload: bytes) -> None:
+        """One batch, before it leaves: `payload` (the encoded Update) if sent, empty if lost."""
         s = learner.stats
-        self._journal.writerow(
-            [learner.seq, tick, transitions, int(lost), s.updates_sent, s.updates_dropped]
-        )
+        row = [learner.seq, tick, transitions, int(not payload), s.updates_sent, s.updates_dropped]
+        self._journal.writerow([*row, payload.hex()])
         self._journal_f.flush()
 
     def episodes(self, log: list[RobotEpisode]) -> None:

@@ -108,6 +108,13 @@ def test_bad_schedules_name_the_entry_and_field(tmp_path):
     assert entry.at_s == 2.0 and entry.fault.loss == 1.0 and entry.fault.links == ("q",)
 
 
+def test_the_shipped_fault_schedules_load():
+    paths = sorted((SCENARIOS.parent / "faults").glob("*.toml"))
+    assert paths
+    for path in paths:
+        assert load_schedule(path, 3)
+
+
 # --- on a running swarm ------------------------------------------------------------------------
 
 SCHEDULE = """
