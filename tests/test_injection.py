@@ -149,6 +149,15 @@ def assert_balanced(summary):
     assert summary["qserver"]["duplicates"] == 0
 
 
+def start_realtime(procs, run_dir, endpoint, ticks):
+    """`swarm up` of the crossing in realtime at 50 Hz, in the background."""
+    return procs.start(
+        "up", CROSSING, "--mode", "realtime", "--set", "clock.tick_s=0.02", "--ticks", str(ticks),
+        "--swarm", procs.swarm, "--listen", endpoint, "--run-dir", str(run_dir), "--quiet",
+        log=run_dir / "up.out",
+    )  # fmt: skip
+
+
 @pytest.mark.integration
 def test_a_fault_schedule_replays_identically_in_lockstep(procs, tmp_path):
     schedule = tmp_path / "faults.toml"
@@ -183,11 +192,7 @@ def test_a_fault_schedule_replays_identically_in_lockstep(procs, tmp_path):
 @pytest.mark.integration
 def test_live_injection_delays_one_robot_and_restarts_another(procs, tmp_path):
     endpoint = free_endpoint()
-    launcher = procs.start(
-        "up", CROSSING, "--mode", "realtime", "--set", "clock.tick_s=0.02", "--ticks", "500",
-        "--swarm", procs.swarm, "--listen", endpoint, "--run-dir", str(tmp_path), "--quiet",
-        log=tmp_path / "up.out",
-    )  # fmt: skip
+    launcher = start_realtime(procs, tmp_path, endpoint, ticks=500)
     z = ("--swarm", procs.swarm, "--connect", endpoint)
     keys = Keys(procs.swarm)
     with observer(endpoint) as s:
@@ -240,11 +245,7 @@ def test_a_killed_world_is_waited_for_and_a_restarted_one_resumes_the_swarm(proc
 @pytest.mark.integration
 def test_a_dead_router_is_restarted_and_the_swarm_goes_on(procs, tmp_path):
     endpoint = free_endpoint()
-    launcher = procs.start(
-        "up", CROSSING, "--mode", "realtime", "--set", "clock.tick_s=0.02", "--ticks", "400",
-        "--swarm", procs.swarm, "--listen", endpoint, "--run-dir", str(tmp_path), "--quiet",
-        log=tmp_path / "up.out",
-    )  # fmt: skip
+    launcher = start_realtime(procs, tmp_path, endpoint, ticks=400)
     keys = Keys(procs.swarm)
     with observer(endpoint) as s:
         wait_for_tick(s, keys, 50)
