@@ -158,8 +158,6 @@ class Injector:
         self._log = csv.writer(self._f)
         if self._f.tell() == 0:
             self._log.writerow(["time_s", "tick", "source", "fault", "result"])
-        self.applied = 0
-        self.refused = 0
 
     def tick(self) -> int | None:
         """The world's latest tick the launcher heard of (decoded only when needed)."""
@@ -177,10 +175,8 @@ class Injector:
             target = check_fault(fault, self.n_robots)
             result = self._carry_out(fault, target)
         except FaultError as exc:
-            self.refused += 1
             self._record(source, fault, f"refused: {exc}", tick)
             raise
-        self.applied += 1
         self._record(source, fault, result, tick)
         return result
 

@@ -19,7 +19,7 @@ from typing import Any
 import zenoh
 
 from swarm.config import ConfigError, Scenario, scenario_from_dict
-from swarm.faults import Delayer, FaultError, LinkFaults, check_fault
+from swarm.faults import LINK_ACTIONS, Delayer, FaultError, LinkFaults, check_fault
 from swarm.log import Rejections
 from swarm.protocol import Config, Fault, Keys, ProtocolError, decode, encode
 
@@ -228,7 +228,7 @@ class Node:
                 check_fault(fault, None)
                 if fault.target != target:
                     raise FaultError(f"this is {target}, not {fault.target}")
-                if fault.action not in ("latency", "loss", "partition", "heal"):
+                if fault.action not in LINK_ACTIONS:
                     raise FaultError(f"{fault.action}: not a link fault")
             except (ProtocolError, FaultError) as exc:
                 query.reply_err(str(exc).encode())

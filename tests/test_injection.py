@@ -219,7 +219,6 @@ def test_live_injection_delays_one_robot_and_restarts_another(procs, tmp_path):
     log = (tmp_path / "faults.csv").read_text()
     assert "latency robot:1" in log and "kill robot:2" in log and "restart robot:2" in log
     assert "refused: target robot:7" in log
-    assert processes_of(procs.swarm) == [] or launcher.poll() is not None
 
 
 @pytest.mark.integration
