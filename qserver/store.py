@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import glob
 import json
 import os
 import zipfile
@@ -10,10 +11,12 @@ from pathlib import Path
 import numpy as np
 
 from qserver.merge import QService
+from swarm.config import ConfigError
 
 
-class CheckpointError(RuntimeError):
-    """A checkpoint that cannot be used; the message names the file and the reason."""
+class CheckpointError(ConfigError):
+    """A checkpoint that cannot be used; the message names the file and the reason (a ConfigError,
+    so `swarm qserver` prints it and exits 2 instead of dying with a traceback)."""
 
 
 def snapshot(service: QService) -> dict[str, np.ndarray]:
@@ -42,12 +45,40 @@ def snapshot(service: QService) -> dict[str, np.ndarray]:
 def write(arrays: dict[str, np.ndarray], path: Path) -> None:
     """Write to a temporary file, fsync, then rename over `path`: a crash leaves the old or the new."""
     path.parent.mkdir(parents=True, exist_ok=True)
+    remove_strays(path)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     with tmp.open("wb") as f:
         np.savez(f, **arrays)
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def remove_strays(path: Path) -> None:
+    """Delete the temporary files of writers that died mid-write: a restarted service has another
+    pid, so without this every crash during a write would leave one more behind."""
+    prefix = f".{path.name}."
+    for stray in path.parent.glob(f"{glob.escape(prefix)}*.tmp"):
+        pid = stray.name[len(prefix) : -len(".tmp")]
+        if pid.isdigit() and not _alive(int(pid)):
+            stray.unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    """Signal 0 checks that the process exists without touching it."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass  # it exists, and belongs to someone else
+    return True
+
+
+def _damaged(path: Path, exc: Exception) -> CheckpointError:
+    return CheckpointError(
+        f"{path}: damaged or not a Q-table checkpoint ({type(exc).__name__}: {exc}); refusing to start"
+    )
 
 
 def save(service: QService, path: Path) -> None:
@@ -65,9 +96,7 @@ def load(service: QService, path: Path, resume: bool) -> None:
     except FileNotFoundError:
         raise
     except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as exc:
-        raise CheckpointError(
-            f"{path}: damaged or not a Q-table checkpoint ({type(exc).__name__}: {exc}); refusing to start"
-        ) from None
+        raise _damaged(path, exc) from None
     want = sorted(service.tables)
     if sorted(ids.tolist()) != want:
         raise CheckpointError(
@@ -82,10 +111,13 @@ def load(service: QService, path: Path, resume: bool) -> None:
         raise CheckpointError(f"{path}: holds non-finite values; refusing to start")
     if not isinstance(counters, dict) or not all(isinstance(c, dict) for c in counters.values()):
         raise CheckpointError(f"{path}: damaged counters; refusing to start")
-    service.restore(
-        {t: values[i] for i, t in enumerate(ids.tolist())},
-        {t: int(versions[i]) for i, t in enumerate(ids.tolist())},
-        dict(zip(robots.tolist(), marks.tolist(), strict=True)) if resume else {},
-        [tuple(p) for p in above.tolist()] if resume else [],
-        {int(r): c for r, c in counters.items()} if resume else None,
-    )
+    try:
+        service.restore(
+            {t: values[i] for i, t in enumerate(ids.tolist())},
+            {t: int(versions[i]) for i, t in enumerate(ids.tolist())},
+            dict(zip(robots.tolist(), marks.tolist(), strict=True)) if resume else {},
+            [tuple(p) for p in above.tolist()] if resume else [],
+            {int(r): c for r, c in counters.items()} if resume else None,
+        )
+    except (IndexError, TypeError, ValueError) as exc:  # arrays that do not fit together
+        raise _damaged(path, exc) from None
