@@ -81,6 +81,9 @@ class QService:
         self.merged_tick = LOCKSTEP_NONE
         self._changed: dict[int, set[tuple[int, int]]] = {t: set() for t in ids}
         self._published = dict(self.versions)
+        self._acks_published: dict[int, dict[int, int]] = {t: {} for t in ids}
+        """Per table, the acknowledgements its deltas carried last: a delta carries only those
+        that moved (a robot that misses one pulls the table, which carries them all)."""
 
     def restore(
         self,
@@ -209,14 +212,12 @@ class QService:
             table = self.tables[tid]
             entries = tuple((s, a, float(table[s, a])) for s, a in sorted(changed))
             robots = None if tid == SHARED_TABLE else [tid]
+            sent = self._acks_published[tid]
+            acks = tuple((r, seq) for r, seq in self.acks(robots) if sent.get(r) != seq)
+            sent.update(acks)
             out.append(
                 Delta(
-                    tid,
-                    self._published[tid],
-                    self.versions[tid],
-                    self.merged_tick,
-                    entries,
-                    self.acks(robots),
+                    tid, self._published[tid], self.versions[tid], self.merged_tick, entries, acks
                 )
             )
             self._published[tid] = self.versions[tid]

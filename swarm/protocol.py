@@ -309,18 +309,23 @@ def encode(msg: Any) -> bytes:
 
 def decode(data: bytes | bytearray | memoryview, expected: type[Any]) -> Any:
     """Unpack and check one message of class `expected`; raise ProtocolError saying what is wrong."""
-    budget = _Budget()
+    data = bytes(data)
+    # Every array or map takes at least a byte, so only a long payload can exceed the budget:
+    # short ones (every hot message) skip the per-container hook.
+    hooks = {}
+    if len(data) > MAX_CONTAINERS:
+        budget = _Budget()
+        hooks = {"list_hook": budget, "object_hook": budget}
     try:
         raw = msgpack.unpackb(
-            bytes(data),
+            data,
             raw=False,
             strict_map_key=False,
             max_array_len=MAX_ARRAY,
             max_map_len=MAX_ARRAY,
             max_bin_len=MAX_BIN,
             max_str_len=1 << 20,
-            list_hook=budget,
-            object_hook=budget,
+            **hooks,
         )
     except ProtocolError:
         raise
@@ -339,10 +344,13 @@ def decode(data: bytes | bytearray | memoryview, expected: type[Any]) -> Any:
     values = raw[2:]
     if len(values) != len(names):
         raise ProtocolError(f"{expected.__name__}: {len(values)} fields, expected {len(names)}")
-    checked = [
-        check(v, f"{expected.__name__}.{n}")
-        for check, v, n in zip(_CHECKS[expected], values, names, strict=True)
-    ]
+    try:
+        checked = [fast(v) for fast, v in zip(_FAST[expected], values, strict=True)]
+    except _Refused:  # the detailed checks say what is wrong
+        checked = [
+            check(v, f"{expected.__name__}.{n}")
+            for check, v, n in zip(_CHECKS[expected], values, names, strict=True)
+        ]
     return expected(*checked)
 
 
@@ -447,11 +455,121 @@ def _checker(hint: Any) -> Any:
     raise TypeError(f"no wire type for {hint}")  # pragma: no cover
 
 
+class _Refused(Exception):
+    """A fast check failed; the detailed one (`_checker`) finds and names the fault."""
+
+
+_NUMBER = {float, int}
+_FEW_ROWS = 6
+"""Arrays of rows shorter than this are checked row by row; longer ones column by column."""
+
+
+def _fast_column(hint: Any) -> Any:
+    """Checks a whole column (a list of values of one type) at C speed; returns it converted."""
+    if hint is int or typing.get_origin(hint) is Annotated:
+        low = next((m.value for m in typing.get_args(hint)[1:] if isinstance(m, AtLeast)), 0)
+
+        def ints(col: list) -> Any:
+            if col and (set(map(type, col)) != {int} or min(col) < low or max(col) > INT_MAX):
+                raise _Refused
+            return col
+
+        return ints
+    if hint is float:
+
+        def floats(col: list) -> Any:
+            kinds = set(map(type, col))
+            if not kinds <= _NUMBER or not all(map(math.isfinite, col)):
+                raise _Refused
+            return list(map(float, col)) if int in kinds else col
+
+        return floats
+    if hint is bool:
+
+        def bools(col: list) -> Any:
+            if col and set(map(type, col)) != {bool}:
+                raise _Refused
+            return col
+
+        return bools
+    return None
+
+
+def _fast(hint: Any) -> Any:
+    """The fast check of one field: the same rules as `_checker`, without the reasons."""
+    if hint is int or typing.get_origin(hint) is Annotated:
+        low = next((m.value for m in typing.get_args(hint)[1:] if isinstance(m, AtLeast)), 0)
+
+        def one_int(v: Any) -> int:
+            if type(v) is int and low <= v <= INT_MAX:
+                return v
+            raise _Refused
+
+        return one_int
+    if hint is float:
+
+        def one_float(v: Any) -> float:
+            if type(v) is float and v - v == 0.0:  # inf - inf and nan - nan are nan
+                return v
+            if type(v) is int:
+                return float(v)
+            raise _Refused
+
+        return one_float
+    if hint in (bool, str, bytes, dict):
+
+        def exact(v: Any) -> Any:
+            if type(v) is not hint:
+                raise _Refused
+            return v
+
+        return exact
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is tuple and len(args) == 2 and args[1] is Ellipsis:
+        column = _fast_column(args[0])
+        if column is not None:
+
+            def seq(v: Any) -> tuple:
+                if type(v) is not list:
+                    raise _Refused
+                return tuple(column(v))
+
+            return seq
+        row_args = typing.get_args(args[0])
+        columns = [_fast_column(a) for a in row_args]
+        if typing.get_origin(args[0]) is tuple and None not in columns:
+            n = len(columns)
+            cells = [_fast(a) for a in row_args]
+
+            def rows(v: Any) -> tuple:
+                if type(v) is not list or any(type(r) is not list or len(r) != n for r in v):
+                    raise _Refused
+                if len(v) < _FEW_ROWS:
+                    return tuple([tuple([c(x) for c, x in zip(cells, r, strict=True)]) for r in v])
+                cols = zip(columns, zip(*v, strict=True), strict=True)
+                return tuple(zip(*(c(list(col)) for c, col in cols), strict=True))
+
+            return rows
+    check = _checker(hint)
+
+    def detailed(v: Any) -> Any:
+        try:
+            return check(v, "")
+        except ProtocolError:
+            raise _Refused from None
+
+    return detailed
+
+
 _FIELDS: dict[type, tuple[str, ...]] = {
     cls: tuple(f.name for f in dataclasses.fields(cls)) for cls in MESSAGES.values()
 }
 _CHECKS: dict[type, list[Any]] = {
     cls: [_checker(typing.get_type_hints(cls, include_extras=True)[n]) for n in _FIELDS[cls]]
+    for cls in MESSAGES.values()
+}
+_FAST: dict[type, list[Any]] = {
+    cls: [_fast(typing.get_type_hints(cls, include_extras=True)[n]) for n in _FIELDS[cls]]
     for cls in MESSAGES.values()
 }
 

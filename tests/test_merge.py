@@ -74,6 +74,10 @@ def test_deltas_carry_changed_entries_and_acks():
     )
     (d2,) = q.take_deltas()
     assert d2.entries == () and d2.base_version == d2.version == 1
+    assert d2.acks == ()  # only acknowledgements that moved: robot 1's is unchanged
+    q.apply(Update(0, 1, 1, 1, ((3, 2, 2.0, 4, True),)))
+    (d3,) = q.take_deltas()
+    assert d3.acks == ((0, 1),) and q.snapshot(SHARED_TABLE).acks == ((0, 1), (1, 1))
 
 
 def test_independent_tables_do_not_share():

@@ -183,3 +183,52 @@ def test_ids_are_parsed_after_the_swarm_name():
     k = Keys("robot")
     assert k.robot_of(k.cmd(3)) == 3 and k.robot_of(k.tick) is None
     assert k.table_of(k.table("shared")) == SHARED_TABLE and k.table_of(k.delta(4)) == 4
+
+
+SCALARS = (
+    st.none()
+    | st.booleans()
+    | st.integers(min_value=-(2**64), max_value=2**64)
+    | st.floats(allow_nan=True, allow_infinity=True)
+    | st.text(max_size=3)
+    | st.binary(max_size=3)
+)
+WIRE_VALUES = (
+    SCALARS
+    | st.lists(SCALARS, max_size=9)
+    | st.lists(st.lists(SCALARS, max_size=6) | SCALARS, max_size=9)
+    | st.dictionaries(st.text(max_size=2), SCALARS, max_size=2)
+)
+"""Anything MessagePack may carry, in the shapes of real fields (numbers, lists, rows)."""
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.data())
+def test_fast_checks_accept_exactly_what_the_detailed_checks_accept(data):
+    """decode checks every field with a fast path and names faults with the detailed one: they
+    must agree on every value, and convert it the same way."""
+    from swarm import protocol
+
+    cls = data.draw(st.sampled_from(sorted(MESSAGES.values(), key=lambda c: c.KIND)))
+    i = data.draw(st.integers(0, len(protocol._FIELDS[cls]) - 1))
+    value = data.draw(WIRE_VALUES)
+    try:
+        fast = protocol._FAST[cls][i](value)
+    except protocol._Refused:
+        fast = None
+    try:
+        slow = protocol._CHECKS[cls][i](value, "x")
+    except ProtocolError:
+        slow = None
+    assert fast == slow and repr(fast) == repr(slow)
+
+
+@pytest.mark.parametrize("rows", [1, 5, 6, 40])
+def test_rows_decode_alike_whether_few_or_many(rows):
+    """Arrays of rows are checked row by row when short and column by column when long."""
+    msg = Update(2, 7, 3, 11, tuple((i, i % 4, -0.1 * i, i + 1, i % 2 == 0) for i in range(rows)))
+    assert decode(encode(msg), Update) == msg
+    bad = msgpack.unpackb(encode(msg))
+    bad[6][-1][2] = math.inf
+    with pytest.raises(ProtocolError, match=r"Update\.transitions: expected a finite number"):
+        decode(msgpack.packb(bad), Update)
