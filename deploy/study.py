@@ -14,6 +14,7 @@ import argparse
 import csv
 import itertools
 import json
+import re
 import shutil
 import statistics
 import subprocess
@@ -40,9 +41,26 @@ class Axis:
     """One swept setting."""
 
     field: str
-    """`SECTION.FIELD` of the scenario, or `robots` (the number of robots)."""
+    """`SECTION.FIELD` of the scenario; `robots` (the number of robots); `scenario` (scenario
+    files, relative to the study file); or `preset` (tables of `SECTION = {FIELD = value}`, to
+    change several settings at once, e.g. the paper's reference configuration)."""
     values: tuple[Any, ...]
     """Its values, in TOML types."""
+    labels: tuple[str, ...] = ()
+    """What the report calls each value (by default `field=value`)."""
+
+    def column(self, i: int) -> Any:
+        """The value of the results table's column for this axis."""
+        if self.labels or self.field in ("scenario", "preset"):
+            return self.label(i)
+        return self.values[i]
+
+    def label(self, i: int) -> str:
+        if self.labels:
+            return self.labels[i]
+        if self.field == "scenario":
+            return Path(self.values[i]).stem
+        return f"{self.field.rpartition('.')[2]}={self.values[i]}"
 
 
 @dataclass(frozen=True)
@@ -92,6 +110,8 @@ class Cell:
     label: str
     base: str
     settings: tuple[tuple[str, Any], ...]
+    columns: tuple[tuple[str, Any], ...]
+    """Per axis, what the results table says of this cell."""
     seed: int
     scenario: dict
     episodes: int
@@ -118,17 +138,50 @@ def load_study(path: Path) -> tuple[Study, tuple[Axis, ...]]:
         raise ConfigError(f"{path}: axes: expected an array of tables")
     axes = []
     for i, a in enumerate(axes_raw):
-        if not isinstance(a, dict) or set(a) != {"field", "values"}:
-            raise ConfigError(f"{path}: axes[{i}]: expected a table with field and values")
-        name, values = a["field"], a["values"]
-        if name != "robots" and name.partition(".")[0] not in SECTIONS:
+        where = f"{path}: axes[{i}]"
+        if not isinstance(a, dict) or not {"field", "values"} <= set(a) <= {
+            "field",
+            "values",
+            "labels",
+        }:
+            raise ConfigError(f"{where}: expected a table with field, values and maybe labels")
+        name, values, labels = a["field"], a["values"], a.get("labels", [])
+        if name not in ("robots", "scenario", "preset") and name.partition(".")[0] not in SECTIONS:
             raise ConfigError(
-                f"{path}: axes[{i}].field: expected SECTION.FIELD or robots, got {name!r}"
+                f"{where}.field: expected SECTION.FIELD, robots, scenario or preset, got {name!r}"
             )
         if not isinstance(values, list) or not values:
-            raise ConfigError(f"{path}: axes[{i}].values: expected a non-empty array")
-        axes.append(Axis(name, tuple(values)))
+            raise ConfigError(f"{where}.values: expected a non-empty array")
+        if labels and (
+            not isinstance(labels, list)
+            or len(labels) != len(values)
+            or not all(isinstance(x, str) for x in labels)
+        ):
+            raise ConfigError(f"{where}.labels: expected {len(values)} strings, one per value")
+        for j, v in enumerate(values):
+            if name == "scenario" and not (isinstance(v, str) and (path.parent / v).is_file()):
+                raise ConfigError(f"{where}.values[{j}]: no scenario file {v!r}")
+            if name == "preset" and not (
+                isinstance(v, dict)
+                and all(k in SECTIONS and isinstance(t, dict) for k, t in v.items())
+            ):
+                raise ConfigError(
+                    f"{where}.values[{j}]: expected a table of SECTION = {{FIELD = value}}"
+                )
+        axes.append(Axis(name, tuple(values), tuple(labels)))
     return study, tuple(axes)
+
+
+def flat_settings(settings: tuple[tuple[str, Any], ...]) -> list[tuple[str, Any]]:
+    """A cell's settings as (`SECTION.FIELD` or `robots`, value), presets spelled out; the
+    scenario file is the cell's base instead."""
+    out = []
+    for name, value in settings:
+        if name == "preset":
+            out += [(f"{sec}.{k}", v) for sec, table in value.items() for k, v in table.items()]
+        elif name != "scenario":
+            out.append((name, value))
+    return out
 
 
 def scenario_for(
@@ -136,7 +189,7 @@ def scenario_for(
 ) -> Scenario:
     robots = dict(settings).get("robots")
     scenario = load_scenario(base, robots=robots)
-    for name, value in settings:
+    for name, value in flat_settings(settings):
         if name != "robots":
             section, _, key = name.partition(".")
             scenario = scenario.replace(source=f"{source}: {name}", **{section: {key: value}})
@@ -150,16 +203,22 @@ def cells(
     episodes = study.quick.episodes if quick else study.episodes
     eval_episodes = study.quick.eval_episodes if quick else study.eval_episodes
     out = []
-    for combo in itertools.product(*(a.values for a in axes)):
-        settings = tuple(zip((a.field for a in axes), combo, strict=True))
-        label = ", ".join(f"{k.rpartition('.')[2]}={v}" for k, v in settings) or "base"
+    for combo in itertools.product(*(range(len(a.values)) for a in axes)):
+        settings = tuple((a.field, a.values[i]) for a, i in zip(axes, combo, strict=True))
+        label = ", ".join(a.label(i) for a, i in zip(axes, combo, strict=True)) or "base"
+        columns = tuple((a.field, a.column(i)) for a, i in zip(axes, combo, strict=True))
+        cell_base = base
+        for name, value in settings:
+            if name == "scenario":
+                cell_base = (Path(source).parent / value).resolve()
         for seed in seeds:
-            scenario = scenario_for(base, settings, seed, source)
+            scenario = scenario_for(cell_base, settings, seed, source)
             out.append(
                 Cell(
                     label,
-                    str(base),
+                    str(cell_base),
                     settings,
+                    columns,
                     seed,
                     scenario.to_dict(),
                     episodes,
@@ -168,7 +227,10 @@ def cells(
                     study.target,
                     study.jitter,
                     study.runner,
-                    str(tables / f"{label.replace(', ', '_').replace('=', '-')}-seed{seed}.npz"),
+                    str(
+                        tables
+                        / f"{re.sub(r'[^A-Za-z0-9._-]+', '-', label.replace(', ', '_'))}-seed{seed}.npz"
+                    ),
                 )
             )
     return out
@@ -203,7 +265,7 @@ def run_cell(cell: Cell) -> dict:
         "seed": cell.seed,
         "runner": cell.runner,
         "robots": scenario.n_robots,
-        **{k: v for k, v in cell.settings},
+        **dict(cell.columns),
         "train_episodes": len(curve),
         "episodes_to_target": metrics.episodes_to(success, cell.target, cell.window),
         "wall_s": round(time.perf_counter() - started, 2),
@@ -241,7 +303,7 @@ def _run_inprocess(cell: Cell, scenario: Scenario) -> tuple[list, list, dict]:
 def _run_swarm(cell: Cell, scenario: Scenario) -> tuple[list, list, dict]:
     """The same cell as real process trees: `swarm up`, then `swarm eval` on its table."""
     settings = []
-    for name, value in cell.settings:
+    for name, value in flat_settings(cell.settings):
         settings += (
             ["--robots", str(value)]
             if name == "robots"
@@ -310,12 +372,12 @@ def _free_endpoint() -> str:
 def write_outputs(
     study: Study, axes: tuple[Axis, ...], rows: list[dict], run_dir: Path, study_path: Path
 ) -> None:
-    fields = [k for k in rows[0] if k != "curve"]
+    fields = [k for k in dict.fromkeys(k for r in rows for k in r) if k != "curve"]
     with (run_dir / "results.csv").open("w", newline="", encoding="utf-8") as f:
         w = csv.DictWriter(f, fieldnames=fields)
         w.writeheader()
         for r in rows:
-            w.writerow({k: r[k] for k in fields})
+            w.writerow({k: r.get(k, "") for k in fields})
     with (run_dir / "curves.csv").open("w", newline="", encoding="utf-8") as f:
         w = csv.writer(f)
         w.writerow(

@@ -257,7 +257,7 @@ class Learner:
             self._episode.table_version = self.version
             self.stats.episodes_log.append(self._episode)
             return Cmd(self.robot, obs.tick, NO_ACTION, 0.0, 0.0), transition
-        action = self.choose(state)
+        action = self.choose(state, free=all(k == IR_FREE for k in obs.ir_kind))
         self._prev = (obs.episode, state, action, distance, 1)
         speed, turn = self.motion(obs, Action(action))
         return Cmd(self.robot, obs.tick, action, speed, turn), transition
@@ -307,12 +307,25 @@ class Learner:
         elif status is Status.TIMEOUT:
             self.stats.timeouts += 1
 
-    def choose(self, state: int) -> int:
-        """Epsilon-greedy; always draws twice so the random stream does not depend on the table."""
+    @property
+    def epsilon(self) -> float:
+        """The exploration ratio now: `learning.epsilon`, decayed over the robot's episodes."""
         lrn = self.scenario.learning
-        explore = self.rng.random() < lrn.epsilon and not lrn.frozen
+        if lrn.frozen:
+            return 0.0
+        if not lrn.epsilon_decay_episodes:
+            return lrn.epsilon
+        done = min(1.0, (self.stats.episodes - 1) / lrn.epsilon_decay_episodes)
+        return lrn.epsilon + (lrn.epsilon_final - lrn.epsilon) * done
+
+    def choose(self, state: int, free: bool = False) -> int:
+        """Epsilon-greedy (Forward in free space if `learning.free_space` says so); always draws
+        twice so the random stream does not depend on the table."""
+        explore = self.rng.random() < self.epsilon
         random_action = int(self.rng.integers(N_ACTIONS))
         self._episode.decisions += 1
+        if free and self.scenario.learning.free_space == "forward":
+            return int(Action.IGNORE)
         if explore:
             self.stats.explored += 1
             self._episode.explored += 1

@@ -90,6 +90,15 @@ class LearningConfig:
     """One score base for all robots, or one table per robot (the no-sharing baseline)."""
     action_ticks: int = 1
     """Ticks an action is held before the next decision (1: decide every tick, as the paper)."""
+    free_space: Literal["learn", "forward"] = "learn"
+    """Where no IR sector senses anything: choose by the table like anywhere else ("learn"), or
+    take the paper's Forward behaviour (Ignore, no exploration), so that the table decides only
+    in situations the sensors recognise ("forward")."""
+    epsilon_decay_episodes: int = 0
+    """Exploration decays linearly from `epsilon` to `epsilon_final` over this many of the
+    robot's episodes (0: constant `epsilon`, as the paper)."""
+    epsilon_final: float = 0.0
+    """Exploration ratio at the end of the decay."""
     frozen: bool = False
     """Greedy evaluation: epsilon 0, the replica never changes and no transition is sent."""
     merge: Literal["q_learning", "td_delta", "average"] = "q_learning"
@@ -508,6 +517,18 @@ def _validate(s: Scenario, source: str) -> None:
     check(0 < lrn.alpha <= 1, "learning.alpha", "a number in (0, 1]", lrn.alpha)
     check(0 <= lrn.gamma < 1, "learning.gamma", "a number in [0, 1)", lrn.gamma)
     check(0 <= lrn.epsilon <= 1, "learning.epsilon", "a probability in [0, 1]", lrn.epsilon)
+    check(
+        0 <= lrn.epsilon_final <= 1,
+        "learning.epsilon_final",
+        "a probability in [0, 1]",
+        lrn.epsilon_final,
+    )
+    check(
+        lrn.epsilon_decay_episodes >= 0,
+        "learning.epsilon_decay_episodes",
+        "a non-negative integer",
+        lrn.epsilon_decay_episodes,
+    )
     check(
         lrn.encoder in ENCODERS,
         "learning.encoder",

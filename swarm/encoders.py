@@ -12,6 +12,7 @@ of the same sensing, for studies (never a silent change of the reference):
 | paper | free / occupied | | 32 |
 | goal | free / occupied | goal bearing: ahead, left, right, behind | 128 |
 | bands | free / far / near (nearer than half the IR range) | | 243 |
+| kind | free / obstacle / robot | | 243 |
 | motion | free / occupied / a robot approaching (from its broadcast) | | 243 |
 | motion_goal | as motion | goal bearing | 972 |
 """
@@ -96,6 +97,18 @@ class BandsEncoder(SectorEncoder):
         ]
 
 
+class KindEncoder(SectorEncoder):
+    """Per sector: free, an obstacle, or a robot (the IR receivers tell a robot by its link).
+
+    The paper's bit says "an ARS or an obstacle"; telling them apart lets a robot learn that a
+    wall behind its target is no reason to turn, while a robot ahead is."""
+
+    radix = 3
+
+    def digits(self, obs: Obs, neighbours: Mapping[int, Motion]) -> list[int]:
+        return list(obs.ir_kind)
+
+
 class MotionEncoder(SectorEncoder):
     """Per sector: free, occupied, or holding a robot whose broadcast says it is approaching."""
 
@@ -123,6 +136,7 @@ ENCODERS: dict[str, Callable[[Scenario], Encoder]] = {
     "paper": PaperEncoder,
     "goal": lambda s: SectorEncoder(s, with_goal=True),
     "bands": lambda s: BandsEncoder(s, with_goal=False),
+    "kind": lambda s: KindEncoder(s, with_goal=False),
     "motion": lambda s: MotionEncoder(s, with_goal=False),
     "motion_goal": lambda s: MotionEncoder(s, with_goal=True),
 }

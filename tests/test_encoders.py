@@ -26,7 +26,14 @@ def obs(kinds=(0, 0, 0, 0, 0), dists=(0.5,) * 5, heading=0.0, goal=(3.0, 1.0), s
 
 @pytest.mark.parametrize(
     ("name", "n"),
-    [("paper", 32), ("goal", 128), ("bands", 243), ("motion", 243), ("motion_goal", 972)],
+    [
+        ("paper", 32),
+        ("goal", 128),
+        ("bands", 243),
+        ("kind", 243),
+        ("motion", 243),
+        ("motion_goal", 972),
+    ],
 )
 def test_state_counts(name, n):
     assert make_encoder(scenario(name)).n_states == n
@@ -54,6 +61,15 @@ def test_goal_bins():
     assert goal_bin(obs(goal=(-1.0, 1.0))) == 3  # behind
     enc = make_encoder(scenario("goal"))
     assert enc.encode(obs((1, 0, 0, 0, 0), goal=(1.0, 3.0)), {}) == 1 + 32 * 1
+
+
+def test_kind_tells_robots_from_obstacles():
+    enc = make_encoder(scenario("kind"))
+    assert enc.encode(obs((0, 0, 1, 0, 0)), {}) == 1 * 9  # an obstacle ahead (sector 2)
+    assert enc.encode(obs((0, 0, 2, 0, 0)), {}) == 2 * 9  # a robot ahead
+    assert enc.encode(obs((2, 0, 0, 0, 1)), {}) == 2 + 1 * 81
+    paper = make_encoder(scenario("paper"))
+    assert paper.encode(obs((0, 0, 1, 0, 0)), {}) == paper.encode(obs((0, 0, 2, 0, 0)), {})
 
 
 def test_bands_split_near_from_far():

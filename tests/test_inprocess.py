@@ -2,6 +2,7 @@
 
 import csv
 import dataclasses
+import tomllib
 
 import numpy as np
 import pytest
@@ -10,31 +11,33 @@ from deploy.inprocess import run_lockstep
 from swarm.config import load_scenario
 from tests.conftest import SCENARIOS, free_endpoint, read_json
 
+PAPER = 'encoder="paper"', "action_ticks=1", 'free_space="learn"', "epsilon_decay_episodes=0"
+
 
 @pytest.mark.integration
 @pytest.mark.parametrize(
     "extra",
     [
-        "",
-        "sync_delay_ticks = 2",
-        'encoder = "motion_goal"\naction_ticks = 3',
-        'merge = "td_delta"\nsync_delay_ticks = 1',
-        'merge = "average"\naverage_ticks = 40',
-        "update_loss = 0.3",
+        (),
+        PAPER,
+        (*PAPER, "sync_delay_ticks=2"),
+        ('encoder="motion_goal"', "action_ticks=3"),
+        ('merge="td_delta"', "sync_delay_ticks=1"),
+        ('merge="average"', "average_ticks=40"),
+        ("update_loss=0.3",),
     ],
-    ids=["reference", "delay2", "motion-encoder", "td-delta", "average", "loss"],
+    ids=["shipped", "paper", "delay2", "motion-encoder", "td-delta", "average", "loss"],
 )
 def test_in_process_run_equals_the_multi_process_swarm(procs, tmp_path, extra):
     path = SCENARIOS / "crossing3.toml"
-    if extra:
-        path = tmp_path / "variant.toml"
-        path.write_text((SCENARIOS / "crossing3.toml").read_text() + f"\n[learning]\n{extra}\n")
+    sets = [arg for setting in extra for arg in ("--set", f"learning.{setting}")]
     result = procs.run(
         "up", str(path), "--ticks", "500", "--seed", "3", "--swarm", procs.swarm,
-        "--listen", free_endpoint(), "--run-dir", str(tmp_path / "run"), "--quiet",
+        "--listen", free_endpoint(), "--run-dir", str(tmp_path / "run"), "--quiet", *sets,
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
-    run = run_lockstep(load_scenario(path).replace(seed=3), ticks=500)
+    learning = {k: tomllib.loads(f"v = {v}")["v"] for k, _, v in (s.partition("=") for s in extra)}
+    run = run_lockstep(load_scenario(path).replace(seed=3, learning=learning), ticks=500)
 
     with np.load(tmp_path / "run" / "qtable.npz") as z:
         saved = dict(zip(z["ids"].tolist(), z["values"], strict=True))

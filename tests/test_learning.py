@@ -81,6 +81,39 @@ def test_epsilon_greedy_explores_at_the_configured_rate():
     assert picks.count(2) / 8000 == pytest.approx(0.875 + 0.125 / 4, abs=0.015)
 
 
+def test_epsilon_decays_linearly_over_the_robots_episodes():
+    scenario = SCENARIO.replace(learning={"epsilon_decay_episodes": 4, "epsilon_final": 0.025})
+    lrn = Learner(scenario, 0, np.random.default_rng(0))
+    seen = []
+    for episode in range(6):
+        lrn.step(obs(2 * episode, 1.0, episode=episode), {})  # the episode starts: counted
+        seen.append(lrn.epsilon)
+        lrn.step(obs(2 * episode + 1, 1.0, status=Status.TIMEOUT, episode=episode), {})
+    assert seen == pytest.approx([0.125, 0.1, 0.075, 0.05, 0.025, 0.025])
+    assert Learner(SCENARIO, 0, np.random.default_rng(0)).epsilon == 0.125  # the paper: constant
+
+
+def test_free_space_forward_takes_ignore_where_nothing_is_sensed():
+    scenario = SCENARIO.replace(learning={"free_space": "forward", "epsilon": 1.0})
+    lrn = Learner(scenario, 0, np.random.default_rng(0))
+    lrn.replica[0] = [0.0, 0.0, 1.0, 0.0]  # the table would turn left
+    free = [lrn.step(obs(t, 1.0, episode=t), {})[0].action for t in range(50)]
+    assert free == [int(Action.IGNORE)] * 50 and lrn.stats.explored == 0
+    ref = Learner(SCENARIO.replace(learning={"epsilon": 1.0}), 0, np.random.default_rng(0))
+    for t in range(50):
+        ref.step(obs(t, 1.0, episode=t), {})
+    # Where something is sensed the learner explores, and exactly as it would when learning
+    # everywhere: forward overrides the pick but draws the same random numbers.
+    sensed = [
+        [
+            r.step(obs(t, 1.0, kinds=(0, 0, 2, 0, 0), episode=t), {})[0].action
+            for t in range(50, 150)
+        ]
+        for r in (lrn, ref)
+    ]
+    assert sensed[0] == sensed[1] and set(sensed[0]) == {0, 1, 2, 3}
+
+
 def test_actions_move_as_documented():
     lrn = Learner(SCENARIO, 0, np.random.default_rng(0))
     o = obs(0, 1.0, heading=math.pi / 2)  # facing +y, goal along +x

@@ -121,8 +121,64 @@ def test_study_errors_name_the_field(tmp_path):
     bad.write_text(
         'name = "x"\nscenario = "s.toml"\n[[axes]]\nfield = "nosuch.thing"\nvalues = [1]\n'
     )
-    with pytest.raises(ConfigError, match=r"axes\[0\]\.field: expected SECTION\.FIELD or robots"):
+    with pytest.raises(
+        ConfigError, match=r"axes\[0\]\.field: expected SECTION\.FIELD, robots, scenario or preset"
+    ):
         load_study(bad)
     bad.write_text('name = "x"\nscenario = "s.toml"\nepisodes = "many"\n')
     with pytest.raises(ConfigError, match="episodes: expected an integer"):
+        load_study(bad)
+
+
+def test_scenario_and_preset_axes_expand_into_labelled_cells(tmp_path):
+    from deploy.study import cells, load_study
+
+    study = tmp_path / "s.toml"
+    study.write_text(
+        f'name = "x"\nscenario = "{SCENARIOS / "crossing3.toml"}"\n'
+        f'[[axes]]\nfield = "scenario"\nvalues = ["{SCENARIOS / "crossing3.toml"}", "{SCENARIOS / "narrow_passage.toml"}"]\n'
+        '[[axes]]\nfield = "preset"\nlabels = ["paper", "held"]\n'
+        'values = [{learning = {encoder = "paper", action_ticks = 1}}, {learning = {action_ticks = 4}, episode = {max_ticks = 50}}]\n'
+    )
+    s, axes = load_study(study)
+    todo = cells(s, axes, SCENARIOS / "crossing3.toml", True, str(study), tmp_path)
+    assert [c.label for c in todo[:: len(s.quick.seeds)]] == [
+        "crossing3, paper",
+        "crossing3, held",
+        "narrow_passage, paper",
+        "narrow_passage, held",
+    ]
+    held = todo[-1]
+    assert held.scenario["name"] == "narrow_passage" and held.base.endswith("narrow_passage.toml")
+    assert (
+        held.scenario["learning"]["action_ticks"] == 4
+        and held.scenario["episode"]["max_ticks"] == 50
+    )
+    assert dict(held.columns) == {"scenario": "narrow_passage", "preset": "held"}
+
+
+@pytest.mark.parametrize(
+    ("axis", "reason"),
+    [
+        (
+            'field = "scenario"\nvalues = ["nosuch.toml"]',
+            r"values\[0\]: no scenario file 'nosuch.toml'",
+        ),
+        (
+            'field = "preset"\nvalues = [{nosuch = {a = 1}}]',
+            r"values\[0\]: expected a table of SECTION",
+        ),
+        (
+            'field = "learning.alpha"\nvalues = [0.1, 0.2]\nlabels = ["a"]',
+            r"labels: expected 2 strings",
+        ),
+    ],
+)
+def test_axis_errors_name_the_value(tmp_path, axis, reason):
+    from deploy.study import load_study
+    from swarm.config import ConfigError
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text(f'name = "x"\nscenario = "s.toml"\n[[axes]]\n{axis}\n')
+    with pytest.raises(ConfigError, match=reason):
         load_study(bad)
