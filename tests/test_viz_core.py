@@ -5,11 +5,15 @@ from __future__ import annotations
 
 import argparse
 
+import msgpack
 import pytest
 import rerun as rr
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from swarm.cli import VizSink, check_viz_sinks, serve_ports, viz_sink, web_viewer_url
 from swarm.config import ConfigError, load_scenario
+from swarm.faults import make_fault
 from swarm.protocol import (
     EVENT_COLLISION,
     IR_FREE,
@@ -17,13 +21,17 @@ from swarm.protocol import (
     Delta,
     Episode,
     Obs,
+    ProtocolError,
     State,
     Status,
     Update,
+    decode,
+    encode,
 )
 from tests.conftest import SCENARIOS
 from tests.test_viz_recording import by_tick, read_rrd
-from viz.view import SwarmView
+from viz import wire
+from viz.view import LINK_CLEAN, LINK_CUT, LINK_DELAYED, LINK_LOSSY, SwarmView
 
 
 def obs(tick: int, x: float, peers: tuple[int, ...], status: int = Status.RUNNING) -> Obs:
@@ -64,6 +72,55 @@ def test_core_draws_ticks_links_sectors_events_and_the_table(tmp_path):
     assert table["Tensor:data"][0]["buffer"][1] == pytest.approx(-0.16)
 
 
+def test_ir_links_are_styled_by_the_faults_injected_on_either_robot(tmp_path):
+    scenario = load_scenario(SCENARIOS / "crossing3.toml")
+    path = tmp_path / "faults.rrd"
+    rec = rr.RecordingStream("test", recording_id="faults")
+    rec.set_sinks(rr.FileSink(str(path)))
+    view = SwarmView(scenario, rec, wall_clock=False)
+    for name in ("world", "robot 0", "robot 1", "robot 2"):
+        view.on_alive(name, True, 0.0)
+    faults = {  # before the State of tick t: what is injected (acts from tick t on)
+        1: [make_fault("latency", "robot:0", ("ir",), delay_ms=30, jitter_ms=5)],
+        2: [make_fault("loss", "robot:1", ("ir", "q"), loss=0.2)],
+        3: [make_fault("partition", "robot:0", peer="robots")],
+        4: [make_fault("heal", "robot:0"), make_fault("latency", "robot:2", ("cmd",), 50)],
+        5: [],
+    }
+    for t, injected in faults.items():
+        for fault in injected:
+            view.on_fault(int(fault.target.split(":")[1]), fault, float(t))
+        for r, x in ((0, 1.0), (1, 1.3), (2, 1.6)):  # a chain: 0 - 1 - 2
+            view.on_obs(r, obs(t, x, tuple(p for p in (r - 1, r + 1) if 0 <= p < 3)), float(t))
+        xs = (1.0, 1.3, 1.6)
+        view.on_state(State(t, 0, (0, 1, 2), xs, (1.0,) * 3, (0.0,) * 3, (0,) * 3, (), ()), t)
+    view.flush(5.5)
+    view.on_alive("robot 1", False, 6.0)  # a dead robot's faults die with it
+    view.close(6.0)
+    rec.disconnect()
+    rows = read_rrd(path)
+    kinds = by_tick(rows["/swarm/links"], "LineStrips2D:class_ids")
+    labels = by_tick(rows["/swarm/links"], "LineStrips2D:labels")
+    assert kinds == {  # links (0, 1) and (1, 2)
+        1: [LINK_DELAYED, LINK_CLEAN],
+        2: [LINK_LOSSY, LINK_LOSSY],
+        3: [LINK_CUT, LINK_LOSSY],
+        4: [LINK_LOSSY, LINK_LOSSY],  # a cmd fault on robot 2 leaves its IR links alone
+        5: [LINK_LOSSY, LINK_LOSSY],
+    }
+    assert labels[1] == ["+30±5 ms", ""]
+    assert labels[2] == ["+30±5 ms, loss 20%", "loss 20%"]
+    assert labels[3] == ["cut", "loss 20%"]
+    assert view.link_faults[0].faults == {} and 1 not in view.link_faults
+    assert view.link_faults[2].describe() == "cmd: 50±0 ms, loss 0"
+    docs = [r["TextDocument:text"][0] for r in rows["/processes"]]
+    robot_1 = [line for d in docs for line in d.splitlines() if line.startswith("| robot 1 |")]
+    assert robot_1[0].endswith("| ir: 0±0 ms, loss 0.2; q: 0±0 ms, loss 0.2 |")
+    assert robot_1[-1] == "| robot 1 | failed |  |"
+    texts = [t for r in rows["/events"] for t in r.get("TextLog:text") or []]
+    assert "robot 0: heal: no link faults" in texts
+
+
 def test_a_delta_that_skips_a_version_asks_for_the_table(tmp_path):
     rec = rr.RecordingStream("test", recording_id="gap")
     rec.set_sinks(rr.FileSink(str(tmp_path / "gap.rrd")))
@@ -71,6 +128,55 @@ def test_a_delta_that_skips_a_version_asks_for_the_table(tmp_path):
     assert view.on_delta(Delta(-1, 0, 1, 0, (), ()), 0.0)
     assert not view.on_delta(Delta(-1, 5, 6, 0, (), ()), 0.0)
     assert view.counters.table_gaps == 1
+
+
+VALID = {
+    wire.state: State(
+        7, 1, (0, 2), (1.0, 2.5), (1, 3.0), (0.1, -3.1), (0, 4), (2.0, 1.0), ((1, 0, -2),)
+    ),
+    wire.obs: obs(3, 1.5, (1, 2)),
+    wire.update: Update(2, 9, 40, 17, ((3, 1, -0.1, 4, False), (4, 2, 2, 0, True)), (0.01, -0.2)),
+    wire.delta: Delta(-1, 16, 17, 40, ((3, 1, -0.04), (4, 2, 0.8)), ((2, 9), (0, 3))),
+}
+ANY = st.recursive(
+    st.none()
+    | st.booleans()
+    | st.integers(min_value=-(2**63), max_value=2**64 - 1)
+    | st.floats()
+    | st.text(max_size=3)
+    | st.binary(max_size=3),
+    lambda inner: st.lists(inner, max_size=4),
+    max_leaves=8,
+)
+
+
+@settings(max_examples=400)
+@given(st.sampled_from(sorted(VALID, key=lambda f: f.__name__)), st.data())
+def test_the_viewers_decoder_accepts_and_refuses_exactly_what_the_protocols_does(fast, data):
+    """Any field (or one element of an array field) replaced by any value: both decoders agree."""
+    msg = VALID[fast]
+    raw = msgpack.unpackb(encode(msg))
+    i = data.draw(st.integers(0, len(raw) - 1))
+    value = data.draw(ANY)
+    if isinstance(raw[i], list) and raw[i] and data.draw(st.booleans()):
+        raw[i][data.draw(st.integers(0, len(raw[i]) - 1))] = value
+    else:
+        raw[i] = value
+    payload = msgpack.packb(raw)
+    try:
+        expected = decode(payload, type(msg))
+    except ProtocolError:
+        with pytest.raises(ProtocolError):
+            fast(payload)
+    else:
+        assert fast(payload) == expected
+    assert fast(encode(msg)) == decode(encode(msg), type(msg))
+
+
+@pytest.mark.parametrize("payload", [b"", b"\xc1", b"\x93\x01", msgpack.packb([1, 8] + [[[]]] * 9)])
+def test_the_viewers_decoder_refuses_garbage(payload):
+    with pytest.raises(ProtocolError):
+        wire.state(payload)
 
 
 @pytest.mark.parametrize(

@@ -13,6 +13,7 @@ from rerun.chunk import RrdReader
 
 from swarm.protocol import IR_FREE, IR_OBSTACLE, IR_ROBOT
 from tests.conftest import SCENARIOS, free_endpoint, read_json
+from viz.view import LINK_CLEAN, LINK_DELAYED
 
 pytestmark = pytest.mark.integration
 
@@ -34,9 +35,29 @@ def by_tick(rows: list[dict], component: str) -> dict[int, list]:
     return {r["tick"]: r[component] for r in rows if r.get(component) is not None}
 
 
+FAULT_FROM, FAULT_UNTIL = 20, 120
+"""Robot 0's IR link is delayed from this tick until this one (healed there)."""
+SCHEDULE = f"""
+[[fault]]
+at = {FAULT_FROM}
+action = "latency"
+target = "robot:0"
+link = "ir"
+ms = 40
+jitter = 10
+
+[[fault]]
+at = {FAULT_UNTIL}
+action = "heal"
+target = "robot:0"
+"""
+
+
 @pytest.mark.timeout(120)
 def test_saved_recording_matches_the_run(procs, tmp_path):
     rrd = tmp_path / "view.rrd"
+    schedule = tmp_path / "faults.toml"
+    schedule.write_text(SCHEDULE, encoding="utf-8")
     out = procs.run(
         "up",
         str(SCENARIOS / "dynamic8.toml"),
@@ -51,6 +72,8 @@ def test_saved_recording_matches_the_run(procs, tmp_path):
         "--quiet",
         "--viz",
         f"save={rrd}",
+        "--faults",
+        str(schedule),
         timeout=100,
     )
     assert out.returncode == 0, out.stderr
@@ -115,3 +138,21 @@ def test_saved_recording_matches_the_run(procs, tmp_path):
     np.testing.assert_allclose(np.reshape(last["buffer"], last["shape"]), saved["values"][0])
     versions = by_tick(rows["/q/version/shared"], "Scalars:scalars")
     assert max(v for vs in versions.values() for v in vs) == summary["qserver"]["version"]
+
+    # IR links: robot 0's are styled by the latency injected on it, and plain once healed.
+    log = (tmp_path / "faults.csv").read_text(encoding="utf-8")
+    assert "robot 0: ir: 40±10 ms, loss 0" in log  # the robot's own answer: the viewer, which
+    assert "robot 0: no link faults" in log  # overhears the fault queries, never answers them
+    strips = by_tick(rows["/swarm/links"], "LineStrips2D:strips")
+    kinds = by_tick(rows["/swarm/links"], "LineStrips2D:class_ids")
+    labels = by_tick(rows["/swarm/links"], "LineStrips2D:labels")
+    styled = defaultdict(set)  # (robot 0's link?, during the fault?) -> (class, label) seen
+    for tick, drawn in strips.items():
+        robot_0 = dict(zip(ids[tick], positions[tick], strict=True)).get(0)
+        for line, kind, label in zip(drawn, kinds[tick], labels[tick], strict=True):
+            of_0 = robot_0 is not None and any(np.allclose(end, robot_0) for end in line)
+            styled[of_0, FAULT_FROM <= tick < FAULT_UNTIL].add((kind, label))
+    assert styled[True, True] == {(LINK_DELAYED, "+40±10 ms")}
+    assert styled[True, False] | styled[False, True] | styled[False, False] == {(LINK_CLEAN, "")}
+    injected = lines.index("robot 0: latency: ir: 40±10 ms, loss 0")
+    assert lines.index("robot 0: heal: no link faults") > injected

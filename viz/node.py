@@ -10,29 +10,32 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
+import threading
 import time
 import uuid
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import rerun as rr
 import zenoh
 
 from swarm.cli import VizSink, grpc_url, serve_ports, web_viewer_url
+from swarm.faults import LINK_ACTIONS, FaultError, check_fault
 from swarm.protocol import (
     SHARED_TABLE,
-    Delta,
     Episode,
+    Fault,
     Keys,
-    Obs,
     ProtocolError,
     QStats,
-    State,
     Table,
-    Update,
     decode,
 )
 from swarm.runtime import STOP, Node, fetch_scenario, liveliness_put, write_json
 from swarm.transport import ZenohArgs, open_session
+from viz import wire
 from viz.view import APP_ID, SwarmView, blueprint
 
 FLUSH_S = 0.5
@@ -50,12 +53,21 @@ class SinkError(RuntimeError):
 
 
 class VizNode(Node):
-    """Decodes what it hears into the view; pulls a whole table when a delta was missed."""
+    """Decodes what it hears into the view; pulls a whole table when a delta was missed.
+
+    Zenoh's callbacks stamp each sample with its arrival time and queue it; the main thread
+    sleeps until the next flush and then handles the whole batch in arrival order. Waking it for
+    every sample (some eight a tick) cost more CPU than handling them (docs/PERFORMANCE.md).
+    """
 
     def __init__(self, session: zenoh.Session, keys: Keys) -> None:
         super().__init__(session, log)
         self.keys = keys
         self.view: SwarmView | None = None
+        self._wake = threading.Event()
+        """Set by SIGTERM and SIGINT, so a stop does not wait for the next flush."""
+        self._robots: dict[str, int | None] = {}
+        """Robot id of each key heard (keys repeat every tick; parsing them did not)."""
         self.subscribe(keys.state, "state", self._on_state)
         self.subscribe(f"{keys.root}/robot/*/obs", "obs", self._on_obs)
         self.subscribe(keys.update("*"), "update", self._on_update)
@@ -63,54 +75,110 @@ class VizNode(Node):
         self.subscribe(keys.qstats, "qstats", self._on_qstats)
         self.subscribe(keys.episode, "episode", self._on_episode)
         self.watch(f"{keys.root}/alive/**", "alive", self._on_alive)
+        faults = self._stamped("fault", self._on_fault)
+        self.serve(
+            keys.control("*"),
+            lambda q: faults((str(q.key_expr), q.payload and q.payload.to_bytes())),
+            inline=True,
+        )
+
+    def _stamped(self, tag: str, handler: Callable[[Any, float], None]) -> Callable[[Any], None]:
+        """Register `handler(item, arrival_wall_time)` for `tag`; returns what queues items."""
+        self._handlers[tag] = lambda pair: handler(*pair)
+        put = self.inbox.put
+        return lambda item: put(tag, (item, time.time()))
+
+    def on(
+        self,
+        tag: str,
+        handler: Callable[[Any, float], None],
+        link: str | None = None,
+        droppable: bool = True,
+    ) -> zenoh.handlers.Callback:
+        """Like `Node.on` (the viewer has no link faults), with the arrival time of each item."""
+        return zenoh.handlers.Callback(self._stamped(tag, handler), indirect=False)
+
+    def stop_on_signals(self) -> None:
+        def stop(*_: Any) -> None:
+            self.inbox.put(STOP)
+            self._wake.set()
+
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, stop)
+
+    def _decoded(self, sample: zenoh.Sample, decode_fn: Callable[[bytes], Any]) -> Any:
+        """The message, or None after counting and reporting why it was refused."""
+        try:
+            return decode_fn(sample.payload.to_bytes())
+        except ProtocolError as exc:
+            self.reject(str(sample.key_expr), str(exc))
+            return None
 
     def _robot(self, key: str, claimed: int | None = None) -> int | None:
         """The robot id of a key, if it is one of the scenario's (and matches what the
         message claims); else the message is rejected."""
-        robot = self.keys.robot_of(key)
-        assert self.view is not None
-        if robot is None or not 0 <= robot < self.view.n:
-            self.reject(key, f"no robot {robot} in a scenario of {self.view.n}")
-            return None
-        if claimed is not None and claimed != robot:
+        if key not in self._robots:
+            robot = self.keys.robot_of(key)
+            assert self.view is not None
+            self._robots[key] = robot if robot is not None and 0 <= robot < self.view.n else None
+        robot = self._robots[key]
+        if robot is None:
+            self.reject(key, f"no robot {self.keys.robot_of(key)} in a scenario of {self.view.n}")
+        elif claimed is not None and claimed != robot:
             self.reject(key, f"message of robot {claimed} on the key of another")
             return None
         return robot
 
-    def _on_state(self, sample: zenoh.Sample) -> None:
-        msg = self.receive(sample, State)
+    def _on_state(self, sample: zenoh.Sample, wall: float) -> None:
+        msg = self._decoded(sample, wire.state)
         if msg is not None:
-            self.view.on_state(msg, time.time())
+            self.view.on_state(msg, wall)
 
-    def _on_obs(self, sample: zenoh.Sample) -> None:
-        msg = self.receive(sample, Obs)
+    def _on_obs(self, sample: zenoh.Sample, wall: float) -> None:
+        msg = self._decoded(sample, wire.obs)
         robot = self._robot(str(sample.key_expr)) if msg is not None else None
         if robot is not None:
-            self.view.on_obs(robot, msg, time.time())
+            self.view.on_obs(robot, msg, wall)
 
-    def _on_update(self, sample: zenoh.Sample) -> None:
-        msg = self.receive(sample, Update)
+    def _on_update(self, sample: zenoh.Sample, wall: float) -> None:
+        msg = self._decoded(sample, wire.update)
         if msg is not None and self._robot(str(sample.key_expr), msg.robot) is not None:
-            self.view.on_update(msg, time.time())
+            self.view.on_update(msg, wall)
 
-    def _on_delta(self, sample: zenoh.Sample) -> None:
-        msg = self.receive(sample, Delta)
-        if msg is not None and not self.view.on_delta(msg, time.time()):
+    def _on_delta(self, sample: zenoh.Sample, wall: float) -> None:
+        msg = self._decoded(sample, wire.delta)
+        if msg is not None and not self.view.on_delta(msg, wall):
             self.pull_table(msg.table)
 
-    def _on_qstats(self, sample: zenoh.Sample) -> None:
+    def _on_qstats(self, sample: zenoh.Sample, wall: float) -> None:
         msg = self.receive(sample, QStats)
         if msg is not None:
-            self.view.on_qstats(msg, time.time())
+            self.view.on_qstats(msg, wall)
 
-    def _on_episode(self, sample: zenoh.Sample) -> None:
+    def _on_episode(self, sample: zenoh.Sample, wall: float) -> None:
         msg = self.receive(sample, Episode)
         if msg is not None:
-            self.view.on_episode(msg, time.time())
+            self.view.on_episode(msg, wall)
 
-    def _on_alive(self, sample: zenoh.Sample) -> None:
+    def _on_alive(self, sample: zenoh.Sample, wall: float) -> None:
         rest = str(sample.key_expr).removeprefix(f"{self.keys.root}/alive/")
-        self.view.on_alive(rest.replace("/", " "), liveliness_put(sample), time.time())
+        self.view.on_alive(rest.replace("/", " "), liveliness_put(sample), wall)
+
+    def _on_fault(self, query: tuple[str, bytes | None], wall: float) -> None:
+        """A link fault on its way to a robot (the viewer overhears the query and never
+        answers it): shown only if the robot will take it, by the robot's own checks."""
+        key, payload = query
+        robot = self.keys.robot_of(key)
+        try:
+            if payload is None:
+                raise ProtocolError("no fault in the query")
+            fault = decode(payload, Fault)
+            check_fault(fault, self.view.n)
+        except (ProtocolError, FaultError) as exc:
+            self.reject(key, str(exc))
+            return
+        if fault.target == f"robot:{robot}" and fault.action in LINK_ACTIONS:
+            self.view.on_fault(robot, fault, wall)
 
     def pull_table(self, tid: int) -> None:
         """Fetch a whole table from the Q service (the viewer joined late or missed a delta)."""
@@ -126,10 +194,12 @@ class VizNode(Node):
         log.warning("no Q service answered on %s: the Q-table view is incomplete", key)
 
     def run(self) -> None:
-        """Draw until stopped, then what is still queued."""
+        """Every FLUSH_S: handle what arrived, draw; once stopped, what is still queued."""
         next_flush = time.monotonic() + FLUSH_S
         while not self.stopping:
-            self.handle(self.inbox.get(next_flush - time.monotonic()))
+            self._wake.wait(max(0.0, next_flush - time.monotonic()))
+            while not self.stopping and (item := self.inbox.get(0)) is not None:
+                self.handle(item)
             if time.monotonic() >= next_flush:
                 self.view.flush(time.time())
                 next_flush = time.monotonic() + FLUSH_S
@@ -201,7 +271,7 @@ def main(
     shown: list[str] = []
     with open_session(z) as session:
         node = VizNode(session, keys)
-        node.inbox.stop_on_signals()
+        node.stop_on_signals()
         rec = None
         try:
             node.announce(keys.alive("viz"))

@@ -21,6 +21,7 @@ import rerun.blueprint as rrb
 
 from swarm.config import BoxObstacle, CircleObstacle, Scenario
 from swarm.encoders import make_encoder
+from swarm.faults import LinkFault, LinkFaults
 from swarm.protocol import (
     EVENT_COLLISION,
     EVENT_REACHED,
@@ -32,6 +33,7 @@ from swarm.protocol import (
     SHARED_TABLE,
     Delta,
     Episode,
+    Fault,
     Obs,
     QStats,
     State,
@@ -60,6 +62,14 @@ IR_COLOURS = {
     IR_FREE: (200, 200, 200, 255),
     IR_OBSTACLE: (255, 150, 0, 220),
     IR_ROBOT: (230, 30, 60, 220),
+}
+LINK_CLEAN, LINK_DELAYED, LINK_LOSSY, LINK_CUT = 0, 1, 2, 3
+"""Class ids of `swarm/links`: what the injected faults of its two robots' `ir` links do to it."""
+LINK_CLASSES = {
+    LINK_CLEAN: ("clean", (60, 140, 255, 200)),
+    LINK_DELAYED: ("delayed", (255, 170, 0, 235)),
+    LINK_LOSSY: ("lossy", (200, 40, 220, 235)),
+    LINK_CUT: ("cut", (230, 20, 20, 235)),
 }
 EVENT_COLOURS = {EVENT_COLLISION: (230, 20, 20, 140), EVENT_REACHED: (30, 200, 60, 140)}
 GREY = (130, 130, 130, 255)
@@ -225,6 +235,12 @@ class SwarmView:
         self._table_at = -math.inf
         self.processes: dict[str, Liveness] = {}
         self._processes_changed = False
+        self.link_faults: dict[int, LinkFaults] = {}
+        """Each robot's link faults now, kept by the robot's own rules (swarm/faults.py)."""
+        self._ir_changes: deque[tuple[int, int, LinkFault | None]] = deque()
+        """(first tick, robot, its `ir` fault) in tick order, not drawn yet."""
+        self._ir_faults: dict[int, LinkFault] = {}
+        """The `ir` faults in force at the tick being drawn."""
         self._static()
 
     # --- what does not change -----------------------------------------------------------------
@@ -276,6 +292,11 @@ class SwarmView:
             static=True,
         )
         rec.log("swarm/ir", rr.LineStrips2D.from_fields(show_labels=False), static=True)
+        rec.log(
+            "swarm/links",
+            rr.AnnotationContext([(k, name, c) for k, (name, c) in LINK_CLASSES.items()]),
+            static=True,
+        )
         rec.log("swarm/targets", rr.Boxes2D.from_fields(show_labels=False), static=True)
         names = [f"robot {i}" for i in range(self.n)]
         colours = [tuple(int(v) for v in c[:3]) for c in self.colours]
@@ -389,6 +410,25 @@ class SwarmView:
         p = self.processes.setdefault(name, Liveness(up=up, since=wall))
         p.up, p.since = up, wall
         self._processes_changed = True
+        robot = int(name.split()[1]) if name.startswith("robot ") else None
+        if not up and self.link_faults.pop(robot, None) is not None:
+            self._ir_changes.append((self._latest + 1, robot, None))
+
+    def on_fault(self, robot: int, fault: Fault, wall: float) -> None:
+        """A link fault (latency, loss, partition, heal) the robot accepts (the adapter checks).
+
+        It acts from the next tick on: the world holds a scheduled fault's tick until it is
+        carried out, so the fault is in before that tick's State."""
+        p = self.processes.get(f"robot {robot}")
+        if p is not None and not p.up:
+            return  # a dead robot answers no fault; its restart starts without any
+        faults = self.link_faults.setdefault(robot, LinkFaults(self.scenario.seed))
+        now = faults.apply(fault)
+        self._ir_changes.append((self._latest + 1, robot, faults.faults.get("ir")))
+        self._text.append(
+            (max(self._latest + 1, 0), wall, f"robot {robot}: {fault.action}: {now}", "WARN")
+        )
+        self._processes_changed = True
 
     def _heard(self, name: str, wall: float) -> None:
         p = self.processes.get(name)
@@ -449,9 +489,17 @@ class SwarmView:
         dists: list[float] = []
         link_counts: list[int] = []
         link_ends: list[tuple[float, float, float, float]] = []
+        link_classes: list[int] = []
+        link_labels: list[str] = []
         events = _Rows()
         for state, wall in states:
             tick, k = state.tick, len(state.ids)
+            while self._ir_changes and self._ir_changes[0][0] <= tick:
+                _, robot, fault = self._ir_changes.popleft()
+                if fault is None:
+                    self._ir_faults.pop(robot, None)
+                else:
+                    self._ir_faults[robot] = fault
             ticks.append(tick)
             walls.append(wall)
             counts.append(k)
@@ -485,6 +533,9 @@ class SwarmView:
                     b = index.get(peer)
                     if b is not None and (peer > r or peer not in obs):
                         link_ends.append((state.x[a], state.y[a], state.x[b], state.y[b]))
+                        kind, label = self._link_style(r, peer)
+                        link_classes.append(kind)
+                        link_labels.append(label)
                         n_links += 1
             link_counts.append(n_links)
             if state.events:
@@ -543,10 +594,11 @@ class SwarmView:
             times,
             rr.LineStrips2D.columns(
                 strips=np.asarray(link_ends, dtype=float).reshape(-1, 2, 2),
-                colors=np.tile(
-                    np.array([[60, 140, 255, 200]], dtype=np.uint8), (len(link_ends), 1)
-                ),
-                radii=np.full(len(link_ends), self.radius / 8, dtype=np.float32),
+                class_ids=np.asarray(link_classes, dtype=np.int64),
+                radii=np.where(
+                    np.asarray(link_classes) == LINK_CLEAN, self.radius / 8, self.radius / 4
+                ).astype(np.float32),
+                labels=link_labels,
             ).partition(link_counts),
         )
         n_movers = len(self.scenario.moving_obstacles)
@@ -574,6 +626,23 @@ class SwarmView:
                     labels=events.joined("labels").tolist(),
                 ).partition(events.lengths),
             )
+
+    def _link_style(self, a: int, b: int) -> tuple[int, str]:
+        """Class id and label of the IR link between robots a and b: a broadcast crosses the
+        `ir` stage of the sender and of the receiver, so their delays add and losses compound."""
+        fa, fb = self._ir_faults.get(a), self._ir_faults.get(b)
+        if fa is None and fb is None:
+            return LINK_CLEAN, ""
+        both = [f for f in (fa, fb) if f is not None]
+        delay = sum(f.delay_ms for f in both)
+        jitter = sum(f.jitter_ms for f in both)
+        kept = math.prod(1 - f.loss for f in both)
+        if kept <= 0:
+            return LINK_CUT, "cut"
+        parts = [f"+{delay:g}±{jitter:g} ms"] if delay or jitter else []
+        if kept < 1:
+            parts.append(f"loss {1 - kept:.0%}")
+        return (LINK_LOSSY if kept < 1 else LINK_DELAYED), ", ".join(parts)
 
     def _follow(self, state: State) -> np.ndarray:
         """Move the trails on by one tick; the trails (k, TRAIL_TICKS, 2) of the state's robots."""
@@ -749,13 +818,18 @@ class SwarmView:
         if not self._processes_changed:
             return
         self._processes_changed = False
-        lines = ["| process | status |", "|---|---|"]
+        lines = ["| process | status | link faults |", "|---|---|---|"]
         lines += [
-            f"| {name} | {p.shown} |" for name, p in sorted(self.processes.items(), key=_order)
+            f"| {name} | {p.shown} | {self._faults_of(name)} |"
+            for name, p in sorted(self.processes.items(), key=_order)
         ]
         self._at(max(self._drawn, 0), now)
         self.rec.log("processes", rr.TextDocument("\n".join(lines), media_type="text/markdown"))
         self._send_text()
+
+    def _faults_of(self, name: str) -> str:
+        faults = self.link_faults.get(int(name.split()[1])) if name.startswith("robot ") else None
+        return faults.describe() if faults is not None and faults.faults else ""
 
     def _status(self, name: str, p: Liveness, now: float, running: bool) -> str:
         """alive, paused (alive but silent while it owes something), failed or stopped."""
