@@ -1,6 +1,9 @@
 """What the viewer costs a lockstep run: robot-steps per second with and without
 `--viz save=FILE.rrd`, runs alternated so both see the same machine. One JSON document goes to
-stdout (progress to stderr); the ceiling is the run without the viewer:
+stdout (progress to stderr); the ceiling is the run without the viewer. Other load skews the
+figures, so each run records the load average before it, and the viewer's CPU-seconds (less
+sensitive to load): all of them, those before the world started (imports, session) and those
+of its main thread (decoding, drawing; the rest is zenoh's receiving threads):
 
     python benchmarks/viz_overhead.py [--scenario deploy/scenarios/random.toml] [--robots 4]
                                       [--ticks 3000] [--repeat 3] [--output viz.json]
@@ -40,6 +43,7 @@ def run(scenario: Path, robots: int, ticks: int, viz: bool, timeout_s: float) ->
     argv += ["--listen", free_endpoint(), "--run-dir", str(run_dir), "--quiet"]
     if viz:
         argv += ["--viz", f"save={run_dir / 'swarm.rrd'}"]
+    load = os.getloadavg()[0]
     with (run_dir / "up.out").open("wb") as out:
         up = start(argv, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT)
     try:
@@ -52,7 +56,11 @@ def run(scenario: Path, robots: int, ticks: int, viz: bool, timeout_s: float) ->
         raise BenchmarkError(f"swarm up exited with code {up.returncode}; logs in {run_dir}")
     summary = json.loads((run_dir / "summary.json").read_text(encoding="utf-8"))
     world = summary["world"]
-    result = {"steps_per_s": world["robot_steps"] / world["run_s"], "ticks": world["ticks"]}
+    result = {
+        "steps_per_s": world["robot_steps"] / world["run_s"],
+        "ticks": world["ticks"],
+        "load_1min": round(load, 2),
+    }
     if viz:
         v = summary["viz"]
         if v["ticks"] != world["ticks"]:
@@ -60,6 +68,8 @@ def run(scenario: Path, robots: int, ticks: int, viz: bool, timeout_s: float) ->
                 f"the viewer drew {v['ticks']} of {world['ticks']} ticks; logs in {run_dir}"
             )
         result["viz_cpu_s"] = v["cpu_s"]
+        result["viz_cpu_s_before_start"] = v["ready_cpu_s"]
+        result["viz_main_thread_cpu_s"] = v["main_thread_cpu_s"]
         result["rrd_mb"] = round((run_dir / "swarm.rrd").stat().st_size / 2**20, 2)
     shutil.rmtree(run_dir)
     return result
@@ -88,8 +98,15 @@ def main(argv: list[str] | None = None) -> int:
             for label in ("without", "with"):
                 r = run(ns.scenario, ns.robots, ns.ticks, label == "with", ns.timeout)
                 runs[label].append(r)
+                cpu = (
+                    f", viewer {r['viz_cpu_s']:.2f} CPU-s ({r['viz_cpu_s_before_start']:.2f} "
+                    f"before the start, main thread {r['viz_main_thread_cpu_s']:.2f})"
+                    if "viz_cpu_s" in r
+                    else ""
+                )
                 print(
-                    f"pair {i + 1}, {label} viz: {r['steps_per_s']:,.0f} robot-steps/s",
+                    f"pair {i + 1}, {label} viz: {r['steps_per_s']:,.0f} robot-steps/s, "
+                    f"load {r['load_1min']:.2f}{cpu}",
                     file=sys.stderr,
                 )
     except BenchmarkError as exc:
@@ -109,9 +126,17 @@ def main(argv: list[str] | None = None) -> int:
         "runs": runs,
         "median_steps_per_s": {k: round(v, 1) for k, v in median.items()},
         "slowdown": round(1 - median["with"] / median["without"], 4),
+        "median_viz_cpu_s": statistics.median(r["viz_cpu_s"] for r in runs["with"]),
+        "load_1min": [r["load_1min"] for label in ("without", "with") for r in runs[label]],
     }
     text = json.dumps(doc, indent=2)
     print(text)
+    print(
+        f"slowdown {doc['slowdown']:.1%} (median {median['with']:,.0f} with, "
+        f"{median['without']:,.0f} without); viewer median {doc['median_viz_cpu_s']:.2f} CPU-s; "
+        f"load averages {min(doc['load_1min']):.2f}-{max(doc['load_1min']):.2f}",
+        file=sys.stderr,
+    )
     if ns.output:
         ns.output.write_text(text + "\n", encoding="utf-8")
     return 0

@@ -66,6 +66,9 @@ class VizNode(Node):
         self.view: SwarmView | None = None
         self._wake = threading.Event()
         """Set by SIGTERM and SIGINT, so a stop does not wait for the next flush."""
+        self.ready_cpu_s = 0.0
+        """CPU spent before drawing began (imports, session, scenario): before the world starts,
+        when `swarm up` waits for the viewer."""
         self._robots: dict[str, int | None] = {}
         """Robot id of each key heard (keys repeat every tick; parsing them did not)."""
         self.subscribe(keys.state, "state", self._on_state)
@@ -195,6 +198,7 @@ class VizNode(Node):
 
     def run(self) -> None:
         """Every FLUSH_S: handle what arrived, draw; once stopped, what is still queued."""
+        self.ready_cpu_s = time.process_time()
         next_flush = time.monotonic() + FLUSH_S
         while not self.stopping:
             self._wake.wait(max(0.0, next_flush - time.monotonic()))
@@ -212,6 +216,8 @@ class VizNode(Node):
         return {
             "pid": os.getpid(),
             "cpu_s": round(time.process_time(), 3),
+            "ready_cpu_s": round(self.ready_cpu_s, 3),
+            "main_thread_cpu_s": round(time.thread_time(), 3),
             "recording_id": recording_id,
             "sinks": sinks,
             **counters,

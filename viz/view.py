@@ -218,8 +218,10 @@ class SwarmView:
         self._latest_wall = 0.0
         self._episode = -1
         self._markers: list[tuple[float, float, int, str]] = []
-        self._trail = np.zeros((self.n, TRAIL_TICKS, 2))
-        self._in_trail = np.zeros(self.n, dtype=bool)
+        self._in_trail = [False] * self.n
+        """Whether each robot's trail runs in this episode (it starts anew otherwise)."""
+        self._carried: dict[int, np.ndarray] = {}
+        """Each robot's last positions (at most TRAIL_TICKS - 1) since its trail began."""
         self.tally = [RobotTally() for _ in range(self.n)]
         self._tally_changed = False
         self._outcomes: deque[tuple[float, float, float]] = deque(maxlen=WINDOW)
@@ -481,7 +483,7 @@ class SwarmView:
         hs: list[float] = []
         status: list[int] = []
         movers: list[float] = []
-        trails: list[np.ndarray] = []
+        fresh: list[bool] = []
         seen_counts, seen_ids = [], []
         obs_xyh: list[tuple[float, float, float]] = []
         goals: list[tuple[float, float]] = []
@@ -512,9 +514,11 @@ class SwarmView:
             markers_changed = False
             if state.episode != self._episode:
                 self._episode = state.episode
-                self._in_trail[:] = False
+                self._in_trail = [False] * self.n
                 markers_changed, self._markers = bool(self._markers), []
-            trails.append(self._follow(state))
+            for r in state.ids:
+                fresh.append(not self._in_trail[r])
+                self._in_trail[r] = True
             obs = self._obs.get(tick, {})
             self._tally_outcomes(state.episode, obs)
             index = dict(zip(state.ids, range(k), strict=True))
@@ -583,7 +587,7 @@ class SwarmView:
             "swarm/trails",
             times,
             rr.LineStrips2D.columns(
-                strips=np.concatenate(trails),
+                strips=self._trails(robot_ids, pos, np.asarray(fresh, dtype=bool)),
                 colors=colours,
                 radii=np.full(total, self.radius / 5, dtype=np.float32),
             ).partition(counts),
@@ -644,16 +648,25 @@ class SwarmView:
             parts.append(f"loss {1 - kept:.0%}")
         return (LINK_LOSSY if kept < 1 else LINK_DELAYED), ", ".join(parts)
 
-    def _follow(self, state: State) -> np.ndarray:
-        """Move the trails on by one tick; the trails (k, TRAIL_TICKS, 2) of the state's robots."""
-        ids = np.asarray(state.ids, dtype=np.int64)
-        pos = np.column_stack([state.x, state.y]).reshape(-1, 2)
-        self._trail[:, :-1] = self._trail[:, 1:]
-        self._trail[ids, -1] = pos
-        fresh = ~self._in_trail[ids]
-        self._trail[ids[fresh]] = pos[fresh][:, None, :]
-        self._in_trail[ids] = True
-        return self._trail[ids]
+    def _trails(self, ids: np.ndarray, pos: np.ndarray, fresh: np.ndarray) -> np.ndarray:
+        """The trail (TRAIL_TICKS, 2) of every row of a batch: the robot's positions at its last
+        TRAIL_TICKS rows, back to its `fresh` row (where its trail began), repeated before that.
+
+        Built per robot for the whole batch: per-tick array work cost more than the rest."""
+        out = np.empty((len(ids), TRAIL_TICKS, 2))
+        back = np.arange(1 - TRAIL_TICKS, 1)
+        for r in np.unique(ids):
+            rows = np.flatnonzero(ids == r)
+            carried = self._carried.get(r, np.empty((0, 2)))
+            path = np.concatenate([carried, pos[rows]])
+            begins = np.zeros(len(path), dtype=np.int64)
+            marks = np.flatnonzero(fresh[rows]) + len(carried)
+            begins[marks] = marks
+            begins = np.maximum.accumulate(begins)
+            here = np.arange(len(carried), len(path))
+            out[rows] = path[np.maximum(here[:, None] + back, begins[here, None])]
+            self._carried[r] = path[max(begins[-1], len(path) - TRAIL_TICKS + 1) :]
+        return out
 
     def _send_observed(
         self,
@@ -741,13 +754,14 @@ class SwarmView:
         walls = []
         reward = np.full((len(ticks), self.n), np.nan)
         action = np.full((len(ticks), self.n), np.nan)
-        stale = np.full(len(ticks), np.nan)
+        stale = np.zeros(len(ticks))
         for k, tick in enumerate(ticks):
             wall, row = self._updates.pop(tick)
             walls.append(wall)
-            for robot, (r, a, _) in row.items():
+            for robot, (r, a, s) in row.items():
                 reward[k, robot], action[k, robot] = r, a
-            stale[k] = np.mean([s for *_, s in row.values()])
+                stale[k] += s
+            stale[k] /= len(row)
         times = self._times(ticks, walls)
         self.rec.send_columns("robots/reward", times, rr.Scalars.columns(scalars=reward))
         self.rec.send_columns("robots/action", times, rr.Scalars.columns(scalars=action))

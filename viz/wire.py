@@ -61,17 +61,20 @@ def _list(v: Any, where: str) -> list:
     return v
 
 
+_INT = {int}
+_NUMBER = {int, float}
+
+
 def _ints(v: Any, where: str) -> tuple[int, ...]:
-    for x in _list(v, where):
-        if type(x) is not int or not 0 <= x <= INT_MAX:
-            raise ProtocolError(f"{where}: expected integers in [0, 2**63), got {_show(x)}")
+    """Checked with C-level built-ins (map, set, min, max): a loop in Python cost twice as much."""
+    if _list(v, where) and (not set(map(type, v)) <= _INT or min(v) < 0 or max(v) > INT_MAX):
+        raise ProtocolError(f"{where}: expected integers in [0, 2**63), got {_show(v)}")
     return tuple(v)
 
 
 def _floats(v: Any, where: str) -> tuple[float, ...]:
-    for x in _list(v, where):
-        if (type(x) is not float and type(x) is not int) or not math.isfinite(x):
-            raise ProtocolError(f"{where}: expected finite numbers, got {_show(x)}")
+    if not set(map(type, _list(v, where))) <= _NUMBER or not all(map(math.isfinite, v)):
+        raise ProtocolError(f"{where}: expected finite numbers, got {_show(v)}")
     return tuple(map(float, v))
 
 
@@ -112,8 +115,7 @@ def state(data: bytes) -> State:
         _int(robot, "State.events")
         _int(other, "State.events", _EVENT_OTHER_MIN)
     return State(
-        _int(raw[2], "State.tick"),
-        _int(raw[3], "State.episode"),
+        *_ints(raw[2:4], "State"),
         _ints(raw[4], "State.ids"),
         _floats(raw[5], "State.x"),
         _floats(raw[6], "State.y"),
@@ -129,9 +131,7 @@ def obs(data: bytes) -> Obs:
     if raw is None:
         return decode(data, Obs)
     return Obs(
-        _int(raw[2], "Obs.tick"),
-        _int(raw[3], "Obs.episode"),
-        _int(raw[4], "Obs.status"),
+        *_ints(raw[2:5], "Obs"),
         *_floats(raw[5:11], "Obs"),
         _ints(raw[11], "Obs.ir_kind"),
         _floats(raw[12], "Obs.ir_dist"),
@@ -143,20 +143,15 @@ def update(data: bytes) -> Update:
     raw = _fields(data, Update, 6)
     if raw is None:
         return decode(data, Update)
-    transitions = _rows(raw[6], "Update.transitions", 5)
-    for s, a, r, s2, terminal in transitions:
-        _int(s, "Update.transitions")
-        _int(a, "Update.transitions")
-        _float(r, "Update.transitions")
-        _int(s2, "Update.transitions")
+    transitions = []
+    for s, a, r, s2, terminal in _rows(raw[6], "Update.transitions", 5):
+        _ints([s, a, s2], "Update.transitions")
         if type(terminal) is not bool:
             raise ProtocolError(f"Update.transitions: expected true/false, got {_show(terminal)}")
+        transitions.append((s, a, _float(r, "Update.transitions"), s2, terminal))
     return Update(
-        _int(raw[2], "Update.robot"),
-        _int(raw[3], "Update.seq"),
-        _int(raw[4], "Update.tick"),
-        _int(raw[5], "Update.version"),
-        tuple((s, a, float(r), s2, t) for s, a, r, s2, t in transitions),
+        *_ints(raw[2:6], "Update"),
+        tuple(transitions),
         _floats(raw[7], "Update.deltas"),
     )
 
