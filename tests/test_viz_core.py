@@ -80,16 +80,20 @@ def test_ir_links_are_styled_by_the_faults_injected_on_either_robot(tmp_path):
     view = SwarmView(scenario, rec, wall_clock=False)
     for name in ("world", "robot 0", "robot 1", "robot 2"):
         view.on_alive(name, True, 0.0)
-    faults = {  # before the State of tick t: what is injected (acts from tick t on)
+    faults = {  # scheduled at tick t: the world holds there, then they come
         1: [make_fault("latency", "robot:0", ("ir",), delay_ms=30, jitter_ms=5)],
         2: [make_fault("loss", "robot:1", ("ir", "q"), loss=0.2)],
-        3: [make_fault("partition", "robot:0", peer="robots")],
+        3: [],
         4: [make_fault("heal", "robot:0"), make_fault("latency", "robot:2", ("cmd",), 50)],
         5: [],
     }
     for t, injected in faults.items():
+        view.on_hold(t)
         for fault in injected:
             view.on_fault(int(fault.target.split(":")[1]), fault, float(t))
+        if t == 2:  # the world holds at tick 3; its fault overtakes the State of tick 2
+            view.on_hold(3)
+            view.on_fault(0, make_fault("partition", "robot:0", peer="robots"), 2.5)
         for r, x in ((0, 1.0), (1, 1.3), (2, 1.6)):  # a chain: 0 - 1 - 2
             view.on_obs(r, obs(t, x, tuple(p for p in (r - 1, r + 1) if 0 <= p < 3)), float(t))
         xs = (1.0, 1.3, 1.6)

@@ -31,6 +31,7 @@ from swarm.protocol import (
     ProtocolError,
     QStats,
     Table,
+    Tick,
     decode,
 )
 from swarm.runtime import STOP, Node, fetch_scenario, liveliness_put, write_json
@@ -44,6 +45,9 @@ SPAWN_PORT = 9876
 """Port of the native viewer that `--viz spawn` starts (rerun's default)."""
 RECORDING = "swarm.rrd"
 """File name of `--viz save` without a file, in the run directory."""
+NICE = 10
+"""How much lower the viewer's scheduling priority is than the swarm's: it only watches, and a
+lockstep tick is a serial chain of processes that must not wait for a core the viewer holds."""
 
 log = logging.getLogger("viz")
 
@@ -78,12 +82,19 @@ class VizNode(Node):
         self.subscribe(keys.qstats, "qstats", self._on_qstats)
         self.subscribe(keys.episode, "episode", self._on_episode)
         self.watch(f"{keys.root}/alive/**", "alive", self._on_alive)
-        faults = self._stamped("fault", self._on_fault)
-        self.serve(
-            keys.control("*"),
-            lambda q: faults((str(q.key_expr), q.payload and q.payload.to_bytes())),
-            inline=True,
-        )
+        for key, tag, handler in (
+            (keys.control("*"), "fault", self._on_fault),
+            (keys.hold, "hold", self._on_hold),
+        ):
+            self.serve(key, self._overhear(tag, handler), inline=True)
+
+    def _overhear(
+        self, tag: str, handler: Callable[[tuple[str, bytes | None], float], None]
+    ) -> Callable[[zenoh.Query], None]:
+        """A queryable's callback that queues the query's key and payload and never answers:
+        the get still ends when its real queryable answers (docs/VISUALIZATION.md)."""
+        queue = self._stamped(tag, handler)
+        return lambda q: queue((str(q.key_expr), q.payload and q.payload.to_bytes()))
 
     def _stamped(self, tag: str, handler: Callable[[Any, float], None]) -> Callable[[Any], None]:
         """Register `handler(item, arrival_wall_time)` for `tag`; returns what queues items."""
@@ -166,6 +177,14 @@ class VizNode(Node):
     def _on_alive(self, sample: zenoh.Sample, wall: float) -> None:
         rest = str(sample.key_expr).removeprefix(f"{self.keys.root}/alive/")
         self.view.on_alive(rest.replace("/", " "), liveliness_put(sample), wall)
+
+    def _on_hold(self, query: tuple[str, bytes | None], wall: float) -> None:
+        """The world waits at a tick for its scheduled faults: those act from that tick."""
+        key, payload = query
+        try:
+            self.view.on_hold(decode(payload or b"", Tick).tick)
+        except ProtocolError as exc:
+            self.reject(key, str(exc))
 
     def _on_fault(self, query: tuple[str, bytes | None], wall: float) -> None:
         """A link fault on its way to a robot (the viewer overhears the query and never
@@ -275,6 +294,7 @@ def main(
     keys = Keys(swarm)
     recording_id = recording_id or str(uuid.uuid4())
     shown: list[str] = []
+    os.nice(NICE)  # before the session and the sinks start their threads, which inherit it
     with open_session(z) as session:
         node = VizNode(session, keys)
         node.stop_on_signals()

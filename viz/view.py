@@ -55,6 +55,9 @@ TABLE_PERIOD_S = 0.5
 """Shortest wall-clock time between two logged Q-tables (the table changes every tick)."""
 PAUSE_S = 3.0
 """A process that is alive but has not sent what it owes for this long shows as paused."""
+HOLD_TICKS = 10
+"""A fault heard at most this many ticks after the world held for scheduled faults is taken for
+one of them (a fault injected live has no exact tick anyway)."""
 ARC_POINTS = 7
 """Points on the arc of a drawn IR sector."""
 
@@ -243,6 +246,8 @@ class SwarmView:
         """(first tick, robot, its `ir` fault) in tick order, not drawn yet."""
         self._ir_faults: dict[int, LinkFault] = {}
         """The `ir` faults in force at the tick being drawn."""
+        self._held = -1
+        """The last tick the world held at for scheduled faults."""
         self._static()
 
     # --- what does not change -----------------------------------------------------------------
@@ -414,23 +419,32 @@ class SwarmView:
         self._processes_changed = True
         robot = int(name.split()[1]) if name.startswith("robot ") else None
         if not up and self.link_faults.pop(robot, None) is not None:
-            self._ir_changes.append((self._latest + 1, robot, None))
+            self._ir_changes.append((max(self._latest + 1, self._held), robot, None))
 
     def on_fault(self, robot: int, fault: Fault, wall: float) -> None:
         """A link fault (latency, loss, partition, heal) the robot accepts (the adapter checks).
 
-        It acts from the next tick on: the world holds a scheduled fault's tick until it is
-        carried out, so the fault is in before that tick's State."""
+        It acts from the tick after the last State heard, or from the tick the world last held
+        at (`on_hold`) if that is at most HOLD_TICKS back: the world sends States before and
+        after the hold straight to the viewer, faster than the fault comes through the router."""
         p = self.processes.get(f"robot {robot}")
         if p is not None and not p.up:
             return  # a dead robot answers no fault; its restart starts without any
         faults = self.link_faults.setdefault(robot, LinkFaults(self.scenario.seed))
         now = faults.apply(fault)
-        self._ir_changes.append((self._latest + 1, robot, faults.faults.get("ir")))
-        self._text.append(
-            (max(self._latest + 1, 0), wall, f"robot {robot}: {fault.action}: {now}", "WARN")
-        )
+        first = self._next_tick()
+        self._ir_changes.append((first, robot, faults.faults.get("ir")))
+        self._text.append((first, wall, f"robot {robot}: {fault.action}: {now}", "WARN"))
         self._processes_changed = True
+
+    def on_hold(self, tick: int) -> None:
+        """The world holds at `tick` until the launcher has carried out its scheduled faults."""
+        self._held = max(self._held, tick)
+
+    def _next_tick(self) -> int:
+        """The first tick a fault heard now applies to (see `on_fault`)."""
+        held = self._held >= 0 and self._held >= self._latest - HOLD_TICKS
+        return self._held if held else self._latest + 1
 
     def _heard(self, name: str, wall: float) -> None:
         p = self.processes.get(name)
