@@ -94,7 +94,9 @@ class VizNode(Node):
         """A queryable's callback that queues the query's key and payload and never answers:
         the get still ends when its real queryable answers (docs/VISUALIZATION.md)."""
         queue = self._stamped(tag, handler)
-        return lambda q: queue((str(q.key_expr), q.payload and q.payload.to_bytes()))
+        return lambda q: queue(
+            (str(q.key_expr), None if q.payload is None else q.payload.to_bytes())
+        )
 
     def _stamped(self, tag: str, handler: Callable[[Any, float], None]) -> Callable[[Any], None]:
         """Register `handler(item, arrival_wall_time)` for `tag`; returns what queues items."""
@@ -182,7 +184,9 @@ class VizNode(Node):
         """The world waits at a tick for its scheduled faults: those act from that tick."""
         key, payload = query
         try:
-            self.view.on_hold(decode(payload or b"", Tick).tick)
+            if payload is None:
+                raise ProtocolError("no tick in the query")
+            self.view.on_hold(decode(payload, Tick).tick)
         except ProtocolError as exc:
             self.reject(key, str(exc))
 

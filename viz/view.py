@@ -10,6 +10,7 @@ Entity paths are listed in docs/VISUALIZATION.md.
 
 from __future__ import annotations
 
+import bisect
 import colorsys
 import math
 from collections import deque
@@ -242,8 +243,9 @@ class SwarmView:
         self._processes_changed = False
         self.link_faults: dict[int, LinkFaults] = {}
         """Each robot's link faults now, kept by the robot's own rules (swarm/faults.py)."""
-        self._ir_changes: deque[tuple[int, int, LinkFault | None]] = deque()
-        """(first tick, robot, its `ir` fault) in tick order, not drawn yet."""
+        self._ir_changes: list[tuple[int, int, LinkFault | None]] = []
+        """(first tick, robot, its `ir` fault) not drawn yet, in tick order (a fault dated by a
+        hold can come after one dated by a later State)."""
         self._ir_faults: dict[int, LinkFault] = {}
         """The `ir` faults in force at the tick being drawn."""
         self._held = -1
@@ -419,7 +421,7 @@ class SwarmView:
         self._processes_changed = True
         robot = int(name.split()[1]) if name.startswith("robot ") else None
         if not up and self.link_faults.pop(robot, None) is not None:
-            self._ir_changes.append((max(self._latest + 1, self._held), robot, None))
+            self._ir_change(max(self._latest + 1, self._held), robot, None)
 
     def on_fault(self, robot: int, fault: Fault, wall: float) -> None:
         """A link fault (latency, loss, partition, heal) the robot accepts (the adapter checks).
@@ -433,9 +435,12 @@ class SwarmView:
         faults = self.link_faults.setdefault(robot, LinkFaults(self.scenario.seed))
         now = faults.apply(fault)
         first = self._next_tick()
-        self._ir_changes.append((first, robot, faults.faults.get("ir")))
+        self._ir_change(first, robot, faults.faults.get("ir"))
         self._text.append((first, wall, f"robot {robot}: {fault.action}: {now}", "WARN"))
         self._processes_changed = True
+
+    def _ir_change(self, tick: int, robot: int, fault: LinkFault | None) -> None:
+        bisect.insort(self._ir_changes, (tick, robot, fault), key=lambda change: change[0])
 
     def on_hold(self, tick: int) -> None:
         """The world holds at `tick` until the launcher has carried out its scheduled faults."""
@@ -511,7 +516,7 @@ class SwarmView:
         for state, wall in states:
             tick, k = state.tick, len(state.ids)
             while self._ir_changes and self._ir_changes[0][0] <= tick:
-                _, robot, fault = self._ir_changes.popleft()
+                _, robot, fault = self._ir_changes.pop(0)
                 if fault is None:
                     self._ir_faults.pop(robot, None)
                 else:
