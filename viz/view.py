@@ -10,6 +10,7 @@ Entity paths are listed in docs/VISUALIZATION.md.
 
 from __future__ import annotations
 
+import bisect
 import colorsys
 import math
 from collections import deque
@@ -21,6 +22,7 @@ import rerun.blueprint as rrb
 
 from swarm.config import BoxObstacle, CircleObstacle, Scenario
 from swarm.encoders import make_encoder
+from swarm.faults import LinkFault, LinkFaults
 from swarm.protocol import (
     EVENT_COLLISION,
     EVENT_REACHED,
@@ -32,6 +34,7 @@ from swarm.protocol import (
     SHARED_TABLE,
     Delta,
     Episode,
+    Fault,
     Obs,
     QStats,
     State,
@@ -53,6 +56,9 @@ TABLE_PERIOD_S = 0.5
 """Shortest wall-clock time between two logged Q-tables (the table changes every tick)."""
 PAUSE_S = 3.0
 """A process that is alive but has not sent what it owes for this long shows as paused."""
+HOLD_TICKS = 10
+"""A fault heard at most this many ticks after the world held for scheduled faults is taken for
+one of them (a fault injected live has no exact tick anyway)."""
 ARC_POINTS = 7
 """Points on the arc of a drawn IR sector."""
 
@@ -60,6 +66,14 @@ IR_COLOURS = {
     IR_FREE: (200, 200, 200, 255),
     IR_OBSTACLE: (255, 150, 0, 220),
     IR_ROBOT: (230, 30, 60, 220),
+}
+LINK_CLEAN, LINK_DELAYED, LINK_LOSSY, LINK_CUT = 0, 1, 2, 3
+"""Class ids of `swarm/links`: what the injected faults of its two robots' `ir` links do to it."""
+LINK_CLASSES = {
+    LINK_CLEAN: ("clean", (60, 140, 255, 200)),
+    LINK_DELAYED: ("delayed", (255, 170, 0, 235)),
+    LINK_LOSSY: ("lossy", (200, 40, 220, 235)),
+    LINK_CUT: ("cut", (230, 20, 20, 235)),
 }
 EVENT_COLOURS = {EVENT_COLLISION: (230, 20, 20, 140), EVENT_REACHED: (30, 200, 60, 140)}
 GREY = (130, 130, 130, 255)
@@ -208,8 +222,10 @@ class SwarmView:
         self._latest_wall = 0.0
         self._episode = -1
         self._markers: list[tuple[float, float, int, str]] = []
-        self._trail = np.zeros((self.n, TRAIL_TICKS, 2))
-        self._in_trail = np.zeros(self.n, dtype=bool)
+        self._in_trail = [False] * self.n
+        """Whether each robot's trail runs in this episode (it starts anew otherwise)."""
+        self._carried: dict[int, np.ndarray] = {}
+        """Each robot's last positions (at most TRAIL_TICKS - 1) since its trail began."""
         self.tally = [RobotTally() for _ in range(self.n)]
         self._tally_changed = False
         self._outcomes: deque[tuple[float, float, float]] = deque(maxlen=WINDOW)
@@ -225,6 +241,15 @@ class SwarmView:
         self._table_at = -math.inf
         self.processes: dict[str, Liveness] = {}
         self._processes_changed = False
+        self.link_faults: dict[int, LinkFaults] = {}
+        """Each robot's link faults now, kept by the robot's own rules (swarm/faults.py)."""
+        self._ir_changes: list[tuple[int, int, LinkFault | None]] = []
+        """(first tick, robot, its `ir` fault) not drawn yet, in tick order (a fault dated by a
+        hold can come after one dated by a later State)."""
+        self._ir_faults: dict[int, LinkFault] = {}
+        """The `ir` faults in force at the tick being drawn."""
+        self._held = -1
+        """The last tick the world held at for scheduled faults."""
         self._static()
 
     # --- what does not change -----------------------------------------------------------------
@@ -276,6 +301,11 @@ class SwarmView:
             static=True,
         )
         rec.log("swarm/ir", rr.LineStrips2D.from_fields(show_labels=False), static=True)
+        rec.log(
+            "swarm/links",
+            rr.AnnotationContext([(k, name, c) for k, (name, c) in LINK_CLASSES.items()]),
+            static=True,
+        )
         rec.log("swarm/targets", rr.Boxes2D.from_fields(show_labels=False), static=True)
         names = [f"robot {i}" for i in range(self.n)]
         colours = [tuple(int(v) for v in c[:3]) for c in self.colours]
@@ -389,6 +419,37 @@ class SwarmView:
         p = self.processes.setdefault(name, Liveness(up=up, since=wall))
         p.up, p.since = up, wall
         self._processes_changed = True
+        robot = int(name.split()[1]) if name.startswith("robot ") else None
+        if not up and self.link_faults.pop(robot, None) is not None:
+            self._ir_change(max(self._latest + 1, self._held), robot, None)
+
+    def on_fault(self, robot: int, fault: Fault, wall: float) -> None:
+        """A link fault (latency, loss, partition, heal) the robot accepts (the adapter checks).
+
+        It acts from the tick after the last State heard, or from the tick the world last held
+        at (`on_hold`) if that is at most HOLD_TICKS back: the world sends States before and
+        after the hold straight to the viewer, faster than the fault comes through the router."""
+        p = self.processes.get(f"robot {robot}")
+        if p is not None and not p.up:
+            return  # a dead robot answers no fault; its restart starts without any
+        faults = self.link_faults.setdefault(robot, LinkFaults(self.scenario.seed))
+        now = faults.apply(fault)
+        first = self._next_tick()
+        self._ir_change(first, robot, faults.faults.get("ir"))
+        self._text.append((first, wall, f"robot {robot}: {fault.action}: {now}", "WARN"))
+        self._processes_changed = True
+
+    def _ir_change(self, tick: int, robot: int, fault: LinkFault | None) -> None:
+        bisect.insort(self._ir_changes, (tick, robot, fault), key=lambda change: change[0])
+
+    def on_hold(self, tick: int) -> None:
+        """The world holds at `tick` until the launcher has carried out its scheduled faults."""
+        self._held = max(self._held, tick)
+
+    def _next_tick(self) -> int:
+        """The first tick a fault heard now applies to (see `on_fault`)."""
+        held = self._held >= 0 and self._held >= self._latest - HOLD_TICKS
+        return self._held if held else self._latest + 1
 
     def _heard(self, name: str, wall: float) -> None:
         p = self.processes.get(name)
@@ -441,7 +502,7 @@ class SwarmView:
         hs: list[float] = []
         status: list[int] = []
         movers: list[float] = []
-        trails: list[np.ndarray] = []
+        fresh: list[bool] = []
         seen_counts, seen_ids = [], []
         obs_xyh: list[tuple[float, float, float]] = []
         goals: list[tuple[float, float]] = []
@@ -449,9 +510,17 @@ class SwarmView:
         dists: list[float] = []
         link_counts: list[int] = []
         link_ends: list[tuple[float, float, float, float]] = []
+        link_classes: list[int] = []
+        link_labels: list[str] = []
         events = _Rows()
         for state, wall in states:
             tick, k = state.tick, len(state.ids)
+            while self._ir_changes and self._ir_changes[0][0] <= tick:
+                _, robot, fault = self._ir_changes.pop(0)
+                if fault is None:
+                    self._ir_faults.pop(robot, None)
+                else:
+                    self._ir_faults[robot] = fault
             ticks.append(tick)
             walls.append(wall)
             counts.append(k)
@@ -464,9 +533,11 @@ class SwarmView:
             markers_changed = False
             if state.episode != self._episode:
                 self._episode = state.episode
-                self._in_trail[:] = False
+                self._in_trail = [False] * self.n
                 markers_changed, self._markers = bool(self._markers), []
-            trails.append(self._follow(state))
+            for r in state.ids:
+                fresh.append(not self._in_trail[r])
+                self._in_trail[r] = True
             obs = self._obs.get(tick, {})
             self._tally_outcomes(state.episode, obs)
             index = dict(zip(state.ids, range(k), strict=True))
@@ -485,6 +556,9 @@ class SwarmView:
                     b = index.get(peer)
                     if b is not None and (peer > r or peer not in obs):
                         link_ends.append((state.x[a], state.y[a], state.x[b], state.y[b]))
+                        kind, label = self._link_style(r, peer)
+                        link_classes.append(kind)
+                        link_labels.append(label)
                         n_links += 1
             link_counts.append(n_links)
             if state.events:
@@ -532,7 +606,7 @@ class SwarmView:
             "swarm/trails",
             times,
             rr.LineStrips2D.columns(
-                strips=np.concatenate(trails),
+                strips=self._trails(robot_ids, pos, np.asarray(fresh, dtype=bool)),
                 colors=colours,
                 radii=np.full(total, self.radius / 5, dtype=np.float32),
             ).partition(counts),
@@ -543,10 +617,11 @@ class SwarmView:
             times,
             rr.LineStrips2D.columns(
                 strips=np.asarray(link_ends, dtype=float).reshape(-1, 2, 2),
-                colors=np.tile(
-                    np.array([[60, 140, 255, 200]], dtype=np.uint8), (len(link_ends), 1)
-                ),
-                radii=np.full(len(link_ends), self.radius / 8, dtype=np.float32),
+                class_ids=np.asarray(link_classes, dtype=np.int64),
+                radii=np.where(
+                    np.asarray(link_classes) == LINK_CLEAN, self.radius / 8, self.radius / 4
+                ).astype(np.float32),
+                labels=link_labels,
             ).partition(link_counts),
         )
         n_movers = len(self.scenario.moving_obstacles)
@@ -575,16 +650,42 @@ class SwarmView:
                 ).partition(events.lengths),
             )
 
-    def _follow(self, state: State) -> np.ndarray:
-        """Move the trails on by one tick; the trails (k, TRAIL_TICKS, 2) of the state's robots."""
-        ids = np.asarray(state.ids, dtype=np.int64)
-        pos = np.column_stack([state.x, state.y]).reshape(-1, 2)
-        self._trail[:, :-1] = self._trail[:, 1:]
-        self._trail[ids, -1] = pos
-        fresh = ~self._in_trail[ids]
-        self._trail[ids[fresh]] = pos[fresh][:, None, :]
-        self._in_trail[ids] = True
-        return self._trail[ids]
+    def _link_style(self, a: int, b: int) -> tuple[int, str]:
+        """Class id and label of the IR link between robots a and b: a broadcast crosses the
+        `ir` stage of the sender and of the receiver, so their delays add and losses compound."""
+        fa, fb = self._ir_faults.get(a), self._ir_faults.get(b)
+        if fa is None and fb is None:
+            return LINK_CLEAN, ""
+        both = [f for f in (fa, fb) if f is not None]
+        delay = sum(f.delay_ms for f in both)
+        jitter = sum(f.jitter_ms for f in both)
+        kept = math.prod(1 - f.loss for f in both)
+        if kept <= 0:
+            return LINK_CUT, "cut"
+        parts = [f"+{delay:g}±{jitter:g} ms"] if delay or jitter else []
+        if kept < 1:
+            parts.append(f"loss {1 - kept:.0%}")
+        return (LINK_LOSSY if kept < 1 else LINK_DELAYED), ", ".join(parts)
+
+    def _trails(self, ids: np.ndarray, pos: np.ndarray, fresh: np.ndarray) -> np.ndarray:
+        """The trail (TRAIL_TICKS, 2) of every row of a batch: the robot's positions at its last
+        TRAIL_TICKS rows, back to its `fresh` row (where its trail began), repeated before that.
+
+        Built per robot for the whole batch: per-tick array work cost more than the rest."""
+        out = np.empty((len(ids), TRAIL_TICKS, 2))
+        back = np.arange(1 - TRAIL_TICKS, 1)
+        for r in np.unique(ids):
+            rows = np.flatnonzero(ids == r)
+            carried = self._carried.get(r, np.empty((0, 2)))
+            path = np.concatenate([carried, pos[rows]])
+            begins = np.zeros(len(path), dtype=np.int64)
+            marks = np.flatnonzero(fresh[rows]) + len(carried)
+            begins[marks] = marks
+            begins = np.maximum.accumulate(begins)
+            here = np.arange(len(carried), len(path))
+            out[rows] = path[np.maximum(here[:, None] + back, begins[here, None])]
+            self._carried[r] = path[max(begins[-1], len(path) - TRAIL_TICKS + 1) :]
+        return out
 
     def _send_observed(
         self,
@@ -672,13 +773,14 @@ class SwarmView:
         walls = []
         reward = np.full((len(ticks), self.n), np.nan)
         action = np.full((len(ticks), self.n), np.nan)
-        stale = np.full(len(ticks), np.nan)
+        stale = np.zeros(len(ticks))
         for k, tick in enumerate(ticks):
             wall, row = self._updates.pop(tick)
             walls.append(wall)
-            for robot, (r, a, _) in row.items():
+            for robot, (r, a, s) in row.items():
                 reward[k, robot], action[k, robot] = r, a
-            stale[k] = np.mean([s for *_, s in row.values()])
+                stale[k] += s
+            stale[k] /= len(row)
         times = self._times(ticks, walls)
         self.rec.send_columns("robots/reward", times, rr.Scalars.columns(scalars=reward))
         self.rec.send_columns("robots/action", times, rr.Scalars.columns(scalars=action))
@@ -749,13 +851,18 @@ class SwarmView:
         if not self._processes_changed:
             return
         self._processes_changed = False
-        lines = ["| process | status |", "|---|---|"]
+        lines = ["| process | status | link faults |", "|---|---|---|"]
         lines += [
-            f"| {name} | {p.shown} |" for name, p in sorted(self.processes.items(), key=_order)
+            f"| {name} | {p.shown} | {self._faults_of(name)} |"
+            for name, p in sorted(self.processes.items(), key=_order)
         ]
         self._at(max(self._drawn, 0), now)
         self.rec.log("processes", rr.TextDocument("\n".join(lines), media_type="text/markdown"))
         self._send_text()
+
+    def _faults_of(self, name: str) -> str:
+        faults = self.link_faults.get(int(name.split()[1])) if name.startswith("robot ") else None
+        return faults.describe() if faults is not None and faults.faults else ""
 
     def _status(self, name: str, p: Liveness, now: float, running: bool) -> str:
         """alive, paused (alive but silent while it owes something), failed or stopped."""
