@@ -5,11 +5,8 @@ from __future__ import annotations
 
 import argparse
 
-import msgpack
 import pytest
 import rerun as rr
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 from swarm.cli import VizSink, check_viz_sinks, serve_ports, viz_sink, web_viewer_url
 from swarm.config import ConfigError, load_scenario
@@ -21,16 +18,12 @@ from swarm.protocol import (
     Delta,
     Episode,
     Obs,
-    ProtocolError,
     State,
     Status,
     Update,
-    decode,
-    encode,
 )
 from tests.conftest import SCENARIOS
 from tests.test_viz_recording import by_tick, read_rrd
-from viz import wire
 from viz.view import LINK_CLEAN, LINK_CUT, LINK_DELAYED, LINK_LOSSY, SwarmView
 
 
@@ -88,11 +81,11 @@ def test_ir_links_are_styled_by_the_faults_injected_on_either_robot(tmp_path):
         5: [],
     }
     for t, injected in faults.items():
-        view.on_hold(t)
+        view.on_hold(t, float(t))
         for fault in injected:
             view.on_fault(int(fault.target.split(":")[1]), fault, float(t))
         if t == 2:  # the world holds at tick 3; its fault overtakes the State of tick 2
-            view.on_hold(3)
+            view.on_hold(3, 2.5)
             view.on_fault(0, make_fault("partition", "robot:0", peer="robots"), 2.5)
         for r, x in ((0, 1.0), (1, 1.3), (2, 1.6)):  # a chain: 0 - 1 - 2
             view.on_obs(r, obs(t, x, tuple(p for p in (r - 1, r + 1) if 0 <= p < 3)), float(t))
@@ -132,55 +125,6 @@ def test_a_delta_that_skips_a_version_asks_for_the_table(tmp_path):
     assert view.on_delta(Delta(-1, 0, 1, 0, (), ()), 0.0)
     assert not view.on_delta(Delta(-1, 5, 6, 0, (), ()), 0.0)
     assert view.counters.table_gaps == 1
-
-
-VALID = {
-    wire.state: State(
-        7, 1, (0, 2), (1.0, 2.5), (1, 3.0), (0.1, -3.1), (0, 4), (2.0, 1.0), ((1, 0, -2),)
-    ),
-    wire.obs: obs(3, 1.5, (1, 2)),
-    wire.update: Update(2, 9, 40, 17, ((3, 1, -0.1, 4, False), (4, 2, 2, 0, True)), (0.01, -0.2)),
-    wire.delta: Delta(-1, 16, 17, 40, ((3, 1, -0.04), (4, 2, 0.8)), ((2, 9), (0, 3))),
-}
-ANY = st.recursive(
-    st.none()
-    | st.booleans()
-    | st.integers(min_value=-(2**63), max_value=2**64 - 1)
-    | st.floats()
-    | st.text(max_size=3)
-    | st.binary(max_size=3),
-    lambda inner: st.lists(inner, max_size=4),
-    max_leaves=8,
-)
-
-
-@settings(max_examples=400)
-@given(st.sampled_from(sorted(VALID, key=lambda f: f.__name__)), st.data())
-def test_the_viewers_decoder_accepts_and_refuses_exactly_what_the_protocols_does(fast, data):
-    """Any field (or one element of an array field) replaced by any value: both decoders agree."""
-    msg = VALID[fast]
-    raw = msgpack.unpackb(encode(msg))
-    i = data.draw(st.integers(0, len(raw) - 1))
-    value = data.draw(ANY)
-    if isinstance(raw[i], list) and raw[i] and data.draw(st.booleans()):
-        raw[i][data.draw(st.integers(0, len(raw[i]) - 1))] = value
-    else:
-        raw[i] = value
-    payload = msgpack.packb(raw)
-    try:
-        expected = decode(payload, type(msg))
-    except ProtocolError:
-        with pytest.raises(ProtocolError):
-            fast(payload)
-    else:
-        assert fast(payload) == expected
-    assert fast(encode(msg)) == decode(encode(msg), type(msg))
-
-
-@pytest.mark.parametrize("payload", [b"", b"\xc1", b"\x93\x01", msgpack.packb([1, 8] + [[[]]] * 9)])
-def test_the_viewers_decoder_refuses_garbage(payload):
-    with pytest.raises(ProtocolError):
-        wire.state(payload)
 
 
 @pytest.mark.parametrize(

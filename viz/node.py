@@ -25,18 +25,21 @@ from swarm.cli import VizSink, grpc_url, serve_ports, web_viewer_url
 from swarm.faults import LINK_ACTIONS, FaultError, check_fault
 from swarm.protocol import (
     SHARED_TABLE,
+    Delta,
     Episode,
     Fault,
     Keys,
+    Obs,
     ProtocolError,
     QStats,
+    State,
     Table,
     Tick,
+    Update,
     decode,
 )
 from swarm.runtime import STOP, Node, fetch_scenario, liveliness_put, write_json
 from swarm.transport import ZenohArgs, open_session
-from viz import wire
 from viz.view import APP_ID, SwarmView, blueprint
 
 FLUSH_S = 0.5
@@ -122,14 +125,6 @@ class VizNode(Node):
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, stop)
 
-    def _decoded(self, sample: zenoh.Sample, decode_fn: Callable[[bytes], Any]) -> Any:
-        """The message, or None after counting and reporting why it was refused."""
-        try:
-            return decode_fn(sample.payload.to_bytes())
-        except ProtocolError as exc:
-            self.reject(str(sample.key_expr), str(exc))
-            return None
-
     def _robot(self, key: str, claimed: int | None = None) -> int | None:
         """The robot id of a key, if it is one of the scenario's (and matches what the
         message claims); else the message is rejected."""
@@ -146,23 +141,23 @@ class VizNode(Node):
         return robot
 
     def _on_state(self, sample: zenoh.Sample, wall: float) -> None:
-        msg = self._decoded(sample, wire.state)
+        msg = self.receive(sample, State)
         if msg is not None:
             self.view.on_state(msg, wall)
 
     def _on_obs(self, sample: zenoh.Sample, wall: float) -> None:
-        msg = self._decoded(sample, wire.obs)
+        msg = self.receive(sample, Obs)
         robot = self._robot(str(sample.key_expr)) if msg is not None else None
         if robot is not None:
             self.view.on_obs(robot, msg, wall)
 
     def _on_update(self, sample: zenoh.Sample, wall: float) -> None:
-        msg = self._decoded(sample, wire.update)
+        msg = self.receive(sample, Update)
         if msg is not None and self._robot(str(sample.key_expr), msg.robot) is not None:
             self.view.on_update(msg, wall)
 
     def _on_delta(self, sample: zenoh.Sample, wall: float) -> None:
-        msg = self._decoded(sample, wire.delta)
+        msg = self.receive(sample, Delta)
         if msg is not None and not self.view.on_delta(msg, wall):
             self.pull_table(msg.table)
 
@@ -186,7 +181,7 @@ class VizNode(Node):
         try:
             if payload is None:
                 raise ProtocolError("no tick in the query")
-            self.view.on_hold(decode(payload, Tick).tick)
+            self.view.on_hold(decode(payload, Tick).tick, wall)
         except ProtocolError as exc:
             self.reject(key, str(exc))
 

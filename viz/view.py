@@ -59,6 +59,10 @@ PAUSE_S = 3.0
 HOLD_TICKS = 10
 """A fault heard at most this many ticks after the world held for scheduled faults is taken for
 one of them (a fault injected live has no exact tick anyway)."""
+HOLD_WAIT_S = 2.0
+"""After the world held at a tick, ticks from it on are drawn only this much later (wall
+seconds), so the scheduled faults, which come another way, are heard before their ticks are
+drawn."""
 ARC_POINTS = 7
 """Points on the arc of a drawn IR sector."""
 
@@ -190,6 +194,18 @@ class _Rows:
         return np.concatenate(self.parts[name])
 
 
+@dataclass
+class _Unplaced:
+    """A link fault heard, not yet given the tick it acts from."""
+
+    tick: int
+    """The tick after the last State heard when it came (where a live fault acts from)."""
+    wall: float
+    robot: int
+    fault: LinkFault | None
+    text: str
+
+
 class SwarmView:
     """Draws one swarm into a rerun recording.
 
@@ -249,6 +265,9 @@ class SwarmView:
         self._ir_faults: dict[int, LinkFault] = {}
         """The `ir` faults in force at the tick being drawn."""
         self._held = -1
+        self._held_wall = -math.inf
+        self._unplaced: list[_Unplaced] = []
+        """Faults heard with no hold just before: they may belong to a hold still on its way."""
         """The last tick the world held at for scheduled faults."""
         self._static()
 
@@ -426,30 +445,43 @@ class SwarmView:
     def on_fault(self, robot: int, fault: Fault, wall: float) -> None:
         """A link fault (latency, loss, partition, heal) the robot accepts (the adapter checks).
 
-        It acts from the tick after the last State heard, or from the tick the world last held
-        at (`on_hold`) if that is at most HOLD_TICKS back: the world sends States before and
-        after the hold straight to the viewer, faster than the fault comes through the router."""
+        A scheduled fault acts from the tick the world held at (`on_hold`), and the hold and the
+        fault reach the viewer by different ways, in either order: a fault heard at most
+        HOLD_TICKS after a hold acts from the hold's tick; one heard with no hold just before
+        waits up to HOLD_WAIT_S for one, and otherwise (a live fault) acts from the tick after
+        the last State heard when it came."""
         p = self.processes.get(f"robot {robot}")
         if p is not None and not p.up:
             return  # a dead robot answers no fault; its restart starts without any
         faults = self.link_faults.setdefault(robot, LinkFaults(self.scenario.seed))
         now = faults.apply(fault)
-        first = self._next_tick()
-        self._ir_change(first, robot, faults.faults.get("ir"))
-        self._text.append((first, wall, f"robot {robot}: {fault.action}: {now}", "WARN"))
+        change = _Unplaced(
+            self._latest + 1,
+            wall,
+            robot,
+            faults.faults.get("ir"),
+            f"robot {robot}: {fault.action}: {now}",
+        )
+        if self._held >= 0 and self._held >= self._latest - HOLD_TICKS:
+            self._place(self._held, change)
+        else:
+            self._unplaced.append(change)
         self._processes_changed = True
+
+    def _place(self, tick: int, change: _Unplaced) -> None:
+        self._ir_change(tick, change.robot, change.fault)
+        self._text.append((tick, change.wall, change.text, "WARN"))
 
     def _ir_change(self, tick: int, robot: int, fault: LinkFault | None) -> None:
         bisect.insort(self._ir_changes, (tick, robot, fault), key=lambda change: change[0])
 
-    def on_hold(self, tick: int) -> None:
+    def on_hold(self, tick: int, wall: float) -> None:
         """The world holds at `tick` until the launcher has carried out its scheduled faults."""
-        self._held = max(self._held, tick)
-
-    def _next_tick(self) -> int:
-        """The first tick a fault heard now applies to (see `on_fault`)."""
-        held = self._held >= 0 and self._held >= self._latest - HOLD_TICKS
-        return self._held if held else self._latest + 1
+        if tick > self._held:
+            self._held, self._held_wall = tick, wall
+        for change in [c for c in self._unplaced if c.tick <= tick]:
+            self._unplaced.remove(change)
+            self._place(tick, change)
 
     def _heard(self, name: str, wall: float) -> None:
         p = self.processes.get(name)
@@ -460,7 +492,14 @@ class SwarmView:
 
     def flush(self, now: float, final: bool = False) -> None:
         """Send every tick that is complete (all of them if `final`), and what changed."""
+        for change in [c for c in self._unplaced if final or now - c.wall >= HOLD_WAIT_S]:
+            self._unplaced.remove(change)  # no hold came: a live fault
+            self._place(change.tick, change)
         cutoff = math.inf if final else self._latest - LAG_TICKS
+        if not final and now - self._held_wall < HOLD_WAIT_S:
+            cutoff = min(cutoff, self._held - 1)
+        if self._unplaced:
+            cutoff = min(cutoff, min(c.tick for c in self._unplaced) - 1)
         ready = sorted(t for t in self._states if t <= cutoff)
         if ready:
             self._draw([self._states.pop(t) for t in ready])
