@@ -7,11 +7,13 @@ episode testable in-process and deterministic for a given RNG seed.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from bisect import bisect_left
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 
 import numpy as np
 import pymunk
+import pymunk.batch as batch
 
 from swarm.config import BoxObstacle, CircleObstacle, MovingObstacle, RobotSpec, Scenario
 from swarm.protocol import (
@@ -28,13 +30,28 @@ from swarm.protocol import (
     State,
     Status,
 )
-from world.sensors import sense, wrap_angle
+from world.sensors import grid_pairs, sense, wrap_angle
 
 SUBSTEPS = 2
 """Physics substeps per tick (robots move at most max_speed * tick_s / SUBSTEPS per substep)."""
 
 _ROBOT, _OBSTACLE, _WALL, _MOVER = 1, 2, 3, 4  # pymunk collision types
 _OTHER_OF_TYPE = {_OBSTACLE: OTHER_OBSTACLE, _WALL: OTHER_WALL, _MOVER: OTHER_OBSTACLE}
+
+
+def _columns(fields: batch.BodyFields, *parts: batch.BodyFields) -> list[int]:
+    """Columns of every component of `parts`, in order, in a float record of a batch of `fields`."""
+    layout = batch.get_body_layout(fields)
+    return [layout[f][0] + k for f in parts for k in range(layout[f][1])]
+
+
+_F = batch.BodyFields
+_READ = _F.BODY_ID | _F.ANGLE | _F.POSITION | _F.VELOCITY
+_READ_COLUMNS = _columns(_READ, _F.ANGLE, _F.POSITION, _F.VELOCITY)
+"""angle, x, y, vx, vy of a body read in one batch (a Python access per body costs ~1 us)."""
+_WRITE = _F.ANGLE | _F.VELOCITY
+_WRITE_COLUMNS = _columns(_WRITE, _F.ANGLE, _F.VELOCITY)
+"""angle, vx, vy of a body written in one batch."""
 _OUTCOME = {
     Status.REACHED: "reached",
     Status.COLLISION: "collision",
@@ -59,11 +76,89 @@ class EpisodeRecord:
     """|goal - start| of this episode (after jitter), m."""
 
 
+@dataclass(frozen=True)
+class Commands:
+    """Commands as columns, for in-process drivers of large swarms (no Cmd object per robot).
+
+    Each row means what a Cmd with that speed and turn rate means; a running robot without a
+    row stands still, as it does without a Cmd.
+    """
+
+    robots: np.ndarray
+    speed: np.ndarray
+    turn_rate: np.ndarray
+
+
+class Observations(Mapping[int, Obs]):
+    """One tick's observations as columns; the Obs of a robot is built when it is looked up.
+
+    At thousands of robots building every frozen Obs costs more than the whole tick, so
+    in-process drivers read the columns (rows in robot id order) and the world node builds each
+    Obs as it publishes it.
+    """
+
+    def __init__(
+        self,
+        tick: int,
+        episode: int,
+        robots: np.ndarray,
+        status: np.ndarray,
+        pose: np.ndarray,
+        speed: np.ndarray,
+        goal: np.ndarray,
+        ir_kind: np.ndarray,
+        ir_dist: np.ndarray,
+        peers: tuple[np.ndarray, np.ndarray],
+    ) -> None:
+        self.tick, self.episode = tick, episode
+        self.robots, self.status = robots, status
+        self.pose, self.speed, self.goal = pose, speed, goal
+        self.ir_kind, self.ir_dist = ir_kind, ir_dist
+        self._ids: list[int] = robots.tolist()
+        self._peer_start, self._peer_ids = peers[0].tolist(), peers[1].tolist()
+
+    def __getitem__(self, robot: int) -> Obs:
+        k = bisect_left(self._ids, robot)
+        if k == len(self._ids) or self._ids[k] != robot:
+            raise KeyError(robot)
+        x, y, heading = self.pose[k].tolist()
+        goal_x, goal_y = self.goal[k].tolist()
+        return Obs(
+            tick=self.tick,
+            episode=self.episode,
+            status=int(self.status[k]),
+            x=x,
+            y=y,
+            heading=heading,
+            speed=float(self.speed[k]),
+            goal_x=goal_x,
+            goal_y=goal_y,
+            ir_kind=tuple(self.ir_kind[k].tolist()),
+            ir_dist=tuple(self.ir_dist[k].tolist()),
+            ir_peers=tuple(self._peer_ids[self._peer_start[k] : self._peer_start[k + 1]]),
+        )
+
+    def __contains__(self, robot: object) -> bool:
+        if not isinstance(robot, int):
+            return False
+        k = bisect_left(self._ids, robot)
+        return k < len(self._ids) and self._ids[k] == robot
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self._ids)
+
+    def __len__(self) -> int:
+        return len(self._ids)
+
+    def __repr__(self) -> str:
+        return f"Observations({dict(self)!r})"
+
+
 @dataclass
 class StepResult:
     """What one reset() or step() produced."""
 
-    obs: dict[int, Obs]
+    obs: Observations
     """Robot id -> observation at the new tick (every robot that was running before it)."""
     events: list[tuple[int, int, int]]
     """(kind, robot, other): EVENT_COLLISION with a robot id, OTHER_OBSTACLE or OTHER_WALL;
@@ -80,15 +175,9 @@ class _Robot:
     joined: bool = False
     body: pymunk.Body | None = None
     """Its body while it is in the arena (sensed and collidable), else None."""
-    pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
     start: tuple[float, float] = (0.0, 0.0)
-    goal: tuple[float, float] = (0.0, 0.0)
     took_part: bool = False
     outcome: Status | None = None
-    ticks: int = 0
-    path_length: float = 0.0
-    leaving: bool = False
-    """It finished at this tick; it is parked or removed when the next step begins."""
 
 
 class _Mover:
@@ -125,6 +214,10 @@ class World:
     reaches `episode.max_ticks` ticks. The episode ends when no robot runs any more or at the
     truncation. A robot whose process vanished (FAILED) or never joined (ABSENT) stands still as
     an obstacle. Deterministic for a given RNG: robots are always visited in id order.
+
+    Per-robot state that every tick touches (status, pose, goal, tick and path counters) lives
+    in numpy arrays indexed by robot id, and bodies are read and written through pymunk's
+    batch API: a tick driven by `Commands` has no Python loop over robots.
     """
 
     def __init__(self, scenario: Scenario, rng: np.random.Generator) -> None:
@@ -134,6 +227,15 @@ class World:
         self.episode = -1
         self.records: list[EpisodeRecord] = []
         self._robots = [_Robot(spec) for spec in scenario.robots]
+        n = len(self._robots)
+        self._status = np.full(n, int(Status.ABSENT), dtype=np.int8)
+        self._pose = np.zeros((n, 3))
+        self._goal = np.zeros((n, 2))
+        self._ticks = np.zeros(n, dtype=np.int64)
+        self._path = np.zeros(n)
+        self._in_arena = np.zeros(n, dtype=bool)
+        self._leaving: list[int] = []
+        """Robots that finished at this tick; parked or removed when the next step begins."""
         self._movers = [_Mover(m) for m in scenario.moving_obstacles]
         self._discs = np.array(
             [(*o.center, o.radius) for o in scenario.obstacles if isinstance(o, CircleObstacle)],
@@ -153,6 +255,10 @@ class World:
         self._space = pymunk.Space()
         self._mover_bodies: list[pymunk.Body] = []
         self._robot_of_shape: dict[pymunk.Shape, int] = {}
+        self._robot_of_body: dict[int, int] = {}
+        """pymunk body id -> robot id, for the batch records."""
+        self._body_index: tuple[np.ndarray, np.ndarray] | None = None
+        """Sorted body ids and their robot ids; None when bodies were added or removed."""
         self._hits: dict[int, int] = {}
         self._episode_start = 0
         self._over = True
@@ -167,16 +273,18 @@ class World:
         """Its process vanished: it freezes where it is, as an obstacle, until a join and reset."""
         r = self._robot(robot)
         r.joined = False
-        if r.leaving:
+        if robot in self._leaving:
+            self._leaving.remove(robot)
             self._retire(robot)
-        if r.status is Status.RUNNING:
+        if self._status[robot] == Status.RUNNING:
             r.outcome = Status.FAILED
-        r.status = Status.FAILED
+        self._status[robot] = Status.FAILED
         if r.body is not None:
             _freeze(r.body)
 
     def status(self, robot: int) -> Status:
-        return self._robot(robot).status
+        self._robot(robot)
+        return Status(int(self._status[robot]))
 
     def _robot(self, robot: int) -> _Robot:
         if not 0 <= robot < len(self._robots):
@@ -204,52 +312,52 @@ class World:
         # draws of the others.
         scale = np.array([ep.start_jitter] * 4 + [math.radians(ep.heading_jitter_deg)])
         jitter = self.rng.uniform(-1.0, 1.0, size=(len(self._robots), 5)) * scale
-        frozen = [r.status is Status.FAILED and r.body is not None for r in self._robots]
+        frozen = (self._status == Status.FAILED) & self._in_arena
         self._build_space()
+        self._leaving = []
         for i, (r, (sx, sy, gx, gy, dh)) in enumerate(zip(self._robots, jitter, strict=True)):
             start = (
                 float(np.clip(r.spec.start[0] + sx, radius, w - radius)),
                 float(np.clip(r.spec.start[1] + sy, radius, h - radius)),
             )
-            r.goal = (
+            goal = (
                 float(np.clip(r.spec.goal[0] + gx, 0.0, w)),
                 float(np.clip(r.spec.goal[1] + gy, 0.0, h)),
             )
+            self._goal[i] = goal
             if r.spec.heading_deg is None:
-                heading = math.atan2(r.goal[1] - start[1], r.goal[0] - start[0])
+                heading = math.atan2(goal[1] - start[1], goal[0] - start[0])
             else:
                 heading = math.radians(r.spec.heading_deg)
-            r.leaving = False
             r.took_part = r.joined
             if r.joined:
-                r.status, r.outcome = Status.RUNNING, None
-                r.start, r.ticks, r.path_length = start, 0, 0.0
+                self._status[i], r.outcome = Status.RUNNING, None
+                r.start, self._ticks[i], self._path[i] = start, 0, 0.0
                 self._place(i, (*start, float(wrap_angle(heading + dh))), dynamic=True)
             elif frozen[i]:
-                self._place(i, r.pose, dynamic=False)
-            elif r.status is not Status.FAILED:
-                r.status = Status.ABSENT
+                self._place(i, tuple(self._pose[i].tolist()), dynamic=False)
+            elif self._status[i] != Status.FAILED:
+                self._status[i] = Status.ABSENT
                 self._place(i, (*start, float(wrap_angle(heading + dh))), dynamic=False)
-        running = [i for i, r in enumerate(self._robots) if r.status is Status.RUNNING]
-        return StepResult(self._observe(running), [], False)
+        running = np.flatnonzero(self._status == Status.RUNNING)
+        return StepResult(self._observe(running, np.zeros(len(running))), [], False)
 
-    def step(self, commands: Mapping[int, Cmd]) -> StepResult:
+    def step(self, commands: Mapping[int, Cmd] | Commands) -> StepResult:
         """Advance one tick: apply the running robots' commands, move, detect contacts and goals."""
         if self._over:
             raise RuntimeError("no episode in progress: call reset() first")
         self.tick += 1
         dt = self.scenario.clock.tick_s
-        for i, r in enumerate(self._robots):
-            if r.leaving:
-                self._retire(i)
-        running = [i for i, r in enumerate(self._robots) if r.status is Status.RUNNING]
-        before = {i: np.array(self._robots[i].pose[:2]) for i in running}
-        for i in running:
-            self._drive(self._robots[i].body, commands.get(i), dt)
+        for i in sorted(self._leaving):
+            self._retire(i)
+        self._leaving = []
+        running = np.flatnonzero(self._status == Status.RUNNING)
+        before = self._pose[running, :2]
         t_next = (self.tick - self._episode_start) * dt
         targets = [m.at(t_next) for m in self._movers]
         for body, target in zip(self._mover_bodies, targets, strict=True):
             body.velocity = tuple((target - np.array(body.position)) / dt)
+        self._drive(running, commands, dt)
 
         self._hits = {}
         for _ in range(SUBSTEPS):
@@ -257,45 +365,50 @@ class World:
         for body, target in zip(self._mover_bodies, targets, strict=True):
             body.position = tuple(target)
 
+        records, row = self._read_bodies()
+        mine = records[row[running]]
+        self._pose[running] = np.column_stack([mine[:, 1:3], wrap_angle(mine[:, 0])])
+        self._ticks[running] += 1
+        moved = self._pose[running, :2] - before
+        self._path[running] += np.sqrt(moved[:, 0] * moved[:, 0] + moved[:, 1] * moved[:, 1])
+        to_goal = self._pose[running, :2] - self._goal[running]
+        near = np.hypot(to_goal[:, 0], to_goal[:, 1]) <= self.scenario.episode.goal_tolerance
         events: list[tuple[int, int, int]] = []
-        tolerance = self.scenario.episode.goal_tolerance
-        for i in running:
-            r = self._robots[i]
-            r.pose = _pose(r.body)
-            r.ticks += 1
-            r.path_length += float(np.linalg.norm(np.array(r.pose[:2]) - before[i]))
+        for i in sorted({*self._hits, *running[near].tolist()}):
             if i in self._hits:
-                r.status = Status.COLLISION
+                self._status[i] = Status.COLLISION
                 events.append((EVENT_COLLISION, i, self._hits[i]))
-            elif math.dist(r.pose[:2], r.goal) <= tolerance:
-                r.status = Status.REACHED
+            else:
+                self._status[i] = Status.REACHED
                 events.append((EVENT_REACHED, i, OTHER_REACHED))
-            if r.status is not Status.RUNNING:
-                r.outcome, r.leaving = r.status, True
+            self._robots[i].outcome = Status(int(self._status[i]))
+            self._leaving.append(i)
 
-        still = [i for i in running if self._robots[i].status is Status.RUNNING]
+        still = running[self._status[running] == Status.RUNNING]
         truncated = self.tick - self._episode_start >= self.scenario.episode.max_ticks
-        self._over = not still or truncated
+        self._over = not len(still) or truncated
         if self._over:
-            for i in still:
-                self._robots[i].status = self._robots[i].outcome = Status.TIMEOUT
-        result = StepResult(self._observe(running), events, self._over)
+            self._status[still] = Status.TIMEOUT
+            for i in still.tolist():
+                self._robots[i].outcome = Status.TIMEOUT
+        speed = np.hypot(mine[:, 3], mine[:, 4])
+        result = StepResult(self._observe(running, speed), events, self._over)
         if self._over:
             self._record()
         return result
 
     def state(self, events: list[tuple[int, int, int]]) -> State:
         """The protocol State of the current tick: robots in the arena, movers, the given events."""
-        ids = [i for i, r in enumerate(self._robots) if r.body is not None]
-        poses = [self._robots[i].pose for i in ids]
+        ids = np.flatnonzero(self._in_arena)
+        x, y, heading = self._pose[ids].T.tolist() if len(ids) else ([], [], [])
         return State(
             tick=self.tick,
             episode=self.episode,
-            ids=tuple(ids),
-            x=tuple(p[0] for p in poses),
-            y=tuple(p[1] for p in poses),
-            heading=tuple(p[2] for p in poses),
-            status=tuple(int(self._robots[i].status) for i in ids),
+            ids=tuple(ids.tolist()),
+            x=tuple(x),
+            y=tuple(y),
+            heading=tuple(heading),
+            status=tuple(self._status[ids].tolist()),
             movers=tuple(float(v) for b in self._mover_bodies for v in b.position),
             events=tuple((int(k), int(a), int(b)) for k, a, b in events),
         )
@@ -308,9 +421,9 @@ class World:
                         episode=self.episode,
                         robot=i,
                         outcome=_OUTCOME[r.outcome],
-                        ticks=r.ticks,
-                        path_length=r.path_length,
-                        straight_distance=math.dist(r.start, r.goal),
+                        ticks=int(self._ticks[i]),
+                        path_length=float(self._path[i]),
+                        straight_distance=math.dist(r.start, tuple(self._goal[i].tolist())),
                     )
                 )
 
@@ -338,6 +451,9 @@ class World:
             space.on_collision(_ROBOT, other, begin=self._on_contact)
         self._space = space
         self._robot_of_shape = {}
+        self._robot_of_body = {b.id: -1 for b in self._mover_bodies}
+        self._body_index = None
+        self._in_arena[:] = False
         for r in self._robots:
             r.body = None
 
@@ -353,27 +469,71 @@ class World:
         shape = _typed(pymunk.Circle(body, self.scenario.robot.radius), _ROBOT)
         self._space.add(body, shape)
         self._robot_of_shape[shape] = robot
-        r.body, r.pose = body, pose
+        self._robot_of_body[body.id] = robot
+        self._body_index = None
+        r.body = body
+        self._pose[robot] = pose
+        self._in_arena[robot] = True
 
     def _retire(self, robot: int) -> None:
         """A robot that finished leaves the arena ('remove') or stays as an obstacle ('park')."""
         r = self._robots[robot]
-        r.leaving = False
         if self.scenario.episode.on_finish == "remove":
             self._space.remove(r.body, *r.body.shapes)
+            del self._robot_of_body[r.body.id]
+            self._body_index = None
+            self._in_arena[robot] = False
             r.body = None
         else:
             _freeze(r.body)
 
-    def _drive(self, body: pymunk.Body, cmd: Cmd | None, dt: float) -> None:
+    def _read_bodies(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every body's (angle, x, y, vx, vy) record, and the record of each robot in the arena.
+
+        Records come in pymunk's own order (which adding, removing and freezing bodies
+        changes), so they are matched to robots by body id each time.
+        """
+        buffer = batch.Buffer()
+        batch.get_space_bodies(self._space, _READ, buffer)
+        ids = np.frombuffer(buffer.int_buf(), dtype=np.uintp)
+        records = np.frombuffer(buffer.float_buf()).reshape(len(ids), -1)[:, _READ_COLUMNS]
+        if self._body_index is None:
+            known = np.fromiter(self._robot_of_body, dtype=np.uintp, count=len(self._robot_of_body))
+            order = np.argsort(known)
+            robots = np.fromiter(self._robot_of_body.values(), dtype=np.intp, count=len(known))
+            self._body_index = known[order], robots[order]
+        known, robots = self._body_index
+        at = np.minimum(np.searchsorted(known, ids), max(len(known) - 1, 0))
+        robot = np.where(known[at] == ids, robots[at], -1) if len(known) else np.full(len(ids), -1)
+        row = np.full(len(self._robots), -1, dtype=np.intp)
+        row[robot[robot >= 0]] = np.flatnonzero(robot >= 0)
+        return records, row
+
+    def _drive(
+        self, running: np.ndarray, commands: Mapping[int, Cmd] | Commands, dt: float
+    ) -> None:
         """Unicycle: turn by the clamped rate over the tick, then move along the new heading."""
-        speed = turn = 0.0
-        if cmd is not None and cmd.action != NO_ACTION:
-            speed = min(max(cmd.speed, 0.0), self.scenario.robot.max_speed)
-            turn = min(max(cmd.turn_rate, -self._max_turn), self._max_turn)
-        heading = float(wrap_angle(body.angle + turn * dt))
-        body.angle = heading
-        body.velocity = (speed * math.cos(heading), speed * math.sin(heading))
+        speed, turn = np.zeros(len(self._robots)), np.zeros(len(self._robots))
+        if isinstance(commands, Commands):
+            speed[commands.robots], turn[commands.robots] = commands.speed, commands.turn_rate
+        else:
+            for i in running.tolist():
+                cmd = commands.get(i)
+                if cmd is not None and cmd.action != NO_ACTION:
+                    speed[i], turn[i] = cmd.speed, cmd.turn_rate
+        speed = np.clip(speed[running], 0.0, self.scenario.robot.max_speed)
+        turn = np.clip(turn[running], -self._max_turn, self._max_turn)
+        records, row = self._read_bodies()
+        write = records[:, [0, 3, 4]]
+        heading = wrap_angle(records[row[running], 0] + turn * dt)
+        write[row[running]] = np.column_stack(
+            [heading, speed * np.cos(heading), speed * np.sin(heading)]
+        )
+        buffer = batch.Buffer()
+        packed = np.empty((len(write), len(_WRITE_COLUMNS)))
+        packed[:, _WRITE_COLUMNS] = write
+        buffer.set_float_buf(packed.ravel())
+        batch.set_space_bodies(self._space, _WRITE, buffer)
 
     def _on_contact(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data: object) -> None:
         """pymunk begin callback: a running robot that touches anything collides (first hit)."""
@@ -387,33 +547,35 @@ class World:
             self._hit(robot, _OTHER_OF_TYPE[b.collision_type])
 
     def _hit(self, robot: int, other: int) -> None:
-        if self._robots[robot].status is Status.RUNNING and robot not in self._hits:
+        if self._status[robot] == Status.RUNNING and robot not in self._hits:
             self._hits[robot] = other
 
     # --- sensing -----------------------------------------------------------------------------
 
-    def _observe(self, ids: list[int]) -> dict[int, Obs]:
-        """Observations of robots `ids` at the current tick, with exact IR readings."""
-        if not ids:
-            return {}
+    def _observe(self, ids: np.ndarray, speed: np.ndarray) -> Observations:
+        """Observations of robots `ids` (ascending) at the current tick, with exact IR readings."""
         rc = self.scenario.robot
-        in_arena = [i for i, r in enumerate(self._robots) if r.body is not None]
-        index = {robot: k for k, robot in enumerate(ids)}
-        robot_discs = [(*self._robots[i].pose[:2], rc.radius) for i in in_arena]
+        in_arena = np.flatnonzero(self._in_arena)
+        row = np.full(len(self._robots), -1)
+        row[ids] = np.arange(len(ids))
         mover_discs = [
             (*b.position, m.radius) for b, m in zip(self._mover_bodies, self._movers, strict=True)
         ]
         circles = np.concatenate(
             [
-                np.array(d, dtype=float).reshape(-1, 3)
-                for d in (robot_discs, self._discs, mover_discs)
+                np.column_stack([self._pose[in_arena, :2], np.full(len(in_arena), rc.radius)]),
+                self._discs,
+                np.array(mover_discs, dtype=float).reshape(-1, 3),
             ]
         )
         kind = np.full(len(circles), IR_OBSTACLE, dtype=np.int8)
         kind[: len(in_arena)] = IR_ROBOT
         owner = np.full(len(circles), -1)
-        owner[: len(in_arena)] = [index.get(i, -1) for i in in_arena]
-        poses = np.array([self._robots[i].pose for i in ids], dtype=float)
+        owner[: len(in_arena)] = row[in_arena]
+        poses = self._pose[ids]
+        # One grid search serves both the IR sectors and the IR links.
+        cutoff = max(rc.radius + rc.ir_range + circles[:, 2].max(initial=0.0), rc.link_range)
+        candidates = grid_pairs(poses[:, :2], circles[:, :2], cutoff)
         kinds, dists = sense(
             poses,
             rc.radius,
@@ -424,27 +586,43 @@ class World:
             kind,
             owner,
             self._segments,
+            candidates,
         )
-        gaps = np.hypot(*(poses[:, None, :2] - poses[None, :, :2]).transpose(2, 0, 1))
-        linked = (gaps <= rc.link_range) & ~np.eye(len(ids), dtype=bool)
-        obs = {}
-        for k, i in enumerate(ids):
-            r = self._robots[i]
-            obs[i] = Obs(
-                tick=self.tick,
-                episode=self.episode,
-                status=int(r.status),
-                x=r.pose[0],
-                y=r.pose[1],
-                heading=r.pose[2],
-                speed=float(np.hypot(*r.body.velocity)) if r.body is not None else 0.0,
-                goal_x=r.goal[0],
-                goal_y=r.goal[1],
-                ir_kind=tuple(kinds[k].tolist()),
-                ir_dist=tuple(dists[k].tolist()),
-                ir_peers=tuple(ids[j] for j in np.flatnonzero(linked[k]).tolist()),
-            )
-        return obs
+        return Observations(
+            self.tick,
+            self.episode,
+            ids,
+            self._status[ids],
+            poses,
+            speed,
+            self._goal[ids],
+            kinds,
+            dists,
+            _links(poses, circles, owner, candidates, ids, rc.link_range),
+        )
+
+
+def _links(
+    poses: np.ndarray,
+    circles: np.ndarray,
+    owner: np.ndarray,
+    candidates: tuple[np.ndarray, np.ndarray],
+    ids: np.ndarray,
+    link_range: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each observed robot's IR peers (other observed robots within link range), in id order.
+
+    Returned as (row starts plus the end, peer ids). Peers are the candidate discs owned by an
+    observed robot, so the sensing grid search finds them too.
+    """
+    a, disc = candidates
+    b = owner[disc]
+    gap = np.hypot(poses[a, 0] - circles[disc, 0], poses[a, 1] - circles[disc, 1])
+    keep = (b >= 0) & (b != a) & (gap <= link_range)
+    a, b = a[keep], b[keep]
+    start = np.zeros(len(ids) + 1, dtype=np.intp)
+    np.cumsum(np.bincount(a, minlength=len(ids)), out=start[1:])
+    return start, ids[b[np.lexsort((b, a))]]
 
 
 def _typed(shape: pymunk.Shape, collision_type: int) -> pymunk.Shape:
@@ -457,10 +635,6 @@ def _typed(shape: pymunk.Shape, collision_type: int) -> pymunk.Shape:
 def _freeze(body: pymunk.Body) -> None:
     body.body_type = pymunk.Body.KINEMATIC
     body.velocity = (0.0, 0.0)
-
-
-def _pose(body: pymunk.Body) -> tuple[float, float, float]:
-    return (float(body.position.x), float(body.position.y), float(wrap_angle(body.angle)))
 
 
 def _box_corners(box: BoxObstacle) -> np.ndarray:

@@ -5,9 +5,11 @@ spans heading + angle ± half_width. It reads the nearest object whose shape mee
 its kind, and the distance from the robot's edge to the nearest point of the intersection.
 Geometry is exact (no ray sampling), so the readings do not depend on how many rays one casts.
 
-Work is done on the (robot, object) pairs that can possibly touch (a cheap distance test on
-the full grid first), then on (pair, sector) arrays: no Python loop over robots or rays. Half
-widths up to 90 degrees keep every sector convex, which the nearest-point rules below rely on.
+Work is done on the (robot, object) pairs that can possibly touch, then on (pair, sector)
+arrays: no Python loop over robots or rays. Discs are paired through a uniform grid
+(`grid_pairs`), so a tick costs O(robots x neighbours) rather than O(robots x discs); segments
+(walls, box edges) are few and are tested against every robot. Half widths up to 90 degrees keep
+every sector convex, which the nearest-point rules below rely on.
 """
 
 from __future__ import annotations
@@ -19,6 +21,11 @@ from swarm.protocol import IR_OBSTACLE as OBSTACLE
 from swarm.protocol import IR_ROBOT as ROBOT
 
 _EPS = 1e-12
+_SPREAD_MARGIN = 1e-6
+"""Radians added to a disc's angular radius before sectors outside it are skipped: far more than
+rounding, so a skipped (disc, sector) is one whose exact reading would be empty."""
+_CELLS_PER_ITEM = 4
+"""At most about this many grid cells per indexed item: sparse scenes get wider cells."""
 
 
 def wrap_angle(a: np.ndarray | float) -> np.ndarray:
@@ -36,12 +43,15 @@ def sense(
     circle_kind: np.ndarray,
     circle_owner: np.ndarray,
     segments: np.ndarray,
+    candidates: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """IR readings of every robot in `poses`: kinds (n, S) int8 and distances (n, S) float64.
 
     `circles` are discs (x, y, r) of kind OBSTACLE or ROBOT; `circle_owner[j]` is the index in
     `poses` of the robot that is disc j (never sensed by itself), or -1. `segments` (x1, y1,
-    x2, y2) are obstacles. A free sector reads (FREE, ir_range).
+    x2, y2) are obstacles. A free sector reads (FREE, ir_range). `candidates` are (robot,
+    circle) pairs that include every pair within radius + ir_range + the circle's radius, for
+    a caller that already has them from `grid_pairs`; by default they are found here.
     """
     poses = np.asarray(poses, dtype=float).reshape(-1, 3)
     angles = np.asarray(sensor_angles, dtype=float).reshape(-1)
@@ -52,36 +62,28 @@ def sense(
     n, n_sectors = len(poses), len(angles)
     reach = radius + ir_range
 
-    # Sector centre directions (n, S) and the unit vectors of their two boundary radii.
-    centre = poses[:, 2:3] + angles[None, :]
-    edges = np.stack([centre - half_width, centre + half_width], axis=-1)  # (n, S, 2)
-    edge_dirs = np.stack([np.cos(edges), np.sin(edges)], axis=-1)  # (n, S, 2 edges, 2 xy)
-
-    nearest = {OBSTACLE: np.full(n * n_sectors, np.inf), ROBOT: np.full(n * n_sectors, np.inf)}
-
-    def record(robot: np.ndarray, kinds: np.ndarray, dist: np.ndarray) -> None:
-        """Fold (pair, sector) nearest distances into the per-kind minimum of each sector."""
-        flat = robot[:, None] * n_sectors + np.arange(n_sectors)[None, :]
-        for kind, best in nearest.items():
-            mine = kinds == kind
-            np.minimum.at(best, flat[mine].ravel(), dist[mine].ravel())
+    centre = poses[:, 2:3] + angles[None, :]  # sector centre directions (n, S)
+    # Per sector the nearest obstacle (first half) and the nearest robot (second half).
+    nearest = np.full(2 * n * n_sectors, np.inf)
 
     if len(circles):
-        robot, obj = _circle_pairs(poses, circles, circle_owner, reach)
+        if candidates is None:
+            candidates = grid_pairs(poses[:, :2], circles[:, :2], reach + circles[:, 2].max())
+        robot, obj = _circle_pairs(poses, circles, circle_owner, reach, candidates)
     if len(circles) and len(robot):  # most ticks of a sparse swarm have no pair at all
-        dist = _disc_nearest(
-            poses[robot, :2], circles[obj], centre[robot], edge_dirs[robot], half_width, reach
+        pair, sector, dist = _disc_nearest(
+            poses[robot, :2], circles[obj], centre[robot], half_width, reach
         )
-        record(robot, circle_kind[obj], dist)
+        is_robot = circle_kind[obj[pair]] == ROBOT
+        np.minimum.at(nearest, is_robot * (n * n_sectors) + robot[pair] * n_sectors + sector, dist)
     if len(segments):
         robot, obj = _segment_pairs(poses, segments, reach)
     if len(segments) and len(robot):
-        dist = _segment_nearest(
-            poses[robot, :2], segments[obj], centre[robot], edge_dirs[robot], half_width, reach
-        )
-        record(robot, np.full(len(robot), OBSTACLE), dist)
+        dist = _segment_nearest(poses[robot, :2], segments[obj], centre[robot], half_width, reach)
+        sectors = robot[:, None] * n_sectors + np.arange(n_sectors)
+        np.minimum.at(nearest, sectors.ravel(), dist.ravel())
 
-    obstacle, other_robot = nearest[OBSTACLE], nearest[ROBOT]
+    obstacle, other_robot = nearest.reshape(2, -1)
     best = np.minimum(obstacle, other_robot)
     kinds = np.where(obstacle <= other_robot, OBSTACLE, ROBOT)
     kinds = np.where(np.isfinite(best), kinds, FREE).astype(np.int8)
@@ -89,24 +91,84 @@ def sense(
     return kinds.reshape(n, n_sectors), dists.reshape(n, n_sectors)
 
 
+def grid_pairs(
+    points: np.ndarray, centres: np.ndarray, cutoff: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (i, j) of `points` and `centres` that lie in the same or adjacent grid cells.
+
+    Cells are at least `cutoff` wide, so every pair closer than `cutoff` is among them (callers
+    apply their exact test to these candidates). Centres are counted into a dense cell table and
+    each point reads its 3 x 3 block: O(n + m + pairs) instead of the O(n m) full grid.
+    """
+    empty = np.zeros(0, dtype=np.intp)
+    if not len(points) or not len(centres):
+        return empty, empty
+    both = np.concatenate([points, centres])
+    lo = both.min(axis=0)
+    span = both.max(axis=0) - lo
+    items = len(both)
+    # Widened a hair so that rounding never puts two points `cutoff` apart two cells apart.
+    cell = max(
+        cutoff * (1 + 1e-9),
+        float(np.sqrt(span[0] * span[1] / (_CELLS_PER_ITEM * items))),
+        float(span.sum() / items),
+        _EPS,
+    )
+    shape = (span // cell).astype(np.intp) + 3  # an empty border ring around the occupied cells
+
+    def cell_of(p: np.ndarray) -> np.ndarray:
+        c = ((p - lo) // cell).astype(np.intp) + 1
+        return c[:, 0] * shape[1] + c[:, 1]
+
+    key = cell_of(centres)
+    order = np.argsort(key, kind="stable")
+    start = np.zeros(shape[0] * shape[1] + 1, dtype=np.intp)
+    np.cumsum(np.bincount(key, minlength=shape[0] * shape[1]), out=start[1:])
+    block = (np.arange(-1, 2)[:, None] * shape[1] + np.arange(-1, 2)[None, :]).ravel()
+    query = (cell_of(points)[:, None] + block[None, :]).ravel()
+    first, count = start[query], start[query + 1] - start[query]
+    total = int(count.sum())
+    i = np.repeat(np.repeat(np.arange(len(points)), len(block)), count)
+    within = np.arange(total) - np.repeat(np.cumsum(count) - count, count)
+    return i, order[np.repeat(first, count) + within]
+
+
 def _circle_pairs(
-    poses: np.ndarray, circles: np.ndarray, owner: np.ndarray, reach: float
+    poses: np.ndarray,
+    circles: np.ndarray,
+    owner: np.ndarray,
+    reach: float,
+    candidates: tuple[np.ndarray, np.ndarray],
 ) -> tuple[np.ndarray, np.ndarray]:
     """(robot, disc) index pairs close enough to touch some sector, excluding a robot's own disc."""
-    gap = np.hypot(circles[None, :, 0] - poses[:, None, 0], circles[None, :, 1] - poses[:, None, 1])
-    near = gap <= reach + circles[None, :, 2]
-    near &= owner[None, :] != np.arange(len(poses))[:, None]
-    return np.nonzero(near)
+    robot, disc = candidates
+    gap = np.hypot(circles[disc, 0] - poses[robot, 0], circles[disc, 1] - poses[robot, 1])
+    near = (gap <= reach + circles[disc, 2]) & (owner[disc] != robot)
+    return robot[near], disc[near]
 
 
 def _segment_pairs(
     poses: np.ndarray, segments: np.ndarray, reach: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(robot, segment) index pairs whose segment passes within the sensing reach."""
-    a, e = segments[None, :, :2], segments[None, :, 2:] - segments[None, :, :2]
-    closest = _closest_on_segment(poses[:, None, :2], a, e)
-    gap = np.linalg.norm(closest - poses[:, None, :2], axis=-1)
-    return np.nonzero(gap <= reach)
+    """(robot, segment) index pairs whose segment passes within the sensing reach.
+
+    A robot that far from a segment's bounding box (plus a rounding margin) cannot be that near
+    the segment, so the exact test runs only on the robots near each box.
+    """
+    c = poses[:, :2]
+    lo = np.minimum(segments[:, :2], segments[:, 2:]) - reach * (1 + 1e-9)
+    hi = np.maximum(segments[:, :2], segments[:, 2:]) + reach * (1 + 1e-9)
+    robot, seg = np.nonzero(
+        (c[:, None, 0] >= lo[:, 0])
+        & (c[:, None, 0] <= hi[:, 0])
+        & (c[:, None, 1] >= lo[:, 1])
+        & (c[:, None, 1] <= hi[:, 1])
+    )
+    a, e = segments[seg, :2], segments[seg, 2:] - segments[seg, :2]
+    closest = _closest_on_segment(c[robot], a, e)
+    gap = np.linalg.norm(closest - c[robot], axis=-1)
+    near = gap <= reach
+    return robot[near], seg[near]
 
 
 def _closest_on_segment(c: np.ndarray, a: np.ndarray, e: np.ndarray) -> np.ndarray:
@@ -126,45 +188,49 @@ def _inside(
     return (d <= reach) & ((off <= half_width) | (d <= _EPS))
 
 
-def _disc_nearest(
-    c: np.ndarray,
-    discs: np.ndarray,
-    centre: np.ndarray,
-    edge_dirs: np.ndarray,
-    half_width: float,
-    reach: float,
-) -> np.ndarray:
-    """Distance (P, S) from each robot centre to the nearest point of disc ∩ sector, or inf.
+def _edge_dirs(centre: np.ndarray, half_width: float) -> np.ndarray:
+    """Unit vectors (..., 2 edges, 2 xy) of the two boundary radii of sectors of directions centre."""
+    edges = np.stack([centre - half_width, centre + half_width], axis=-1)
+    return np.stack([np.cos(edges), np.sin(edges)], axis=-1)
 
-    If the disc centre's bearing is inside the sector's span, the disc's own nearest point
-    (d - r along that bearing) is in the sector whenever the two meet. Otherwise the nearest
-    point of the intersection is where a boundary radius enters the disc.
+
+def _disc_nearest(
+    c: np.ndarray, discs: np.ndarray, centre: np.ndarray, half_width: float, reach: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(pair, sector, distance) from robot centres c (P, 2) to the nearest point of disc ∩ sector.
+
+    Only the sectors within the disc's angular radius can meet it (every sector when the centre
+    is inside the disc): the others, usually four of five, are skipped. If the disc centre's
+    bearing is inside the sector's span, the disc's own nearest point (d - r along that bearing)
+    is in the sector whenever the two meet. Otherwise the nearest point of the intersection is
+    where a boundary radius enters the disc. A distance is inf where they do not meet.
     """
     v = discs[:, :2] - c  # (P, 2)
     r = discs[:, 2]
     d = np.hypot(v[:, 0], v[:, 1])
     bearing = np.arctan2(v[:, 1], v[:, 0])
-    in_span = np.abs(wrap_angle(bearing[:, None] - centre)) <= half_width  # (P, S)
-    along = np.maximum(d - r, 0.0)[:, None]
+    off = np.abs(wrap_angle(bearing[:, None] - centre))  # (P, S)
+    spread = np.where(d > r, np.arcsin(np.minimum(r / np.maximum(d, _EPS), 1.0)), np.pi)
+    pair, sector = np.nonzero(off <= half_width + spread[:, None] + _SPREAD_MARGIN)
+    v, r, d, off = v[pair], r[pair], d[pair], off[pair, sector]
+    in_span = off <= half_width
+    along = np.maximum(d - r, 0.0)
     facing = np.where(in_span & (along <= reach), along, np.inf)
 
     # Boundary radius t u, t in [0, reach], enters the disc at t = u.v - sqrt((u.v)^2 - d^2 + r^2).
-    proj = np.einsum("psex,px->pse", edge_dirs, v)
-    disc2 = proj**2 - (d**2 - r**2)[:, None, None]
+    edge_dirs = _edge_dirs(centre[pair, sector], half_width)  # (Q, 2 edges, 2 xy)
+    proj = edge_dirs[..., 0] * v[:, None, 0] + edge_dirs[..., 1] * v[:, None, 1]
+    disc2 = proj**2 - (d**2 - r**2)[:, None]
     root = np.sqrt(np.maximum(disc2, 0.0))
     enter, leave = proj - root, proj + root
     hits = (disc2 >= 0) & (leave >= 0) & (enter <= reach)
-    entry = np.where(hits, np.maximum(enter, 0.0), np.inf).min(axis=-1)
-    return np.where(in_span, facing, entry)
+    entry = np.where(hits, np.maximum(enter, 0.0), np.inf)
+    entry = np.minimum(entry[:, 0], entry[:, 1])  # faster than min over an axis of two
+    return pair, sector, np.where(in_span, facing, entry)
 
 
 def _segment_nearest(
-    c: np.ndarray,
-    segments: np.ndarray,
-    centre: np.ndarray,
-    edge_dirs: np.ndarray,
-    half_width: float,
-    reach: float,
+    c: np.ndarray, segments: np.ndarray, centre: np.ndarray, half_width: float, reach: float
 ) -> np.ndarray:
     """Distance (P, S) from each robot centre to the nearest point of segment ∩ sector, or inf.
 
@@ -183,7 +249,7 @@ def _segment_nearest(
         best = np.where(_inside(p, c, centre, half_width, reach), np.minimum(best, dist), best)
 
     # Crossing of radius c + s R u (s in [0, 1]) with a + t e (t in [0, 1]).
-    ru = reach * edge_dirs  # (P, S, 2, 2)
+    ru = reach * _edge_dirs(centre, half_width)  # (P, S, 2, 2)
     offset = (a - c)[:, None, None, :]
     ex = e[:, None, None, :]
     denom = ru[..., 0] * ex[..., 1] - ru[..., 1] * ex[..., 0]
@@ -191,5 +257,6 @@ def _segment_nearest(
     s = (offset[..., 0] * ex[..., 1] - offset[..., 1] * ex[..., 0]) / safe
     t = (offset[..., 0] * ru[..., 1] - offset[..., 1] * ru[..., 0]) / safe
     crosses = (np.abs(denom) > _EPS) & (s >= 0) & (s <= 1) & (t >= 0) & (t <= 1)
-    crossing = np.where(crosses, s * reach, np.inf).min(axis=-1)
+    crossing = np.where(crosses, s * reach, np.inf)
+    crossing = np.minimum(crossing[..., 0], crossing[..., 1])
     return np.minimum(best, crossing)
