@@ -57,7 +57,11 @@ def test_quick_benchmark_reports_both_rates_and_cleans_up() -> None:
 
 def test_world_tick_benchmark_reports_a_time_per_tick() -> None:
     proc = subprocess.run(
-        [sys.executable, "benchmarks/world_tick.py", "--robots", "2", "8", "--ticks", "30"],
+        [
+            sys.executable,
+            "benchmarks/world_tick.py",
+            *("--robots", "2", "100", "--ticks", "20", "--repeat", "1"),
+        ],
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -65,5 +69,9 @@ def test_world_tick_benchmark_reports_a_time_per_tick() -> None:
     )
     assert proc.returncode == 0, proc.stderr
     results = json.loads(proc.stdout)["results"]
-    assert [r["robots"] for r in results] == [3, 2, 8]
-    assert all(r["ms_per_tick"] > 0 for r in results)
+    assert [r["robots"] for r in results] == [3, 2, 100]
+    assert results[2]["arena_m"][0] > 6.0  # above 64 robots the arena grows
+    for r in results:
+        assert r["ms_per_tick"] > 0 and r["bare_space_step_cpu_ms"] > 0
+        assert sum(r["parts_cpu_ms"].values()) == pytest.approx(r["cpu_ms_per_tick"], abs=0.01)
+        assert r["target_ms"] is None and r["meets_target"] is None

@@ -43,15 +43,15 @@ def sense(
     circle_kind: np.ndarray,
     circle_owner: np.ndarray,
     segments: np.ndarray,
-    candidates: tuple[np.ndarray, np.ndarray] | None = None,
+    near: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """IR readings of every robot in `poses`: kinds (n, S) int8 and distances (n, S) float64.
 
     `circles` are discs (x, y, r) of kind OBSTACLE or ROBOT; `circle_owner[j]` is the index in
     `poses` of the robot that is disc j (never sensed by itself), or -1. `segments` (x1, y1,
-    x2, y2) are obstacles. A free sector reads (FREE, ir_range). `candidates` are (robot,
-    circle) pairs that include every pair within radius + ir_range + the circle's radius, for
-    a caller that already has them from `grid_pairs`; by default they are found here.
+    x2, y2) are obstacles. A free sector reads (FREE, ir_range). `near` is what `near_pairs`
+    returns for poses and circles with a cutoff of at least radius + ir_range + the largest
+    circle radius, for a caller that needs those pairs too; by default it is found here.
     """
     poses = np.asarray(poses, dtype=float).reshape(-1, 3)
     angles = np.asarray(sensor_angles, dtype=float).reshape(-1)
@@ -67,9 +67,11 @@ def sense(
     nearest = np.full(2 * n * n_sectors, np.inf)
 
     if len(circles):
-        if candidates is None:
-            candidates = grid_pairs(poses[:, :2], circles[:, :2], reach + circles[:, 2].max())
-        robot, obj = _circle_pairs(poses, circles, circle_owner, reach, candidates)
+        if near is None:
+            near = near_pairs(poses[:, :2], circles[:, :2], reach + circles[:, 2].max())
+        robot, obj, gap = near
+        touch = (gap <= reach + circles[obj, 2]) & (circle_owner[obj] != robot)
+        robot, obj = robot[touch], obj[touch]
     if len(circles) and len(robot):  # most ticks of a sparse swarm have no pair at all
         pair, sector, dist = _disc_nearest(
             poses[robot, :2], circles[obj], centre[robot], half_width, reach
@@ -114,10 +116,10 @@ def grid_pairs(
         float(span.sum() / items),
         _EPS,
     )
-    shape = (span // cell).astype(np.intp) + 3  # an empty border ring around the occupied cells
+    shape = (span / cell).astype(np.intp) + 3  # an empty border ring around the occupied cells
 
     def cell_of(p: np.ndarray) -> np.ndarray:
-        c = ((p - lo) // cell).astype(np.intp) + 1
+        c = ((p - lo) / cell).astype(np.intp) + 1  # truncation is floor: p - lo >= 0
         return c[:, 0] * shape[1] + c[:, 1]
 
     key = cell_of(centres)
@@ -133,18 +135,18 @@ def grid_pairs(
     return i, order[np.repeat(first, count) + within]
 
 
-def _circle_pairs(
-    poses: np.ndarray,
-    circles: np.ndarray,
-    owner: np.ndarray,
-    reach: float,
-    candidates: tuple[np.ndarray, np.ndarray],
-) -> tuple[np.ndarray, np.ndarray]:
-    """(robot, disc) index pairs close enough to touch some sector, excluding a robot's own disc."""
-    robot, disc = candidates
-    gap = np.hypot(circles[disc, 0] - poses[robot, 0], circles[disc, 1] - poses[robot, 1])
-    near = (gap <= reach + circles[disc, 2]) & (owner[disc] != robot)
-    return robot[near], disc[near]
+def near_pairs(
+    points: np.ndarray, centres: np.ndarray, cutoff: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(i, j, distance) of every pair of `points` and `centres` at most `cutoff` apart.
+
+    Pairs come grouped by point, in ascending order; distances are hypot(centre - point).
+    """
+    i, j = grid_pairs(points, centres, cutoff)
+    px, py, cx, cy = points[:, 0], points[:, 1], centres[:, 0], centres[:, 1]
+    gap = np.hypot(cx[j] - px[i], cy[j] - py[i])
+    near = gap <= cutoff
+    return i[near], j[near], gap[near]
 
 
 def _segment_pairs(
@@ -188,10 +190,10 @@ def _inside(
     return (d <= reach) & ((off <= half_width) | (d <= _EPS))
 
 
-def _edge_dirs(centre: np.ndarray, half_width: float) -> np.ndarray:
-    """Unit vectors (..., 2 edges, 2 xy) of the two boundary radii of sectors of directions centre."""
-    edges = np.stack([centre - half_width, centre + half_width], axis=-1)
-    return np.stack([np.cos(edges), np.sin(edges)], axis=-1)
+def _edge_dirs(centre: np.ndarray, half_width: float) -> tuple[np.ndarray, np.ndarray]:
+    """x and y (..., 2 edges) of the unit boundary radii of the sectors of directions `centre`."""
+    edges = centre[..., None] + np.array([-half_width, half_width])
+    return np.cos(edges), np.sin(edges)
 
 
 def _disc_nearest(
@@ -218,8 +220,8 @@ def _disc_nearest(
     facing = np.where(in_span & (along <= reach), along, np.inf)
 
     # Boundary radius t u, t in [0, reach], enters the disc at t = u.v - sqrt((u.v)^2 - d^2 + r^2).
-    edge_dirs = _edge_dirs(centre[pair, sector], half_width)  # (Q, 2 edges, 2 xy)
-    proj = edge_dirs[..., 0] * v[:, None, 0] + edge_dirs[..., 1] * v[:, None, 1]
+    ux, uy = _edge_dirs(centre[pair, sector], half_width)  # (Q, 2 edges)
+    proj = ux * v[:, None, 0] + uy * v[:, None, 1]
     disc2 = proj**2 - (d**2 - r**2)[:, None]
     root = np.sqrt(np.maximum(disc2, 0.0))
     enter, leave = proj - root, proj + root
@@ -249,13 +251,14 @@ def _segment_nearest(
         best = np.where(_inside(p, c, centre, half_width, reach), np.minimum(best, dist), best)
 
     # Crossing of radius c + s R u (s in [0, 1]) with a + t e (t in [0, 1]).
-    ru = reach * _edge_dirs(centre, half_width)  # (P, S, 2, 2)
+    ux, uy = _edge_dirs(centre, half_width)  # (P, S, 2 edges)
+    rx, ry = reach * ux, reach * uy
     offset = (a - c)[:, None, None, :]
     ex = e[:, None, None, :]
-    denom = ru[..., 0] * ex[..., 1] - ru[..., 1] * ex[..., 0]
+    denom = rx * ex[..., 1] - ry * ex[..., 0]
     safe = np.where(np.abs(denom) > _EPS, denom, 1.0)
     s = (offset[..., 0] * ex[..., 1] - offset[..., 1] * ex[..., 0]) / safe
-    t = (offset[..., 0] * ru[..., 1] - offset[..., 1] * ru[..., 0]) / safe
+    t = (offset[..., 0] * ry - offset[..., 1] * rx) / safe
     crosses = (np.abs(denom) > _EPS) & (s >= 0) & (s <= 1) & (t >= 0) & (t <= 1)
     crossing = np.where(crosses, s * reach, np.inf)
     crossing = np.minimum(crossing[..., 0], crossing[..., 1])
