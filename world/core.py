@@ -10,6 +10,7 @@ import math
 from bisect import bisect_left
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pymunk
@@ -115,27 +116,27 @@ class Observations(Mapping[int, Obs]):
         self.pose, self.speed, self.goal = pose, speed, goal
         self.ir_kind, self.ir_dist = ir_kind, ir_dist
         self._ids: list[int] = robots.tolist()
-        self._peer_start, self._peer_ids = peers[0].tolist(), peers[1].tolist()
+        self._peers = peers
+        self._lists: tuple[list[Any], ...] | None = None
 
     def __getitem__(self, robot: int) -> Obs:
         k = bisect_left(self._ids, robot)
         if k == len(self._ids) or self._ids[k] != robot:
             raise KeyError(robot)
-        x, y, heading = self.pose[k].tolist()
-        goal_x, goal_y = self.goal[k].tolist()
+        if self._lists is None:  # once: converting row by row costs more than the Obs itself
+            columns = (self.status, self.pose, self.speed, self.goal, self.ir_kind, self.ir_dist)
+            self._lists = tuple(a.tolist() for a in (*columns, *self._peers))
+        status, pose, speed, goal, ir_kind, ir_dist, peer_start, peer_ids = self._lists
         return Obs(
-            tick=self.tick,
-            episode=self.episode,
-            status=int(self.status[k]),
-            x=x,
-            y=y,
-            heading=heading,
-            speed=float(self.speed[k]),
-            goal_x=goal_x,
-            goal_y=goal_y,
-            ir_kind=tuple(self.ir_kind[k].tolist()),
-            ir_dist=tuple(self.ir_dist[k].tolist()),
-            ir_peers=tuple(self._peer_ids[self._peer_start[k] : self._peer_start[k + 1]]),
+            self.tick,
+            self.episode,
+            status[k],
+            *pose[k],
+            speed[k],
+            *goal[k],
+            tuple(ir_kind[k]),
+            tuple(ir_dist[k]),
+            tuple(peer_ids[peer_start[k] : peer_start[k + 1]]),
         )
 
     def __contains__(self, robot: object) -> bool:

@@ -105,10 +105,10 @@ def grid_pairs(
     empty = np.zeros(0, dtype=np.intp)
     if not len(points) or not len(centres):
         return empty, empty
-    both = np.concatenate([points, centres])
-    lo = both.min(axis=0)
-    span = both.max(axis=0) - lo
-    items = len(both)
+    both = np.concatenate([points, centres]).T  # (2, n + m): numpy reduces rows far faster
+    lo = both.min(axis=1)
+    span = both.max(axis=1) - lo
+    items = both.shape[1]
     # Widened a hair so that rounding never puts two points `cutoff` apart two cells apart.
     cell = max(
         cutoff * (1 + 1e-9),
@@ -129,10 +129,10 @@ def grid_pairs(
     block = (np.arange(-1, 2)[:, None] * shape[1] + np.arange(-1, 2)[None, :]).ravel()
     query = (cell_of(points)[:, None] + block[None, :]).ravel()
     first, count = start[query], start[query + 1] - start[query]
-    total = int(count.sum())
-    i = np.repeat(np.repeat(np.arange(len(points)), len(block)), count)
-    within = np.arange(total) - np.repeat(np.cumsum(count) - count, count)
-    return i, order[np.repeat(first, count) + within]
+    i = np.repeat(np.arange(len(points)), count.reshape(len(points), -1).sum(axis=1))
+    # The k-th pair of a run of `count` pairs from `first` is order[first + k].
+    skip = np.repeat(first - (np.cumsum(count) - count), count)
+    return i, order[np.arange(len(skip)) + skip]
 
 
 def near_pairs(
@@ -143,8 +143,11 @@ def near_pairs(
     Pairs come grouped by point, in ascending order; distances are hypot(centre - point).
     """
     i, j = grid_pairs(points, centres, cutoff)
-    px, py, cx, cy = points[:, 0], points[:, 1], centres[:, 0], centres[:, 1]
-    gap = np.hypot(cx[j] - px[i], cy[j] - py[i])
+    dx, dy = centres[j, 0] - points[i, 0], centres[j, 1] - points[i, 1]
+    # Squares (with room for their rounding) drop most candidates before the slower hypot.
+    maybe = dx * dx + dy * dy <= cutoff * cutoff * (1 + 1e-9)
+    i, j = i[maybe], j[maybe]
+    gap = np.hypot(dx[maybe], dy[maybe])
     near = gap <= cutoff
     return i[near], j[near], gap[near]
 
@@ -211,11 +214,12 @@ def _disc_nearest(
     r = discs[:, 2]
     d = np.hypot(v[:, 0], v[:, 1])
     bearing = np.arctan2(v[:, 1], v[:, 0])
-    off = np.abs(wrap_angle(bearing[:, None] - centre))  # (P, S)
+    turn = bearing[:, None] - centre  # (P, S)
+    rough = np.abs(turn - 2 * np.pi * np.rint(turn / (2 * np.pi)))  # |wrap|, to rounding
     spread = np.where(d > r, np.arcsin(np.minimum(r / np.maximum(d, _EPS), 1.0)), np.pi)
-    pair, sector = np.nonzero(off <= half_width + spread[:, None] + _SPREAD_MARGIN)
-    v, r, d, off = v[pair], r[pair], d[pair], off[pair, sector]
-    in_span = off <= half_width
+    pair, sector = np.nonzero(rough <= half_width + spread[:, None] + _SPREAD_MARGIN)
+    v, r, d = v[pair], r[pair], d[pair]
+    in_span = np.abs(wrap_angle(turn[pair, sector])) <= half_width
     along = np.maximum(d - r, 0.0)
     facing = np.where(in_span & (along <= reach), along, np.inf)
 
