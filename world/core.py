@@ -258,8 +258,9 @@ class World:
         self._robot_of_shape: dict[pymunk.Shape, int] = {}
         self._robot_of_body: dict[int, int] = {}
         """pymunk body id -> robot id, for the batch records."""
-        self._body_index: tuple[np.ndarray, np.ndarray] | None = None
-        """Sorted body ids and their robot ids; None when bodies were added or removed."""
+        self._body_rows: tuple[np.ndarray, np.ndarray] | None = None
+        """The body ids of the last batch read, in pymunk's order, and each robot's record; None
+        once bodies were added or removed (a new body may reuse a freed one's id)."""
         self._hits: dict[int, int] = {}
         self._episode_start = 0
         self._over = True
@@ -453,7 +454,7 @@ class World:
         self._space = space
         self._robot_of_shape = {}
         self._robot_of_body = {b.id: -1 for b in self._mover_bodies}
-        self._body_index = None
+        self._body_rows = None
         self._in_arena[:] = False
         for r in self._robots:
             r.body = None
@@ -471,7 +472,7 @@ class World:
         self._space.add(body, shape)
         self._robot_of_shape[shape] = robot
         self._robot_of_body[body.id] = robot
-        self._body_index = None
+        self._body_rows = None
         r.body = body
         self._pose[robot] = pose
         self._in_arena[robot] = True
@@ -482,7 +483,7 @@ class World:
         if self.scenario.episode.on_finish == "remove":
             self._space.remove(r.body, *r.body.shapes)
             del self._robot_of_body[r.body.id]
-            self._body_index = None
+            self._body_rows = None
             self._in_arena[robot] = False
             r.body = None
         else:
@@ -492,23 +493,24 @@ class World:
         """Every body's (angle, x, y, vx, vy) record, and the record of each robot in the arena.
 
         Records come in pymunk's own order (which adding, removing and freezing bodies
-        changes), so they are matched to robots by body id each time.
+        changes), so they are matched to robots by body id whenever the ids differ from the
+        last read's.
         """
         buffer = batch.Buffer()
         batch.get_space_bodies(self._space, _READ, buffer)
         ids = np.frombuffer(buffer.int_buf(), dtype=np.uintp)
         records = np.frombuffer(buffer.float_buf()).reshape(len(ids), -1)[:, _READ_COLUMNS]
-        if self._body_index is None:
+        if self._body_rows is None or not np.array_equal(self._body_rows[0], ids):
             known = np.fromiter(self._robot_of_body, dtype=np.uintp, count=len(self._robot_of_body))
-            order = np.argsort(known)
             robots = np.fromiter(self._robot_of_body.values(), dtype=np.intp, count=len(known))
-            self._body_index = known[order], robots[order]
-        known, robots = self._body_index
-        at = np.minimum(np.searchsorted(known, ids), max(len(known) - 1, 0))
-        robot = np.where(known[at] == ids, robots[at], -1) if len(known) else np.full(len(ids), -1)
-        row = np.full(len(self._robots), -1, dtype=np.intp)
-        row[robot[robot >= 0]] = np.flatnonzero(robot >= 0)
-        return records, row
+            order = np.argsort(known)
+            known, robots = np.append(known[order], 0), np.append(robots[order], -1)
+            at = np.searchsorted(known[:-1], ids)  # ids not known (the static body): robot -1
+            robot = np.where(known[at] == ids, robots[at], -1)
+            row = np.full(len(self._robots), -1, dtype=np.intp)
+            row[robot[robot >= 0]] = np.flatnonzero(robot >= 0)
+            self._body_rows = ids.copy(), row
+        return records, self._body_rows[1]
 
     def _drive(
         self, running: np.ndarray, commands: Mapping[int, Cmd] | Commands, dt: float

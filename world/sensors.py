@@ -26,6 +26,8 @@ _SPREAD_MARGIN = 1e-6
 rounding, so a skipped (disc, sector) is one whose exact reading would be empty."""
 _CELLS_PER_ITEM = 4
 """At most about this many grid cells per indexed item: sparse scenes get wider cells."""
+_SMALL_GRID = 4096
+"""Below this many (point, centre) pairs every pair is a candidate: cheaper than a grid."""
 
 
 def wrap_angle(a: np.ndarray | float) -> np.ndarray:
@@ -102,9 +104,8 @@ def grid_pairs(
     apply their exact test to these candidates). Centres are counted into a dense cell table and
     each point reads its 3 x 3 block: O(n + m + pairs) instead of the O(n m) full grid.
     """
-    empty = np.zeros(0, dtype=np.intp)
-    if not len(points) or not len(centres):
-        return empty, empty
+    if len(points) * len(centres) <= _SMALL_GRID:
+        return _all_pairs(len(points), len(centres))
     both = np.concatenate([points, centres]).T  # (2, n + m): numpy reduces rows far faster
     lo = both.min(axis=1)
     span = both.max(axis=1) - lo
@@ -158,22 +159,30 @@ def _segment_pairs(
     """(robot, segment) index pairs whose segment passes within the sensing reach.
 
     A robot that far from a segment's bounding box (plus a rounding margin) cannot be that near
-    the segment, so the exact test runs only on the robots near each box.
+    the segment, so in a large swarm the exact test runs only on the robots near each box.
     """
     c = poses[:, :2]
-    lo = np.minimum(segments[:, :2], segments[:, 2:]) - reach * (1 + 1e-9)
-    hi = np.maximum(segments[:, :2], segments[:, 2:]) + reach * (1 + 1e-9)
-    robot, seg = np.nonzero(
-        (c[:, None, 0] >= lo[:, 0])
-        & (c[:, None, 0] <= hi[:, 0])
-        & (c[:, None, 1] >= lo[:, 1])
-        & (c[:, None, 1] <= hi[:, 1])
-    )
+    if len(c) * len(segments) <= _SMALL_GRID:
+        robot, seg = _all_pairs(len(c), len(segments))
+    else:
+        lo = np.minimum(segments[:, :2], segments[:, 2:]) - reach * (1 + 1e-9)
+        hi = np.maximum(segments[:, :2], segments[:, 2:]) + reach * (1 + 1e-9)
+        robot, seg = np.nonzero(
+            (c[:, None, 0] >= lo[:, 0])
+            & (c[:, None, 0] <= hi[:, 0])
+            & (c[:, None, 1] >= lo[:, 1])
+            & (c[:, None, 1] <= hi[:, 1])
+        )
     a, e = segments[seg, :2], segments[seg, 2:] - segments[seg, :2]
     closest = _closest_on_segment(c[robot], a, e)
     gap = np.linalg.norm(closest - c[robot], axis=-1)
     near = gap <= reach
     return robot[near], seg[near]
+
+
+def _all_pairs(n: int, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every (i, j), i < n, j < m, grouped by i: what small scenes test instead of an index."""
+    return np.divmod(np.arange(n * m), m)
 
 
 def _closest_on_segment(c: np.ndarray, a: np.ndarray, e: np.ndarray) -> np.ndarray:
