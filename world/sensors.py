@@ -26,7 +26,7 @@ _SPREAD_MARGIN = 1e-6
 rounding, so a skipped (disc, sector) is one whose exact reading would be empty."""
 _CELLS_PER_ITEM = 4
 """At most about this many grid cells per indexed item: sparse scenes get wider cells."""
-_SMALL_GRID = 4096
+_SMALL_GRID = 256
 """Below this many (point, centre) pairs every pair is a candidate: cheaper than a grid."""
 
 
@@ -175,7 +175,7 @@ def _segment_pairs(
         )
     a, e = segments[seg, :2], segments[seg, 2:] - segments[seg, :2]
     closest = _closest_on_segment(c[robot], a, e)
-    gap = np.linalg.norm(closest - c[robot], axis=-1)
+    gap = np.sqrt(_dot(closest - c[robot], closest - c[robot]))
     near = gap <= reach
     return robot[near], seg[near]
 
@@ -185,10 +185,14 @@ def _all_pairs(n: int, m: int) -> tuple[np.ndarray, np.ndarray]:
     return np.divmod(np.arange(n * m), m)
 
 
+def _dot(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """u . v over the last axis (of two): the sum np.sum(u * v, -1) makes, far faster."""
+    return u[..., 0] * v[..., 0] + u[..., 1] * v[..., 1]
+
+
 def _closest_on_segment(c: np.ndarray, a: np.ndarray, e: np.ndarray) -> np.ndarray:
     """The point of segment a + t e, t in [0, 1], nearest to c (broadcasting over leading axes)."""
-    length2 = np.sum(e * e, axis=-1)
-    t = np.sum((c - a) * e, axis=-1) / np.maximum(length2, _EPS)
+    t = _dot(c - a, e) / np.maximum(_dot(e, e), _EPS)
     return a + np.clip(t, 0.0, 1.0)[..., None] * e
 
 
@@ -260,7 +264,7 @@ def _segment_nearest(
     candidates = [np.broadcast_to(p[:, None, :], (len(c), n_sectors, 2)) for p in (a, b, closest)]
     best = np.full(centre.shape, np.inf)
     for p in candidates:
-        dist = np.linalg.norm(p - c[:, None, :], axis=-1)
+        dist = np.sqrt(_dot(p - c[:, None, :], p - c[:, None, :]))
         best = np.where(_inside(p, c, centre, half_width, reach), np.minimum(best, dist), best)
 
     # Crossing of radius c + s R u (s in [0, 1]) with a + t e (t in [0, 1]).
