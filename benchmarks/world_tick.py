@@ -8,10 +8,11 @@ their goals are the lattice points shuffled (the scenario's rejection sampler is
 N). Wall and CPU time per tick are measured; the CPU time is split into pymunk's `space.step`
 (less the collision callbacks), the collision callbacks, sensing (`sense` and the pair search
 it shares with the IR links) and the rest. The floor is a bare pymunk space set up as the
-world's, with the same bodies and velocities, stepped the same way. Each N runs `--repeat`
-times; the run with the median wall time is reported. Prints JSON:
+world's, with the same bodies and velocities, stepped the same way (its discs are sensors).
+Each N runs `--repeat` times; the run with the median wall time is reported. Prints JSON:
 
-    python benchmarks/world_tick.py --robots 4 64 1000 10000 --ticks 200 --repeat 3
+    python benchmarks/world_tick.py --robots 4 64 1000 --ticks 200 --repeat 3
+    python benchmarks/world_tick.py --robots 10000 --ticks 100 --repeat 3
 """
 
 from __future__ import annotations
@@ -145,8 +146,11 @@ def run(scenario: Scenario, ticks: int) -> dict[str, Any]:
 
 
 def bare_space_step(scenario: Scenario, obs: Observations, ticks: int) -> float:
-    """CPU ms per tick of pymunk alone: the world's space, walls, discs and velocities, no
-    collision callbacks."""
+    """CPU ms per tick of pymunk alone: the world's space, walls, discs and velocities.
+
+    No collision callbacks, and the discs are sensors (contacts found, never resolved): in the
+    world a robot that touches anything leaves, so robots never pile up as they would here.
+    """
     space = core.new_space(scenario)
     w, h = scenario.arena.width, scenario.arena.height
     corners = [(0, 0), (w, 0), (w, h), (0, h)]
@@ -157,7 +161,9 @@ def bare_space_step(scenario: Scenario, obs: Observations, ticks: int) -> float:
         body = pymunk.Body(1.0, float("inf"))
         body.position = (x, y)
         body.velocity = (speed * math.cos(heading), speed * math.sin(heading))
-        space.add(body, pymunk.Circle(body, scenario.robot.radius))
+        disc = pymunk.Circle(body, scenario.robot.radius)
+        disc.sensor = True
+        space.add(body, disc)
     dt = scenario.clock.tick_s / SUBSTEPS
     start = time.process_time()
     for _ in range(ticks * SUBSTEPS):
