@@ -402,7 +402,7 @@ class World:
     def state(self, events: list[tuple[int, int, int]]) -> State:
         """The protocol State of the current tick: robots in the arena, movers, the given events."""
         ids = np.flatnonzero(self._in_arena)
-        x, y, heading = self._pose[ids].T.tolist() if len(ids) else ([], [], [])
+        x, y, heading = self._pose[ids].T.tolist()
         return State(
             tick=self.tick,
             episode=self.episode,

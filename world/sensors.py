@@ -8,8 +8,8 @@ Geometry is exact (no ray sampling), so the readings do not depend on how many r
 Work is done on the (robot, object) pairs that can possibly touch, then on (pair, sector)
 arrays: no Python loop over robots or rays. Discs are paired through a uniform grid
 (`grid_pairs`), so a tick costs O(robots x neighbours) rather than O(robots x discs); segments
-(walls, box edges) are few and are tested against every robot. Half widths up to 90 degrees keep
-every sector convex, which the nearest-point rules below rely on.
+(walls, box edges) are few, each tested against the robots near its bounding box. Half widths up
+to 90 degrees keep every sector convex, which the nearest-point rules below rely on.
 """
 
 from __future__ import annotations
@@ -102,7 +102,8 @@ def grid_pairs(
 
     Cells are at least `cutoff` wide, so every pair closer than `cutoff` is among them (callers
     apply their exact test to these candidates). Centres are counted into a dense cell table and
-    each point reads its 3 x 3 block: O(n + m + pairs) instead of the O(n m) full grid.
+    each point reads its 3 x 3 block: O(n + m + pairs) instead of the O(n m) full grid. A few
+    points and centres are simply all paired.
     """
     if len(points) * len(centres) <= _SMALL_GRID:
         return _all_pairs(len(points), len(centres))
