@@ -107,10 +107,11 @@ def grid_pairs(
     """
     if len(points) * len(centres) <= _SMALL_GRID:
         return _all_pairs(len(points), len(centres))
-    both = np.concatenate([points, centres]).T  # (2, n + m): numpy reduces rows far faster
-    lo = both.min(axis=1)
-    span = both.max(axis=1) - lo
-    items = both.shape[1]
+    both = np.concatenate([points, centres])
+    x, y = both[:, 0], both[:, 1]  # one column at a time: numpy reduces (N, 2) on axis 0 slowly
+    lo = np.array([x.min(), y.min()])
+    span = np.array([x.max(), y.max()]) - lo
+    items = len(both)
     # Widened a hair so that rounding never puts two points `cutoff` apart two cells apart.
     cell = max(
         cutoff * (1 + 1e-9),
@@ -130,7 +131,8 @@ def grid_pairs(
     np.cumsum(np.bincount(key, minlength=shape[0] * shape[1]), out=start[1:])
     block = (np.arange(-1, 2)[:, None] * shape[1] + np.arange(-1, 2)[None, :]).ravel()
     query = (cell_of(points)[:, None] + block[None, :]).ravel()
-    first, count = start[query], start[query + 1] - start[query]
+    first = start[query]
+    count = start[1:][query] - first
     i = np.repeat(np.arange(len(points)), count.reshape(len(points), -1).sum(axis=1))
     # The k-th pair of a run of `count` pairs from `first` is order[first + k].
     skip = np.repeat(first - (np.cumsum(count) - count), count)
@@ -145,7 +147,8 @@ def near_pairs(
     Pairs come grouped by point, in ascending order; distances are hypot(centre - point).
     """
     i, j = grid_pairs(points, centres, cutoff)
-    dx, dy = centres[j, 0] - points[i, 0], centres[j, 1] - points[i, 1]
+    (px, py), (cx, cy) = np.ascontiguousarray(points.T), np.ascontiguousarray(centres.T)
+    dx, dy = cx[j] - px[i], cy[j] - py[i]  # gathers from 1-d arrays are the fast kind
     # Squares (with room for their rounding) drop most candidates before the slower hypot.
     maybe = dx * dx + dy * dy <= cutoff * cutoff * (1 + 1e-9)
     i, j = i[maybe], j[maybe]
