@@ -622,7 +622,9 @@ def _links(
     a, b = a[peer], b[peer]
     start = np.zeros(len(ids) + 1, dtype=np.intp)
     np.cumsum(np.bincount(a, minlength=len(ids)), out=start[1:])
-    return start, ids[np.sort(a * len(ids) + b) % len(ids)]  # by observer, then by peer id
+    # By observer, then by peer id; the pairs come grouped by observer, which suits timsort.
+    by_peer = np.sort(a * len(ids) + b, kind="stable")
+    return start, ids[by_peer % len(ids)]
 
 
 def new_space(scenario: Scenario) -> pymunk.Space:
