@@ -164,13 +164,23 @@ class QService:
             return None
         tracker.add(upd.seq)
         tid = self.table_of(upd.robot)
-        table, changed = self.tables[tid], self._changed[tid]
-        for i, t in enumerate(upd.transitions):
-            if self.merge == "td_delta":
-                table[t[0], t[1]] += upd.deltas[i]
-            else:
-                q_update(table, t, self.alpha, self.gamma)
-            changed.add((t[0], t[1]))
+        table = self.tables[tid]
+        # The rows the batch reads, as lists: five times faster per transition than numpy
+        # scalars, the same float64 arithmetic; written back once.
+        n = len(upd.transitions)
+        if 8 * n >= len(table):  # a big batch: the whole table at once is cheaper
+            rows = table.tolist()
+        else:
+            rows = {s: table[s].tolist() for t in upd.transitions for s in (t[0], t[3])}
+        if self.merge == "td_delta":
+            for t, d in zip(upd.transitions, upd.deltas, strict=True):
+                rows[t[0]][t[1]] += d
+        else:
+            for t in upd.transitions:
+                q_update(rows, t, self.alpha, self.gamma)
+        for s in {t[0] for t in upd.transitions}:
+            table[s] = rows[s]
+        self._changed[tid].update((t[0], t[1]) for t in upd.transitions)
         c.updates_applied += n
         if self.merge == "average":  # staleness in averagings the robot had not seen
             c.staleness[max(0, self.versions[SHARED_TABLE] - upd.version)] += n

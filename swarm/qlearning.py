@@ -2,25 +2,32 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import numpy as np
 
 from swarm.protocol import Transition
 
 N_ACTIONS = 4
+Table = np.ndarray | Mapping[int, list[float]] | list[list[float]]
+"""Q-values by state then action."""
 
 
-def td_delta(table: np.ndarray, t: Transition, alpha: float, gamma: float) -> float:
+def td_delta(table: Table, t: Transition, alpha: float, gamma: float) -> float:
     """alpha * (r + gamma * max Q(s',.) - Q(s,a)); a terminal transition does not bootstrap."""
     s, a, r, s2, terminal = t
-    target = r if terminal else r + gamma * float(table[s2].max())
-    return alpha * (target - float(table[s, a]))
+    target = r if terminal else r + gamma * float(max(table[s2]))
+    return alpha * (target - float(table[s][a]))
 
 
-def q_update(table: np.ndarray, t: Transition, alpha: float, gamma: float) -> float:
-    """Apply one transition in place: Q(s,a) += td_delta. Returns the new Q(s, a)."""
-    s, a = t[0], t[1]
-    value = float(table[s, a]) + td_delta(table, t, alpha, gamma)
-    table[s, a] = value
+def q_update(table: Table, t: Transition, alpha: float, gamma: float) -> float:
+    """Apply one transition in place: Q(s,a) += td_delta. Returns the new Q(s, a).
+
+    `table` is a numpy array or, much faster per transition (the Q service's merge), its rows
+    as lists: the arithmetic is the same float64 either way."""
+    row = table[t[0]]
+    value = float(row[t[1]]) + td_delta(table, t, alpha, gamma)
+    row[t[1]] = value
     return value
 
 

@@ -75,3 +75,29 @@ def test_world_tick_benchmark_reports_a_time_per_tick() -> None:
         assert r["ms_per_tick"] > 0 and r["bare_space_step_cpu_ms"] > 0
         assert sum(r["parts_cpu_ms"].values()) == pytest.approx(r["cpu_ms_per_tick"], abs=0.01)
         assert r["target_ms"] is None and r["meets_target"] is None
+
+
+def test_q_merge_benchmark_merges_every_transition() -> None:
+    proc = subprocess.run(
+        [sys.executable, "benchmarks/q_merge.py", "--batch", "1", "32", "--transitions", "640"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 0, proc.stderr
+    results = json.loads(proc.stdout)["results"]
+    assert [(r["batch"], r["transitions"]) for r in results] == [(1, 640), (32, 640)]
+    for r in results:
+        assert r["merged_per_s"] > 0 and r["bare_update_per_s"] > 0 and r["target"] == 500_000
+    bad = subprocess.run(
+        [sys.executable, "benchmarks/q_merge.py", "--batch", "0"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert (
+        bad.returncode == 2
+        and "--batch, --transitions and --delta-every must be positive" in bad.stderr
+    )
