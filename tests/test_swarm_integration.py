@@ -95,13 +95,10 @@ def test_swarm_up_runs_a_learning_swarm_of_separate_processes(procs, tmp_path):
 
 
 def test_independent_tables_learn_apart(procs, tmp_path):
-    scenario = tmp_path / "independent.toml"
-    scenario.write_text(
-        (SCENARIOS / "crossing3.toml").read_text() + '\n[learning]\nsharing = "independent"\n'
-    )
     result = procs.run(
-        "up", str(scenario), "--ticks", "300", "--swarm", procs.swarm, "--listen", free_endpoint(),
-        "--run-dir", str(tmp_path / "run"), "--quiet",
+        "up", CROSSING, "--ticks", "300", "--set", 'learning.sharing="independent"',
+        "--swarm", procs.swarm, "--listen", free_endpoint(), "--run-dir", str(tmp_path / "run"),
+        "--quiet",
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
     s = read_json(tmp_path / "run" / "summary.json")
@@ -282,8 +279,9 @@ def test_eval_runs_the_frozen_table_greedily_and_sends_no_update(procs, tmp_path
 
 def test_set_overrides_reach_every_process(procs, tmp_path):
     result = procs.run(
-        "up", CROSSING, "--ticks", "100", "--set", "learning.epsilon=1.0", "--swarm", procs.swarm,
-        "--listen", free_endpoint(), "--run-dir", str(tmp_path), "--quiet",
+        "up", CROSSING, "--ticks", "100", "--set", "learning.epsilon=1.0",
+        "--set", "learning.action_ticks=1", "--set", 'learning.free_space="learn"',
+        "--swarm", procs.swarm, "--listen", free_endpoint(), "--run-dir", str(tmp_path), "--quiet",
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
     s = read_json(tmp_path / "summary.json")
