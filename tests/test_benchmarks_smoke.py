@@ -55,17 +55,16 @@ def test_quick_benchmark_reports_both_rates_and_cleans_up() -> None:
     assert left == [], f"benchmark processes left running: {[p.info['cmdline'] for p in left]}"
 
 
+def run_script(*argv: str) -> subprocess.CompletedProcess:
+    """An in-process benchmark script (no swarm of its own), with a deadline."""
+    return subprocess.run(
+        [sys.executable, *argv], cwd=ROOT, capture_output=True, text=True, timeout=60
+    )
+
+
 def test_world_tick_benchmark_reports_a_time_per_tick() -> None:
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "benchmarks/world_tick.py",
-            *("--robots", "2", "100", "--ticks", "20", "--repeat", "1"),
-        ],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=60,
+    proc = run_script(
+        "benchmarks/world_tick.py", *("--robots", "2", "100", "--ticks", "20", "--repeat", "1")
     )
     assert proc.returncode == 0, proc.stderr
     results = json.loads(proc.stdout)["results"]
@@ -78,25 +77,13 @@ def test_world_tick_benchmark_reports_a_time_per_tick() -> None:
 
 
 def test_q_merge_benchmark_merges_every_transition() -> None:
-    proc = subprocess.run(
-        [sys.executable, "benchmarks/q_merge.py", "--batch", "1", "32", "--transitions", "640"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    proc = run_script("benchmarks/q_merge.py", "--batch", "1", "32", "--transitions", "640")
     assert proc.returncode == 0, proc.stderr
     results = json.loads(proc.stdout)["results"]
     assert [(r["batch"], r["transitions"]) for r in results] == [(1, 640), (32, 640)]
     for r in results:
         assert r["merged_per_s"] > 0 and r["bare_update_per_s"] > 0 and r["target"] == 500_000
-    bad = subprocess.run(
-        [sys.executable, "benchmarks/q_merge.py", "--batch", "0"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    bad = run_script("benchmarks/q_merge.py", "--batch", "0")
     assert (
         bad.returncode == 2
         and "--batch, --transitions and --delta-every must be positive" in bad.stderr
