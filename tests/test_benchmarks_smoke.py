@@ -88,3 +88,25 @@ def test_q_merge_benchmark_merges_every_transition() -> None:
         bad.returncode == 2
         and "--batch, --transitions and --delta-every must be positive" in bad.stderr
     )
+
+
+@pytest.mark.integration
+def test_bandwidth_benchmark_hears_every_kind_of_key() -> None:
+    before = {p.pid for p in benchmark_processes()}
+    proc = subprocess.run(
+        [sys.executable, "benchmarks/bandwidth.py", "--robots", "3", "--ticks", "60"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        start_new_session=True,
+    )
+    assert proc.returncode == 0, proc.stderr
+    (result,) = json.loads(proc.stdout)["results"]
+    assert result["robots"] == 3 and result["ticks_heard"] == 60
+    per_tick = {k: v["messages_per_tick"] for k, v in result["keys"].items()}
+    assert per_tick["world/tick"] == per_tick["world/state"] == 1.0
+    for kind in ("robot/obs", "robot/cmd", "q/update"):  # one per running robot and tick
+        assert 0 < per_tick[kind] <= 3
+        assert result["keys"][kind]["bytes_per_robot_per_tick"] > 0
+    assert {p.pid for p in benchmark_processes()} <= before
