@@ -58,6 +58,18 @@ def test_random_scenario_takes_any_n_deterministically():
         (MINIMAL + "[learning]\nepsilon = -0.1\n", "learning.epsilon: expected a probability"),
         (MINIMAL + "[learning]\nencoder = 'magic'\n", "learning.encoder: expected one of"),
         (
+            MINIMAL + "[learning]\nepsilon_final = 2.0\n",
+            "learning.epsilon_final: expected a probability",
+        ),
+        (
+            MINIMAL + "[learning]\nepsilon_decay_episodes = -3\n",
+            "learning.epsilon_decay_episodes: expected a non-negative integer",
+        ),
+        (
+            MINIMAL + "[learning]\nfree_space = 'ignore'\n",
+            "learning.free_space: expected one of 'learn', 'forward'",
+        ),
+        (
             MINIMAL + "[clock]\nmode = 'fast'\n",
             "clock.mode: expected one of 'lockstep', 'realtime'",
         ),
