@@ -48,7 +48,7 @@ SPAWN_PORT = 9876
 """Port of the native viewer that `--viz spawn` starts (rerun's default)."""
 RECORDING = "swarm.rrd"
 """File name of `--viz save` without a file, in the run directory."""
-NICE = 10
+NICE = 19
 """How much lower the viewer's scheduling priority is than the swarm's: it only watches, and a
 lockstep tick is a serial chain of processes that must not wait for a core the viewer holds."""
 
