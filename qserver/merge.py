@@ -167,7 +167,6 @@ class QService:
         table = self.tables[tid]
         # The rows the batch reads, as lists: five times faster per transition than numpy
         # scalars, the same float64 arithmetic; written back once.
-        n = len(upd.transitions)
         if 8 * n >= len(table):  # a big batch: the whole table at once is cheaper
             rows = table.tolist()
         else:

@@ -378,10 +378,15 @@ def _show(value: Any) -> str:
     return text if len(text) <= 40 else text[:37] + "..."
 
 
+def _lowest(hint: Any) -> int:
+    """The smallest value of an integer field: 0, or its `AtLeast` mark."""
+    return next((m.value for m in typing.get_args(hint)[1:] if isinstance(m, AtLeast)), 0)
+
+
 def _checker(hint: Any) -> Any:
     origin, args = typing.get_origin(hint), typing.get_args(hint)
     if hint is int or origin is Annotated:
-        low = next((m.value for m in args[1:] if isinstance(m, AtLeast)), 0)
+        low = _lowest(hint)
 
         def check_int(v: Any, where: str) -> int:
             if type(v) is not int:
@@ -467,7 +472,7 @@ _FEW_ROWS = 6
 def _fast_column(hint: Any) -> Any:
     """Checks a whole column (a list of values of one type) at C speed; returns it converted."""
     if hint is int or typing.get_origin(hint) is Annotated:
-        low = next((m.value for m in typing.get_args(hint)[1:] if isinstance(m, AtLeast)), 0)
+        low = _lowest(hint)
 
         def ints(col: list) -> Any:
             if col and (set(map(type, col)) != {int} or min(col) < low or max(col) > INT_MAX):
@@ -498,7 +503,7 @@ def _fast_column(hint: Any) -> Any:
 def _fast(hint: Any) -> Any:
     """The fast check of one field: the same rules as `_checker`, without the reasons."""
     if hint is int or typing.get_origin(hint) is Annotated:
-        low = next((m.value for m in typing.get_args(hint)[1:] if isinstance(m, AtLeast)), 0)
+        low = _lowest(hint)
 
         def one_int(v: Any) -> int:
             if type(v) is int and low <= v <= INT_MAX:

@@ -54,6 +54,10 @@ class Procs:
         self.swarm = swarm
         self.started: list[subprocess.Popen] = []
 
+    def own(self, run_dir: Path) -> tuple[str, ...]:
+        """The flags that give a `swarm up` this test's swarm name, a free port and `run_dir`."""
+        return ("--swarm", self.swarm, "--listen", free_endpoint(), "--run-dir", str(run_dir))
+
     def start(self, *args: str, log: Path | None = None) -> subprocess.Popen:
         out = log.open("wb") if log else subprocess.DEVNULL
         p = subprocess.Popen(

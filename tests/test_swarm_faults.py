@@ -160,12 +160,7 @@ def test_realtime_swarm_up_balances_its_accounts(procs, tmp_path):
         "realtime",
         "--ticks",
         "100",
-        "--swarm",
-        procs.swarm,
-        "--listen",
-        free_endpoint(),
-        "--run-dir",
-        str(tmp_path),
+        *procs.own(tmp_path),
         "--quiet",
     )
     assert result.returncode == 0, result.stderr

@@ -12,7 +12,7 @@ import pytest
 
 from swarm.config import load_scenario
 from tests import webviewer
-from tests.conftest import SCENARIOS, free_endpoint
+from tests.conftest import SCENARIOS
 from viz.view import robot_colours
 
 pytestmark = [
@@ -51,12 +51,7 @@ def test_served_web_viewer_draws_the_robots(procs, tmp_path):
         "realtime",
         "--ticks",
         "100000",
-        "--swarm",
-        procs.swarm,
-        "--listen",
-        free_endpoint(),
-        "--run-dir",
-        str(tmp_path),
+        *procs.own(tmp_path),
         "--viz",
         f"serve={web}:{grpc}",
         log=tmp_path / "up.out",

@@ -12,7 +12,7 @@ import pytest
 from rerun.chunk import RrdReader
 
 from swarm.protocol import IR_FREE, IR_OBSTACLE, IR_ROBOT
-from tests.conftest import SCENARIOS, free_endpoint, read_json
+from tests.conftest import SCENARIOS, read_json
 from viz.view import LINK_CLEAN, LINK_DELAYED
 
 pytestmark = pytest.mark.integration
@@ -63,12 +63,7 @@ def test_saved_recording_matches_the_run(procs, tmp_path):
         str(SCENARIOS / "dynamic8.toml"),
         "--episodes",
         "3",
-        "--swarm",
-        procs.swarm,
-        "--listen",
-        free_endpoint(),
-        "--run-dir",
-        str(tmp_path),
+        *procs.own(tmp_path),
         "--quiet",
         "--viz",
         f"save={rrd}",
