@@ -79,6 +79,9 @@ class QService:
         """Per robot, the sequence watermark of the last checkpoint, once the service keeps
         checkpoints: acknowledgements then say only what a crash cannot lose."""
         self.merged_tick = LOCKSTEP_NONE
+        self.applied: list[tuple[int, int, float, int, int]] | None = None
+        """When a list (the Q node's): each batch applied since it was last emptied, as a row
+        of `Merged.batches`."""
         self._changed: dict[int, set[tuple[int, int]]] = {t: set() for t in ids}
         self._published = dict(self.versions)
         self._acks_published: dict[int, dict[int, int]] = {t: {} for t in ids}
@@ -182,10 +185,14 @@ class QService:
         self._changed[tid].update((t[0], t[1]) for t in upd.transitions)
         c.updates_applied += n
         if self.merge == "average":  # staleness in averagings the robot had not seen
-            c.staleness[max(0, self.versions[SHARED_TABLE] - upd.version)] += n
+            stale = max(0, self.versions[SHARED_TABLE] - upd.version)
         else:
+            stale = max(0, self.versions[tid] - upd.version)
             self.versions[tid] += 1
-            c.staleness[max(0, self.versions[tid] - 1 - upd.version)] += n
+        c.staleness[stale] += n
+        if self.applied is not None:
+            reward = sum(t[2] for t in upd.transitions)
+            self.applied.append((upd.robot, upd.tick, reward, upd.transitions[-1][1], stale))
         return None
 
     def average(self) -> None:

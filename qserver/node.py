@@ -14,7 +14,7 @@ import zenoh
 from qserver import store
 from qserver.merge import LockstepMerger, QService
 from swarm.config import Scenario
-from swarm.protocol import Keys, QStats, Tick, Update, encode
+from swarm.protocol import Keys, Merged, QStats, Tick, Update, encode
 from swarm.runtime import Node, fetch_scenario, liveliness_put, write_json
 from swarm.transport import ZenohArgs, open_session
 
@@ -33,6 +33,7 @@ class QNode(Node):
         self.keys = keys
         self.checkpoint = checkpoint
         self.service = QService(scenario)
+        self.service.applied = []
         self._writing: threading.Thread | None = None
         self._handlers["saved"] = self._on_saved
         self.merger = (
@@ -44,6 +45,8 @@ class QNode(Node):
             tid: self.publisher(keys.delta(tid), lockstep=True) for tid in self.service.tables
         }
         self.pub_stats = self.publisher(keys.qstats)
+        # Reliable: a recording holds every batch's reward (a full queue must not drop one).
+        self.pub_merged = self.lazy_publisher(keys.merged, reliable=True)
         self.subscribe(keys.update("*"), "update", self._on_update)
         self.serve(f"{keys.root}/q/table/*", self._answer)
         self.watch(keys.alive("robot", "*"), "robot", self._on_robot)
@@ -99,8 +102,12 @@ class QNode(Node):
             )
 
     def publish_deltas(self) -> None:
+        """The deltas, and to observers (if one listens) the batches merged since the last."""
         for delta in self.service.take_deltas():
             self.pub_delta[delta.table].put(encode(delta))
+        if batches := self.service.applied:
+            self.pub_merged.send(lambda: Merged(tuple(batches)))
+            batches.clear()
 
     def publish_stats(self) -> None:
         t = self.service.totals()

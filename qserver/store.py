@@ -43,7 +43,8 @@ def snapshot(service: QService) -> dict[str, np.ndarray]:
 
 
 def write(arrays: dict[str, np.ndarray], path: Path) -> None:
-    """Write to a temporary file, fsync, then rename over `path`: a crash leaves the old or the new."""
+    """Write to a temporary file, fsync, rename over `path`, fsync the directory: a crash leaves
+    the old or the new, and a power cut after the return cannot bring the old one back."""
     path.parent.mkdir(parents=True, exist_ok=True)
     remove_strays(path)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
@@ -52,6 +53,11 @@ def write(arrays: dict[str, np.ndarray], path: Path) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+    fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def remove_strays(path: Path) -> None:
@@ -93,10 +99,17 @@ def load(service: QService, path: Path, resume: bool) -> None:
             ids, values, versions = z["ids"], z["values"], z["versions"]
             robots, marks, above = z["seq_robots"], z["seq_marks"], z["seq_above"]
             counters = json.loads(str(z["counters"])) if "counters" in z.files else {}
+            meta = json.loads(str(z["meta"])) if "meta" in z.files else {}
     except FileNotFoundError:
         raise
     except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as exc:
         raise _damaged(path, exc) from None
+    encoder = service.scenario.learning.encoder
+    if not isinstance(meta, dict) or meta.get("encoder", encoder) != encoder:
+        theirs = meta.get("encoder") if isinstance(meta, dict) else meta
+        raise CheckpointError(
+            f"{path}: a table of encoder {theirs!r}, the scenario's is {encoder!r}; refusing to start"
+        )
     want = sorted(service.tables)
     if sorted(ids.tolist()) != want:
         raise CheckpointError(

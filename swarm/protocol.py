@@ -22,7 +22,7 @@ from typing import Annotated, Any, ClassVar
 
 import msgpack
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 MAX_ARRAY = 1 << 20
 """Largest array a message may hold; larger ones are refused before they are allocated."""
 MAX_BIN = 64 << 20
@@ -52,6 +52,7 @@ class Kind(IntEnum):
     EPISODE = 10
     QSTATS = 11
     FAULT = 12
+    MERGED = 13
 
 
 class Status(IntEnum):
@@ -227,6 +228,18 @@ class State:
     status: tuple[int, ...]
     movers: tuple[float, ...]
     events: tuple[tuple[int, int, EventOther], ...]
+    sensed: tuple[int, ...]
+    """Robots sent an Obs this tick (ids order): what they sense follows, flat, in this order."""
+    goal: tuple[float, ...]
+    """Per sensed robot its target, x then y."""
+    ir_kind: tuple[int, ...]
+    """Per sensed robot its sectors' `Obs.ir_kind`."""
+    ir_dist: tuple[float, ...]
+    """Per sensed robot its sectors' `Obs.ir_dist`."""
+    links: tuple[int, ...]
+    """Pairs (a, b) of a sensed robot a and a robot b within its IR range, flat; each pair once."""
+    late: tuple[int, ...]
+    """Live robots whose command for the step before this tick did not come in time."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -264,6 +277,15 @@ class QStats:
 
 
 @dataclass(frozen=True, slots=True)
+class Merged:
+    """Q service -> observers: the batches it applied since its last Merged, one row each."""
+
+    KIND: ClassVar[Kind] = Kind.MERGED
+    batches: tuple[tuple[int, int, float, ActionOrNone, int], ...]
+    """(robot, tick, reward sum, action of the last transition, staleness in table versions)."""
+
+
+@dataclass(frozen=True, slots=True)
 class Fault:
     """`swarm inject` -> launcher, launcher -> a robot's control key: one fault to inject
     (swarm/faults.py says what each action does; unused fields are 0 or empty)."""
@@ -293,6 +315,7 @@ MESSAGES: dict[Kind, type] = {
         Episode,
         QStats,
         Fault,
+        Merged,
     )
 }
 
@@ -632,6 +655,10 @@ class Keys:
     @property
     def qstats(self) -> str:
         return f"{self.root}/q/stats"
+
+    @property
+    def merged(self) -> str:
+        return f"{self.root}/q/merged"
 
     def control(self, robot: int | str) -> str:
         """A robot's fault-injection queryable (link faults act in its own transport stage)."""

@@ -205,6 +205,7 @@ def damaged_checkpoints(tmp_path: Path) -> dict[str, bytes]:
         "other arrays": npz({"x": np.zeros(3)}),
         "inconsistent arrays": npz({**crossing_checkpoint(), "versions": np.zeros(0, np.int64)}),
         "wrong shape (another encoder)": npz(crossing_checkpoint(encoder="motion_goal")),
+        "another encoder of the same shape": npz(crossing_checkpoint(encoder="bands")),
     }
 
 

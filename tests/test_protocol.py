@@ -20,6 +20,7 @@ from swarm.protocol import (
     Fault,
     Keys,
     Kind,
+    Merged,
     Motion,
     Obs,
     ProtocolError,
@@ -40,11 +41,28 @@ SAMPLES = [
     Delta(-1, 10, 12, 3, ((1, 2, -0.04),), ((2, 7),)),
     Table(-1, 12, 3, 32, 4, b"\x00" * (32 * 4 * 8), ((2, 7),)),
     Tick(3, 1, (0, 1, 2)),
-    State(3, 1, (0, 1), (1.0, 2.0), (1.0, 2.0), (0.0, 1.0), (0, 1), (0.5, 0.5), ((1, 0, 1),)),
+    State(
+        3,
+        1,
+        (0, 1),
+        (1.0, 2.0),
+        (1.0, 2.0),
+        (0.0, 1.0),
+        (0, 1),
+        (0.5, 0.5),
+        ((1, 0, 1),),
+        (0,),
+        (3.0, 3.5),
+        (0, 1, 2, 0, 0),
+        (0.5, 0.1, 0.2, 0.5, 0.5),
+        (0, 1),
+        (1,),
+    ),
     Config({"name": "x", "robots": [{"start": [1, 1], "goal": [2, 2]}]}),
     Episode(4, 100, 90, 2, 1, 0, 0),
     QStats(10, 9, 1, 0, 5),
     Fault("latency", "robot:3", ("cmd", "q"), 200.0, 50.0, 0.0, ""),
+    Merged(((2, 3, -0.1, 1, 0), (0, 3, 2.0, 3, 4))),
 ]
 
 
@@ -141,7 +159,11 @@ def test_keys_namespace_everything_and_parse_robot_ids():
         (Delta(-1, 0, 1, 3, (), ((0, -1),)), "Delta.acks"),
         (Tick(-1, 0, (0,)), "Tick.tick"),
         (Obs(3, -1, 0, 1.0, 2.0, 0.5, 0.25, 3.0, 3.5, (0,) * 5, (0.5,) * 5, ()), "Obs.episode"),
-        (State(3, 1, (0,), (1.0,), (1.0,), (0.0,), (0,), (), ((1, 0, -4),)), "State.events"),
+        (
+            State(3, 1, (0,), (1.0,), (1.0,), (0.0,), (0,), (), ((1, 0, -4),), *((),) * 6),
+            "State.events",
+        ),
+        (Merged(((2, 3, -0.1, 1, -1),)), "Merged.batches"),
     ],
 )
 def test_integers_out_of_their_range_are_refused(msg, reason):

@@ -4,6 +4,7 @@ checked before anything starts."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
 import pytest
 import rerun as rr
@@ -17,19 +18,34 @@ from swarm.protocol import (
     IR_ROBOT,
     Delta,
     Episode,
-    Obs,
+    Merged,
     State,
     Status,
-    Update,
 )
 from tests.conftest import SCENARIOS
 from tests.test_viz_recording import by_tick, read_rrd
 from viz.view import LINK_CLEAN, LINK_CUT, LINK_DELAYED, LINK_LOSSY, SwarmView
 
 
-def obs(tick: int, x: float, peers: tuple[int, ...], status: int = Status.RUNNING) -> Obs:
-    kinds = (IR_FREE, IR_FREE, IR_ROBOT if peers else IR_FREE, IR_FREE, IR_FREE)
-    return Obs(tick, 0, status, x, 1.0, 0.0, 0.5, 3.0, 3.0, kinds, (0.5,) * 5, peers)
+def state(
+    tick: int,
+    xs: tuple[float, ...],
+    links: tuple[int, ...],
+    status: int = Status.RUNNING,
+    events: tuple = (),
+    late: tuple[int, ...] = (),
+) -> State:
+    """Robots 0, 1, ... in a row at y = 1, every one sensing, those linked seeing a robot ahead."""
+    ids = tuple(range(len(xs)))
+    linked = set(links)
+    kinds = [
+        (IR_FREE, IR_FREE, IR_ROBOT if r in linked else IR_FREE, IR_FREE, IR_FREE) for r in ids
+    ]
+    k = len(ids)
+    return State(
+        tick, 0, ids, xs, (1.0,) * k, (0.0,) * k, (status,) * k, (), events,
+        ids, (3.0, 3.0) * k, sum(kinds, ()), (0.5,) * 5 * k, links, late,
+    )  # fmt: skip
 
 
 def test_core_draws_ticks_links_sectors_events_and_the_table(tmp_path):
@@ -40,12 +56,11 @@ def test_core_draws_ticks_links_sectors_events_and_the_table(tmp_path):
     view = SwarmView(scenario, rec, wall_clock=False)
     for t in range(4):
         collide = t == 3
-        for r, x in ((0, 1.0), (1, 1.3)):
-            view.on_obs(r, obs(t, x, (1 - r,), Status.COLLISION if collide else 0), 10.0 + t)
-            view.on_update(Update(r, t + 1, t, t, ((0, 1, -0.1, 0, False),)), 10.0 + t)
         events = ((EVENT_COLLISION, 0, 1), (EVENT_COLLISION, 1, 0)) if collide else ()
-        state = State(t, 0, (0, 1), (1.0, 1.3), (1.0, 1.0), (0.0, 0.0), (0, 0), (), events)
-        view.on_state(state, 10.0 + t)
+        s = state(t, (1.0, 1.3), (0, 1), Status.COLLISION if collide else 0, events)
+        assert view.state_fault(s) is None
+        view.on_state(s, 10.0 + t)
+        view.on_merged(Merged(tuple((r, t, -0.1, 0, 0) for r in (0, 1))), 10.0 + t)
         view.on_delta(Delta(-1, t, t + 1, t, ((0, 1, -0.04 * (t + 1)),), ()), 10.0 + t)
     view.on_episode(Episode(0, 3, 4, 0, 2, 0, 0), 14.0)
     view.close(15.0)
@@ -87,10 +102,7 @@ def test_ir_links_are_styled_by_the_faults_injected_on_either_robot(tmp_path):
         if t == 2:  # the world holds at tick 3; its fault overtakes the State of tick 2
             view.on_hold(3, 2.5)
             view.on_fault(0, make_fault("partition", "robot:0", peer="robots"), 2.5)
-        for r, x in ((0, 1.0), (1, 1.3), (2, 1.6)):  # a chain: 0 - 1 - 2
-            view.on_obs(r, obs(t, x, tuple(p for p in (r - 1, r + 1) if 0 <= p < 3)), float(t))
-        xs = (1.0, 1.3, 1.6)
-        view.on_state(State(t, 0, (0, 1, 2), xs, (1.0,) * 3, (0.0,) * 3, (0,) * 3, (), ()), t)
+        view.on_state(state(t, (1.0, 1.3, 1.6), (0, 1, 1, 2)), t)  # a chain: 0 - 1 - 2
     view.flush(5.5)
     view.on_alive("robot 1", False, 6.0)  # a dead robot's faults die with it
     view.close(6.0)
@@ -151,3 +163,43 @@ def test_viz_values_and_addresses():
     )
     with pytest.raises(ConfigError, match="--viz save given twice"):
         check_viz_sinks([viz_sink("save=a.rrd"), viz_sink("save=b.rrd")])
+
+
+def test_a_robot_the_world_lists_late_for_long_shows_as_paused(tmp_path):
+    scenario = load_scenario(SCENARIOS / "crossing3.toml", robots=2)
+    rec = rr.RecordingStream("test", recording_id="paused")
+    rec.set_sinks(rr.FileSink(str(tmp_path / "paused.rrd")))
+    view = SwarmView(scenario, rec, wall_clock=False)
+    for name in ("world", "robot 0", "robot 1"):
+        view.on_alive(name, True, 0.0)
+    shown = []
+    for t, late in enumerate([(), (1,), (1,), (1,), (1,), (1,), (), ()]):
+        view.on_state(state(t, (1.0, 2.0), (), late=late), float(t))
+        view.flush(float(t) + 0.5)
+        shown.append(view._status("robot 1", view.processes["robot 1"], float(t) + 0.5, True))
+        assert view._status("robot 0", view.processes["robot 0"], float(t) + 0.5, True) == "alive"
+    view.close(9.0)
+    # ticks are drawn LAG_TICKS behind the latest State: late from tick 1 (drawn at 3.5, heard
+    # at wall 1), paused once that is PAUSE_S ago (4.5), alive once tick 6 is drawn (at the close)
+    assert shown == ["alive"] * 4 + ["paused"] * 4
+    assert view._status("robot 1", view.processes["robot 1"], 9.0, True) == "alive"
+
+
+@pytest.mark.parametrize(
+    ("change", "named"),
+    [
+        ({"x": (1.0,)}, "columns of"),
+        ({"goal": (3.0,) * 3}, "sensed columns"),
+        ({"ir_kind": (0,) * 9}, "sensed columns"),
+        ({"links": (0,)}, "odd number"),
+        ({"links": (0, 7)}, "robot 7"),
+        ({"late": (2,)}, "robot 2"),
+        ({"ids": (0,), "x": (1.0,), "y": (1.0,), "heading": (0.0,), "status": (0,)}, "sensed"),
+    ],
+)
+def test_a_state_that_does_not_fit_the_scenario_is_named(change, named):
+    scenario = load_scenario(SCENARIOS / "crossing3.toml", robots=2)
+    view = SwarmView(scenario, rr.RecordingStream("test", recording_id="bad"), wall_clock=False)
+    good = state(0, (1.0, 2.0), (0, 1))
+    assert view.state_fault(good) is None
+    assert named in view.state_fault(dataclasses.replace(good, **change))

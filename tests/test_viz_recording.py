@@ -122,6 +122,13 @@ def test_saved_recording_matches_the_run(procs, tmp_path):
     markers = by_tick(rows["/swarm/events"], "Points2D:labels")
     assert any(label.startswith("collision") for ls in markers.values() for label in ls)
 
+    # Rewards, from the Q service's reports of what it merged: every batch, once, on time.
+    rewards = np.array(list(by_tick(rows["/robots/reward"], "Scalars:scalars").values()))
+    for r, robot in summary["robots"].items():
+        assert np.nansum(rewards[:, int(r)]) == pytest.approx(robot["reward_sum"]), r
+    assert summary["viz"]["merged"] == sum(r["seq"] for r in robots)
+    assert summary["viz"]["late"] == 0
+
     # The Q-table heatmap: its last version is the table the Q service saved.
     tables = [r for r in rows["/q/table/shared"] if r.get("Tensor:data")]
     assert tables

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from swarm.config import Scenario, scenario_from_dict
+from swarm.config import Scenario, load_scenario, scenario_from_dict
 from swarm.protocol import (
     EVENT_COLLISION,
     EVENT_REACHED,
@@ -25,6 +25,7 @@ from swarm.protocol import (
 from swarm.protocol import IR_FREE as FREE
 from swarm.protocol import IR_OBSTACLE as OBSTACLE
 from swarm.protocol import IR_ROBOT as ROBOT
+from tests.conftest import SCENARIOS
 from world.core import StepResult, World
 
 
@@ -272,3 +273,30 @@ def test_on_finish_park_leaves_the_robot_as_an_obstacle() -> None:
     assert in_arena[-1] == (0, 1)
     assert world.state([]).status == (int(Status.REACHED), int(Status.COLLISION))
     assert [r.outcome for r in world.records] == ["reached", "collision"]
+
+
+def test_the_state_carries_what_each_observation_senses() -> None:
+    """The viewer draws IR sectors, targets and links from the State alone: its columns must
+    hold exactly what the robots' Obs hold, robots in the same order, each link once."""
+    sc = load_scenario(SCENARIOS / "random.toml", robots=12)
+    world, result = started(sc, seed=3, joined=list(range(11)))  # robot 11 stays absent
+    rng = np.random.default_rng(3)
+    linked = 0
+    for _ in range(60):
+        obs = {i: result.obs[i] for i in result.obs}
+        state = world.state(result.events, result.obs, late={4})
+        assert state.sensed == tuple(obs) and state.late == (4,)
+        assert state.goal == tuple(v for o in obs.values() for v in (o.goal_x, o.goal_y))
+        assert state.ir_kind == sum((o.ir_kind for o in obs.values()), ())
+        assert state.ir_dist == sum((o.ir_dist for o in obs.values()), ())
+        pairs = list(zip(state.links[::2], state.links[1::2], strict=True))
+        expected = {(r, p) for r, o in obs.items() for p in o.ir_peers if p > r or p not in obs}
+        assert len(pairs) == len(set(pairs)) and set(pairs) == expected
+        linked += bool(pairs)
+        if result.episode_over:
+            result = world.reset()
+            continue
+        turns = rng.uniform(-2.0, 2.0, len(obs))
+        cmds = {i: Cmd(i, world.tick, 0, 0.5, float(w)) for i, w in zip(obs, turns, strict=True)}
+        result = world.step({i: c for i, c in cmds.items() if obs[i].status == Status.RUNNING})
+    assert linked >= 10  # the check means something only if robots were in range of others

@@ -1,7 +1,8 @@
 """The viewer process: wires viz.view.SwarmView to zenoh and to rerun's sinks.
 
-It only listens: the world's State and observations, the robots' updates, the Q service's
-deltas and counters, episodes and every process's liveliness token. Its subscriptions are
+It only listens: the world's State (which carries what the robots sense, so the viewer does not
+subscribe to every robot's observations), the Q service's deltas, merged batches and counters,
+episodes and every process's liveliness token. Its subscriptions are
 declared (and its own token announced) before it asks the world for the scenario, so a
 launcher that waits for the token knows the viewer will see the run from its first tick.
 """
@@ -29,13 +30,12 @@ from swarm.protocol import (
     Episode,
     Fault,
     Keys,
-    Obs,
+    Merged,
     ProtocolError,
     QStats,
     State,
     Table,
     Tick,
-    Update,
     decode,
 )
 from swarm.runtime import STOP, Node, fetch_scenario, liveliness_put, write_json
@@ -76,11 +76,8 @@ class VizNode(Node):
         self.ready_cpu_s = 0.0
         """CPU spent before drawing began (imports, session, scenario): before the world starts,
         when `swarm up` waits for the viewer."""
-        self._robots: dict[str, int | None] = {}
-        """Robot id of each key heard (keys repeat every tick; parsing them did not)."""
         self.subscribe(keys.state, "state", self._on_state)
-        self.subscribe(f"{keys.root}/robot/*/obs", "obs", self._on_obs)
-        self.subscribe(keys.update("*"), "update", self._on_update)
+        self.subscribe(keys.merged, "merged", self._on_merged)
         self.subscribe(keys.delta("*"), "delta", self._on_delta)
         self.subscribe(keys.qstats, "qstats", self._on_qstats)
         self.subscribe(keys.episode, "episode", self._on_episode)
@@ -125,36 +122,25 @@ class VizNode(Node):
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, stop)
 
-    def _robot(self, key: str, claimed: int | None = None) -> int | None:
-        """The robot id of a key, if it is one of the scenario's (and matches what the
-        message claims); else the message is rejected."""
-        if key not in self._robots:
-            robot = self.keys.robot_of(key)
-            assert self.view is not None
-            self._robots[key] = robot if robot is not None and 0 <= robot < self.view.n else None
-        robot = self._robots[key]
-        if robot is None:
-            self.reject(key, f"no robot {self.keys.robot_of(key)} in a scenario of {self.view.n}")
-        elif claimed is not None and claimed != robot:
-            self.reject(key, f"message of robot {claimed} on the key of another")
-            return None
-        return robot
-
     def _on_state(self, sample: zenoh.Sample, wall: float) -> None:
         msg = self.receive(sample, State)
-        if msg is not None:
+        if msg is None:
+            return
+        why = self.view.state_fault(msg)
+        if why:
+            self.reject(str(sample.key_expr), why)
+        else:
             self.view.on_state(msg, wall)
 
-    def _on_obs(self, sample: zenoh.Sample, wall: float) -> None:
-        msg = self.receive(sample, Obs)
-        robot = self._robot(str(sample.key_expr)) if msg is not None else None
-        if robot is not None:
-            self.view.on_obs(robot, msg, wall)
-
-    def _on_update(self, sample: zenoh.Sample, wall: float) -> None:
-        msg = self.receive(sample, Update)
-        if msg is not None and self._robot(str(sample.key_expr), msg.robot) is not None:
-            self.view.on_update(msg, wall)
+    def _on_merged(self, sample: zenoh.Sample, wall: float) -> None:
+        msg = self.receive(sample, Merged)
+        if msg is None:
+            return
+        robots = [b[0] for b in msg.batches]
+        if robots and max(robots) >= self.view.n:
+            self.reject(str(sample.key_expr), f"robot {max(robots)} in a scenario of {self.view.n}")
+        else:
+            self.view.on_merged(msg, wall)
 
     def _on_delta(self, sample: zenoh.Sample, wall: float) -> None:
         msg = self.receive(sample, Delta)

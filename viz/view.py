@@ -35,12 +35,11 @@ from swarm.protocol import (
     Delta,
     Episode,
     Fault,
-    Obs,
+    Merged,
     QStats,
     State,
     Status,
     Table,
-    Update,
 )
 from swarm.qlearning import N_ACTIONS
 
@@ -50,12 +49,16 @@ TRAIL_TICKS = 30
 WINDOW = 50
 """Episodes in the moving window of the swarm's outcome rates."""
 LAG_TICKS = 2
-"""A tick is drawn once the State of a tick this much later arrived, so that the robots'
-observations and updates of that tick, sent on other keys, are in."""
+"""A tick is drawn once the State of a tick this much later arrived (the launcher's holds and
+faults come another way)."""
+MERGED_LAG_TICKS = 10
+"""The rewards, actions and staleness of a tick are sent once this many later ticks were drawn:
+the Q service merges a tick after its robots acted, so its report comes after the State."""
 TABLE_PERIOD_S = 0.5
 """Shortest wall-clock time between two logged Q-tables (the table changes every tick)."""
 PAUSE_S = 3.0
-"""A process that is alive but has not sent what it owes for this long shows as paused."""
+"""A process that is alive but has not sent what it owes for this long shows as paused (a
+robot: its commands, which the world's States list as late)."""
 HOLD_TICKS = 10
 """A fault heard at most this many ticks after the world held for scheduled faults is taken for
 one of them (a fault injected live has no exact tick anyway)."""
@@ -138,10 +141,8 @@ class RobotTally:
     collisions: int = 0
     timeouts: int = 0
     reward: float = 0.0
-    last_obs: int = -1
-    """Tick of its last observation: it owes an update for it."""
-    owed_since: float | None = None
-    """Wall time of the first observation it has not answered with an update yet."""
+    late_since: float | None = None
+    """Wall time of the first State of the run of States that list it late, if the last does."""
     finished: int = -1
     """Episode whose outcome was counted last."""
 
@@ -162,14 +163,14 @@ class Counters:
 
     ticks: int = 0
     """Ticks drawn (one State each)."""
-    observations: int = 0
-    updates: int = 0
+    merged: int = 0
+    """Batches the Q service reported merged."""
     deltas: int = 0
     tables_logged: int = 0
     collision_events: int = 0
     reached_events: int = 0
     late: int = 0
-    """Observations or updates that came after their tick was drawn (not shown)."""
+    """States and merged batches that came after their tick was sent (not shown)."""
     table_gaps: int = 0
     """Deltas that did not follow the version held (the adapter then pulls the table)."""
 
@@ -227,10 +228,12 @@ class SwarmView:
         half = math.radians(robot.sensor_half_width_deg)
         centres = np.radians(np.asarray(robot.sensor_angles_deg, dtype=float))
         self._arc = centres[:, None] + np.linspace(-half, half, ARC_POINTS)[None, :]
+        self.sectors = len(robot.sensor_angles_deg)
         self._states: dict[int, tuple[State, float]] = {}
-        self._obs: dict[int, dict[int, Obs]] = {}
-        self._updates: dict[int, tuple[float, dict[int, tuple[float, int, int]]]] = {}
-        """Per tick: wall time of the first update, and each robot's (reward, action, staleness)."""
+        self._merged: dict[int, tuple[float, dict[int, tuple[float, int, int]]]] = {}
+        """Per tick: wall time of the first batch merged, each robot's (reward, action, staleness)."""
+        self._merged_sent = -1
+        """Last tick whose merged batches were sent."""
         self._drawn = -1
         """Last tick drawn."""
         self._latest = -1
@@ -350,34 +353,35 @@ class SwarmView:
             self._latest, self._latest_wall = state.tick, wall
         self._heard("world", wall)
 
-    def on_obs(self, robot: int, obs: Obs, wall: float) -> None:
-        self.counters.observations += 1
-        if obs.tick <= self._drawn:
-            self.counters.late += 1
-            return
-        self._obs.setdefault(obs.tick, {})[robot] = obs
-        t = self.tally[robot]
-        t.last_obs = max(t.last_obs, obs.tick)
-        if t.owed_since is None:
-            t.owed_since = wall
+    def state_fault(self, state: State) -> str | None:
+        """Why a State cannot be drawn for this scenario, or None (the adapter rejects it)."""
+        k, m = len(state.ids), len(state.sensed)
+        columns = (state.x, state.y, state.heading, state.status)
+        if any(len(c) != k for c in columns):
+            return f"columns of {[len(c) for c in columns]} values for {k} robots"
+        if 2 * m != len(state.goal) or {len(state.ir_kind), len(state.ir_dist)} != {
+            self.sectors * m
+        }:
+            return f"sensed columns that do not fit {m} robots of {self.sectors} sectors"
+        if len(state.links) % 2 or len(state.movers) != 2 * len(self.scenario.moving_obstacles):
+            return "an odd number of link ends or movers' coordinates"
+        robots = (*state.ids, *state.sensed, *state.links, *state.late)
+        if robots and max(robots) >= self.n:
+            return f"robot {max(robots)} in a scenario of {self.n}"
+        if not set(state.sensed) <= set(state.ids) or any(e[1] >= self.n for e in state.events):
+            return "a sensed robot or an event's robot not in the arena"
+        return None
 
-    def on_update(self, upd: Update, wall: float) -> None:
-        """An update batch: the robot's reward and action, and how stale its table was."""
-        self.counters.updates += 1
-        t = self.tally[upd.robot]
-        if upd.tick >= t.last_obs:
-            t.owed_since = None
-        if not upd.transitions:
-            return
-        if upd.tick <= self._drawn:
-            self.counters.late += 1
-            return
-        reward = sum(tr[2] for tr in upd.transitions)
-        t.reward += reward
-        tid = upd.robot if SHARED_TABLE not in self.versions else SHARED_TABLE
-        stale = max(0, self.versions[tid] - upd.version)
-        _, row = self._updates.setdefault(upd.tick, (wall, {}))
-        row[upd.robot] = (reward, upd.transitions[-1][1], stale)
+    def on_merged(self, merged: Merged, wall: float) -> None:
+        """Batches the Q service applied: each robot's reward and action, how stale its table was."""
+        for robot, tick, reward, action, stale in merged.batches:
+            self.counters.merged += 1
+            if tick <= self._merged_sent:
+                self.counters.late += 1
+                continue
+            self.tally[robot].reward += reward
+            _, row = self._merged.setdefault(tick, (wall, {}))
+            row[robot] = (reward, action, stale)
 
     def on_delta(self, delta: Delta, wall: float) -> bool:
         """Apply a table delta; False if it does not follow the version held (pull the table)."""
@@ -504,9 +508,7 @@ class SwarmView:
         if ready:
             self._draw([self._states.pop(t) for t in ready])
             self._drawn = ready[-1]
-        for tick in [t for t in self._obs if t <= self._drawn]:
-            del self._obs[tick]
-        self._send_updates(cutoff)
+        self._send_merged(final)
         self._send_rates()
         self._send_text()
         self._send_processes(now)
@@ -544,7 +546,7 @@ class SwarmView:
         fresh: list[bool] = []
         seen_counts, seen_ids = [], []
         obs_xyh: list[tuple[float, float, float]] = []
-        goals: list[tuple[float, float]] = []
+        goals: list[float] = []
         kinds: list[int] = []
         dists: list[float] = []
         link_counts: list[int] = []
@@ -577,28 +579,25 @@ class SwarmView:
             for r in state.ids:
                 fresh.append(not self._in_trail[r])
                 self._in_trail[r] = True
-            obs = self._obs.get(tick, {})
-            self._tally_outcomes(state.episode, obs)
+            self._tally_outcomes(state, wall)
             index = dict(zip(state.ids, range(k), strict=True))
-            seen = [r for r in sorted(obs) if r in index]
-            seen_counts.append(len(seen))
-            seen_ids += seen
+            seen_counts.append(len(state.sensed))
+            seen_ids += state.sensed
+            obs_xyh += [
+                (state.x[a], state.y[a], state.heading[a]) for a in map(index.get, state.sensed)
+            ]
+            goals += state.goal
+            kinds += state.ir_kind
+            dists += state.ir_dist
             n_links = 0
-            for r in seen:
-                m = obs[r]
-                obs_xyh.append((m.x, m.y, m.heading))
-                goals.append((m.goal_x, m.goal_y))
-                kinds += m.ir_kind
-                dists += m.ir_dist
-                a = index[r]
-                for peer in m.ir_peers:
-                    b = index.get(peer)
-                    if b is not None and (peer > r or peer not in obs):
-                        link_ends.append((state.x[a], state.y[a], state.x[b], state.y[b]))
-                        kind, label = self._link_style(r, peer)
-                        link_classes.append(kind)
-                        link_labels.append(label)
-                        n_links += 1
+            for r, peer in zip(state.links[::2], state.links[1::2], strict=True):
+                a, b = index[r], index.get(peer)
+                if b is not None:
+                    link_ends.append((state.x[a], state.y[a], state.x[b], state.y[b]))
+                    kind, label = self._link_style(r, peer)
+                    link_classes.append(kind)
+                    link_labels.append(label)
+                    n_links += 1
             link_counts.append(n_links)
             if state.events:
                 self._events(state, wall, index)
@@ -732,7 +731,7 @@ class SwarmView:
         counts: list[int],
         ids: list[int],
         xyh: list[tuple[float, float, float]],
-        goals: list[tuple[float, float]],
+        goals: list[float],
         kinds: list[int],
         dists: list[float],
     ) -> None:
@@ -791,30 +790,46 @@ class SwarmView:
                 (state.tick, wall, f"episode {state.episode}, tick {state.tick}: {text}", level)
             )
 
-    def _tally_outcomes(self, episode: int, obs: dict[int, Obs]) -> None:
-        for robot, o in obs.items():
+    def _tally_outcomes(self, state: State, wall: float) -> None:
+        """Each robot's episode outcomes, and since when it has been late with its commands."""
+        for robot in state.late:
             t = self.tally[robot]
-            if o.status == Status.RUNNING or t.finished == episode:
+            if t.late_since is None:
+                t.late_since = wall
+        for robot, status in zip(state.ids, state.status, strict=True):
+            t = self.tally[robot]
+            if robot not in state.late:
+                t.late_since = None
+            if (
+                status in (Status.RUNNING, Status.FAILED, Status.ABSENT)
+                or t.finished == state.episode
+            ):
                 continue
-            t.finished = episode
-            if o.status == Status.REACHED:
+            t.finished = state.episode
+            if status == Status.REACHED:
                 t.reached += 1
-            elif o.status == Status.COLLISION:
+            elif status == Status.COLLISION:
                 t.collisions += 1
-            elif o.status == Status.TIMEOUT:
+            elif status == Status.TIMEOUT:
                 t.timeouts += 1
             self._tally_changed = True
 
-    def _send_updates(self, cutoff: float) -> None:
-        ticks = sorted(t for t in self._updates if t <= min(cutoff, self._drawn))
+    def _send_merged(self, final: bool) -> None:
+        last = self._drawn if final else self._drawn - MERGED_LAG_TICKS
+        ticks = sorted(t for t in self._merged if t <= last)
+        if final:  # what came for ticks never drawn is not shown
+            self.counters.late += sum(
+                len(self._merged.pop(t)[1]) for t in set(self._merged) - set(ticks)
+            )
         if not ticks:
             return
+        self._merged_sent = ticks[-1]
         walls = []
         reward = np.full((len(ticks), self.n), np.nan)
         action = np.full((len(ticks), self.n), np.nan)
         stale = np.zeros(len(ticks))
         for k, tick in enumerate(ticks):
-            wall, row = self._updates.pop(tick)
+            wall, row = self._merged.pop(tick)
             walls.append(wall)
             for robot, (r, a, s) in row.items():
                 reward[k, robot], action[k, robot] = r, a
@@ -824,8 +839,6 @@ class SwarmView:
         self.rec.send_columns("robots/reward", times, rr.Scalars.columns(scalars=reward))
         self.rec.send_columns("robots/action", times, rr.Scalars.columns(scalars=action))
         self.rec.send_columns("q/staleness", times, rr.Scalars.columns(scalars=stale))
-        for tick in [t for t in self._updates if t <= self._drawn]:  # came too late
-            self.counters.late += len(self._updates.pop(tick)[1])
 
     def _send_rates(self) -> None:
         if self._episode_rows:
@@ -908,9 +921,8 @@ class SwarmView:
         if not p.up:
             return "failed" if running and name != "world" else "stopped"
         if name.startswith("robot "):
-            t = self.tally[int(name.split()[1])]
-            owes = t.owed_since is not None and not self.scenario.learning.frozen
-            if owes and now - t.owed_since > PAUSE_S:
+            since = self.tally[int(name.split()[1])].late_since
+            if since is not None and now - since > PAUSE_S:
                 return "paused"
         elif p.heard is not None and now - p.heard > PAUSE_S and name in ("world", "qserver"):
             return "paused"

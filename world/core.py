@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import math
 from bisect import bisect_left
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
+from itertools import chain
 from typing import Any
 
 import numpy as np
@@ -123,10 +124,7 @@ class Observations(Mapping[int, Obs]):
         k = bisect_left(self._ids, robot)
         if k == len(self._ids) or self._ids[k] != robot:
             raise KeyError(robot)
-        if self._lists is None:  # once: converting row by row costs more than the Obs itself
-            columns = (self.status, self.pose, self.speed, self.goal, self.ir_kind, self.ir_dist)
-            self._lists = tuple(a.tolist() for a in (*columns, *self._peers))
-        status, pose, speed, goal, ir_kind, ir_dist, peer_start, peer_ids = self._lists
+        status, pose, speed, goal, ir_kind, ir_dist, peer_start, peer_ids = self._rows()
         return Obs(
             self.tick,
             self.episode,
@@ -138,6 +136,13 @@ class Observations(Mapping[int, Obs]):
             tuple(ir_dist[k]),
             tuple(peer_ids[peer_start[k] : peer_start[k + 1]]),
         )
+
+    def _rows(self) -> tuple[list[Any], ...]:
+        """The columns as lists, made once: converting row by row costs more than an Obs."""
+        if self._lists is None:
+            columns = (self.status, self.pose, self.speed, self.goal, self.ir_kind, self.ir_dist)
+            self._lists = tuple(a.tolist() for a in (*columns, *self._peers))
+        return self._lists
 
     def __contains__(self, robot: object) -> bool:
         if not isinstance(robot, int):
@@ -153,6 +158,20 @@ class Observations(Mapping[int, Obs]):
 
     def __repr__(self) -> str:
         return f"Observations({dict(self)!r})"
+
+    def sensed(self) -> tuple[tuple[Any, ...], ...]:
+        """The columns of `State.sensed`, `goal`, `ir_kind`, `ir_dist` and `links`: the links
+        are pairs (a, b) of a robot here and one in its IR range, two robots here once (a < b).
+        Plain lists: numpy's set operations cost more than the whole State at tens of robots."""
+        _, _, _, goal, ir_kind, ir_dist, peer_start, peer_ids = self._rows()
+        here = set(self._ids)
+        links: list[int] = []
+        for k, a in enumerate(self._ids):
+            for b in peer_ids[peer_start[k] : peer_start[k + 1]]:
+                if b > a or b not in here:
+                    links += (a, b)
+        flat = (tuple(chain.from_iterable(c)) for c in (goal, ir_kind, ir_dist))
+        return (tuple(self._ids), *flat, tuple(links))
 
 
 @dataclass
@@ -399,20 +418,28 @@ class World:
             self._record()
         return result
 
-    def state(self, events: list[tuple[int, int, int]]) -> State:
-        """The protocol State of the current tick: robots in the arena, movers, the given events."""
+    def state(
+        self,
+        events: list[tuple[int, int, int]],
+        sensed: Observations | None = None,
+        late: Iterable[int] = (),
+    ) -> State:
+        """The protocol State of the current tick: robots in the arena, movers, the given events,
+        what the robots of `sensed` (this tick's observations) sense, the robots `late`."""
         ids = np.flatnonzero(self._in_arena)
         x, y, heading = self._pose[ids].T.tolist()
         return State(
-            tick=self.tick,
-            episode=self.episode,
-            ids=tuple(ids.tolist()),
-            x=tuple(x),
-            y=tuple(y),
-            heading=tuple(heading),
-            status=tuple(self._status[ids].tolist()),
-            movers=tuple(float(v) for b in self._mover_bodies for v in b.position),
-            events=tuple((int(k), int(a), int(b)) for k, a, b in events),
+            self.tick,
+            self.episode,
+            tuple(ids.tolist()),
+            tuple(x),
+            tuple(y),
+            tuple(heading),
+            tuple(self._status[ids].tolist()),
+            tuple(float(v) for b in self._mover_bodies for v in b.position),
+            tuple((int(k), int(a), int(b)) for k, a, b in events),
+            *(((),) * 5 if sensed is None else sensed.sensed()),
+            tuple(sorted(late)),
         )
 
     def _record(self) -> None:

@@ -144,6 +144,8 @@ class WorldNode(Node):
         self.watch(keys.alive("qserver"), "qserver", self._on_qserver)
         self.announce(keys.alive("world"))
         self.cmds: dict[int, tuple[Cmd, float]] = {}
+        self.late: set[int] = set()
+        """Live robots without a command (in time) for the last step: the next State says so."""
         self._csv = None
         if run_dir is not None:
             run_dir.mkdir(parents=True, exist_ok=True)
@@ -274,7 +276,7 @@ class WorldNode(Node):
         self.latency.sent(world.tick, time.monotonic())
         for robot, obs in result.obs.items():
             self.pub_obs[robot].put(encode(obs))
-        self.pub_state.send(lambda: world.state(result.events))
+        self.pub_state.send(lambda: world.state(result.events, result.obs, self.late))
 
     def run(self, ticks: int, episodes: int) -> None:
         """Run until `ticks` ticks or `episodes` episodes (0: no limit) or a stop signal."""
@@ -295,6 +297,7 @@ class WorldNode(Node):
                 self._collect_lockstep(set(result.obs), clock.cmd_timeout_s)
                 commands = {r: c for r, (c, _) in self.cmds.items()}
                 self.stats.robot_steps += len(commands)
+                self.late = (set(result.obs) & self.alive) - set(commands)
             else:
                 next_tick += clock.tick_s
                 self._collect_until(next_tick)
@@ -306,6 +309,7 @@ class WorldNode(Node):
                     r: c for r, (c, at) in self.cmds.items() if now - at <= clock.cmd_max_age_s
                 }
                 self.stats.robot_steps += len(result.obs)
+                self.late = (set(result.obs) & self.alive) - set(commands)
             self.stats.ticks += 1
             if result.episode_over:
                 self._episode_done()
