@@ -2,9 +2,9 @@
 
 It starts `swarm up deploy/scenarios/random.toml --robots N --ticks T` and a session that
 subscribes to every key of the swarm, and adds up the payload sizes (MessagePack, without
-zenoh's own framing) per kind of key over the ticks it heard. Two kinds are sent only because
-someone listens: `world/state` (for observers such as `swarm viz`) and `ir/...` broadcasts
-(robots whose encoder reads them listen; the shipped encoders do not). Prints JSON:
+zenoh's own framing) per kind of key over the ticks it heard. Three kinds are sent only because
+someone listens: `world/state` and `q/merged` (for observers such as `swarm viz`) and `ir/...`
+broadcasts (robots whose encoder reads them listen; the shipped encoders do not). Prints JSON:
 
     python benchmarks/bandwidth.py --robots 16 --ticks 600
 """
