@@ -67,9 +67,11 @@ class EchoKeys:
         return f"{self.root}/alive/{robot}"
 
 
-def peer(endpoint: str) -> ZenohArgs:
-    """The emulator's peer layout: connect to the router, listen on an ephemeral loopback port."""
-    return ZenohArgs("peer", (endpoint,), ("tcp/127.0.0.1:0",))
+def peer(endpoint: str, mesh: bool = True) -> ZenohArgs:
+    """The emulator's peer layout: connect to the router, listen on an ephemeral loopback port;
+    robots (`mesh` off, as the emulator's robots whose encoder hears no broadcasts) link to the
+    router and to the peers that connect to them, not to each other."""
+    return ZenohArgs("peer", (endpoint,), ("tcp/127.0.0.1:0",), mesh=mesh)
 
 
 # --- the world process ----------------------------------------------------------------------
@@ -306,7 +308,7 @@ def main(argv: list[str] | None = None) -> int:
             exit_on_sigterm()
             result = run_world(peer(ns.connect), EchoKeys(ns.swarm), ns.robots, ns.ticks, ns.warmup)
         else:
-            run_robot(peer(ns.connect), EchoKeys(ns.swarm), ns.id)
+            run_robot(peer(ns.connect, mesh=False), EchoKeys(ns.swarm), ns.id)
             return 0
     except EchoError as exc:
         print(f"echo: error: {exc}", file=sys.stderr)

@@ -17,6 +17,7 @@ import zenoh
 
 from robots.learner import Learner, RobotEpisode
 from swarm.config import Scenario
+from swarm.encoders import make_encoder
 from swarm.protocol import (
     SHARED_TABLE,
     Delta,
@@ -518,6 +519,22 @@ class RobotFiles:
         self._journal_f.close()
 
 
+def _session(z: ZenohArgs, keys: Keys, wait_s: float) -> tuple[zenoh.Session, Scenario]:
+    """The scenario, and a session linked to the other robots only if its encoder hears their
+    broadcasts: otherwise the world, the Q service and the router are all a robot talks to, and
+    a full mesh of robots would cost each one a link (buffers, keep-alives) per robot."""
+    session = open_session(dataclasses.replace(z, mesh=False))
+    try:
+        scenario = fetch_scenario(session, keys, wait_s, log)
+    except BaseException:
+        session.close()
+        raise
+    if not make_encoder(scenario).uses_neighbours:
+        return session, scenario
+    session.close()
+    return open_session(z), scenario
+
+
 def main(
     robot: int,
     z: ZenohArgs,
@@ -527,8 +544,8 @@ def main(
     resume: bool = False,
 ) -> int:
     keys = Keys(swarm)
-    with open_session(z) as session:
-        scenario = fetch_scenario(session, keys, wait_s, log)
+    session, scenario = _session(z, keys, wait_s)
+    with session:
         if not 0 <= robot < scenario.n_robots:
             raise SystemExit(
                 f"error: robot id {robot}: scenario {scenario.name!r} has robots 0..{scenario.n_robots - 1}"

@@ -19,6 +19,8 @@ import zenoh
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 DEFAULT_SWARM = "default"
 CONNECT_TIMEOUT_S = 5.0
+ROUTERS_ONLY = {"router": [], "peer": ["router"], "client": ["router"]}
+"""`scouting/gossip/autoconnect` of a session with `mesh` off."""
 
 
 class TransportError(RuntimeError):
@@ -39,6 +41,10 @@ class ZenohArgs:
     """A zenoh JSON5 config file applied before the flags above."""
     connect_timeout_s: float = CONNECT_TIMEOUT_S
     """How long to keep trying the connect endpoints before giving up."""
+    mesh: bool = True
+    """Connect to every peer that gossip names. False: to routers only, and the peers that want
+    this one connect to it (a robot that hears no broadcasts needs no link to other robots,
+    and a full mesh costs each robot a link, buffers and keep-alives per robot)."""
 
 
 def add_zenoh_args(parser: argparse.ArgumentParser, default_mode: str = "peer") -> None:
@@ -105,6 +111,8 @@ def make_config(z: ZenohArgs) -> zenoh.Config:
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("listen/endpoints", json.dumps(list(z.listen)))
     conf.insert_json5("connect/endpoints", json.dumps(list(z.connect)))
+    if not z.mesh:
+        conf.insert_json5("scouting/gossip/autoconnect", json.dumps(ROUTERS_ONLY))
     if z.connect:
         conf.insert_json5("connect/timeout_ms", str(int(z.connect_timeout_s * 1000)))
         conf.insert_json5("connect/exit_on_failure", "true")
