@@ -592,13 +592,16 @@ def _fast(hint: Any) -> Any:
 _FIELDS: dict[type, tuple[str, ...]] = {
     cls: tuple(f.name for f in dataclasses.fields(cls)) for cls in MESSAGES.values()
 }
+_HINTS: dict[type, dict[str, Any]] = {
+    cls: typing.get_type_hints(cls, include_extras=True) for cls in MESSAGES.values()
+}
+"""Each message's field types, resolved once (each call compiles every annotation of the class:
+per field, that was most of the import time every process pays)."""
 _CHECKS: dict[type, list[Any]] = {
-    cls: [_checker(typing.get_type_hints(cls, include_extras=True)[n]) for n in _FIELDS[cls]]
-    for cls in MESSAGES.values()
+    cls: [_checker(_HINTS[cls][n]) for n in _FIELDS[cls]] for cls in MESSAGES.values()
 }
 _FAST: dict[type, list[Any]] = {
-    cls: [_fast(typing.get_type_hints(cls, include_extras=True)[n]) for n in _FIELDS[cls]]
-    for cls in MESSAGES.values()
+    cls: [_fast(_HINTS[cls][n]) for n in _FIELDS[cls]] for cls in MESSAGES.values()
 }
 
 

@@ -11,6 +11,7 @@ import logging
 import os
 import queue
 import signal
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -68,31 +69,57 @@ def write_json(path: Path, data: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
+CONFIG_RETRY_S = 0.5
+"""Pause before asking a world that is up but did not answer for its config again."""
+
+
 def fetch_scenario(
     session: zenoh.Session, keys: Keys, wait_s: float, log: logging.Logger
 ) -> Scenario:
-    """Ask the world for the scenario, retrying until `wait_s` passes."""
+    """Ask the world for the scenario once its liveliness token is there, until `wait_s` passes.
+
+    Waiting on the token, not retrying the get: a get that no queryable matches ends at once, so
+    a hundred robots retrying it while the world starts would spin, and take the CPU the world
+    and the other robots need to start."""
     deadline = time.monotonic() + wait_s
-    told = False
-    while True:
-        for reply in session.get(keys.config, timeout=1.0):
-            if reply.ok is None:
-                continue
-            try:
-                msg = decode(reply.ok.payload.to_bytes(), Config)
-                return scenario_from_dict(msg.scenario, source=f"config served on {keys.config}")
-            except (ProtocolError, ConfigError) as exc:
+    changed = threading.Event()
+    up = threading.Event()
+
+    def on_token(sample: zenoh.Sample) -> None:
+        (up.set if liveliness_put(sample) else up.clear)()
+        changed.set()
+
+    sub = session.liveliness().declare_subscriber(
+        keys.alive("world"), zenoh.handlers.Callback(on_token, indirect=False), history=True
+    )
+    try:
+        while True:
+            if not up.is_set():
+                log.info("waiting for a world on %s", keys.config)
+            if up.wait(max(0.0, deadline - time.monotonic())):
+                changed.clear()
+                for reply in session.get(keys.config, timeout=1.0):
+                    if reply.ok is None:
+                        continue
+                    try:
+                        msg = decode(reply.ok.payload.to_bytes(), Config)
+                        return scenario_from_dict(
+                            msg.scenario, source=f"config served on {keys.config}"
+                        )
+                    except (ProtocolError, ConfigError) as exc:
+                        raise SystemExit(
+                            f"error: the world's config on {keys.config} is unusable: {exc}"
+                        ) from None
+                # A world that is up but did not answer (starting, or gone): ask again when its
+                # token changes, or after a pause.
+                changed.wait(min(CONFIG_RETRY_S, max(0.0, deadline - time.monotonic())))
+            if time.monotonic() >= deadline:
                 raise SystemExit(
-                    f"error: the world's config on {keys.config} is unusable: {exc}"
-                ) from None
-        if time.monotonic() >= deadline:
-            raise SystemExit(
-                f"error: no world answered on {keys.config} within {wait_s:g} s; is `swarm world` "
-                f"running with --swarm {keys.swarm} and reachable through --connect?"
-            )
-        if not told:
-            log.info("waiting for a world on %s", keys.config)
-            told = True
+                    f"error: no world answered on {keys.config} within {wait_s:g} s; is `swarm world` "
+                    f"running with --swarm {keys.swarm} and reachable through --connect?"
+                )
+    finally:
+        sub.undeclare()
 
 
 class LazyPublisher:

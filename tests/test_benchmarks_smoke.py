@@ -110,3 +110,45 @@ def test_bandwidth_benchmark_hears_every_kind_of_key() -> None:
         assert 0 < per_tick[kind] <= 3
         assert result["keys"][kind]["bytes_per_robot_per_tick"] > 0
     assert {p.pid for p in benchmark_processes()} <= before
+
+
+@pytest.mark.integration
+def test_realtime_scale_benchmark_reports_the_clock_and_the_start() -> None:
+    before = {p.pid for p in benchmark_processes()}
+    proc = subprocess.run(
+        [sys.executable, "benchmarks/realtime_scale.py", "--robots", "3", "--seconds", "3"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=180,
+        start_new_session=True,
+    )
+    assert proc.returncode == 0, proc.stderr
+    (r,) = json.loads(proc.stdout)["results"]
+    assert r["robots"] == 3 and r["hz"] == 20 and r["ticks"] == 60
+    assert 0 < r["first_tick_s"] < 60 and 0 <= r["on_time"] <= 1 and 0 <= r["answered"] <= 1
+    assert r["latency_ms"]["n"] > 0 and r["latency_ms"]["p99"] >= r["latency_ms"]["p50"] > 0
+    assert r["robot_rss_mb"] > 10
+    assert {p.pid for p in benchmark_processes()} <= before
+    bad = run_script("benchmarks/realtime_scale.py", "--hz", "0")
+    assert bad.returncode == 2 and "--hz and --seconds above 0" in bad.stderr
+
+
+def test_scaling_plot_draws_both_benchmarks_and_names_a_bad_file(tmp_path) -> None:
+    world = run_script("benchmarks/world_tick.py", "--robots", "2", "80", "--ticks", "5")
+    assert world.returncode == 0, world.stderr
+    (tmp_path / "world.json").write_text(world.stdout)
+    rows = [
+        {"robots": n, "emulator_steps_per_s": 100.0 * n, "echo_steps_per_s": 900.0 * n}
+        for n in (4, 16)
+    ]
+    (tmp_path / "lockstep.json").write_text(json.dumps({"results": rows}))
+    png = tmp_path / "scaling.png"
+    args = [str(tmp_path / "lockstep.json"), str(tmp_path / "world.json"), "--output", str(png)]
+    proc = run_script("benchmarks/scaling_plot.py", *args)
+    assert proc.returncode == 0, proc.stderr
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    bad = run_script("benchmarks/scaling_plot.py", str(tmp_path / "world.json"), *args[1:])
+    assert (
+        bad.returncode == 1 and "world.json: not the JSON of lockstep_throughput.py" in bad.stderr
+    )

@@ -8,6 +8,8 @@ import dataclasses
 
 import pytest
 import rerun as rr
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from swarm.cli import VizSink, check_viz_sinks, serve_ports, viz_sink, web_viewer_url
 from swarm.config import ConfigError, load_scenario
@@ -195,6 +197,11 @@ def test_a_robot_the_world_lists_late_for_long_shows_as_paused(tmp_path):
         ({"links": (0, 7)}, "robot 7"),
         ({"late": (2,)}, "robot 2"),
         ({"ids": (0,), "x": (1.0,), "y": (1.0,), "heading": (0.0,), "status": (0,)}, "sensed"),
+        (
+            {"sensed": (1,), "goal": (3.0,) * 2, "ir_kind": (0,) * 5, "ir_dist": (0.5,) * 5},
+            "link from",
+        ),
+        ({"events": ((1, 5, 0),)}, "an event of a robot"),
     ],
 )
 def test_a_state_that_does_not_fit_the_scenario_is_named(change, named):
@@ -203,3 +210,53 @@ def test_a_state_that_does_not_fit_the_scenario_is_named(change, named):
     good = state(0, (1.0, 2.0), (0, 1))
     assert view.state_fault(good) is None
     assert named in view.state_fault(dataclasses.replace(good, **change))
+
+
+def _states(n: int) -> st.SearchStrategy[State]:
+    """States of up to n + 1 robots whose columns may or may not fit together."""
+    ids = st.lists(st.integers(0, n), max_size=n + 1, unique=True).map(sorted).map(tuple)
+    floats = st.floats(-1.0, 5.0)
+
+    def build(k: tuple[int, ...], draw: st.DrawFn) -> State:
+        m = draw(st.sampled_from([len(k), max(0, len(k) - 1), len(k) + 1]))
+        col = lambda items, size: tuple(draw(st.lists(items, min_size=size, max_size=size)))  # noqa: E731
+        sensed = tuple(draw(st.lists(st.integers(0, n), min_size=m, max_size=m)))
+        return State(
+            draw(st.integers(0, 50)), 0, k, col(floats, len(k)), col(floats, len(k)),
+            col(floats, draw(st.sampled_from([len(k), len(k) + 1]))),
+            col(st.integers(0, 5), len(k)), (),
+            tuple(draw(st.lists(st.tuples(st.integers(1, 2), st.integers(0, n), st.integers(-3, n)), max_size=2))),
+            sensed, col(floats, 2 * m), col(st.integers(0, 2), 5 * m), col(st.floats(0.0, 1.0), 5 * m),
+            col(st.integers(0, n), draw(st.sampled_from([0, 2, 4, 3]))),
+            tuple(draw(st.lists(st.integers(0, n), max_size=2))),
+        )  # fmt: skip
+
+    return st.composite(lambda draw: build(draw(ids), draw))()
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(_states(3), min_size=1, max_size=6))
+def test_the_view_draws_every_state_it_accepts_and_names_the_rest(tmp_path_factory, states):
+    """A State whose columns do not fit the scenario is refused with a reason; every other one is
+    drawn without an error, whatever its values."""
+    scenario = load_scenario(SCENARIOS / "crossing3.toml")
+    rec = rr.RecordingStream("test", recording_id="fuzz")
+    rec.set_sinks(rr.FileSink(str(tmp_path_factory.mktemp("fuzz") / "fuzz.rrd")))
+    view = SwarmView(scenario, rec, wall_clock=False)
+    for s in states:
+        why = view.state_fault(s)
+        fits = (
+            all(len(c) == len(s.ids) for c in (s.x, s.y, s.heading, s.status))
+            and len(s.goal) == 2 * len(s.sensed)
+            and len(s.ir_kind) == len(s.ir_dist) == 5 * len(s.sensed)
+            and len(s.links) % 2 == 0
+            and max((*s.ids, *s.sensed, *s.links, *s.late), default=0) < 3
+            and set(s.links[::2]) <= set(s.sensed) <= set(s.ids)
+            and all(e[1] < 3 for e in s.events)
+        )
+        assert (why is None) == fits, (why, s)
+        if why is None:
+            view.on_state(s, float(s.tick))
+            view.on_merged(Merged(tuple((r, s.tick, -0.1, 1, 0) for r in s.sensed)), float(s.tick))
+    view.close(100.0)
+    rec.disconnect()

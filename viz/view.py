@@ -368,8 +368,10 @@ class SwarmView:
         robots = (*state.ids, *state.sensed, *state.links, *state.late)
         if robots and max(robots) >= self.n:
             return f"robot {max(robots)} in a scenario of {self.n}"
-        if not set(state.sensed) <= set(state.ids) or any(e[1] >= self.n for e in state.events):
-            return "a sensed robot or an event's robot not in the arena"
+        if not set(state.links[::2]) <= set(state.sensed) <= set(state.ids):
+            return "a sensed robot not in the arena, or a link from a robot that did not sense"
+        if any(e[1] >= self.n for e in state.events):
+            return f"an event of a robot outside the scenario's {self.n}"
         return None
 
     def on_merged(self, merged: Merged, wall: float) -> None:

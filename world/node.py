@@ -38,6 +38,9 @@ WORLD_STREAM = 1
 HOLD_S = 60.0
 """How long the world waits at a scheduled tick for the launcher to carry out its faults."""
 
+LATE_TICK = 0.1
+"""Realtime: a tick published more than this fraction of a period after it was due is late."""
+
 log = logging.getLogger("world")
 
 
@@ -72,22 +75,25 @@ class CommandLatency:
         self.counts[robot][bisect.bisect_left(self.EDGES, seconds)] += 1
         self.worst[robot] = max(self.worst[robot], seconds)
 
-    def percentile(self, robot: int, q: float) -> float:
-        """Upper edge of the bin holding the q-th percentile, in seconds."""
-        cum = np.cumsum(self.counts[robot])
+    def percentile(self, counts: list[int], q: float) -> float:
+        """Upper edge of the bin of `counts` holding the q-th percentile, in seconds."""
+        cum = np.cumsum(counts)
         i = int(np.searchsorted(cum, q / 100.0 * cum[-1]))
         return self.EDGES[min(i, len(self.EDGES) - 1)]
 
     def summary(self) -> dict[str, dict[str, float]]:
+        """Per robot id, and `all` robots together: n, p50, p99 and max in milliseconds."""
+        rows = {str(r): (c, self.worst[r]) for r, c in enumerate(self.counts) if any(c)}
+        if rows:
+            rows["all"] = ([sum(col) for col in zip(*self.counts, strict=True)], max(self.worst))
         return {
-            str(robot): {
-                "n": sum(self.counts[robot]),
-                "p50": round(1000 * self.percentile(robot, 50), 3),
-                "p99": round(1000 * self.percentile(robot, 99), 3),
-                "max": round(1000 * self.worst[robot], 3),
+            name: {
+                "n": sum(counts),
+                "p50": round(1000 * self.percentile(counts, 50), 3),
+                "p99": round(1000 * self.percentile(counts, 99), 3),
+                "max": round(1000 * worst, 3),
             }
-            for robot in range(len(self.counts))
-            if any(self.counts[robot])
+            for name, (counts, worst) in rows.items()
         }
 
 
@@ -99,6 +105,11 @@ class WorldStats:
     stale_commands: int = 0
     rejected: int = 0
     overruns: int = 0
+    """Realtime: ticks whose work outlasted a whole period (the schedule then restarts from now)."""
+    late_ticks: int = 0
+    """Realtime: ticks published more than LATE_TICK of a period after they were due."""
+    missed_commands: int = 0
+    """Realtime: robot-steps of live robots without a command younger than cmd_max_age_s."""
     failures: int = 0
     joins: int = 0
     robot_steps: int = 0
@@ -292,6 +303,8 @@ class WorldNode(Node):
         while not self.stopping:
             if self.lockstep:
                 self.cmds.clear()
+            elif time.monotonic() - next_tick > LATE_TICK * clock.tick_s:
+                self.stats.late_ticks += 1
             self.publish(result)
             if self.lockstep:
                 self._collect_lockstep(set(result.obs), clock.cmd_timeout_s)
@@ -310,6 +323,7 @@ class WorldNode(Node):
                 }
                 self.stats.robot_steps += len(result.obs)
                 self.late = (set(result.obs) & self.alive) - set(commands)
+                self.stats.missed_commands += len(self.late)
             self.stats.ticks += 1
             if result.episode_over:
                 self._episode_done()

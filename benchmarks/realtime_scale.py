@@ -1,0 +1,183 @@
+"""Realtime at scale: N robot processes against the clock, and how long `swarm up` takes to start.
+
+For each N, runs `swarm up deploy/scenarios/random.toml --robots N` in realtime at `--hz`
+(`clock.tick_s` = 1 / hz) for `--seconds` of ticks, and reports, as one JSON document:
+
+- `first_tick_s`: from starting `swarm up` to the first Tick heard on zenoh (every process
+  started, every robot joined);
+- `on_time`: the fraction of ticks the world published within a tenth of a period of their
+  schedule (`late_ticks` in the world's summary);
+- `latency_ms`: p50, p99 and max over every robot's commands, from the world publishing the
+  observations of a tick to the robot's command for it arriving;
+- `answered`: the fraction of robot-steps for which the robot's command was fresh (younger than
+  `clock.cmd_max_age_s`; `missed_commands` counts the others);
+- `robot_rss_mb`: median resident memory of the robot processes halfway through the run;
+- `cpu_s` of the world, the Q service and all robots together (start-up included), and the
+  robots' CPU per robot-step: the budget is 2 cores.
+
+The ceiling is the clock: one tick every 1 / hz seconds, each robot answering within the
+period. Progress goes to stderr:
+
+    python benchmarks/realtime_scale.py --robots 100 --hz 20
+    python benchmarks/realtime_scale.py --robots 25 50 100 --hz 10
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from importlib.metadata import version
+from pathlib import Path
+from typing import Any
+
+import psutil
+from echo import exit_on_sigterm, free_endpoint, start, stop
+
+from swarm.protocol import Keys, Tick, decode
+from swarm.transport import ZenohArgs, open_session
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENARIO = ROOT / "deploy" / "scenarios" / "random.toml"
+
+
+class BenchmarkError(RuntimeError):
+    """A run failed; the message says where its logs are."""
+
+
+def robot_rss_mb(swarm: str) -> float:
+    """Median RSS of the robot processes of `swarm` (their command lines name it)."""
+    rss = []
+    for p in psutil.process_iter(["cmdline", "memory_info"]):
+        cmd = p.info["cmdline"] or []
+        if "robot" in cmd and "--swarm" in cmd and swarm in cmd and p.info["memory_info"]:
+            rss.append(p.info["memory_info"].rss)
+    return round(statistics.median(rss) / 2**20, 1) if rss else 0.0
+
+
+def run(robots: int, hz: float, seconds: float, timeout_s: float) -> dict[str, Any]:
+    """One realtime `swarm up`; its logs are kept only if it fails."""
+    swarm = f"bench-{uuid.uuid4().hex[:12]}"
+    endpoint = free_endpoint()
+    ticks = max(1, round(seconds * hz))
+    run_dir = Path(tempfile.mkdtemp(prefix="bench-rt-"))
+    argv = [sys.executable, "-m", "swarm", "up", str(SCENARIO), "--robots", str(robots)]
+    argv += ["--mode", "realtime", "--ticks", str(ticks), "--set", f"clock.tick_s={1 / hz!r}"]
+    argv += ["--swarm", swarm, "--listen", endpoint, "--run-dir", str(run_dir), "--quiet"]
+    first, half = threading.Event(), threading.Event()
+    first_at: list[float] = []
+
+    def heard(sample: Any) -> None:
+        tick = decode(sample.payload.to_bytes(), Tick).tick
+        if not first_at:
+            first_at.append(time.monotonic())
+            first.set()
+        if tick >= ticks // 2:
+            half.set()
+
+    started = time.monotonic()
+    with (run_dir / "up.out").open("wb") as out:
+        up = start(argv, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT)
+    try:
+        # The router comes up first; the session keeps trying it until then.
+        with open_session(ZenohArgs("client", (endpoint,), (), connect_timeout_s=60)) as s:
+            sub = s.declare_subscriber(Keys(swarm).tick, heard)
+            if not first.wait(timeout_s):
+                raise BenchmarkError(f"no tick within {timeout_s:g} s; logs in {run_dir}")
+            if not half.wait(timeout_s):
+                raise BenchmarkError(f"the run stalled; logs in {run_dir}")
+            rss = robot_rss_mb(swarm)
+            sub.undeclare()
+        up.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        raise BenchmarkError(f"the run outlived {timeout_s:g} s; logs in {run_dir}") from None
+    finally:
+        stop([up])
+    if up.returncode != 0:
+        raise BenchmarkError(f"swarm up exited with code {up.returncode}; logs in {run_dir}")
+    summary = json.loads((run_dir / "summary.json").read_text(encoding="utf-8"))
+    shutil.rmtree(run_dir)
+    world = summary["world"]
+    steps = max(1, world["robot_steps"])
+    robots_cpu_s = sum(r.get("cpu_s", 0.0) for r in summary["robots"].values())
+    return {
+        "robots": robots,
+        "hz": hz,
+        "ticks": world["ticks"],
+        "first_tick_s": round(first_at[0] - started, 2),
+        "on_time": round(1 - world["late_ticks"] / max(1, world["ticks"]), 4),
+        "overruns": world["overruns"],
+        "latency_ms": world["command_latency_ms"].get("all", {}),
+        "answered": round(1 - world["missed_commands"] / steps, 4),
+        "robot_rss_mb": rss,
+        "cpu_s": {
+            "world": world["cpu_s"],
+            "qserver": summary["qserver"].get("cpu_s"),
+            "robots": round(robots_cpu_s, 2),
+        },
+        "robot_cpu_ms_per_step": round(1000 * robots_cpu_s / steps, 3),
+        "load_1min_after": round(os.getloadavg()[0], 2),
+    }
+
+
+def parse(argv: list[str] | None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--robots", type=int, nargs="+", default=[100], metavar="N")
+    ap.add_argument("--hz", type=float, default=20.0, help="tick rate (default: 20)")
+    ap.add_argument("--seconds", type=float, default=30.0, help="of ticks per run (default: 30)")
+    ap.add_argument("--timeout", type=float, default=300.0, help="seconds per wait (default: 300)")
+    ap.add_argument("--output", type=Path, help="also write the JSON document here")
+    ns = ap.parse_args(argv)
+    if min(ns.robots) < 1 or ns.hz <= 0 or ns.seconds <= 0:
+        ap.error("--robots must be at least 1, --hz and --seconds above 0")
+    return ns
+
+
+def main(argv: list[str] | None = None) -> int:
+    ns = parse(argv)
+    exit_on_sigterm()
+    results = []
+    try:
+        for n in ns.robots:
+            r = run(n, ns.hz, ns.seconds, ns.timeout)
+            results.append(r)
+            lat = r["latency_ms"]
+            print(
+                f"N={n} at {ns.hz:g} Hz: first tick after {r['first_tick_s']:.1f} s, "
+                f"{r['on_time']:.1%} of ticks on time, command latency p99 "
+                f"{lat.get('p99', float('nan')):.1f} ms, {r['answered']:.1%} answered, "
+                f"robot RSS {r['robot_rss_mb']:.1f} MB",
+                file=sys.stderr,
+            )
+    except BenchmarkError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    doc = {
+        "benchmark": "realtime_scale",
+        "machine": {
+            "cpus": os.cpu_count(),
+            "python": platform.python_version(),
+            "zenoh": version("eclipse-zenoh"),
+        },
+        "scenario": SCENARIO.name,
+        "seconds": ns.seconds,
+        "results": results,
+    }
+    text = json.dumps(doc, indent=2)
+    print(text)
+    if ns.output:
+        ns.output.write_text(text + "\n", encoding="utf-8")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
