@@ -24,7 +24,7 @@ from datetime import datetime
 from pathlib import Path
 
 import psutil
-from echo import free_endpoint, start, stop
+from echo import BenchmarkError, free_endpoint, start, stop
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIO = ROOT / "deploy" / "scenarios" / "crossing3.toml"
@@ -32,10 +32,6 @@ START_S = 60.0
 DETECT_S = 30.0
 """Longest wait for one detection (a frozen robot waits for the whole lease)."""
 LINE = re.compile(r"^(\S+ \S+) (world|qserver) \w+ robot (\d+) (failed|gone)")
-
-
-class BenchmarkError(RuntimeError):
-    pass
 
 
 def robot_pid(swarm: str, robot: int) -> int:

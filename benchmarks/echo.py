@@ -17,6 +17,7 @@ import contextlib
 import ctypes
 import json
 import os
+import platform
 import queue
 import signal
 import socket
@@ -26,6 +27,8 @@ import sys
 import threading
 import time
 import uuid
+from importlib.metadata import version
+from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -255,6 +258,40 @@ def _wait_until_listening(router: subprocess.Popen, timeout_s: float) -> None:
     ready.wait(timeout_s)
     if not any("listening" in line for line in lines):
         raise EchoError("the router did not start:\n" + "".join(lines))
+
+
+class BenchmarkError(RuntimeError):
+    """A run failed; the message says where its logs are."""
+
+
+def finish_up(up: subprocess.Popen, timeout_s: float, run_dir: Path) -> dict[str, Any]:
+    """Wait for a `swarm up` run, stop its process group whatever happens; its summary.json."""
+    try:
+        up.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        raise BenchmarkError(f"the run outlived {timeout_s:g} s; logs in {run_dir}") from None
+    finally:
+        stop([up])
+    if up.returncode != 0:
+        raise BenchmarkError(f"swarm up exited with code {up.returncode}; logs in {run_dir}")
+    return json.loads((run_dir / "summary.json").read_text(encoding="utf-8"))
+
+
+def machine() -> dict[str, Any]:
+    """What a benchmark's figures depend on besides the code."""
+    return {
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "zenoh": version("eclipse-zenoh"),
+    }
+
+
+def emit(doc: dict[str, Any], output: Path | None) -> None:
+    """Print a benchmark's JSON document, and write it to `output` too if given."""
+    text = json.dumps(doc, indent=2)
+    print(text)
+    if output:
+        output.write_text(text + "\n", encoding="utf-8")
 
 
 def exit_on_sigterm() -> None:

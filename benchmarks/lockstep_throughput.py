@@ -13,8 +13,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import os
-import platform
 import shutil
 import statistics
 import subprocess
@@ -22,12 +20,21 @@ import sys
 import tempfile
 import time
 import uuid
-from importlib.metadata import version
 from pathlib import Path
 from typing import Any
 
 import psutil
-from echo import EchoError, exit_on_sigterm, free_endpoint, run_echo, start, stop
+from echo import (
+    BenchmarkError,
+    EchoError,
+    emit,
+    exit_on_sigterm,
+    free_endpoint,
+    machine,
+    run_echo,
+    start,
+    stop,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIO = ROOT / "deploy" / "scenarios" / "random.toml"
@@ -41,10 +48,6 @@ POLL_S = 0.1
 """How often the world's log is checked for the start of the run."""
 RSS_EVERY_S = 1.0
 """How often the robots' memory is sampled while the run goes on."""
-
-
-class BenchmarkError(RuntimeError):
-    """A run failed; the message says where its logs are."""
 
 
 def swarm_processes(swarm: str) -> list[psutil.Process]:
@@ -184,11 +187,6 @@ def measure(robots: int, emulator_ticks: int, echo_ticks: int, timeout_s: float)
 def main(argv: list[str] | None = None) -> int:
     ns = parse(argv)
     exit_on_sigterm()
-    machine = {
-        "cpus": os.cpu_count(),
-        "python": platform.python_version(),
-        "zenoh": version("eclipse-zenoh"),
-    }
     try:
         results = [
             measure(n, emu, echo, ns.timeout)
@@ -197,10 +195,7 @@ def main(argv: list[str] | None = None) -> int:
     except (BenchmarkError, EchoError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    text = json.dumps({"machine": machine, "results": results}, indent=2)
-    print(text)
-    if ns.output:
-        ns.output.write_text(text + "\n", encoding="utf-8")
+    emit({"machine": machine(), "results": results}, ns.output)
     return 0
 
 

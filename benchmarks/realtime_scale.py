@@ -25,9 +25,7 @@ period. Progress goes to stderr:
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import shutil
 import statistics
 import subprocess
@@ -36,22 +34,26 @@ import tempfile
 import threading
 import time
 import uuid
-from importlib.metadata import version
 from pathlib import Path
 from typing import Any
 
 import psutil
-from echo import exit_on_sigterm, free_endpoint, start, stop
+from echo import (
+    BenchmarkError,
+    emit,
+    exit_on_sigterm,
+    finish_up,
+    free_endpoint,
+    machine,
+    start,
+    stop,
+)
 
 from swarm.protocol import Keys, Tick, decode
 from swarm.transport import ZenohArgs, open_session
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIO = ROOT / "deploy" / "scenarios" / "random.toml"
-
-
-class BenchmarkError(RuntimeError):
-    """A run failed; the message says where its logs are."""
 
 
 def robot_rss_mb(swarm: str) -> float:
@@ -97,14 +99,10 @@ def run(robots: int, hz: float, seconds: float, timeout_s: float) -> dict[str, A
                 raise BenchmarkError(f"the run stalled; logs in {run_dir}")
             rss = robot_rss_mb(swarm)
             sub.undeclare()
-        up.wait(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        raise BenchmarkError(f"the run outlived {timeout_s:g} s; logs in {run_dir}") from None
-    finally:
+    except BaseException:
         stop([up])
-    if up.returncode != 0:
-        raise BenchmarkError(f"swarm up exited with code {up.returncode}; logs in {run_dir}")
-    summary = json.loads((run_dir / "summary.json").read_text(encoding="utf-8"))
+        raise
+    summary = finish_up(up, timeout_s, run_dir)
     shutil.rmtree(run_dir)
     world = summary["world"]
     steps = max(1, world["robot_steps"])
@@ -163,19 +161,12 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     doc = {
         "benchmark": "realtime_scale",
-        "machine": {
-            "cpus": os.cpu_count(),
-            "python": platform.python_version(),
-            "zenoh": version("eclipse-zenoh"),
-        },
+        "machine": machine(),
         "scenario": SCENARIO.name,
         "seconds": ns.seconds,
         "results": results,
     }
-    text = json.dumps(doc, indent=2)
-    print(text)
-    if ns.output:
-        ns.output.write_text(text + "\n", encoding="utf-8")
+    emit(doc, ns.output)
     return 0
 
 

@@ -12,9 +12,7 @@ of its main thread (decoding, drawing; the rest is zenoh's receiving threads):
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import shutil
 import statistics
 import subprocess
@@ -25,13 +23,9 @@ from importlib.metadata import version
 from pathlib import Path
 from typing import Any
 
-from echo import exit_on_sigterm, free_endpoint, start, stop
+from echo import BenchmarkError, emit, exit_on_sigterm, finish_up, free_endpoint, machine, start
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-class BenchmarkError(RuntimeError):
-    """A run failed; the message says where its logs are."""
 
 
 def run(scenario: Path, robots: int, ticks: int, viz: bool, timeout_s: float) -> dict[str, Any]:
@@ -46,15 +40,7 @@ def run(scenario: Path, robots: int, ticks: int, viz: bool, timeout_s: float) ->
     load = os.getloadavg()[0]
     with (run_dir / "up.out").open("wb") as out:
         up = start(argv, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT)
-    try:
-        up.wait(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        raise BenchmarkError(f"the run outlived {timeout_s:g} s; logs in {run_dir}") from None
-    finally:
-        stop([up])
-    if up.returncode != 0:
-        raise BenchmarkError(f"swarm up exited with code {up.returncode}; logs in {run_dir}")
-    summary = json.loads((run_dir / "summary.json").read_text(encoding="utf-8"))
+    summary = finish_up(up, timeout_s, run_dir)
     world = summary["world"]
     result = {
         "steps_per_s": world["robot_steps"] / world["run_s"],
@@ -114,12 +100,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     median = {k: statistics.median(r["steps_per_s"] for r in v) for k, v in runs.items()}
     doc = {
-        "machine": {
-            "cpus": os.cpu_count(),
-            "python": platform.python_version(),
-            "zenoh": version("eclipse-zenoh"),
-            "rerun": version("rerun-sdk"),
-        },
+        "machine": {**machine(), "rerun": version("rerun-sdk")},
         "scenario": ns.scenario.name,
         "robots": ns.robots,
         "ticks": ns.ticks,
@@ -129,16 +110,13 @@ def main(argv: list[str] | None = None) -> int:
         "median_viz_cpu_s": statistics.median(r["viz_cpu_s"] for r in runs["with"]),
         "load_1min": [r["load_1min"] for label in ("without", "with") for r in runs[label]],
     }
-    text = json.dumps(doc, indent=2)
-    print(text)
+    emit(doc, ns.output)
     print(
         f"slowdown {doc['slowdown']:.1%} (median {median['with']:,.0f} with, "
         f"{median['without']:,.0f} without); viewer median {doc['median_viz_cpu_s']:.2f} CPU-s; "
         f"load averages {min(doc['load_1min']):.2f}-{max(doc['load_1min']):.2f}",
         file=sys.stderr,
     )
-    if ns.output:
-        ns.output.write_text(text + "\n", encoding="utf-8")
     return 0
 
 

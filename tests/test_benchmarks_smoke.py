@@ -29,15 +29,7 @@ def benchmark_processes() -> list[psutil.Process]:
 
 @pytest.mark.integration
 def test_quick_benchmark_reports_both_rates_and_cleans_up() -> None:
-    before = {p.pid for p in benchmark_processes()}
-    proc = subprocess.run(
-        [sys.executable, "benchmarks/lockstep_throughput.py", "--quick"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=120,
-        start_new_session=True,
-    )
+    proc = run_swarm_script("benchmarks/lockstep_throughput.py", "--quick", timeout=120)
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
     assert doc["machine"]["cpus"] >= 1
@@ -49,10 +41,25 @@ def test_quick_benchmark_reports_both_rates_and_cleans_up() -> None:
         result["emulator_steps_per_s"] / result["echo_steps_per_s"], rel=1e-3
     )
     assert result["emulator_ticks"] > 0 and result["echo_ticks"] > 0
+
+
+def run_swarm_script(*argv: str, timeout: float = 180) -> subprocess.CompletedProcess:
+    """A benchmark script that starts a swarm: in a session of its own, with a deadline, and
+    none of the processes it started may outlive it."""
+    before = {p.pid for p in benchmark_processes()}
+    proc = subprocess.run(
+        [sys.executable, *argv],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        start_new_session=True,
+    )
     left = [p for p in benchmark_processes() if p.pid not in before]
     for p in left:  # started by this test: do not let them outlive it
         p.kill()
     assert left == [], f"benchmark processes left running: {[p.info['cmdline'] for p in left]}"
+    return proc
 
 
 def run_script(*argv: str) -> subprocess.CompletedProcess:
@@ -92,15 +99,7 @@ def test_q_merge_benchmark_merges_every_transition() -> None:
 
 @pytest.mark.integration
 def test_bandwidth_benchmark_hears_every_kind_of_key() -> None:
-    before = {p.pid for p in benchmark_processes()}
-    proc = subprocess.run(
-        [sys.executable, "benchmarks/bandwidth.py", "--robots", "3", "--ticks", "60"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=120,
-        start_new_session=True,
-    )
+    proc = run_swarm_script("benchmarks/bandwidth.py", "--robots", "3", "--ticks", "60")
     assert proc.returncode == 0, proc.stderr
     (result,) = json.loads(proc.stdout)["results"]
     assert result["robots"] == 3 and result["ticks_heard"] == 60
@@ -109,27 +108,17 @@ def test_bandwidth_benchmark_hears_every_kind_of_key() -> None:
     for kind in ("robot/obs", "robot/cmd", "q/update"):  # one per running robot and tick
         assert 0 < per_tick[kind] <= 3
         assert result["keys"][kind]["bytes_per_robot_per_tick"] > 0
-    assert {p.pid for p in benchmark_processes()} <= before
 
 
 @pytest.mark.integration
 def test_realtime_scale_benchmark_reports_the_clock_and_the_start() -> None:
-    before = {p.pid for p in benchmark_processes()}
-    proc = subprocess.run(
-        [sys.executable, "benchmarks/realtime_scale.py", "--robots", "3", "--seconds", "3"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=180,
-        start_new_session=True,
-    )
+    proc = run_swarm_script("benchmarks/realtime_scale.py", "--robots", "3", "--seconds", "3")
     assert proc.returncode == 0, proc.stderr
     (r,) = json.loads(proc.stdout)["results"]
     assert r["robots"] == 3 and r["hz"] == 20 and r["ticks"] == 60
     assert 0 < r["first_tick_s"] < 60 and 0 <= r["on_time"] <= 1 and 0 <= r["answered"] <= 1
     assert r["latency_ms"]["n"] > 0 and r["latency_ms"]["p99"] >= r["latency_ms"]["p50"] > 0
-    assert r["robot_rss_mb"] > 10
-    assert {p.pid for p in benchmark_processes()} <= before
+    assert r["robot_rss_mb"] > 10 and r["robot_cpu_ms_per_step"] > 0
     bad = run_script("benchmarks/realtime_scale.py", "--hz", "0")
     assert bad.returncode == 2 and "--hz and --seconds above 0" in bad.stderr
 
