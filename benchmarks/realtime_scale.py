@@ -12,8 +12,9 @@ For each N, runs `swarm up deploy/scenarios/random.toml --robots N` in realtime 
 - `answered`: the fraction of robot-steps for which the robot's command was fresh (younger than
   `clock.cmd_max_age_s`; `missed_commands` counts the others);
 - `robot_rss_mb`: median resident memory of the robot processes halfway through the run;
-- `cpu_s` of the world, the Q service and all robots together (start-up included), and the
-  robots' CPU per robot-step: the budget is 2 cores.
+- `cpu_s` of the world, the Q service and all robots together (and of the robots before the
+  first tick: starting), and the robots' CPU per robot-step after the first tick: the budget
+  is 2 cores.
 
 The ceiling is the clock: one tick every 1 / hz seconds, each robot answering within the
 period. Progress goes to stderr:
@@ -25,6 +26,7 @@ period. Progress goes to stderr:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import shutil
 import statistics
@@ -56,13 +58,32 @@ ROOT = Path(__file__).resolve().parent.parent
 SCENARIO = ROOT / "deploy" / "scenarios" / "random.toml"
 
 
-def robot_rss_mb(swarm: str) -> float:
-    """Median RSS of the robot processes of `swarm` (their command lines name it)."""
-    rss = []
-    for p in psutil.process_iter(["cmdline", "memory_info"]):
+def robot_processes(swarm: str) -> list[psutil.Process]:
+    """The robot processes of `swarm` (their command lines name it)."""
+    found = []
+    for p in psutil.process_iter(["cmdline"]):
         cmd = p.info["cmdline"] or []
-        if "robot" in cmd and "--swarm" in cmd and swarm in cmd and p.info["memory_info"]:
-            rss.append(p.info["memory_info"].rss)
+        if "robot" in cmd and "--swarm" in cmd and swarm in cmd:
+            found.append(p)
+    return found
+
+
+def robots_cpu_s(swarm: str) -> float:
+    """CPU-seconds the robot processes of `swarm` have used so far."""
+    total = 0.0
+    for p in robot_processes(swarm):
+        with contextlib.suppress(psutil.Error):
+            t = p.cpu_times()
+            total += t.user + t.system
+    return total
+
+
+def robot_rss_mb(swarm: str) -> float:
+    """Median RSS of the robot processes of `swarm`."""
+    rss = []
+    for p in robot_processes(swarm):
+        with contextlib.suppress(psutil.Error):
+            rss.append(p.memory_info().rss)
     return round(statistics.median(rss) / 2**20, 1) if rss else 0.0
 
 
@@ -95,6 +116,7 @@ def run(robots: int, hz: float, seconds: float, timeout_s: float) -> dict[str, A
             sub = s.declare_subscriber(Keys(swarm).tick, heard)
             if not first.wait(timeout_s):
                 raise BenchmarkError(f"no tick within {timeout_s:g} s; logs in {run_dir}")
+            started_cpu_s = robots_cpu_s(swarm)
             if not half.wait(timeout_s):
                 raise BenchmarkError(f"the run stalled; logs in {run_dir}")
             rss = robot_rss_mb(swarm)
@@ -106,7 +128,7 @@ def run(robots: int, hz: float, seconds: float, timeout_s: float) -> dict[str, A
     shutil.rmtree(run_dir)
     world = summary["world"]
     steps = max(1, world["robot_steps"])
-    robots_cpu_s = sum(r.get("cpu_s", 0.0) for r in summary["robots"].values())
+    robots_total = sum(r.get("cpu_s", 0.0) for r in summary["robots"].values())
     return {
         "robots": robots,
         "hz": hz,
@@ -120,9 +142,10 @@ def run(robots: int, hz: float, seconds: float, timeout_s: float) -> dict[str, A
         "cpu_s": {
             "world": world["cpu_s"],
             "qserver": summary["qserver"].get("cpu_s"),
-            "robots": round(robots_cpu_s, 2),
+            "robots": round(robots_total, 2),
+            "robots_before_first_tick": round(started_cpu_s, 2),
         },
-        "robot_cpu_ms_per_step": round(1000 * robots_cpu_s / steps, 3),
+        "robot_cpu_ms_per_step": round(1000 * (robots_total - started_cpu_s) / steps, 3),
         "load_1min_after": round(os.getloadavg()[0], 2),
     }
 

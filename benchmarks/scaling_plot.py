@@ -42,6 +42,7 @@ def plot(lockstep: list[dict[str, Any]], world: list[dict[str, Any]], out: Path)
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4.5))
     n = [r["robots"] for r in lockstep]
@@ -51,6 +52,8 @@ def plot(lockstep: list[dict[str, Any]], world: list[dict[str, Any]], out: Path)
         n, [r["echo_steps_per_s"] / 2 for r in lockstep], ":", color="grey", label="target: ½ echo"
     )
     left.set(xlabel="robot processes", ylabel="robot-steps / s", title="Lockstep throughput")
+    left.set_xticks(n, labels=[str(k) for k in n], minor=False)
+    left.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     random = sorted((r for r in world if r["scenario"] == "random"), key=lambda r: r["robots"])
     m = [r["robots"] for r in random]
     right.loglog(m, [r["ms_per_tick"] for r in random], "o-", label="world tick (wall)")
