@@ -4,8 +4,8 @@ For each batch size the script encodes random valid batches (the `kind` encoder'
 then times what the Q service does with each message on its hot path, in process: decode and
 check the Update, apply it exactly once (sequence numbers, counters, changed entries), and
 take the Delta every `--delta-every` batches. The ceiling, in the same run, is the bare update
-loop over the same transitions on one table's rows as lists, with no checks and no
-bookkeeping. Prints JSON:
+loop (`q_update_rows`) over the same transitions on one table's rows as lists, with no checks
+and no bookkeeping. Prints JSON:
 
     python benchmarks/q_merge.py --batch 1 16 256 --transitions 200000
 """
@@ -24,7 +24,7 @@ import numpy as np
 from qserver.merge import QService
 from swarm.config import load_scenario
 from swarm.protocol import Update, decode, encode
-from swarm.qlearning import q_update
+from swarm.qlearning import q_update_rows
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "deploy" / "scenarios"
 TARGET = 500_000
@@ -66,8 +66,7 @@ def merge_rate(size: int, total: int, delta_every: int) -> dict:
     rows = np.zeros_like(service.tables[-1]).tolist()
     transitions = [t for p in payloads for t in decode(p, Update).transitions]
     bare = time.process_time()
-    for t in transitions:
-        q_update(rows, t, service.alpha, service.gamma)
+    q_update_rows(rows, tuple(transitions), service.alpha, service.gamma)
     bare = time.process_time() - bare
     return {
         "batch": size,

@@ -16,7 +16,7 @@ import numpy as np
 from swarm.config import Scenario
 from swarm.encoders import make_encoder
 from swarm.protocol import LOCKSTEP_NONE, SHARED_TABLE, Delta, Table, Update
-from swarm.qlearning import N_ACTIONS, check_transition, q_update
+from swarm.qlearning import N_ACTIONS, check_transitions, q_update_rows
 
 
 class SeqTracker:
@@ -133,10 +133,9 @@ class QService:
             return f"robot id {upd.robot} outside [0, {self.scenario.n_robots})"
         if upd.seq < 0 or (upd.seq == 0) != (not upd.transitions):
             return f"sequence number {upd.seq} with {len(upd.transitions)} transitions"
-        for t in upd.transitions:
-            why = check_transition(t, self.n_states, self.reward_bounds)
-            if why:
-                return why
+        why = check_transitions(upd.transitions, self.n_states, self.reward_bounds)
+        if why:
+            return why
         if self.merge == "td_delta":
             if len(upd.deltas) != len(upd.transitions):
                 return f"{len(upd.deltas)} TD deltas for {len(upd.transitions)} transitions"
@@ -170,7 +169,8 @@ class QService:
         table = self.tables[tid]
         # The rows the batch reads, as lists: five times faster per transition than numpy
         # scalars, the same float64 arithmetic; written back once.
-        if 8 * n >= len(table):  # a big batch: the whole table at once is cheaper
+        whole = 8 * n >= len(table)  # a big batch: the whole table at once is cheaper
+        if whole:
             rows = table.tolist()
         else:
             rows = {s: table[s].tolist() for t in upd.transitions for s in (t[0], t[3])}
@@ -178,10 +178,12 @@ class QService:
             for t, d in zip(upd.transitions, upd.deltas, strict=True):
                 rows[t[0]][t[1]] += d
         else:
-            for t in upd.transitions:
-                q_update(rows, t, self.alpha, self.gamma)
-        for s in {t[0] for t in upd.transitions}:
-            table[s] = rows[s]
+            q_update_rows(rows, upd.transitions, self.alpha, self.gamma)
+        if whole:
+            table[:] = rows
+        else:
+            for s in {t[0] for t in upd.transitions}:
+                table[s] = rows[s]
         self._changed[tid].update((t[0], t[1]) for t in upd.transitions)
         c.updates_applied += n
         if self.merge == "average":  # staleness in averagings the robot had not seen

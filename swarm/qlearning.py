@@ -31,6 +31,43 @@ def q_update(table: Table, t: Transition, alpha: float, gamma: float) -> float:
     return value
 
 
+def q_update_rows(
+    rows: Mapping[int, list[float]] | list[list[float]],
+    transitions: tuple[Transition, ...],
+    alpha: float,
+    gamma: float,
+) -> None:
+    """`q_update` of each transition in order, on a table's rows as lists: the same float64
+    arithmetic (the same operations in the same order), without two calls per transition."""
+    for s, a, r, s2, terminal in transitions:
+        row = rows[s]
+        q = row[a]
+        row[a] = q + alpha * ((r if terminal else r + gamma * max(rows[s2])) - q)
+
+
+def check_transitions(
+    ts: tuple[Transition, ...], n_states: int, reward_bounds: tuple[float, float]
+) -> str | None:
+    """`check_transition` of a whole batch: its columns' ranges at once, each transition only to
+    name the one that is wrong."""
+    if not ts:
+        return None
+    s, a, r, s2, _ = zip(*ts, strict=True)
+    lo, hi = reward_bounds
+    if (
+        min(s) >= 0
+        and min(s2) >= 0
+        and max(s) < n_states
+        and max(s2) < n_states
+        and min(a) >= 0
+        and max(a) < N_ACTIONS
+        and lo <= min(r)
+        and max(r) <= hi
+    ):
+        return None
+    return next(filter(None, (check_transition(t, n_states, reward_bounds) for t in ts)))
+
+
 def check_transition(
     t: Transition, n_states: int, reward_bounds: tuple[float, float]
 ) -> str | None:

@@ -8,7 +8,7 @@ import pytest
 from robots.learner import Learner
 from swarm.config import scenario_from_dict
 from swarm.protocol import NO_ACTION, Action, Delta, Obs, Status
-from swarm.qlearning import check_transition, q_update
+from swarm.qlearning import check_transition, check_transitions, q_update, q_update_rows
 
 SCENARIO = scenario_from_dict(
     {"name": "t", "robots": [{"start": [1, 1], "goal": [3, 1]}]}, source="test"
@@ -144,3 +144,27 @@ def test_deltas_that_cannot_come_from_the_q_service_are_named():
     assert "outside the 32 x 4" in lrn.check_delta(Delta(-1, 0, 1, 0, ((0, 4, 0.0),), ()))
     assert "value 21" in lrn.check_delta(Delta(-1, 0, 1, 0, ((0, 0, 21.0),), ()))
     assert "base version 5" in lrn.check_delta(Delta(-1, 5, 1, 0, (), ()))
+
+
+def test_the_merge_arithmetic_of_a_batch_is_that_of_each_transition_in_turn():
+    """The Q service's batch loop and checks give what q_update and check_transition give one
+    transition at a time: the same float64 values, bit for bit, and the first fault's reason."""
+    rng = np.random.default_rng(5)
+    n = 12
+    batch = tuple(
+        (int(rng.integers(n)), int(rng.integers(4)), float(rng.choice([2.0, -0.1, -5.0, 0.0])),
+         int(rng.integers(n)), bool(rng.random() < 0.2))
+        for _ in range(500)
+    )  # fmt: skip
+    one = [[0.0] * 4 for _ in range(n)]
+    for t in batch:
+        q_update(one, t, 0.4, 0.9)
+    rows = [[0.0] * 4 for _ in range(n)]
+    q_update_rows(rows, batch, 0.4, 0.9)
+    assert rows == one
+    assert (
+        check_transitions(batch, n, (-5, 2)) is None and check_transitions((), n, (-5, 2)) is None
+    )
+    for bad in ((n, 0, 0.0, 1, False), (0, 4, 0.0, 1, False), (0, 0, 7.0, 1, False)):
+        faulty = (*batch[:100], bad, *batch[100:], (0, 0, -9.0, 1, False))
+        assert check_transitions(faulty, n, (-5, 2)) == check_transition(bad, n, (-5, 2))
