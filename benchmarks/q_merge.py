@@ -46,7 +46,7 @@ def batches(service: QService, size: int, total: int, rng: np.random.Generator) 
             )
             for _ in range(size)
         )
-        out.append(encode(Update(i % robots, i // robots + 1, 0, 0, transitions)))
+        out.append(encode(Update.of(i % robots, i // robots + 1, 0, 0, transitions)))
     return out
 
 

@@ -131,14 +131,18 @@ class QService:
         """Why this batch is refused as a whole, or None."""
         if not 0 <= upd.robot < self.scenario.n_robots:
             return f"robot id {upd.robot} outside [0, {self.scenario.n_robots})"
-        if upd.seq < 0 or (upd.seq == 0) != (not upd.transitions):
-            return f"sequence number {upd.seq} with {len(upd.transitions)} transitions"
-        why = check_transitions(upd.transitions, self.n_states, self.reward_bounds)
+        lengths = {len(c) for c in upd.columns}
+        if len(lengths) != 1:
+            return f"transition columns of {sorted(lengths)} values"
+        n = len(upd.states)
+        if upd.seq < 0 or (upd.seq == 0) != (n == 0):
+            return f"sequence number {upd.seq} with {n} transitions"
+        why = check_transitions(upd.columns, self.n_states, self.reward_bounds)
         if why:
             return why
         if self.merge == "td_delta":
-            if len(upd.deltas) != len(upd.transitions):
-                return f"{len(upd.deltas)} TD deltas for {len(upd.transitions)} transitions"
+            if len(upd.deltas) != n:
+                return f"{len(upd.deltas)} TD deltas for {n} transitions"
             bound = self.alpha * (self.reward_bounds[1] - self.reward_bounds[0]) / (1 - self.gamma)
             if any(abs(d) > bound for d in upd.deltas):
                 return f"a TD delta beyond the largest possible, {bound:g}"
@@ -152,12 +156,12 @@ class QService:
         if why:
             self.rejected_messages += 1
             if 0 <= upd.robot < self.scenario.n_robots:
-                self.robots[upd.robot].rejected += len(upd.transitions)
+                self.robots[upd.robot].rejected += max(map(len, upd.columns))
             return why
         if upd.seq == 0:
             return None  # an empty lockstep marker: nothing to apply
         c = self.robots[upd.robot]
-        n = len(upd.transitions)
+        n = len(upd.states)
         c.batches += 1
         c.updates_received += n
         tracker = self.seqs.setdefault(upd.robot, SeqTracker())
@@ -173,18 +177,18 @@ class QService:
         if whole:
             rows = table.tolist()
         else:
-            rows = {s: table[s].tolist() for t in upd.transitions for s in (t[0], t[3])}
+            rows = {s: table[s].tolist() for s in (*upd.states, *upd.next_states)}
         if self.merge == "td_delta":
-            for t, d in zip(upd.transitions, upd.deltas, strict=True):
-                rows[t[0]][t[1]] += d
+            for s, a, d in zip(upd.states, upd.actions, upd.deltas, strict=True):
+                rows[s][a] += d
         else:
-            q_update_rows(rows, upd.transitions, self.alpha, self.gamma)
+            q_update_rows(rows, zip(*upd.columns, strict=True), self.alpha, self.gamma)
         if whole:
             table[:] = rows
         else:
-            for s in {t[0] for t in upd.transitions}:
+            for s in set(upd.states):
                 table[s] = rows[s]
-        self._changed[tid].update((t[0], t[1]) for t in upd.transitions)
+        self._changed[tid].update(zip(upd.states, upd.actions, strict=True))
         c.updates_applied += n
         if self.merge == "average":  # staleness in averagings the robot had not seen
             stale = max(0, self.versions[SHARED_TABLE] - upd.version)
@@ -193,8 +197,8 @@ class QService:
             self.versions[tid] += 1
         c.staleness[stale] += n
         if self.applied is not None:
-            reward = sum(t[2] for t in upd.transitions)
-            self.applied.append((upd.robot, upd.tick, reward, upd.transitions[-1][1], stale))
+            reward = sum(upd.rewards)
+            self.applied.append((upd.robot, upd.tick, reward, upd.actions[-1], stale))
         return None
 
     def average(self) -> None:

@@ -283,10 +283,10 @@ class Learner:
             ):
                 self.stats.updates_dropped += len(self.batch)
                 self.batch, self.batch_deltas, self.batch_age = [], [], 0
-                return Update(self.robot, 0, tick, self.version, ()) if lockstep else None
+                return Update.of(self.robot, 0, tick, self.version, ()) if lockstep else None
             self.seq += 1
             seq = self.seq
-        update = Update(
+        update = Update.of(
             self.robot, seq, tick, self.version, tuple(self.batch), tuple(self.batch_deltas)
         )
         self.batch = []

@@ -265,7 +265,7 @@ class RobotNode(Node):
         if self.files is not None and (stats.updates_dropped > dropped or update.seq):
             lost = stats.updates_dropped - dropped
             sent = b"" if lost else payload
-            self.files.journal(self.learner, tick, lost or len(update.transitions), sent)
+            self.files.journal(self.learner, tick, lost or len(update.states), sent)
         if update is None:
             return
         if update.seq:

@@ -165,16 +165,47 @@ Transition = tuple[int, int, float, int, bool]
 
 @dataclass(frozen=True, slots=True)
 class Update:
-    """Robot -> Q service: a batch of transitions with a per-robot sequence number."""
+    """Robot -> Q service: a batch of transitions with a per-robot sequence number.
+
+    The transitions travel as five columns: a receiver checks and merges a batch in a few passes
+    over arrays instead of one small array per transition."""
 
     KIND: ClassVar[Kind] = Kind.UPDATE
     robot: int
     seq: int
     tick: int
     version: int
-    transitions: tuple[Transition, ...]
+    states: tuple[int, ...]
+    actions: tuple[int, ...]
+    rewards: tuple[float, ...]
+    next_states: tuple[int, ...]
+    terminal: tuple[bool, ...]
     deltas: tuple[float, ...] = ()
     """merge = "td_delta": alpha * TD error of each transition on the robot's replica; else empty."""
+
+    @classmethod
+    def of(
+        cls,
+        robot: int,
+        seq: int,
+        tick: int,
+        version: int,
+        transitions: tuple[Transition, ...] = (),
+        deltas: tuple[float, ...] = (),
+    ) -> Update:
+        """The Update of these (state, action, reward, next_state, terminal) rows."""
+        columns = tuple(zip(*transitions, strict=True)) or ((),) * 5
+        return cls(robot, seq, tick, version, *columns, deltas)
+
+    @property
+    def columns(self) -> tuple[tuple[Any, ...], ...]:
+        return (self.states, self.actions, self.rewards, self.next_states, self.terminal)
+
+    @property
+    def transitions(self) -> tuple[Transition, ...]:
+        """The rows; ValueError if the columns differ in length (`QService.check` refuses
+        such a batch first)."""
+        return tuple(zip(*self.columns, strict=True))
 
 
 @dataclass(frozen=True, slots=True)

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -33,7 +34,7 @@ def q_update(table: Table, t: Transition, alpha: float, gamma: float) -> float:
 
 def q_update_rows(
     rows: Mapping[int, list[float]] | list[list[float]],
-    transitions: tuple[Transition, ...],
+    transitions: Iterable[Transition],
     alpha: float,
     gamma: float,
 ) -> None:
@@ -46,13 +47,14 @@ def q_update_rows(
 
 
 def check_transitions(
-    ts: tuple[Transition, ...], n_states: int, reward_bounds: tuple[float, float]
+    columns: Sequence[Sequence[Any]], n_states: int, reward_bounds: tuple[float, float]
 ) -> str | None:
-    """`check_transition` of a whole batch: its columns' ranges at once, each transition only to
-    name the one that is wrong."""
-    if not ts:
+    """`check_transition` of a whole batch given as columns (state, action, reward, next state,
+    terminal) of equal length: their ranges at once, each transition only to name the one that
+    is wrong."""
+    s, a, r, s2, _ = columns
+    if not s:
         return None
-    s, a, r, s2, _ = zip(*ts, strict=True)
     lo, hi = reward_bounds
     if (
         min(s) >= 0
@@ -65,7 +67,8 @@ def check_transitions(
         and max(r) <= hi
     ):
         return None
-    return next(filter(None, (check_transition(t, n_states, reward_bounds) for t in ts)))
+    rows = zip(*columns, strict=True)
+    return next(filter(None, (check_transition(t, n_states, reward_bounds) for t in rows)))
 
 
 def check_transition(

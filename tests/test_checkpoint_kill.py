@@ -186,7 +186,7 @@ def crossing_checkpoint(**learning: str) -> dict[str, np.ndarray]:
     """What the Q service of the crossing (with `learning` changed) checkpoints after one batch."""
     s = load_scenario(CROSSING)
     service = QService(dataclasses.replace(s, learning=dataclasses.replace(s.learning, **learning)))
-    service.apply(Update(0, 1, 0, 0, ((1, 1, 2.0, 1, True),)))
+    service.apply(Update.of(0, 1, 0, 0, ((1, 1, 2.0, 1, True),)))
     return store.snapshot(service)
 
 

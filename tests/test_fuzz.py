@@ -403,7 +403,7 @@ class Fuzzer:
     def bad_update(self, t: Target) -> Update:
         transitions = self.transitions()
         if t.robot is None or self.rng.random() < 0.25:
-            return Update(self.other_robot(t.robot), 1, self.tick(), 0, transitions)
+            return Update.of(self.other_robot(t.robot), 1, self.tick(), 0, transitions)
         case = self.pick(["state", "next", "action", "reward", "seq0", "empty", "deltas"])
         s, a, r, s2, done = transitions[0]
         seq = int(self.rng.integers(1, 2**40))
@@ -427,7 +427,7 @@ class Fuzzer:
         elif case == "empty":
             transitions = ()
         deltas = (0.0,) * len(transitions) if case == "deltas" else ()  # merge = "q_learning"
-        return Update(t.robot, seq, self.tick(), 0, transitions, deltas)
+        return Update.of(t.robot, seq, self.tick(), 0, transitions, deltas)
 
     def bad_tick(self, t: Target) -> Tick:
         robots = list(self.rng.choice(self.n_robots, size=int(self.rng.integers(1, 4))))
@@ -467,7 +467,7 @@ class Fuzzer:
             return None
         transitions = self.transitions()
         seq = int(self.rng.integers(1, mark + 1))
-        upd = Update(t.robot, seq, self.tick(), int(self.rng.integers(0, 2**40)), transitions)
+        upd = Update.of(t.robot, seq, self.tick(), int(self.rng.integers(0, 2**40)), transitions)
         self.expected.duplicates[t.robot] += len(transitions)
         return encode(upd)
 

@@ -162,9 +162,10 @@ def test_the_merge_arithmetic_of_a_batch_is_that_of_each_transition_in_turn():
     rows = [[0.0] * 4 for _ in range(n)]
     q_update_rows(rows, batch, 0.4, 0.9)
     assert rows == one
-    assert (
-        check_transitions(batch, n, (-5, 2)) is None and check_transitions((), n, (-5, 2)) is None
-    )
+    columns = tuple(zip(*batch, strict=True))
+    assert check_transitions(columns, n, (-5, 2)) is None
+    assert check_transitions(((),) * 5, n, (-5, 2)) is None
     for bad in ((n, 0, 0.0, 1, False), (0, 4, 0.0, 1, False), (0, 0, 7.0, 1, False)):
         faulty = (*batch[:100], bad, *batch[100:], (0, 0, -9.0, 1, False))
-        assert check_transitions(faulty, n, (-5, 2)) == check_transition(bad, n, (-5, 2))
+        faulty_columns = tuple(zip(*faulty, strict=True))
+        assert check_transitions(faulty_columns, n, (-5, 2)) == check_transition(bad, n, (-5, 2))

@@ -29,7 +29,7 @@ def test_seq_tracker_watermark_and_gaps():
 
 def test_apply_is_exactly_once_and_counted():
     q = service()
-    u = Update(0, 1, 5, 0, ((0, 1, -0.1, 2, False), (2, 0, 2.0, 3, True)))
+    u = Update.of(0, 1, 5, 0, ((0, 1, -0.1, 2, False), (2, 0, 2.0, 3, True)))
     assert q.apply(u) is None
     assert q.apply(u) is None  # a resend: dropped as a duplicate
     table = q.tables[SHARED_TABLE]
@@ -43,28 +43,29 @@ def test_bad_batches_are_rejected_whole_and_the_table_is_untouched():
     q = service()
     before = q.tables[SHARED_TABLE].copy()
     for bad, why in [
-        (Update(9, 1, 0, 0, ((0, 0, 0.0, 1, False),)), "robot id 9"),
-        (Update(0, 1, 0, 0, ((0, 0, 0.0, 1, False), (40, 0, 0.0, 1, False))), "state 40"),
-        (Update(0, 1, 0, 0, ((0, 0, 99.0, 1, False),)), "reward 99"),
-        (Update(0, 0, 0, 0, ((0, 0, 0.0, 1, False),)), "sequence number 0"),
+        (Update.of(9, 1, 0, 0, ((0, 0, 0.0, 1, False),)), "robot id 9"),
+        (Update.of(0, 1, 0, 0, ((0, 0, 0.0, 1, False), (40, 0, 0.0, 1, False))), "state 40"),
+        (Update.of(0, 1, 0, 0, ((0, 0, 99.0, 1, False),)), "reward 99"),
+        (Update.of(0, 0, 0, 0, ((0, 0, 0.0, 1, False),)), "sequence number 0"),
+        (Update(0, 1, 0, 0, (0,), (0, 1), (0.0,), (1,), (False,)), "columns of [1, 2] values"),
     ]:
         assert why in q.apply(bad)
     assert np.array_equal(q.tables[SHARED_TABLE], before)
-    assert q.rejected_messages == 4 and q.totals()["updates_applied"] == 0
+    assert q.rejected_messages == 5 and q.totals()["updates_applied"] == 0
 
 
 def test_staleness_counts_versions_applied_since_the_robot_acted():
     q = service()
-    q.apply(Update(0, 1, 0, 0, ((0, 0, 0.0, 1, False),)))
+    q.apply(Update.of(0, 1, 0, 0, ((0, 0, 0.0, 1, False),)))
     q.apply(
-        Update(1, 1, 0, 0, ((0, 0, 0.0, 1, False),))
+        Update.of(1, 1, 0, 0, ((0, 0, 0.0, 1, False),))
     )  # acted on version 0; one batch came first
     assert dict(q.robots[0].staleness) == {0: 1} and dict(q.robots[1].staleness) == {1: 1}
 
 
 def test_deltas_carry_changed_entries_and_acks():
     q = service()
-    q.apply(Update(1, 1, 0, 0, ((3, 2, 2.0, 4, True),)))
+    q.apply(Update.of(1, 1, 0, 0, ((3, 2, 2.0, 4, True),)))
     (d,) = q.take_deltas()
     assert (d.base_version, d.version, d.entries, d.acks) == (
         0,
@@ -75,14 +76,14 @@ def test_deltas_carry_changed_entries_and_acks():
     (d2,) = q.take_deltas()
     assert d2.entries == () and d2.base_version == d2.version == 1
     assert d2.acks == ()  # only acknowledgements that moved: robot 1's is unchanged
-    q.apply(Update(0, 1, 1, 1, ((3, 2, 2.0, 4, True),)))
+    q.apply(Update.of(0, 1, 1, 1, ((3, 2, 2.0, 4, True),)))
     (d3,) = q.take_deltas()
     assert d3.acks == ((0, 1),) and q.snapshot(SHARED_TABLE).acks == ((0, 1), (1, 1))
 
 
 def test_independent_tables_do_not_share():
     q = service("independent")
-    q.apply(Update(0, 1, 0, 0, ((0, 0, 2.0, 1, True),)))
+    q.apply(Update.of(0, 1, 0, 0, ((0, 0, 2.0, 1, True),)))
     assert q.tables[0][0, 0] == pytest.approx(0.8) and q.tables[1][0, 0] == 0.0
     deltas = {d.table: d for d in q.take_deltas()}
     assert deltas[0].acks == ((0, 1),) and deltas[1].acks == ()
@@ -93,9 +94,9 @@ def test_lockstep_merges_a_tick_in_robot_id_order_once_complete():
     m = LockstepMerger(q, timeout_s=1.0)
     m.on_tick(0, [0, 1], now=0.0)
     # robot 1 arrives first, but robot 0's update must be applied first
-    m.on_update(Update(1, 1, 0, 0, ((0, 0, -0.1, 0, False),)))
+    m.on_update(Update.of(1, 1, 0, 0, ((0, 0, -0.1, 0, False),)))
     assert m.merge_next(0.1) is None and q.totals()["version"] == 0
-    m.on_update(Update(0, 1, 0, 0, ((0, 0, -0.1, 0, False),)))
+    m.on_update(Update.of(0, 1, 0, 0, ((0, 0, -0.1, 0, False),)))
     assert m.merge_next(0.2) == 0 and q.merged_tick == 0
     # robot 0 first: -0.04; then robot 1 on top (max of row 0 is now 0): -0.04 + 0.4 * (-0.1 + 0.04)
     assert q.tables[SHARED_TABLE][0, 0] == pytest.approx(-0.064)
@@ -106,14 +107,14 @@ def test_lockstep_deadline_and_lost_robots():
     q = service()
     m = LockstepMerger(q, timeout_s=1.0)
     m.on_tick(0, [0, 1], now=0.0)
-    m.on_update(Update(0, 0, 0, 0, ()))
+    m.on_update(Update.of(0, 0, 0, 0, ()))
     assert m.merge_next(0.5) is None
     assert m.merge_next(1.5) == 0 and m.incomplete_ticks == 1
     m.on_tick(1, [0, 1], now=1.5)
-    m.on_update(Update(0, 0, 1, 0, ()))
+    m.on_update(Update.of(0, 0, 1, 0, ()))
     m.on_robot_lost(1)
     assert m.merge_next(1.6) == 1
-    m.on_update(Update(1, 1, 0, 0, ((0, 0, 0.0, 1, False),)))  # a late batch is applied at once
+    m.on_update(Update.of(1, 1, 0, 0, ((0, 0, 0.0, 1, False),)))  # a late batch is applied at once
     assert m.late_batches == 1 and q.totals()["updates_applied"] == 1
 
 
@@ -121,8 +122,8 @@ def test_batches_before_the_first_tick_heard_are_merged_in_their_own_tick():
     """The Q service's subscription may reach the world after its first Tick went out."""
     q = service()
     m = LockstepMerger(q, timeout_s=1.0)
-    m.on_update(Update(1, 1, 0, 0, ((0, 0, -0.1, 0, False),)))
-    m.on_update(Update(0, 1, 0, 0, ((0, 0, -0.1, 0, False),)))
+    m.on_update(Update.of(1, 1, 0, 0, ((0, 0, -0.1, 0, False),)))
+    m.on_update(Update.of(0, 1, 0, 0, ((0, 0, -0.1, 0, False),)))
     assert q.totals()["version"] == 0  # held, not applied out of order
     m.on_tick(1, [0, 1], now=0.0)
     assert m.merge_next(0.0) == 0 and q.merged_tick == 0 and m.late_batches == 0
@@ -132,8 +133,8 @@ def test_batches_before_the_first_tick_heard_are_merged_in_their_own_tick():
 
 def test_checkpoint_round_trip_and_damage_is_refused(tmp_path):
     q = service()
-    q.apply(Update(0, 1, 0, 0, ((1, 1, 2.0, 1, True),)))
-    q.apply(Update(0, 3, 0, 0, ((1, 1, 2.0, 1, True),)))
+    q.apply(Update.of(0, 1, 0, 0, ((1, 1, 2.0, 1, True),)))
+    q.apply(Update.of(0, 3, 0, 0, ((1, 1, 2.0, 1, True),)))
     path = tmp_path / "q.npz"
     store.save(q, path)
     fresh = service()
@@ -170,14 +171,16 @@ def test_td_delta_merge_adds_what_robots_computed_on_their_replicas():
     q = service_with(merge="td_delta")
     q.tables[SHARED_TABLE][0, 1] = 1.0
     # robot 0 computed its delta on a stale replica; the server adds it as it is (Hogwild-like)
-    assert q.apply(Update(0, 1, 0, 0, ((0, 1, -0.1, 2, False),), (0.3,))) is None
+    assert q.apply(Update.of(0, 1, 0, 0, ((0, 1, -0.1, 2, False),), (0.3,))) is None
     assert q.tables[SHARED_TABLE][0, 1] == pytest.approx(1.3)
-    assert "1 TD deltas for 2" in q.apply(Update(1, 1, 0, 0, ((0, 1, 0.0, 2, False),) * 2, (0.1,)))
+    assert "1 TD deltas for 2" in q.apply(
+        Update.of(1, 1, 0, 0, ((0, 1, 0.0, 2, False),) * 2, (0.1,))
+    )
     assert "beyond the largest possible" in q.apply(
-        Update(1, 1, 0, 0, ((0, 1, 0.0, 2, False),), (99.0,))
+        Update.of(1, 1, 0, 0, ((0, 1, 0.0, 2, False),), (99.0,))
     )
     assert "TD deltas with merge = 'q_learning'" in service().apply(
-        Update(0, 1, 0, 0, ((0, 1, 0.0, 2, False),), (0.1,))
+        Update.of(0, 1, 0, 0, ((0, 1, 0.0, 2, False),), (0.1,))
     )
 
 
@@ -201,8 +204,8 @@ def test_learner_sends_the_td_delta_of_its_replica():
 
 def test_average_merge_learns_apart_then_averages_into_the_shared_table():
     q = service_with(merge="average", average_ticks=2)
-    q.apply(Update(0, 1, 0, 0, ((0, 0, 2.0, 1, True),)))  # robot 0's own table: 0.8
-    q.apply(Update(1, 1, 0, 0, ((1, 1, -5.0, 1, True),)))  # robot 1's own table: -2
+    q.apply(Update.of(0, 1, 0, 0, ((0, 0, 2.0, 1, True),)))  # robot 0's own table: 0.8
+    q.apply(Update.of(1, 1, 0, 0, ((1, 1, -5.0, 1, True),)))  # robot 1's own table: -2
     assert q.tables[SHARED_TABLE][0, 0] == 0.0 and q.tables[0][0, 0] == pytest.approx(0.8)
     (d,) = q.take_deltas()
     assert d.table == SHARED_TABLE and d.entries == () and d.acks == ((0, 1), (1, 1))
@@ -212,7 +215,9 @@ def test_average_merge_learns_apart_then_averages_into_the_shared_table():
         assert q.tables[t][0, 0] == pytest.approx(0.4) and q.tables[t][1, 1] == pytest.approx(-1.0)
     (d,) = q.take_deltas()
     assert len(d.entries) == q.n_states * 4 and d.version == 1
-    q.apply(Update(0, 2, 0, 0, ((0, 0, 0.0, 0, True),)))  # acted on version 0: one averaging missed
+    q.apply(
+        Update.of(0, 2, 0, 0, ((0, 0, 0.0, 0, True),))
+    )  # acted on version 0: one averaging missed
     assert dict(q.robots[0].staleness) == {0: 1, 1: 1}
 
 
@@ -221,7 +226,7 @@ def test_lockstep_merger_averages_on_schedule():
     m = LockstepMerger(q, timeout_s=1.0)
     for t in range(4):
         m.on_tick(t, [0], now=0.0)
-        m.on_update(Update(0, t + 1, t, 0, ((0, 0, 2.0, 1, True),)))
+        m.on_update(Update.of(0, t + 1, t, 0, ((0, 0, 2.0, 1, True),)))
         assert m.merge_next(0.0) == t
     assert q.versions[SHARED_TABLE] == 2  # after ticks 1 and 3
 
@@ -256,10 +261,10 @@ def test_a_batch_no_announcement_can_reach_is_not_held_forever():
     q = service()
     m = LockstepMerger(q, timeout_s=1.0)
     m.on_tick(0, [0, 1], now=0.0)
-    m.on_update(Update(0, 1, MAX_TICK_GAP + 1, 0, ((0, 0, 0.0, 1, False),)))
+    m.on_update(Update.of(0, 1, MAX_TICK_GAP + 1, 0, ((0, 0, 0.0, 1, False),)))
     assert m.early_batches == 1 and q.acks() == ((0, 1),)
-    m.on_update(Update(1, 1, 5, 0, ((0, 0, 0.0, 1, False),)))  # held: tick 5 may come
-    m.on_update(Update(0, 1, 7, 0, ((0, 0, 0.0, 1, False),)))  # a resend, held as well
+    m.on_update(Update.of(1, 1, 5, 0, ((0, 0, 0.0, 1, False),)))  # held: tick 5 may come
+    m.on_update(Update.of(0, 1, 7, 0, ((0, 0, 0.0, 1, False),)))  # a resend, held as well
     assert q.acks() == ((0, 1),)
     m.apply_held()  # at exit: ticks 5 and 7 were never announced
     assert q.acks() == ((0, 1), (1, 1)) and m.early_batches == 3 and not m.pending

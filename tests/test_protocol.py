@@ -37,7 +37,7 @@ SAMPLES = [
     Obs(3, 1, 0, 1.0, 2.0, 0.5, 0.25, 3.0, 3.5, (0, 1, 2, 0, 0), (0.5, 0.1, 0.2, 0.5, 0.5), (4, 7)),
     Cmd(2, 3, 1, 0.25, -1.5),
     Motion(2, 3, 1.0, 2.0, 0.5, 0.25),
-    Update(2, 7, 3, 11, ((1, 2, -0.1, 3, False), (3, 0, 2.0, 4, True))),
+    Update.of(2, 7, 3, 11, ((1, 2, -0.1, 3, False), (3, 0, 2.0, 4, True))),
     Delta(-1, 10, 12, 3, ((1, 2, -0.04),), ((2, 7),)),
     Table(-1, 12, 3, 32, 4, b"\x00" * (32 * 4 * 8), ((2, 7),)),
     Tick(3, 1, (0, 1, 2)),
@@ -102,14 +102,16 @@ def test_integers_are_accepted_for_floats():
         (msgpack.packb([SCHEMA_VERSION, int(Kind.CMD), 2, 3, 1, 0.0, math.inf]), Cmd, "finite"),
         (msgpack.packb([SCHEMA_VERSION, int(Kind.CMD), 2, 3, True, 0.0, 0.0]), Cmd, "Cmd.action"),
         (
-            msgpack.packb([SCHEMA_VERSION, int(Kind.UPDATE), 1, 1, 1, 1, [[1, 2, 0.1, 3]], []]),
+            msgpack.packb([SCHEMA_VERSION, int(Kind.UPDATE), 1, 1, 1, 1, [1], [2], [0.1], [3], []]),
             Update,
-            "array of 5",
+            "Update: 9 fields, expected 10",
         ),
         (
-            msgpack.packb([SCHEMA_VERSION, int(Kind.UPDATE), 1, 1, 1, 1, [[1, 2, 0.1, 3, 1]], []]),
+            msgpack.packb(
+                [SCHEMA_VERSION, int(Kind.UPDATE), 1, 1, 1, 1, [1], [2], [0.1], [3], [1], []]
+            ),
             Update,
-            "true/false",
+            "Update.terminal: expected true/false",
         ),
     ],
 )
@@ -151,9 +153,9 @@ def test_keys_namespace_everything_and_parse_robot_ids():
     [
         (Cmd(-2, 3, 1, 0.0, 0.0), "Cmd.robot: -2 outside"),
         (Cmd(2, 3, -2, 0.0, 0.0), r"Cmd.action: -2 outside \[-1,"),
-        (Update(2, -7, 3, 11, ()), "Update.seq"),
-        (Update(2, 1 << 63, 3, 11, ()), "Update.seq"),
-        (Update(2, 7, 3, 11, ((1, -2, 0.0, 3, False),)), "Update.transitions"),
+        (Update.of(2, -7, 3, 11, ()), "Update.seq"),
+        (Update.of(2, 1 << 63, 3, 11, ()), "Update.seq"),
+        (Update.of(2, 7, 3, 11, ((1, -2, 0.0, 3, False),)), "Update.actions"),
         (Delta(-2, 0, 1, 3, (), ()), "Delta.table"),
         (Delta(-1, 0, 1, -2, (), ()), "Delta.tick"),
         (Delta(-1, 0, 1, 3, (), ((0, -1),)), "Delta.acks"),
@@ -248,9 +250,9 @@ def test_fast_checks_accept_exactly_what_the_detailed_checks_accept(data):
 @pytest.mark.parametrize("rows", [1, 5, 6, 40])
 def test_rows_decode_alike_whether_few_or_many(rows):
     """Arrays of rows are checked row by row when short and column by column when long."""
-    msg = Update(2, 7, 3, 11, tuple((i, i % 4, -0.1 * i, i + 1, i % 2 == 0) for i in range(rows)))
-    assert decode(encode(msg), Update) == msg
+    msg = Delta(-1, 0, 1, 3, tuple((i, i % 4, -0.1 * i) for i in range(rows)), ((0, 1),))
+    assert decode(encode(msg), Delta) == msg
     bad = msgpack.unpackb(encode(msg))
     bad[6][-1][2] = math.inf
-    with pytest.raises(ProtocolError, match=r"Update\.transitions: expected a finite number"):
-        decode(msgpack.packb(bad), Update)
+    with pytest.raises(ProtocolError, match=r"Delta\.entries: expected a finite number"):
+        decode(msgpack.packb(bad), Delta)

@@ -60,10 +60,10 @@ def test_garbage_on_every_key_is_dropped_and_counted_while_learning_goes_on(proc
         msgpack.packb(
             [SCHEMA_VERSION, int(Kind.UPDATE), 0, 1, 1, 0, [[1, 2, math.inf, 3, False]], []]
         ),
-        encode(Update(0, 10**6, 1, 0, ((10**4, 0, 0.0, 1, False),))),  # state out of range
-        encode(Update(0, 10**6, 1, 0, ((1, 7, 0.0, 1, False),))),  # action out of range
-        encode(Update(1, 10**6, 1, 0, ((1, 1, 0.0, 1, False),))),  # robot 1 on robot 0's key
-        encode(Update(0, 10**6, 1, 0, ((1, 1, 50.0, 1, False),))),  # reward out of bounds
+        encode(Update.of(0, 10**6, 1, 0, ((10**4, 0, 0.0, 1, False),))),  # state out of range
+        encode(Update.of(0, 10**6, 1, 0, ((1, 7, 0.0, 1, False),))),  # action out of range
+        encode(Update.of(1, 10**6, 1, 0, ((1, 1, 0.0, 1, False),))),  # robot 1 on robot 0's key
+        encode(Update.of(0, 10**6, 1, 0, ((1, 1, 50.0, 1, False),))),  # reward out of bounds
     ]
     bad_robot_inputs = [b"\x93\x01\x01", msgpack.packb([SCHEMA_VERSION, int(Kind.OBS), "x"])]
     bad_obs = [encode(Obs(10**9, 0, 0, 1.0, 1.0, 0.0, 0.0, 2.0, 2.0, (0,) * 7, (0.5,) * 7, ()))]
