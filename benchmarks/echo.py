@@ -31,6 +31,7 @@ from importlib.metadata import version
 from pathlib import Path
 from typing import Any
 
+import psutil
 import zenoh
 
 from swarm.transport import ZenohArgs, open_session
@@ -258,6 +259,21 @@ def _wait_until_listening(router: subprocess.Popen, timeout_s: float) -> None:
     ready.wait(timeout_s)
     if not any("listening" in line for line in lines):
         raise EchoError("the router did not start:\n" + "".join(lines))
+
+
+def swarm_processes(swarm: str) -> list[psutil.Process]:
+    """Every process whose command line names this swarm (`--swarm NAME`)."""
+    found = []
+    for p in psutil.process_iter(["cmdline"]):
+        cmd = p.info["cmdline"] or []
+        if "--swarm" in cmd and swarm in cmd:
+            found.append(p)
+    return found
+
+
+def robot_processes(swarm: str) -> list[psutil.Process]:
+    """The robot processes of this swarm (`swarm robot ID --swarm NAME`)."""
+    return [p for p in swarm_processes(swarm) if "robot" in p.info["cmdline"]]
 
 
 class BenchmarkError(RuntimeError):

@@ -31,9 +31,11 @@ from echo import (
     exit_on_sigterm,
     free_endpoint,
     machine,
+    robot_processes,
     run_echo,
     start,
     stop,
+    swarm_processes,
 )
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -48,16 +50,6 @@ POLL_S = 0.1
 """How often the world's log is checked for the start of the run."""
 RSS_EVERY_S = 1.0
 """How often the robots' memory is sampled while the run goes on."""
-
-
-def swarm_processes(swarm: str) -> list[psutil.Process]:
-    """Every process whose command line names this swarm (`--swarm NAME`)."""
-    found = []
-    for p in psutil.process_iter(["cmdline"]):
-        cmd = p.info["cmdline"] or []
-        if "--swarm" in cmd and swarm in cmd:
-            found.append(p)
-    return found
 
 
 def _world_running(world_log: Path) -> bool:
@@ -80,7 +72,7 @@ def _robot_rss_mb(
             return None
         except subprocess.TimeoutExpired:
             pass
-    procs = [p for p in swarm_processes(swarm) if "robot" in (p.info["cmdline"] or [])]
+    procs = robot_processes(swarm)
     last: list[int] = []
     while True:
         sample = []

@@ -47,6 +47,7 @@ from echo import (
     finish_up,
     free_endpoint,
     machine,
+    robot_processes,
     start,
     stop,
 )
@@ -56,16 +57,6 @@ from swarm.transport import ZenohArgs, open_session
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIO = ROOT / "deploy" / "scenarios" / "random.toml"
-
-
-def robot_processes(swarm: str) -> list[psutil.Process]:
-    """The robot processes of `swarm` (their command lines name it)."""
-    found = []
-    for p in psutil.process_iter(["cmdline"]):
-        cmd = p.info["cmdline"] or []
-        if "robot" in cmd and "--swarm" in cmd and swarm in cmd:
-            found.append(p)
-    return found
 
 
 def robots_cpu_s(swarm: str) -> float:

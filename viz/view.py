@@ -752,7 +752,7 @@ class SwarmView:
             ).partition(counts),
         )
         here = np.asarray(xyh, dtype=float).reshape(-1, 3)
-        sectors = self._arc.shape[0]
+        sectors = self.sectors
         reach = self.radius + np.asarray(dists, dtype=float).reshape(-1, sectors)
         angle = here[:, 2, None, None] + self._arc[None]
         arc = here[:, None, None, :2] + reach[..., None, None] * np.stack(

@@ -307,10 +307,9 @@ class WorldNode(Node):
                 self.stats.late_ticks += 1
             self.publish(result)
             if self.lockstep:
-                self._collect_lockstep(set(result.obs), clock.cmd_timeout_s)
+                self.late = self._collect_lockstep(set(result.obs), clock.cmd_timeout_s)
                 commands = {r: c for r, (c, _) in self.cmds.items()}
                 self.stats.robot_steps += len(commands)
-                self.late = (set(result.obs) & self.alive) - set(commands)
             else:
                 next_tick += clock.tick_s
                 self._collect_until(next_tick)
@@ -333,12 +332,14 @@ class WorldNode(Node):
                 break
             result = self.world.reset() if result.episode_over else self.world.step(commands)
 
-    def _collect_lockstep(self, awaiting: set[int], timeout_s: float) -> None:
+    def _collect_lockstep(self, awaiting: set[int], timeout_s: float) -> set[int]:
+        """Wait for the commands of the live robots of `awaiting`; the robots that sent none."""
         deadline = time.monotonic() + timeout_s
+        missing: set[int] = set()
         while not self.stopping:
             missing = (awaiting & self.alive) - set(self.cmds)
             if not missing:
-                return
+                return missing
             left = deadline - time.monotonic()
             if left <= 0:
                 self.stats.late_commands += len(missing)
@@ -348,8 +349,9 @@ class WorldNode(Node):
                     sorted(missing),
                     timeout_s,
                 )
-                return
+                return missing
             self.handle(self.inbox.get(left))
+        return missing
 
     def _collect_until(self, until: float) -> None:
         while not self.stopping:
