@@ -271,8 +271,12 @@ class Scenario:
     def n_robots(self) -> int:
         return len(self.robots)
 
-    def to_dict(self) -> dict[str, Any]:
-        """A plain dict (lists, no None) that `scenario_from_dict` turns back into this scenario."""
+    def to_dict(self, drawn: bool = False) -> dict[str, Any]:
+        """A plain dict (lists, no None) that `scenario_from_dict` turns back into this scenario.
+
+        A random scenario's robots are left out (drawn again from the seed, identically), unless
+        `drawn`: then they stay, for `scenario_from_dict(..., drawn=True)` to take as they are.
+        """
         d = _strip_none(dataclasses.asdict(self))
         d["obstacles"] = [
             {
@@ -281,8 +285,8 @@ class Scenario:
             }
             for o in self.obstacles
         ]
-        if self.random is not None:
-            del d["robots"]  # regenerated from the seed, identically
+        if self.random is not None and not drawn:
+            del d["robots"]
         return d
 
     def replace(self, source: str = "override", **sections: Any) -> Scenario:
@@ -341,8 +345,13 @@ def _with_robot_count(raw: dict[str, Any], n: int, source: str) -> dict[str, Any
     return raw
 
 
-def scenario_from_dict(raw: dict[str, Any], source: str) -> Scenario:
-    """Build and validate a Scenario from plain data; errors name `source` and the field."""
+def scenario_from_dict(raw: dict[str, Any], source: str, drawn: bool = False) -> Scenario:
+    """Build and validate a Scenario from plain data; errors name `source` and the field.
+
+    `drawn`: the robots of a random scenario are given (`Scenario.to_dict(drawn=True)`, as the
+    world serves its config), not drawn again: with 100 robots a draw costs every process that
+    fetches the config 0.05-0.25 CPU-s, all at once while the swarm starts.
+    """
     if not isinstance(raw, dict):
         raise ConfigError(
             f"{source}: expected a table of scenario fields, got {type(raw).__name__}"
@@ -356,13 +365,20 @@ def scenario_from_dict(raw: dict[str, Any], source: str) -> Scenario:
     )
     scenario = dataclasses.replace(scenario, obstacles=parsed)
     if scenario.random is not None:
-        if scenario.robots:
+        if drawn:
+            if len(scenario.robots) != scenario.random.count:
+                raise ConfigError(
+                    f"{source}: robots: expected the {scenario.random.count} robots drawn for "
+                    f"[random], got {len(scenario.robots)}"
+                )
+        elif scenario.robots:
             raise ConfigError(f"{source}: give either [[robots]] or [random], not both")
-        rng = np.random.default_rng([scenario.seed, 0x5EED])
-        scenario = dataclasses.replace(
-            scenario,
-            robots=random_robots(scenario.random, scenario.arena, scenario.robot, rng, source),
-        )
+        else:
+            rng = np.random.default_rng([scenario.seed, 0x5EED])
+            scenario = dataclasses.replace(
+                scenario,
+                robots=random_robots(scenario.random, scenario.arena, scenario.robot, rng, source),
+            )
     _validate(scenario, source)
     return scenario
 
@@ -619,6 +635,10 @@ def _validate(s: Scenario, source: str) -> None:
             )
 
 
+DRAW_BLOCK = 256
+"""Candidate starts and goals drawn per call while placing random robots."""
+
+
 def random_robots(
     spec: RandomRobots,
     arena: ArenaConfig,
@@ -633,23 +653,29 @@ def random_robots(
     lo, hi = np.array([margin, margin]), np.array([arena.width - margin, arena.height - margin])
     if np.any(hi <= lo):
         raise ConfigError(f"{source}: arena: too small for robots of radius {robot.radius}")
-    starts = np.empty((0, 2))
-    goals = np.empty((0, 2))
-    misses = 0
-    while len(starts) < spec.count and misses < 2000:  # a crowded arena fails fast
-        a, b = rng.uniform(lo, hi), rng.uniform(lo, hi)
-        if np.hypot(*(a - b)) < spec.min_travel or (
-            len(starts)
-            and (
-                np.hypot(*(starts - a).T).min() < spec.min_separation
-                or np.hypot(*(goals - b).T).min() < spec.min_separation
-            )
-        ):
-            misses += 1
-            continue
-        misses = 0
-        starts, goals = np.vstack([starts, a]), np.vstack([goals, b])
-    if len(starts) < spec.count:
+    starts = np.empty((spec.count, 2))
+    goals = np.empty((spec.count, 2))
+    placed = misses = 0
+    while placed < spec.count and misses < 2000:  # a crowded arena fails fast
+        # Candidates a block at a time: the same stream as one (start, goal) draw per try.
+        for a, b in rng.uniform(lo, hi, size=(DRAW_BLOCK, 2, 2)):
+            if np.hypot(*(a - b)) < spec.min_travel or (
+                placed
+                and (
+                    np.hypot(*(starts[:placed] - a).T).min() < spec.min_separation
+                    or np.hypot(*(goals[:placed] - b).T).min() < spec.min_separation
+                )
+            ):
+                misses += 1
+                if misses >= 2000:
+                    break
+                continue
+            misses = 0
+            starts[placed], goals[placed] = a, b
+            placed += 1
+            if placed == spec.count:
+                break
+    if placed < spec.count:
         raise ConfigError(
             f"{source}: random: cannot place {spec.count} robots {spec.min_separation} m apart in a "
             f"{arena.width} x {arena.height} arena (enlarge the arena or lower random.min_separation)"

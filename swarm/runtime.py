@@ -104,7 +104,7 @@ def fetch_scenario(
                     try:
                         msg = decode(reply.ok.payload.to_bytes(), Config)
                         return scenario_from_dict(
-                            msg.scenario, source=f"config served on {keys.config}"
+                            msg.scenario, source=f"config served on {keys.config}", drawn=True
                         )
                     except (ProtocolError, ConfigError) as exc:
                         raise SystemExit(

@@ -30,6 +30,26 @@ def test_shipped_scenarios_load_and_round_trip(path):
     s = load_scenario(path)
     assert s.n_robots >= 1
     assert scenario_from_dict(s.to_dict(), source="round trip") == s
+    assert scenario_from_dict(s.to_dict(drawn=True), source="served", drawn=True) == s
+
+
+def test_a_served_random_scenario_keeps_its_draw():
+    """The world serves the robots it drew; a fetcher takes them as they are (no second draw),
+    and refuses a served list that does not match the [random] count."""
+    s = load_scenario(Path("deploy/scenarios/random.toml"), robots=12)
+    served = s.to_dict(drawn=True)
+    assert len(served["robots"]) == 12 and "robots" not in s.to_dict()
+    moved = {
+        **served,
+        "robots": [{**served["robots"][0], "start": [1.0, 1.0]}, *served["robots"][1:]],
+    }
+    assert scenario_from_dict(moved, source="served", drawn=True).robots[0].start == (1.0, 1.0)
+    with pytest.raises(
+        ConfigError, match=r"served: robots: expected the 12 robots drawn .* got 11"
+    ):
+        scenario_from_dict({**served, "robots": served["robots"][1:]}, source="served", drawn=True)
+    with pytest.raises(ConfigError, match="either"):
+        scenario_from_dict(served, source="file")
 
 
 def test_the_papers_three_scenarios_are_shipped():

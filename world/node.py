@@ -148,7 +148,7 @@ class WorldNode(Node):
         # Reliable: a recording holds every tick (a full queue must not drop one).
         self.pub_state = self.lazy_publisher(keys.state, reliable=True)
         self.pub_episode = self.publisher(keys.episode, lockstep=True)
-        config = encode(Config(scenario.to_dict()))
+        config = encode(Config(scenario.to_dict(drawn=True)))
         self.serve(keys.config, lambda q: q.reply(keys.config, config), inline=True)
         self.subscribe(keys.cmd("*"), "cmd", self._on_cmd)
         self.watch(keys.alive("robot", "*"), "robot", self._on_robot)
