@@ -21,6 +21,7 @@ import platform
 import queue
 import signal
 import socket
+import statistics
 import struct
 import subprocess
 import sys
@@ -274,6 +275,23 @@ def swarm_processes(swarm: str) -> list[psutil.Process]:
 def robot_processes(swarm: str) -> list[psutil.Process]:
     """The robot processes of this swarm (`swarm robot ID --swarm NAME`)."""
     return [p for p in swarm_processes(swarm) if "robot" in p.info["cmdline"]]
+
+
+def memory_mb(procs: list[psutil.Process]) -> dict[str, float] | None:
+    """Median resident (RSS), proportional (PSS) and unique (USS) memory of `procs` in MiB;
+    None unless every one was read. RSS counts every page a process maps, shared or not: a
+    robot forked from `swarm up`'s fork server counts what it shares with the server and its
+    siblings; PSS splits shared pages among their users, USS counts only its own."""
+    infos = []
+    for p in procs:
+        with contextlib.suppress(psutil.Error):
+            infos.append(p.memory_full_info())
+    if not procs or len(infos) < len(procs):
+        return None
+    return {
+        f"{k}_mb": round(statistics.median(getattr(m, k) for m in infos) / 2**20, 1)
+        for k in ("rss", "pss", "uss")
+    }
 
 
 class BenchmarkError(RuntimeError):

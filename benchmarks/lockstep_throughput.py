@@ -11,10 +11,8 @@ runs benchmarks/echo.py with the same process layout. One JSON document goes to 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import shutil
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -23,7 +21,6 @@ import uuid
 from pathlib import Path
 from typing import Any
 
-import psutil
 from echo import (
     BenchmarkError,
     EchoError,
@@ -31,6 +28,7 @@ from echo import (
     exit_on_sigterm,
     free_endpoint,
     machine,
+    memory_mb,
     robot_processes,
     run_echo,
     start,
@@ -59,11 +57,11 @@ def _world_running(world_log: Path) -> bool:
         return False
 
 
-def _robot_rss_mb(
-    up: subprocess.Popen, swarm: str, robots: int, world_log: Path, deadline: float
-) -> float | None:
-    """Median RSS of the robot processes in the last sample, taken once the world ticks, that
-    found all of them (None if the run ended before one)."""
+def _robot_memory_mb(
+    up: subprocess.Popen, swarm: str, world_log: Path, deadline: float
+) -> dict[str, float] | None:
+    """The robots' median memory (`memory_mb`) in the last sample, taken once the world ticks,
+    that found all of them (None if the run ended before one)."""
     while not _world_running(world_log):
         if time.monotonic() > deadline:
             raise BenchmarkError(f"the world did not start ticking; see {world_log}")
@@ -73,14 +71,9 @@ def _robot_rss_mb(
         except subprocess.TimeoutExpired:
             pass
     procs = robot_processes(swarm)
-    last: list[int] = []
+    last = None
     while True:
-        sample = []
-        for p in procs:
-            with contextlib.suppress(psutil.Error):
-                sample.append(p.memory_info().rss)
-        if len(sample) == robots:
-            last = sample
+        last = memory_mb(procs) or last
         if time.monotonic() > deadline:
             raise BenchmarkError(f"the emulator run outlived its deadline; see {world_log.parent}")
         try:
@@ -88,7 +81,7 @@ def _robot_rss_mb(
             break
         except subprocess.TimeoutExpired:
             pass
-    return round(statistics.median(last) / 2**20, 1) if last else None
+    return last
 
 
 def run_emulator(robots: int, ticks: int, timeout_s: float) -> dict[str, Any]:
@@ -101,7 +94,7 @@ def run_emulator(robots: int, ticks: int, timeout_s: float) -> dict[str, Any]:
     with (run_dir / "up.out").open("wb") as out:
         up = start(argv, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT)
     try:
-        rss = _robot_rss_mb(up, swarm, robots, run_dir / "world.log", time.monotonic() + timeout_s)
+        memory = _robot_memory_mb(up, swarm, run_dir / "world.log", time.monotonic() + timeout_s)
     except BaseException:
         print(f"emulator run aborted; logs kept in {run_dir}", file=sys.stderr)
         raise
@@ -116,7 +109,7 @@ def run_emulator(robots: int, ticks: int, timeout_s: float) -> dict[str, Any]:
     return {
         "steps_per_s": world["robot_steps"] / world["run_s"],
         "ticks": world["ticks"],
-        "rss_mb": rss,
+        "memory": memory,
     }
 
 
@@ -172,7 +165,7 @@ def measure(robots: int, emulator_ticks: int, echo_ticks: int, timeout_s: float)
         "ratio": float(f"{emu['steps_per_s'] / echo['robot_steps_per_s']:.4g}"),
         "emulator_ticks": emu["ticks"],
         "echo_ticks": echo["ticks"],
-        "robot_rss_mb": emu["rss_mb"],
+        **{f"robot_{k}": v for k, v in (emu["memory"] or {}).items()},
     }
 
 

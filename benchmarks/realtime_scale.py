@@ -11,7 +11,8 @@ For each N, runs `swarm up deploy/scenarios/random.toml --robots N` in realtime 
   observations of a tick to the robot's command for it arriving;
 - `answered`: the fraction of robot-steps for which the robot's command was fresh (younger than
   `clock.cmd_max_age_s`; `missed_commands` counts the others);
-- `robot_rss_mb`: median resident memory of the robot processes halfway through the run;
+- `robot_rss_mb`, `robot_pss_mb`, `robot_uss_mb`: median memory of the robot processes halfway
+  through the run (`echo.memory_mb`);
 - `cpu_s` of the world, the Q service and all robots together (and of the robots before the
   first tick: starting), and the robots' CPU per robot-step after the first tick: the budget
   is 2 cores.
@@ -29,7 +30,6 @@ import argparse
 import contextlib
 import os
 import shutil
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -47,6 +47,7 @@ from echo import (
     finish_up,
     free_endpoint,
     machine,
+    memory_mb,
     robot_processes,
     start,
     stop,
@@ -67,15 +68,6 @@ def robots_cpu_s(swarm: str) -> float:
             t = p.cpu_times()
             total += t.user + t.system
     return total
-
-
-def robot_rss_mb(swarm: str) -> float:
-    """Median RSS of the robot processes of `swarm`."""
-    rss = []
-    for p in robot_processes(swarm):
-        with contextlib.suppress(psutil.Error):
-            rss.append(p.memory_info().rss)
-    return round(statistics.median(rss) / 2**20, 1) if rss else 0.0
 
 
 def run(robots: int, hz: float, seconds: float, timeout_s: float) -> dict[str, Any]:
@@ -110,7 +102,7 @@ def run(robots: int, hz: float, seconds: float, timeout_s: float) -> dict[str, A
             started_cpu_s = robots_cpu_s(swarm)
             if not half.wait(timeout_s):
                 raise BenchmarkError(f"the run stalled; logs in {run_dir}")
-            rss = robot_rss_mb(swarm)
+            memory = memory_mb(robot_processes(swarm)) or {}
             sub.undeclare()
     except BaseException:
         stop([up])
@@ -129,7 +121,7 @@ def run(robots: int, hz: float, seconds: float, timeout_s: float) -> dict[str, A
         "overruns": world["overruns"],
         "latency_ms": world["command_latency_ms"].get("all", {}),
         "answered": round(1 - world["missed_commands"] / steps, 4),
-        "robot_rss_mb": rss,
+        **{f"robot_{k}": v for k, v in memory.items()},
         "cpu_s": {
             "world": world["cpu_s"],
             "qserver": summary["qserver"].get("cpu_s"),
@@ -167,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"N={n} at {ns.hz:g} Hz: first tick after {r['first_tick_s']:.1f} s, "
                 f"{r['on_time']:.1%} of ticks on time, command latency p99 "
                 f"{lat.get('p99', float('nan')):.1f} ms, {r['answered']:.1%} answered, "
-                f"robot RSS {r['robot_rss_mb']:.1f} MB",
+                f"robot RSS {r.get('robot_rss_mb', 0):.1f} MB (PSS {r.get('robot_pss_mb', 0):.1f})",
                 file=sys.stderr,
             )
     except BenchmarkError as exc:

@@ -3,7 +3,8 @@ stop them all, and write summary.json.
 
 All children share one process group of their own (not the launcher's, so Ctrl-C reaches only
 the launcher, which then stops them in order); a final SIGKILL of that group leaves nothing
-behind, and each child also dies with the launcher (PR_SET_PDEATHSIG).
+behind, and each child also dies with the launcher (PR_SET_PDEATHSIG). Robots are forked
+from `deploy.forkserver` (in the same group), unless `--exec-robots`.
 """
 
 from __future__ import annotations
@@ -11,7 +12,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import csv
-import ctypes
 import json
 import math
 import os
@@ -32,6 +32,7 @@ from pathlib import Path
 import zenoh
 from rich.console import Console
 
+from deploy.forkserver import ForkClient, ForkedProcess, ForkServerError, die_with_parent
 from deploy.injector import Injector, MergeWatch, Scheduled, describe, load_schedule
 from swarm.cli import (
     override,
@@ -60,18 +61,12 @@ WINDOW = 50
 console = Console(stderr=True, highlight=False)
 
 
-def _die_with_parent() -> None:
-    """Runs in the child before exec: die if the launcher dies."""
-    with contextlib.suppress(OSError, AttributeError):
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-
-
 @dataclass
 class Child:
     name: str
     argv: list[str]
     log: Path
-    proc: subprocess.Popen | None = None
+    proc: subprocess.Popen | ForkedProcess | None = None
     stopped_by_us: bool = False
     killed: bool = False
     injected: set[int] = field(default_factory=set)
@@ -171,23 +166,35 @@ class Launcher:
         self.children = children
         self.inbox = Inbox()
         self.group: int | None = None
+        self.forks: ForkClient | None = None
+        """Where robots are forked from, once `start_fork_server` ran (else each is exec'd)."""
+
+    def start_fork_server(self, swarm: str, log: Path) -> None:
+        """Start the robots' fork server in the swarm's process group (the first child's)."""
+        assert self.group is not None
+        self.forks = ForkClient(swarm, log, self.group)
 
     def start(self, child: Child, append: bool = False) -> None:
-        out = child.log.open("ab" if append else "wb")
-        child.proc = subprocess.Popen(
-            [sys.executable, "-m", "swarm", *child.argv],
-            stdin=subprocess.DEVNULL,
-            stdout=out,
-            stderr=subprocess.STDOUT,
-            process_group=0 if self.group is None else self.group,
-            preexec_fn=_die_with_parent,
-        )
-        out.close()
+        if self.forks is not None and child.name.startswith("robot-"):
+            try:
+                child.proc = self.forks.fork(child.argv, child.log, append)
+            except ForkServerError as exc:
+                raise LaunchError(str(exc)) from None
+        else:
+            with child.log.open("ab" if append else "wb") as out:
+                child.proc = subprocess.Popen(
+                    [sys.executable, "-m", "swarm", *child.argv],
+                    stdin=subprocess.DEVNULL,
+                    stdout=out,
+                    stderr=subprocess.STDOUT,
+                    process_group=0 if self.group is None else self.group,
+                    preexec_fn=die_with_parent,
+                )
         if self.group is None:
             self.group = child.proc.pid
         threading.Thread(target=self._watch, args=(child, child.proc), daemon=True).start()
 
-    def _watch(self, child: Child, proc: subprocess.Popen) -> None:
+    def _watch(self, child: Child, proc: subprocess.Popen | ForkedProcess) -> None:
         # Ctrl-C and SIGTERM must reach the main thread: a signal the kernel hands to this
         # thread would leave the main thread blocked on its inbox (seen with --quiet).
         signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
@@ -253,6 +260,8 @@ class Launcher:
                 c.proc.wait()
 
     def kill_group(self) -> None:
+        if self.forks is not None:
+            self.forks.close()
         if self.group is not None:
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(self.group, signal.SIGKILL)
@@ -384,6 +393,8 @@ def up(ns: argparse.Namespace, qserver_args: tuple[str, ...] = (), kind: str = "
     viz = [c for c in children if c.name == "viz"]
     try:
         launcher.start(children[0])
+        if not ns.exec_robots:
+            launcher.start_fork_server(ns.swarm, run_dir / "forkserver.out")
         with connect_observer(children[0], endpoint) as session:
             keys = Keys(ns.swarm)
             for c in viz:

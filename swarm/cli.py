@@ -349,6 +349,12 @@ def add_launch_args(p: argparse.ArgumentParser) -> None:
         help="zenoh mode of world, Q service and robots",
     )
     p.add_argument(
+        "--exec-robots",
+        action="store_true",
+        help="start each robot as a new interpreter, not forked from one that imported the robot "
+        "code once (slower to start; no memory shared between robots)",
+    )
+    p.add_argument(
         "--zenoh-config",
         type=Path,
         metavar="FILE",

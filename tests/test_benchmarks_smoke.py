@@ -119,6 +119,7 @@ def test_realtime_scale_benchmark_reports_the_clock_and_the_start() -> None:
     assert 0 < r["first_tick_s"] < 60 and 0 <= r["on_time"] <= 1 and 0 <= r["answered"] <= 1
     assert r["latency_ms"]["n"] > 0 and r["latency_ms"]["p99"] >= r["latency_ms"]["p50"] > 0
     assert r["robot_rss_mb"] > 10 and r["robot_cpu_ms_per_step"] > 0
+    assert 0 < r["robot_uss_mb"] <= r["robot_pss_mb"] <= r["robot_rss_mb"]
     bad = run_script("benchmarks/realtime_scale.py", "--hz", "0")
     assert bad.returncode == 2 and "--hz and --seconds above 0" in bad.stderr
 

@@ -17,9 +17,12 @@ TICKS_FIRST = 30
 
 
 def role(p: psutil.Process) -> str:
+    """`robot 0`, `world`, ... or the module a helper runs (`deploy.forkserver`)."""
     cmd = p.cmdline()
-    at = cmd.index("swarm") + 1
-    return " ".join(cmd[at : at + 2]) if cmd[at] == "robot" else cmd[at]
+    at = cmd.index("-m") + 1
+    if cmd[at] != "swarm":
+        return cmd[at]
+    return " ".join(cmd[at + 1 : at + 3]) if cmd[at + 1] == "robot" else cmd[at + 1]
 
 
 def links(swarm: str) -> dict[str, set[str]]:

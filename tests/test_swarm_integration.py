@@ -152,9 +152,10 @@ def differences(a, b, path=""):
 
 
 def test_lockstep_runs_with_the_same_seed_are_identical(procs, tmp_path):
+    """Also whether the robots are forked (the default) or each a new interpreter."""
     runs = []
-    for name in ("a", "b"):
-        result = up(procs, tmp_path / name, "--seed", "7")
+    for name, how in (("a", ()), ("b", ("--exec-robots",))):
+        result = up(procs, tmp_path / name, "--seed", "7", *how)
         assert result.returncode == 0, result.stderr
         runs.append(tmp_path / name)
 
