@@ -84,13 +84,15 @@ def _robot_memory_mb(
     return last
 
 
-def run_emulator(robots: int, ticks: int, timeout_s: float) -> dict[str, Any]:
+def run_emulator(
+    robots: int, ticks: int, timeout_s: float, up_flags: tuple[str, ...] = ()
+) -> dict[str, Any]:
     """One `swarm up` run in lockstep; its logs are kept only if it fails."""
     swarm = f"bench-{uuid.uuid4().hex[:12]}"
     run_dir = Path(tempfile.mkdtemp(prefix="bench-"))
     argv = [sys.executable, "-m", "swarm", "up", str(SCENARIO), "--robots", str(robots)]
     argv += ["--ticks", str(ticks), "--swarm", swarm, "--listen", free_endpoint()]
-    argv += ["--run-dir", str(run_dir), "--quiet"]
+    argv += ["--run-dir", str(run_dir), "--quiet", *up_flags]
     with (run_dir / "up.out").open("wb") as out:
         up = start(argv, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT)
     try:
@@ -136,6 +138,11 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--quick", action="store_true", help=f"2 robots, {QUICK_TICKS} ticks each")
     ap.add_argument("--timeout", type=float, default=600.0, help="seconds per run (default: 600)")
     ap.add_argument("--output", type=Path, help="also write the JSON document here")
+    ap.add_argument(
+        "--exec-robots",
+        action="store_true",
+        help="pass --exec-robots to swarm up (robots as new interpreters, not forked)",
+    )
     ns = ap.parse_args(argv)
     if ns.quick:
         ns.robots = ns.robots or [2]
@@ -152,9 +159,11 @@ def echo_warmup(ticks: int) -> int:
     return max(50, ticks // 5)
 
 
-def measure(robots: int, emulator_ticks: int, echo_ticks: int, timeout_s: float) -> dict[str, Any]:
+def measure(
+    robots: int, emulator_ticks: int, echo_ticks: int, timeout_s: float, up_flags: tuple[str, ...]
+) -> dict[str, Any]:
     print(f"N={robots}: emulator, {emulator_ticks} ticks", file=sys.stderr)
-    emu = run_emulator(robots, emulator_ticks, timeout_s)
+    emu = run_emulator(robots, emulator_ticks, timeout_s, up_flags)
     print(f"N={robots}: {emu['steps_per_s']:,.0f} robot-steps/s; echo", file=sys.stderr)
     echo = run_echo(robots, echo_ticks, echo_warmup(echo_ticks), timeout_s)
     print(f"N={robots}: echo {echo['robot_steps_per_s']:,.0f} robot-steps/s", file=sys.stderr)
@@ -174,13 +183,13 @@ def main(argv: list[str] | None = None) -> int:
     exit_on_sigterm()
     try:
         results = [
-            measure(n, emu, echo, ns.timeout)
+            measure(n, emu, echo, ns.timeout, ("--exec-robots",) if ns.exec_robots else ())
             for n, emu, echo in zip(ns.robots, ns.emulator_ticks, ns.echo_ticks, strict=True)
         ]
     except (BenchmarkError, EchoError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    emit({"machine": machine(), "results": results}, ns.output)
+    emit({"machine": machine(), "exec_robots": ns.exec_robots, "results": results}, ns.output)
     return 0
 
 
