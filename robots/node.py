@@ -176,6 +176,7 @@ class RobotNode(Node):
         self.acked = 0
         self.unacked: OrderedDict[int, bytes] = OrderedDict()
         self.dropped_overflow = 0
+        self.superseded = 0
         self.resends = 0
         self.restarts = 0
         self.files = files
@@ -199,8 +200,9 @@ class RobotNode(Node):
         self.watch(keys.alive("qserver"), "qserver", self._on_qserver)
         self.watch(keys.alive("world"), "world", self._on_world)
         # Before the world can see it: a restarted robot learns from the acknowledgements which
-        # sequence numbers its earlier life used, so none is sent twice.
-        self.pull_table(resume=True)
+        # sequence numbers its earlier life used, so none is sent twice. A service that answered
+        # is up: its liveliness token, when it is reported, then asks for no second pull.
+        self.qserver_alive = self.pull_table(resume=True)
         self.announce(keys.alive("robot", robot))
 
     def close(self) -> None:
@@ -297,6 +299,8 @@ class RobotNode(Node):
             # `!=`, not `>`: a forged future tick must not stall the robot. The broadcast goes
             # out at once: it depends on nothing, and neighbours may be waiting for it.
             self.links.broadcast(Motion(self.robot, obs.tick, obs.x, obs.y, obs.heading, obs.speed))
+            if self.waiting is not None:
+                self.superseded += 1  # realtime: a newer observation came before it was acted on
             self.waiting = (obs, time.monotonic() + self.scenario.clock.q_wait_s)
 
     def _on_delta(self, sample: zenoh.Sample) -> None:
@@ -390,6 +394,11 @@ class RobotNode(Node):
                 self.handle(self.inbox.get(deadline - time.monotonic()))
             else:
                 self.handle(self.inbox.get(None))
+            # Take in all that has arrived before acting: a robot that fell behind (a table
+            # pull, a busy CPU) acts on its newest observation, not on each one it missed,
+            # which would keep it behind (and add to the load that put it there).
+            while not self.stopping and (item := self.inbox.get(0)) is not None:
+                self.handle(item)
 
     def drain(self) -> None:
         """On stop: send what is batched and wait (bounded) until the Q service acknowledged it."""
@@ -414,6 +423,7 @@ class RobotNode(Node):
             "acked": self.acked,
             "unacked": len(self.unacked),
             "dropped_overflow": self.dropped_overflow,
+            "obs_superseded": self.superseded,
             "resends": self.resends,
             "restarts": self.restarts,
             "table_version": self.learner.version,
