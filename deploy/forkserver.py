@@ -2,9 +2,9 @@
 
 Each robot is still its own OS process running exactly `swarm robot ID ...` (the line `swarm up`
 prints), but a fresh interpreter spends 0.2 CPU-s importing Python, numpy and zenoh before it
-does anything: 100 robots starting together are 20 CPU-s of imports on a 2-core machine. Here
-a fork costs milliseconds. Nothing here opens a zenoh session, and the server has one thread
-only, so every child starts clean and opens its own session after the fork.
+does anything: 100 robots starting together are 20 CPU-s of imports on a 2-core machine. Forked
+from here, a robot starts with them done. Nothing here opens a zenoh session, and the server has
+one thread only, so every child starts clean and opens its own session after the fork.
 
 The launcher talks to the server over its stdin and stdout, one JSON object per line:
 
@@ -207,7 +207,10 @@ class ForkClient:
         # Signals are for the launcher's main thread (see Launcher._watch).
         signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
         for line in replies:
-            msg = json.loads(line)
+            try:
+                msg = json.loads(line)
+            except ValueError:
+                continue  # not the server's (a child cannot write here); never stop reading
             if "exit" in msg:
                 child = self._children.pop(msg["exit"], None)
                 if child is not None:
@@ -266,11 +269,11 @@ def main() -> int:
     parser = argparse.ArgumentParser(prog="python -m deploy.forkserver", description=__doc__)
     parser.add_argument("--swarm", required=True, help="the swarm it serves (for ps and cleanup)")
     parser.parse_args()
-    for name in PRELOADED:
-        importlib.import_module(name)
-    # The protocol's own descriptors: anything else written to stdout must not corrupt it.
+    # The protocol's own descriptor, before anything can print: stdout goes to stderr.
     replies = os.dup(1)
     os.dup2(2, 1)
+    for name in PRELOADED:
+        importlib.import_module(name)
     ForkServer(0, replies).serve()
     return 0
 
