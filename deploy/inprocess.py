@@ -3,7 +3,7 @@
 It follows the multi-process lockstep tick by tick (tests/test_inprocess.py checks that a run
 gives the same table, outcomes and counters as `swarm up` with the same seed), so long studies
 can run many cells quickly. What it cannot reproduce is timing: no late commands and no
-staleness other than `learning.sync_delay_ticks`.
+staleness other than `learning.sync_delay_ticks` and `learning.sync_jitter_ticks`.
 """
 
 from __future__ import annotations

@@ -88,12 +88,19 @@ class Learner:
         robot: int,
         rng: np.random.Generator,
         loss_rng: np.random.Generator | None = None,
+        jitter_rng: np.random.Generator | None = None,
     ) -> None:
         self.scenario = scenario
         self.robot = robot
         self.rng = rng
         self.loss_rng = loss_rng or np.random.default_rng([scenario.seed, 3, robot])
         """Draws the emulated update loss, apart from `rng` so exploration does not change."""
+        self.jitter_rng = jitter_rng or np.random.default_rng([scenario.seed, 4, robot])
+        """Draws the emulated jitter of the merges' arrival (`learning.sync_jitter_ticks`)."""
+        self._arrived = -1
+        """With jitter: the last merged tick that has reached this robot."""
+        self._next_arrival: tuple[int, int] | None = None
+        """With jitter: the next merged tick and the tick it reaches this robot."""
         self.encoder: Encoder = make_encoder(scenario)
         self.replica = np.zeros((self.encoder.n_states, N_ACTIONS))
         self.version = 0
@@ -115,8 +122,21 @@ class Learner:
     # --- the table replica ------------------------------------------------------------------
 
     def needed_tick(self, tick: int) -> int:
-        """Lockstep: acting at `tick` uses the table merged up to this tick."""
-        return tick - 1 - self.scenario.learning.sync_delay_ticks
+        """Lockstep: acting at `tick` uses the table merged up to this tick: the tick before,
+        `sync_delay_ticks` earlier, and with `sync_jitter_ticks` the last merge that has
+        arrived, each one a further 0..j ticks late but never before the one ahead of it."""
+        lrn = self.scenario.learning
+        if not lrn.sync_jitter_ticks:
+            return tick - 1 - lrn.sync_delay_ticks
+        while True:
+            if self._next_arrival is None:
+                merged = self._arrived + 1
+                late = int(self.jitter_rng.integers(0, lrn.sync_jitter_ticks + 1))
+                self._next_arrival = (merged, merged + 1 + lrn.sync_delay_ticks + late)
+            merged, at = self._next_arrival
+            if at > tick:
+                return self._arrived
+            self._arrived, self._next_arrival = merged, None
 
     def has_table_for(self, tick: int) -> bool:
         """Lockstep: whether the deltas needed to act at `tick` are here."""

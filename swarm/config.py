@@ -115,6 +115,9 @@ class LearningConfig:
     """Robots also apply their own transitions to their replica at once (the server stays authoritative)."""
     sync_delay_ticks: int = 0
     """Lockstep: a robot acting at tick t uses the table merged up to tick t-1-sync_delay_ticks."""
+    sync_jitter_ticks: int = 0
+    """Lockstep: each tick's merge reaches a robot a further 0..this many ticks late (uniform,
+    from the robot's own seeded stream), in order: a later merge never overtakes an earlier one."""
     batch_ticks: int = 1
     """Realtime: a robot sends its transitions to the Q service every this many ticks."""
     publish_hz: float = 20.0
@@ -556,6 +559,12 @@ def _validate(s: Scenario, source: str) -> None:
         "learning.sync_delay_ticks",
         "a non-negative integer",
         lrn.sync_delay_ticks,
+    )
+    check(
+        lrn.sync_jitter_ticks >= 0,
+        "learning.sync_jitter_ticks",
+        "a non-negative integer",
+        lrn.sync_jitter_ticks,
     )
     check(lrn.batch_ticks >= 1, "learning.batch_ticks", "a positive integer", lrn.batch_ticks)
     check(lrn.action_ticks >= 1, "learning.action_ticks", "a positive integer", lrn.action_ticks)

@@ -25,8 +25,9 @@ PAPER = 'encoder="paper"', "action_ticks=1", 'free_space="learn"', "epsilon_deca
         ('merge="td_delta"', "sync_delay_ticks=1"),
         ('merge="average"', "average_ticks=40"),
         ("update_loss=0.3",),
+        (*PAPER, "sync_delay_ticks=1", "sync_jitter_ticks=3"),
     ],
-    ids=["shipped", "paper", "delay2", "motion-encoder", "td-delta", "average", "loss"],
+    ids=["shipped", "paper", "delay2", "motion-encoder", "td-delta", "average", "loss", "jitter"],
 )
 def test_in_process_run_equals_the_multi_process_swarm(procs, tmp_path, extra):
     path = SCENARIOS / "crossing3.toml"

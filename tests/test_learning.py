@@ -169,3 +169,35 @@ def test_the_merge_arithmetic_of_a_batch_is_that_of_each_transition_in_turn():
         faulty = (*batch[:100], bad, *batch[100:], (0, 0, -9.0, 1, False))
         faulty_columns = tuple(zip(*faulty, strict=True))
         assert check_transitions(faulty_columns, n, (-5, 2)) == check_transition(bad, n, (-5, 2))
+
+
+class _Scripted:
+    """A generator whose integers() returns the given lates, in turn."""
+
+    def __init__(self, lates: list[int]) -> None:
+        self.lates = iter(lates)
+
+    def integers(self, low: int, high: int) -> int:
+        late = next(self.lates)
+        assert low <= late < high
+        return late
+
+
+def test_jittered_merges_arrive_late_and_in_order():
+    """Merged tick m arrives at m + 1 + delay + late(m), but never before merged tick m - 1."""
+    scenario = SCENARIO.replace(learning={"sync_jitter_ticks": 3})
+    lrn = Learner(
+        scenario, 0, np.random.default_rng(0), jitter_rng=_Scripted([2, 0, 0, 3] + [0] * 9)
+    )
+    # Arrivals: m=0 at 3, m=1 at 2 -> 3, m=2 at 3, m=3 at 7, m=4..6 at 5..7 -> 7, m=7 at 8.
+    assert [lrn.needed_tick(t) for t in range(9)] == [-1, -1, -1, 2, 2, 2, 2, 6, 7]
+    assert lrn.needed_tick(8) == 7  # asking again draws nothing
+
+
+def test_jitter_keeps_the_needed_tick_within_delay_and_delay_plus_jitter():
+    scenario = SCENARIO.replace(learning={"sync_delay_ticks": 2, "sync_jitter_ticks": 4})
+    lrn = Learner(scenario, 0, np.random.default_rng(0))
+    needed = [lrn.needed_tick(t) for t in range(300)]
+    assert needed == sorted(needed)
+    lags = [t - 1 - n for t, n in enumerate(needed) if t > 10]
+    assert min(lags) >= 2 and max(lags) <= 2 + 4 and len(set(lags)) > 2
