@@ -2,8 +2,9 @@
 
 A robot step (robots/node.py) decodes its Obs, checks it, broadcasts its Motion, learns and
 chooses (`Learner.step`), encodes and sends its Cmd and its Update, journals the batch, and,
-once per tick, decodes and checks a Delta. This times each part on its own, in process and
-without zenoh (the Obs come from a robot driving along the random scenario), so the sum is
+once per tick, decodes and checks a Delta. This runs those parts step after step, in process
+and without zenoh (the Obs come from a robot driving along the random scenario; the journal is
+the robot's own, `RobotFiles`), and times each with the CPU clock, so the sum is
 what the robot's Python does per step; the rest of a robot's CPU per step, measured by
 benchmarks/realtime_scale.py, goes to messaging (zenoh's threads, the kernel, thread wake-ups).
 The ceiling is the echo robot's work in the same run: decode a payload and put one back on a
@@ -15,7 +16,6 @@ zenoh publisher (a session of its own with nobody else on it). Prints JSON:
 from __future__ import annotations
 
 import argparse
-import csv
 import sys
 import tempfile
 import time
@@ -27,11 +27,25 @@ import numpy as np
 from echo import emit, machine
 
 from robots.learner import Learner
+from robots.node import RobotFiles
 from swarm.config import load_scenario
-from swarm.protocol import Delta, Motion, Obs, Update, decode, encode
+from swarm.protocol import Delta, Motion, Obs, decode, encode
 from swarm.transport import ZenohArgs, open_session
 
 SCENARIO = Path(__file__).resolve().parent.parent / "deploy" / "scenarios" / "random.toml"
+PARTS = (
+    "decode_obs",
+    "check_obs",
+    "motion",
+    "learner_step",
+    "encode_cmd",
+    "outgoing",
+    "encode_update",
+    "journal",
+    "decode_delta",
+    "check_delta",
+)
+"""The parts of a step, in the order a robot does them (robots/node.py)."""
 
 
 def per_call_us(fn: Callable[[int], object], n: int) -> float:
@@ -42,6 +56,8 @@ def per_call_us(fn: Callable[[int], object], n: int) -> float:
 
 
 def parts(n: int) -> dict[str, float]:
+    """CPU µs per step of each part, in the order a robot does them, step after step (so each
+    batch holds one tick's transition, as in lockstep), less the clock's own cost."""
     scenario = load_scenario(SCENARIO, robots=16)
     learner = Learner(scenario, 3, np.random.default_rng(1))
     spec = scenario.robots[3]
@@ -50,37 +66,52 @@ def parts(n: int) -> dict[str, float]:
     payloads = [
         encode(Obs(t, 0, 0, x + 0.001 * t, y, 0.3, 0.25, *spec.goal, *sensed)) for t in range(n)
     ]
-    obs = [decode(p, Obs) for p in payloads]
-    cmds, updates = [], []
-
-    def step(i: int) -> None:
-        cmds.append(learner.step(obs[i], {})[0])
-
-    def outgoing(i: int) -> None:
-        updates.append(learner.outgoing(i, lockstep=True, flush=False))
-
     delta = encode(Delta(-1, 1, 2, 1, ((1, 2, 0.5),), ()))
-    decoded = decode(delta, Delta)
-    update = encode(Update.of(3, 1, 1, 1, ((1, 2, -0.1, 3, False),)))
-    with tempfile.TemporaryFile("w", newline="") as f:
-        journal = csv.writer(f)
+    spent = dict.fromkeys(PARTS, 0)
+    clock = time.process_time_ns
+    with tempfile.TemporaryDirectory() as run_dir:
+        files = RobotFiles(Path(run_dir), 3, resume=False)
+        try:
+            for i in range(n):
+                t0 = clock()
+                obs = decode(payloads[i], Obs)
+                t1 = clock()
+                learner.check(obs)
+                t2 = clock()
+                Motion(3, obs.tick, obs.x, obs.y, obs.heading, obs.speed)
+                t3 = clock()
+                cmd, _ = learner.step(obs, {})
+                t4 = clock()
+                encode(cmd)
+                t5 = clock()
+                update = learner.outgoing(obs.tick, lockstep=True, flush=False)
+                t6 = clock()
+                payload = encode(update)
+                t7 = clock()
+                files.journal(learner, obs.tick, len(update.states), payload)
+                t8 = clock()
+                got = decode(delta, Delta)
+                t9 = clock()
+                learner.check_delta(got)
+                t10 = clock()
+                for part, dt in zip(
+                    PARTS, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5, t7 - t6,
+                            t8 - t7, t9 - t8, t10 - t9), strict=True
+                ):  # fmt: skip
+                    spent[part] += dt
+        finally:
+            files.close()
+    timer = timer_ns(clock, n)
+    return {part: round((ns / n - timer) / 1000, 2) for part, ns in spent.items()}
 
-        def write(i: int) -> None:
-            journal.writerow([i, i, 1, 0, i, 0, update.hex()])
-            f.flush()
 
-        return {
-            "decode_obs": per_call_us(lambda i: decode(payloads[i], Obs), n),
-            "check_obs": per_call_us(lambda i: learner.check(obs[i]), n),
-            "motion": per_call_us(lambda i: Motion(3, i, 1.0, 1.0, 0.3, 0.25), n),
-            "learner_step": per_call_us(step, n),
-            "encode_cmd": per_call_us(lambda i: encode(cmds[i]), n),
-            "outgoing": per_call_us(outgoing, n),
-            "encode_update": per_call_us(lambda i: encode(updates[i] or Update.of(3, 0, i, 0)), n),
-            "journal": per_call_us(write, n),
-            "decode_delta": per_call_us(lambda i: decode(delta, Delta), n),
-            "check_delta": per_call_us(lambda i: learner.check_delta(decoded), n),
-        }
+def timer_ns(clock: Callable[[], int], n: int) -> float:
+    """What one reading of `clock` adds to an interval, in ns (subtracted from every part)."""
+    total = 0
+    for _ in range(n):
+        a = clock()
+        total += clock() - a
+    return total / n
 
 
 def echo_answer_us(n: int) -> float:
