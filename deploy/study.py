@@ -32,7 +32,14 @@ from typing import Any, Literal
 
 from deploy import metrics
 from qserver import store
-from swarm.config import SECTIONS, ConfigError, Scenario, build_dataclass, load_scenario
+from swarm.config import (
+    SECTIONS,
+    ConfigError,
+    Scenario,
+    build_dataclass,
+    load_scenario,
+    scenario_from_dict,
+)
 from swarm.runtime import write_json
 
 
@@ -99,6 +106,10 @@ class Study:
     """In one process (fast, identical), or as real process trees."""
     description: str = ""
     """What the study asks."""
+    cross_eval: tuple[str, ...] = ()
+    """Scenario files (relative to the study file) in which every shared-table run's trained
+    table is also evaluated greedily, with the run's robot and learning settings: how far what
+    was learnt carries over to other environments."""
     quick: Quick = field(default_factory=Quick)
     """The --quick sizes."""
 
@@ -122,6 +133,8 @@ class Cell:
     runner: str
     table: str
     """Where the trained table is saved (a qtable.npz, for `swarm eval` elsewhere)."""
+    cross_eval: tuple[str, ...] = ()
+    """Absolute paths of the scenarios to evaluate the table in as well."""
 
 
 def load_study(path: Path) -> tuple[Study, tuple[Axis, ...]]:
@@ -134,6 +147,9 @@ def load_study(path: Path) -> tuple[Study, tuple[Axis, ...]]:
     raw.setdefault("name", path.stem)
     axes_raw = raw.pop("axes", [])
     study = build_dataclass(Study, raw, str(path), "")
+    for j, other in enumerate(study.cross_eval):
+        if not (path.parent / other).is_file():
+            raise ConfigError(f"{path}: cross_eval[{j}]: no scenario file {other!r}")
     if not isinstance(axes_raw, list):
         raise ConfigError(f"{path}: axes: expected an array of tables")
     axes = []
@@ -231,6 +247,7 @@ def cells(
                         tables
                         / f"{re.sub(r'[^A-Za-z0-9._-]+', '-', label.replace(', ', '_'))}-seed{seed}.npz"
                     ),
+                    tuple(str((Path(source).parent / p).resolve()) for p in study.cross_eval),
                 )
             )
     return out
@@ -246,20 +263,47 @@ def eval_scenario(scenario: Scenario, jitter: float) -> Scenario:
     )
 
 
-def run_cell(cell: Cell) -> dict:
-    """Train, then evaluate greedily; the row of the results table and the learning curve."""
-    from swarm.config import scenario_from_dict
+def cross_scenario(trained: Scenario, path: str) -> Scenario:
+    """The world of the scenario at `path` (arena, obstacles, robots, episode rules) with the
+    robot and learning settings of a run trained in `trained`: the same robots, elsewhere."""
+    d = load_scenario(path).to_dict()
+    mine = trained.to_dict()
+    d.update(robot=mine["robot"], learning=mine["learning"], seed=trained.seed)
+    return scenario_from_dict(d, source=f"{path}, with the robots of {trained.name}")
 
+
+def greedy_rates(outcomes: list[tuple[int, str]], prefix: str) -> dict[str, float]:
+    """`PREFIX_success`, `_collision`, `_timeout`: the mean over episodes of each outcome's share."""
+    final = metrics.episode_rates(outcomes)
+    n = max(1, len(final))
+    return {
+        f"{prefix}_{name}": sum(e[outcome] for e in final) / n
+        for name, outcome in (
+            ("success", "reached"),
+            ("collision", "collision"),
+            ("timeout", "timeout"),
+        )
+    }
+
+
+def run_cell(cell: Cell) -> dict:
+    """Train, then evaluate greedily (in other scenarios too); the row of the results table and
+    the learning curve."""
     scenario = scenario_from_dict(cell.scenario, source=cell.label)
     started = time.perf_counter()
-    if cell.runner == "swarm":
-        train, evaluation, counters = _run_swarm(cell, scenario)
-    else:
-        train, evaluation, counters = _run_inprocess(cell, scenario)
+    runner = _SwarmRunner() if cell.runner == "swarm" else _InProcessRunner()
+    train, evaluation, counters = runner.train_and_eval(cell, scenario)
+    cross: dict[str, float] = {}
+    for path in cell.cross_eval:
+        if path == cell.base:
+            outcomes = evaluation
+        elif scenario.learning.sharing == "shared":
+            outcomes = runner.cross_eval(cell, scenario, path)
+        else:
+            continue  # independent tables belong to robots that the other scenario may not have
+        cross |= greedy_rates(outcomes, f"cross_{Path(path).stem}")
     curve = metrics.episode_rates(train)
     success = [e["reached"] for e in curve]
-    final = metrics.episode_rates(evaluation)
-    n_eval = max(1, len(final))
     return {
         "label": cell.label,
         "seed": cell.seed,
@@ -269,82 +313,120 @@ def run_cell(cell: Cell) -> dict:
         "train_episodes": len(curve),
         "episodes_to_target": metrics.episodes_to(success, cell.target, cell.window),
         "wall_s": round(time.perf_counter() - started, 2),
-        "greedy_success": sum(e["reached"] for e in final) / n_eval,
-        "greedy_collision": sum(e["collision"] for e in final) / n_eval,
-        "greedy_timeout": sum(e["timeout"] for e in final) / n_eval,
+        **greedy_rates(evaluation, "greedy"),
+        **cross,
         **counters,
         "curve": curve,
     }
 
 
-def _run_inprocess(cell: Cell, scenario: Scenario) -> tuple[list, list, dict]:
-    from deploy.inprocess import run_lockstep
-
-    run = run_lockstep(scenario, episodes=cell.episodes)
-    store.save(run.service, Path(cell.table))
-    tables = {t: v.copy() for t, v in run.service.tables.items()}
-    ev = run_lockstep(
-        eval_scenario(scenario, cell.jitter), episodes=cell.eval_episodes, tables=tables
-    )
-    staleness: dict[int, int] = {}
-    for c in run.service.robots.values():
-        for k, v in c.staleness.items():
-            staleness[k] = staleness.get(k, 0) + v
-    sent = sum(learner.stats.updates_sent for learner in run.learners)
-    dropped = sum(learner.stats.updates_dropped for learner in run.learners)
-    counters = _counters(sent, run.service.totals()["updates_applied"], dropped, staleness)
-    return (
-        [(r.episode, r.outcome) for r in run.records],
-        [(r.episode, r.outcome) for r in ev.records],
-        counters,
-    )
+Outcomes = list[tuple[int, str]]
 
 
-def _run_swarm(cell: Cell, scenario: Scenario) -> tuple[list, list, dict]:
-    """The same cell as real process trees: `swarm up`, then `swarm eval` on its table."""
-    settings = []
-    for name, value in flat_settings(cell.settings):
-        settings += (
-            ["--robots", str(value)]
-            if name == "robots"
-            else ["--set", f"{name}={json.dumps(value)}"]
+class _InProcessRunner:
+    def train_and_eval(self, cell: Cell, scenario: Scenario) -> tuple[Outcomes, Outcomes, dict]:
+        from deploy.inprocess import run_lockstep
+
+        run = run_lockstep(scenario, episodes=cell.episodes)
+        store.save(run.service, Path(cell.table))
+        staleness: dict[int, int] = {}
+        for c in run.service.robots.values():
+            for k, v in c.staleness.items():
+                staleness[k] = staleness.get(k, 0) + v
+        sent = sum(learner.stats.updates_sent for learner in run.learners)
+        dropped = sum(learner.stats.updates_dropped for learner in run.learners)
+        counters = _counters(sent, run.service.totals()["updates_applied"], dropped, staleness)
+        return (
+            [(r.episode, r.outcome) for r in run.records],
+            self.evaluate(cell, scenario),
+            counters,
         )
-    with tempfile.TemporaryDirectory(prefix="study-") as tmp:
-        runs = []
-        for kind, extra in (
-            ("up", ["--episodes", str(cell.episodes)]),
-            ("eval", ["--episodes", str(cell.eval_episodes), "--jitter", str(cell.jitter)]),
-        ):
-            run_dir = Path(tmp) / kind
-            if kind == "eval":
-                extra += ["--table", str(Path(tmp) / "up" / "qtable.npz")]
-            cmd = [
-                sys.executable, "-m", "swarm", kind, cell.base, *settings, "--seed", str(cell.seed),
-                "--swarm", f"study-{uuid.uuid4().hex[:10]}", "--listen", _free_endpoint(),
-                "--run-dir", str(run_dir), "--quiet", *extra,
-            ]  # fmt: skip
-            done = subprocess.run(
-                cmd, capture_output=True, text=True, start_new_session=True, timeout=3600
+
+    def cross_eval(self, cell: Cell, trained: Scenario, path: str) -> Outcomes:
+        return self.evaluate(cell, cross_scenario(trained, path))
+
+    def evaluate(self, cell: Cell, scenario: Scenario) -> Outcomes:
+        """Greedy episodes of the cell's saved table in `scenario`, loaded as `swarm eval` loads it."""
+        from deploy.inprocess import run_lockstep
+        from qserver.merge import QService
+
+        ev = eval_scenario(scenario, cell.jitter)
+        service = QService(ev)
+        store.load(service, Path(cell.table), resume=False)
+        tables = {t: v.copy() for t, v in service.tables.items()}
+        run = run_lockstep(ev, episodes=cell.eval_episodes, tables=tables)
+        return [(r.episode, r.outcome) for r in run.records]
+
+
+class _SwarmRunner:
+    """The same cell as real process trees: `swarm up`, then `swarm eval` on its table."""
+
+    def train_and_eval(self, cell: Cell, scenario: Scenario) -> tuple[Outcomes, Outcomes, dict]:
+        settings = []
+        for name, value in flat_settings(cell.settings):
+            settings += (
+                ["--robots", str(value)]
+                if name == "robots"
+                else ["--set", f"{name}={json.dumps(value)}"]
             )
-            if done.returncode != 0:
-                raise RuntimeError(
-                    f"{cell.label} seed {cell.seed}: `{' '.join(cmd)}` failed: {done.stderr[-2000:]}"
-                )
-            with (run_dir / "episodes.csv").open(encoding="utf-8") as f:
-                runs.append([(int(r["episode"]), r["outcome"]) for r in csv.DictReader(f)])
-        summary = json.loads((Path(tmp) / "up" / "summary.json").read_text())
-        shutil.copyfile(Path(tmp) / "up" / "qtable.npz", cell.table)
-    sent = sum(r.get("updates_sent", 0) for r in summary["robots"].values())
-    dropped = sum(r.get("updates_dropped", 0) for r in summary["robots"].values())
-    staleness: dict[int, int] = {}
-    for r in summary["qserver"].get("per_robot", {}).values():
-        for k, v in r["staleness"].items():
-            staleness[int(k)] = staleness.get(int(k), 0) + v
-    return (
-        runs[0],
-        runs[1],
-        _counters(sent, summary["qserver"]["updates_applied"], dropped, staleness),
-    )
+        with tempfile.TemporaryDirectory(prefix="study-") as tmp:
+            up = Path(tmp) / "up"
+            train = _swarm(cell, "up", cell.base, [*settings, "--episodes", str(cell.episodes)], up)
+            summary = json.loads((up / "summary.json").read_text())
+            shutil.copyfile(up / "qtable.npz", cell.table)
+            evaluation = _swarm(
+                cell,
+                "eval",
+                cell.base,
+                [*settings, *_eval_args(cell, scenario)],
+                Path(tmp) / "eval",
+            )
+        sent = sum(r.get("updates_sent", 0) for r in summary["robots"].values())
+        dropped = sum(r.get("updates_dropped", 0) for r in summary["robots"].values())
+        staleness: dict[int, int] = {}
+        for r in summary["qserver"].get("per_robot", {}).values():
+            for k, v in r["staleness"].items():
+                staleness[int(k)] = staleness.get(int(k), 0) + v
+        counters = _counters(sent, summary["qserver"]["updates_applied"], dropped, staleness)
+        return train, evaluation, counters
+
+    def cross_eval(self, cell: Cell, trained: Scenario, path: str) -> Outcomes:
+        """`swarm eval` in the scenario at `path` with every robot and learning field of the
+        trained run set on the command line, so that the file's own do not apply."""
+        settings = [
+            f"--set={section}.{k}={json.dumps(v)}"
+            for section in ("robot", "learning")
+            for k, v in trained.to_dict()[section].items()
+        ]
+        args = [*settings, *_eval_args(cell, cross_scenario(trained, path))]
+        with tempfile.TemporaryDirectory(prefix="study-") as tmp:
+            return _swarm(cell, "eval", path, args, Path(tmp) / "eval")
+
+
+def _eval_args(cell: Cell, scenario: Scenario) -> list[str]:
+    """`swarm eval` flags for the greedy episodes of the cell's table, jittered as in process."""
+    ev = eval_scenario(scenario, cell.jitter)
+    return [
+        "--episodes", str(cell.eval_episodes), "--table", cell.table,
+        "--jitter", repr(ev.episode.start_jitter),
+        "--heading-jitter", repr(ev.episode.heading_jitter_deg),
+    ]  # fmt: skip
+
+
+def _swarm(cell: Cell, kind: str, base: str, args: list[str], run_dir: Path) -> Outcomes:
+    """Run `swarm KIND BASE ARGS` as its own process tree; the outcome of each robot-episode."""
+    cmd = [
+        sys.executable, "-m", "swarm", kind, base, *args, "--seed", str(cell.seed),
+        "--swarm", f"study-{uuid.uuid4().hex[:10]}", "--listen", _free_endpoint(),
+        "--run-dir", str(run_dir), "--quiet",
+    ]  # fmt: skip
+    done = subprocess.run(cmd, capture_output=True, text=True, start_new_session=True, timeout=3600)
+    if done.returncode != 0:
+        raise RuntimeError(
+            f"{cell.label} seed {cell.seed}: `{' '.join(cmd)}` failed: {done.stderr[-2000:]}"
+        )
+    with (run_dir / "episodes.csv").open(encoding="utf-8") as f:
+        return [(int(r["episode"]), r["outcome"]) for r in csv.DictReader(f)]
 
 
 def _counters(sent: int, applied: int, dropped: int, staleness: dict[int, int]) -> dict:
@@ -495,8 +577,35 @@ def report(study: Study, axes: tuple[Axis, ...], rows: list[dict], study_path: P
             f"{metrics.spread(r['wall_s'] for r in g)['median']:.1f} | {stale} | {sum(r['updates_dropped'] for r in g)} / {sum(r['updates_lost'] for r in g)} |"
         )
     out += speedups(axes, rows)
+    out += generalisation(study, rows)
     out += ["", "![learning curves](curves.png)", "", "![greedy evaluation](greedy.png)", ""]
     return "\n".join(out)
+
+
+def generalisation(study: Study, rows: list[dict]) -> list[str]:
+    """Greedy success / collision of each cell's tables in each `cross_eval` scenario."""
+    names = [Path(p).stem for p in study.cross_eval]
+    if not names:
+        return []
+    lines = [
+        "",
+        "## Greedy evaluation in other scenarios",
+        "",
+        "Each shared-table run's table, evaluated greedily in each scenario with the run's robot "
+        "and learning settings (independent tables are not: their robots differ). Success / "
+        "collision, medians over seeds with [min–max].",
+        "",
+        f"| cell | {' | '.join(names)} |",
+        f"|---|{'---|' * len(names)}",
+    ]
+    for label, g in by_label(rows).items():
+        got = []
+        for name in names:
+            success = metrics.spread(r.get(f"cross_{name}_success") for r in g)
+            collision = metrics.spread(r.get(f"cross_{name}_collision") for r in g)
+            got.append("–" if success["n"] == 0 else f"{_fmt(success)} / {_fmt(collision)}")
+        lines.append(f"| {label} | {' | '.join(got)} |")
+    return lines
 
 
 def speedups(axes: tuple[Axis, ...], rows: list[dict]) -> list[str]:

@@ -13,6 +13,8 @@ of the same sensing, for studies (never a silent change of the reference):
 | goal | free / occupied | goal bearing: ahead, left, right, behind | 128 |
 | bands | free / far / near (nearer than half the IR range) | | 243 |
 | kind | free / obstacle / robot | | 243 |
+| kind_bands | free / obstacle far, near / robot far, near | | 3,125 |
+| kind_side | free / obstacle / robot | goal left or right of the heading | 486 |
 | motion | free / occupied / a robot approaching (from its broadcast) | | 243 |
 | motion_goal | as motion | goal bearing | 972 |
 """
@@ -49,6 +51,14 @@ def goal_bin(obs: Obs) -> int:
     if abs(bearing) >= 3 * math.pi / 4:
         return 3
     return 1 if bearing > 0 else 2
+
+
+def goal_side(obs: Obs) -> int:
+    """0 when the goal lies to the left of the heading (or straight ahead), 1 to the right."""
+    bearing = math.remainder(
+        math.atan2(obs.goal_y - obs.y, obs.goal_x - obs.x) - obs.heading, math.tau
+    )
+    return 0 if bearing >= 0 else 1
 
 
 class SectorEncoder:
@@ -109,6 +119,36 @@ class KindEncoder(SectorEncoder):
         return list(obs.ir_kind)
 
 
+class KindSideEncoder(KindEncoder):
+    """`kind` times the side the goal is on (left or right of the heading).
+
+    The sensors read the same on both sides of a gap that cannot be passed, where the way round
+    is opposite: the goal's side tells them apart, so a robot can keep going round one way."""
+
+    def __init__(self, scenario: Scenario) -> None:
+        super().__init__(scenario, with_goal=False)
+        self.n_states = self.n_sector_states * 2
+
+    def encode(self, obs: Obs, neighbours: Mapping[int, Motion]) -> int:
+        return super().encode(obs, neighbours) + self.n_sector_states * goal_side(obs)
+
+
+class KindBandsEncoder(SectorEncoder):
+    """Per sector: free, an obstacle or a robot, each far or nearer than half the IR range.
+
+    In a crowd every sector of `kind` reads something most of the time, so it cannot tell a
+    robot about to touch from one half a metre away."""
+
+    radix = 5
+
+    def digits(self, obs: Obs, neighbours: Mapping[int, Motion]) -> list[int]:
+        near = self.ir_range / 2
+        return [
+            0 if kind == IR_FREE else 2 * kind - 1 + (dist < near)
+            for kind, dist in zip(obs.ir_kind, obs.ir_dist, strict=True)
+        ]
+
+
 class MotionEncoder(SectorEncoder):
     """Per sector: free, occupied, or holding a robot whose broadcast says it is approaching."""
 
@@ -137,6 +177,8 @@ ENCODERS: dict[str, Callable[[Scenario], Encoder]] = {
     "goal": lambda s: SectorEncoder(s, with_goal=True),
     "bands": lambda s: BandsEncoder(s, with_goal=False),
     "kind": lambda s: KindEncoder(s, with_goal=False),
+    "kind_bands": lambda s: KindBandsEncoder(s, with_goal=False),
+    "kind_side": KindSideEncoder,
     "motion": lambda s: MotionEncoder(s, with_goal=False),
     "motion_goal": lambda s: MotionEncoder(s, with_goal=True),
 }

@@ -31,6 +31,7 @@ def obs(kinds=(0, 0, 0, 0, 0), dists=(0.5,) * 5, heading=0.0, goal=(3.0, 1.0), s
         ("goal", 128),
         ("bands", 243),
         ("kind", 243),
+        ("kind_bands", 3125),
         ("motion", 243),
         ("motion_goal", 972),
     ],
@@ -87,3 +88,13 @@ def test_motion_marks_only_approaching_robots_in_their_sector():
     assert enc.encode(ahead, leaving) == 1 * 9
     left = {7: Motion(7, 0, 1.0, 1.5, -math.pi / 2, 0.5)}  # on our left, coming down at us
     assert enc.encode(obs((2, 0, 0, 0, 0)), left) == 2
+
+
+def test_kind_bands_tell_kind_and_distance_apart():
+    enc = make_encoder(scenario("kind_bands"))  # IR range 0.5 m: near is closer than 0.25 m
+    far, near = (0.5, 0.5, 0.4, 0.5, 0.5), (0.5, 0.5, 0.1, 0.5, 0.5)
+    assert enc.encode(obs((0, 0, 1, 0, 0), far), {}) == 1 * 25  # an obstacle far ahead
+    assert enc.encode(obs((0, 0, 1, 0, 0), near), {}) == 2 * 25
+    assert enc.encode(obs((0, 0, 2, 0, 0), far), {}) == 3 * 25  # a robot far ahead
+    assert enc.encode(obs((0, 0, 2, 0, 0), near), {}) == 4 * 25
+    assert enc.encode(obs((2, 0, 0, 0, 1), (0.1,) * 5), {}) == 4 + 2 * 625

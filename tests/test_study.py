@@ -48,6 +48,7 @@ episodes = 4
 eval_episodes = 2
 window = 2
 runner = "{runner}"
+cross_eval = ["{scenario}", "{other}"]
 
 [[axes]]
 field = "learning.sharing"
@@ -57,7 +58,13 @@ values = ["shared", "independent"]
 
 def run_study(tmp_path, runner):
     path = tmp_path / f"{runner}.toml"
-    path.write_text(STUDY.format(scenario=SCENARIOS / "crossing3.toml", runner=runner))
+    path.write_text(
+        STUDY.format(
+            scenario=SCENARIOS / "crossing3.toml",
+            other=SCENARIOS / "narrow_passage.toml",
+            runner=runner,
+        )
+    )
     out = tmp_path / runner
     done = subprocess.run(
         [sys.executable, "-m", "swarm", "study", str(path), "--run-dir", str(out)],
@@ -83,6 +90,13 @@ def test_a_tiny_study_runs_end_to_end_and_both_runners_agree(procs, tmp_path):
     report = (out / "report.md").read_text()
     assert "| sharing=shared | inprocess |" in report and "Speed-up of sharing" in report
     assert (out / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # The shared table is evaluated in both scenarios (its own is the evaluation itself); the
+    # independent ones, whose robots the narrow passage does not have, are not.
+    shared, independent = rows
+    assert shared["cross_crossing3_success"] == shared["greedy_success"]
+    assert shared["cross_narrow_passage_success"] != ""
+    assert independent["cross_narrow_passage_success"] == ""
+    assert "## Greedy evaluation in other scenarios" in report
     cells = json.loads((out / "cells.json").read_text())["cells"]
     assert cells[1]["scenario"]["learning"]["sharing"] == "independent" and cells[0]["seed"] == 5
 
@@ -93,6 +107,9 @@ def test_a_tiny_study_runs_end_to_end_and_both_runners_agree(procs, tmp_path):
         "greedy_timeout",
         "updates_sent",
         "updates_applied",
+        "cross_narrow_passage_success",
+        "cross_narrow_passage_collision",
+        "cross_narrow_passage_timeout",
     )
     for a, b in zip(rows, swarm_rows, strict=True):
         assert b["runner"] == "swarm"
