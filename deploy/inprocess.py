@@ -9,6 +9,7 @@ staleness other than `learning.sync_delay_ticks` and `learning.sync_jitter_ticks
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,6 +32,9 @@ class InProcessRun:
     service: QService
     ticks: int
     episodes: int
+    episode_ends: list[tuple[int, float]]
+    """Per episode in order, the world tick it ended at and wall-clock seconds from the start of
+    the run to then (what the world process writes to episode-times.csv)."""
 
     @property
     def records(self) -> list[EpisodeRecord]:
@@ -61,6 +65,8 @@ def run_lockstep(
     for i in range(scenario.n_robots):
         world.join(i)
     done_ticks = done_episodes = 0
+    ends: list[tuple[int, float]] = []
+    started = time.perf_counter()
     result = world.reset()
     while True:
         merger.on_tick(world.tick, sorted(result.obs), now=0.0)
@@ -81,10 +87,11 @@ def run_lockstep(
                         learner.pending.append(delta)
         done_ticks += 1
         if result.episode_over:
+            ends.append((world.tick, round(time.perf_counter() - started, 3)))
             done_episodes += 1
             if episodes and done_episodes >= episodes:
                 break
         if ticks and done_ticks >= ticks:
             break
         result = world.reset() if result.episode_over else world.step(commands)
-    return InProcessRun(world, learners, service, done_ticks, done_episodes)
+    return InProcessRun(world, learners, service, done_ticks, done_episodes, ends)

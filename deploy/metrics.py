@@ -1,4 +1,5 @@
-"""Learning metrics from episode outcomes: rates, moving windows, episodes to a target, spread."""
+"""Learning metrics from episode outcomes: rates, moving windows, episodes and seconds to a
+target, spread."""
 
 from __future__ import annotations
 
@@ -36,6 +37,18 @@ def episodes_to(values: Sequence[float], target: float, window: int) -> int | No
         if i + 1 >= window and m >= target:
             return i + 1
     return None
+
+
+def time_to(
+    episodes: int | None, ends: Sequence[tuple[int, float]], tick_s: float
+) -> tuple[float | None, float | None]:
+    """Simulated and wall-clock seconds from the start of a run to the end of its first
+    `episodes` episodes (None, None if `episodes` is None), from the (world tick, wall seconds)
+    at the end of each episode."""
+    if episodes is None:
+        return None, None
+    tick, wall_s = ends[episodes - 1]
+    return round((tick + 1) * tick_s, 2), wall_s
 
 
 def spread(values: Iterable[float | None]) -> dict[str, float | int | None]:

@@ -23,14 +23,16 @@ import tempfile
 import time
 import tomllib
 import uuid
+from collections.abc import Iterable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from deploy import metrics
+from deploy.forkserver import die_with_parent
 from qserver import store
 from swarm.config import (
     SECTIONS,
@@ -41,6 +43,9 @@ from swarm.config import (
     scenario_from_dict,
 )
 from swarm.runtime import write_json
+
+if TYPE_CHECKING:
+    from deploy.inprocess import InProcessRun
 
 
 @dataclass(frozen=True)
@@ -272,9 +277,19 @@ def cross_scenario(trained: Scenario, path: str) -> Scenario:
     return scenario_from_dict(d, source=f"{path}, with the robots of {trained.name}")
 
 
-def greedy_rates(outcomes: list[tuple[int, str]], prefix: str) -> dict[str, float]:
+@dataclass(frozen=True)
+class Episodes:
+    """What a run's episodes came to, as either runner reports it."""
+
+    outcomes: list[tuple[int, str]]
+    """(episode, outcome) per robot-episode."""
+    ends: list[tuple[int, float]]
+    """Per episode in order: the world tick it ended at, wall seconds from the run's start."""
+
+
+def greedy_rates(episodes: Episodes, prefix: str) -> dict[str, float]:
     """`PREFIX_success`, `_collision`, `_timeout`: the mean over episodes of each outcome's share."""
-    final = metrics.episode_rates(outcomes)
+    final = metrics.episode_rates(episodes.outcomes)
     n = max(1, len(final))
     return {
         f"{prefix}_{name}": sum(e[outcome] for e in final) / n
@@ -302,8 +317,10 @@ def run_cell(cell: Cell) -> dict:
         else:
             continue  # independent tables belong to robots that the other scenario may not have
         cross |= greedy_rates(outcomes, f"cross_{Path(path).stem}")
-    curve = metrics.episode_rates(train)
+    curve = metrics.episode_rates(train.outcomes)
     success = [e["reached"] for e in curve]
+    episodes_to = metrics.episodes_to(success, cell.target, cell.window)
+    sim_s, wall_s = metrics.time_to(episodes_to, train.ends, scenario.clock.tick_s)
     return {
         "label": cell.label,
         "seed": cell.seed,
@@ -311,7 +328,9 @@ def run_cell(cell: Cell) -> dict:
         "robots": scenario.n_robots,
         **dict(cell.columns),
         "train_episodes": len(curve),
-        "episodes_to_target": metrics.episodes_to(success, cell.target, cell.window),
+        "episodes_to_target": episodes_to,
+        "sim_s_to_target": sim_s,
+        "wall_s_to_target": wall_s,
         "wall_s": round(time.perf_counter() - started, 2),
         **greedy_rates(evaluation, "greedy"),
         **cross,
@@ -320,11 +339,8 @@ def run_cell(cell: Cell) -> dict:
     }
 
 
-Outcomes = list[tuple[int, str]]
-
-
 class _InProcessRunner:
-    def train_and_eval(self, cell: Cell, scenario: Scenario) -> tuple[Outcomes, Outcomes, dict]:
+    def train_and_eval(self, cell: Cell, scenario: Scenario) -> tuple[Episodes, Episodes, dict]:
         from deploy.inprocess import run_lockstep
 
         run = run_lockstep(scenario, episodes=cell.episodes)
@@ -336,16 +352,12 @@ class _InProcessRunner:
         sent = sum(learner.stats.updates_sent for learner in run.learners)
         dropped = sum(learner.stats.updates_dropped for learner in run.learners)
         counters = _counters(sent, run.service.totals()["updates_applied"], dropped, staleness)
-        return (
-            [(r.episode, r.outcome) for r in run.records],
-            self.evaluate(cell, scenario),
-            counters,
-        )
+        return _episodes(run), self.evaluate(cell, scenario), counters
 
-    def cross_eval(self, cell: Cell, trained: Scenario, path: str) -> Outcomes:
+    def cross_eval(self, cell: Cell, trained: Scenario, path: str) -> Episodes:
         return self.evaluate(cell, cross_scenario(trained, path))
 
-    def evaluate(self, cell: Cell, scenario: Scenario) -> Outcomes:
+    def evaluate(self, cell: Cell, scenario: Scenario) -> Episodes:
         """Greedy episodes of the cell's saved table in `scenario`, loaded as `swarm eval` loads it."""
         from deploy.inprocess import run_lockstep
         from qserver.merge import QService
@@ -354,14 +366,17 @@ class _InProcessRunner:
         service = QService(ev)
         store.load(service, Path(cell.table), resume=False)
         tables = {t: v.copy() for t, v in service.tables.items()}
-        run = run_lockstep(ev, episodes=cell.eval_episodes, tables=tables)
-        return [(r.episode, r.outcome) for r in run.records]
+        return _episodes(run_lockstep(ev, episodes=cell.eval_episodes, tables=tables))
+
+
+def _episodes(run: InProcessRun) -> Episodes:
+    return Episodes([(r.episode, r.outcome) for r in run.records], run.episode_ends)
 
 
 class _SwarmRunner:
     """The same cell as real process trees: `swarm up`, then `swarm eval` on its table."""
 
-    def train_and_eval(self, cell: Cell, scenario: Scenario) -> tuple[Outcomes, Outcomes, dict]:
+    def train_and_eval(self, cell: Cell, scenario: Scenario) -> tuple[Episodes, Episodes, dict]:
         settings = []
         for name, value in flat_settings(cell.settings):
             settings += (
@@ -390,7 +405,7 @@ class _SwarmRunner:
         counters = _counters(sent, summary["qserver"]["updates_applied"], dropped, staleness)
         return train, evaluation, counters
 
-    def cross_eval(self, cell: Cell, trained: Scenario, path: str) -> Outcomes:
+    def cross_eval(self, cell: Cell, trained: Scenario, path: str) -> Episodes:
         """`swarm eval` in the scenario at `path` with every robot and learning field of the
         trained run set on the command line, so that the file's own do not apply."""
         settings = [
@@ -413,20 +428,30 @@ def _eval_args(cell: Cell, scenario: Scenario) -> list[str]:
     ]  # fmt: skip
 
 
-def _swarm(cell: Cell, kind: str, base: str, args: list[str], run_dir: Path) -> Outcomes:
-    """Run `swarm KIND BASE ARGS` as its own process tree; the outcome of each robot-episode."""
+def _swarm(cell: Cell, kind: str, base: str, args: list[str], run_dir: Path) -> Episodes:
+    """Run `swarm KIND BASE ARGS` as its own process tree; its episodes.csv and episode-times.csv."""
     cmd = [
         sys.executable, "-m", "swarm", kind, base, *args, "--seed", str(cell.seed),
         "--swarm", f"study-{uuid.uuid4().hex[:10]}", "--listen", _free_endpoint(),
         "--run-dir", str(run_dir), "--quiet",
     ]  # fmt: skip
-    done = subprocess.run(cmd, capture_output=True, text=True, start_new_session=True, timeout=3600)
+    done = subprocess.run(
+        cmd,
+        capture_output=True,
+        text=True,
+        start_new_session=True,
+        timeout=3600,
+        preexec_fn=die_with_parent,
+    )
     if done.returncode != 0:
         raise RuntimeError(
             f"{cell.label} seed {cell.seed}: `{' '.join(cmd)}` failed: {done.stderr[-2000:]}"
         )
     with (run_dir / "episodes.csv").open(encoding="utf-8") as f:
-        return [(int(r["episode"]), r["outcome"]) for r in csv.DictReader(f)]
+        outcomes = [(int(r["episode"]), r["outcome"]) for r in csv.DictReader(f)]
+    with (run_dir / "episode-times.csv").open(encoding="utf-8") as f:
+        ends = [(int(r["tick"]), float(r["wall_s"])) for r in csv.DictReader(f)]
+    return Episodes(outcomes, ends)
 
 
 def _counters(sent: int, applied: int, dropped: int, staleness: dict[int, int]) -> dict:
@@ -553,6 +578,11 @@ def _fmt(s: dict, pct: bool = True) -> str:
     return f"{f(s['median'])} [{f(s['min'])}–{f(s['max'])}]"
 
 
+def _median(values: Iterable[float | None]) -> str:
+    m = metrics.spread(values)["median"]
+    return "–" if m is None else f"{m:.0f}"
+
+
 def report(study: Study, axes: tuple[Axis, ...], rows: list[dict], study_path: Path) -> str:
     groups = by_label(rows)
     out = [
@@ -563,10 +593,13 @@ def report(study: Study, axes: tuple[Axis, ...], rows: list[dict], study_path: P
         f"Study file `{study_path}`, base scenario `{study.scenario}`; seeds {sorted({r['seed'] for r in rows})}; "
         f"{rows[0]['train_episodes']} training episodes and a greedy evaluation of the frozen table per run. "
         f"Values are medians over seeds with [min–max]. Episodes to {study.target:.0%}: first episode where the "
-        f"success rate over the last {study.window} training episodes reaches it (– if never; n = seeds that did).",
+        f"success rate over the last {study.window} training episodes reaches it (– if never; n = seeds that did); "
+        "seconds to it: the simulated time of the episodes until then (each as long as its longest-running "
+        "robot) and the wall-clock time the runner took to get there (medians over the seeds that did). "
+        "Wall s: the whole run, training and evaluation.",
         "",
-        "| cell | runner | greedy success | greedy collision | episodes to target (n) | wall s | staleness p50/p95 | updates dropped (injected) / lost |",
-        "|---|---|---|---|---|---|---|---|",
+        "| cell | runner | greedy success | greedy collision | episodes to target (n) | seconds to target, simulated / wall | wall s | staleness p50/p95 | updates dropped (injected) / lost |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for label, g in groups.items():
         ep = metrics.spread(r["episodes_to_target"] for r in g)
@@ -574,6 +607,7 @@ def report(study: Study, axes: tuple[Axis, ...], rows: list[dict], study_path: P
         out.append(
             f"| {label} | {g[0]['runner']} | {_fmt(metrics.spread(r['greedy_success'] for r in g))} | "
             f"{_fmt(metrics.spread(r['greedy_collision'] for r in g))} | {_fmt(ep, pct=False)} ({ep['n']}/{len(g)}) | "
+            f"{_median(r['sim_s_to_target'] for r in g)} / {_median(r['wall_s_to_target'] for r in g)} | "
             f"{metrics.spread(r['wall_s'] for r in g)['median']:.1f} | {stale} | {sum(r['updates_dropped'] for r in g)} / {sum(r['updates_lost'] for r in g)} |"
         )
     out += speedups(axes, rows)
@@ -657,7 +691,11 @@ def main(ns: argparse.Namespace) -> int:
     )
     rows = []
     started = time.perf_counter()
-    with ProcessPoolExecutor(max_workers=ns.jobs, mp_context=get_context("spawn")) as pool:
+    # Workers (and the swarms they start) die with this process, however it ends: SIGTERM's
+    # default action would leave them running on, orphaned.
+    with ProcessPoolExecutor(
+        max_workers=ns.jobs, mp_context=get_context("spawn"), initializer=die_with_parent
+    ) as pool:
         for row in pool.map(run_cell, todo):
             rows.append(row)
             print(

@@ -1,10 +1,14 @@
 """Study metrics against hand-computed logs, and a tiny sweep end to end with both runners."""
 
+import contextlib
 import csv
 import json
+import os
+import signal
 import subprocess
 import sys
 
+import psutil
 import pytest
 
 from deploy import metrics
@@ -97,6 +101,8 @@ def test_a_tiny_study_runs_end_to_end_and_both_runners_agree(procs, tmp_path):
     assert shared["cross_narrow_passage_success"] != ""
     assert independent["cross_narrow_passage_success"] == ""
     assert "## Greedy evaluation in other scenarios" in report
+    for r in rows:  # 4 episodes cannot fill the window of 2 at 90 % unless both succeed
+        assert (r["sim_s_to_target"] == "") == (r["episodes_to_target"] == "")
     cells = json.loads((out / "cells.json").read_text())["cells"]
     assert cells[1]["scenario"]["learning"]["sharing"] == "independent" and cells[0]["seed"] == 5
 
@@ -107,6 +113,8 @@ def test_a_tiny_study_runs_end_to_end_and_both_runners_agree(procs, tmp_path):
         "greedy_timeout",
         "updates_sent",
         "updates_applied",
+        "episodes_to_target",
+        "sim_s_to_target",
         "cross_narrow_passage_success",
         "cross_narrow_passage_collision",
         "cross_narrow_passage_timeout",
@@ -199,3 +207,40 @@ def test_axis_errors_name_the_value(tmp_path, axis, reason):
     bad.write_text(f'name = "x"\nscenario = "s.toml"\n[[axes]]\n{axis}\n')
     with pytest.raises(ConfigError, match=reason):
         load_study(bad)
+
+
+def test_time_to_target_is_where_that_episode_ended():
+    ends = [(39, 0.5), (99, 1.25), (140, 2.0)]  # (world tick, wall s) at each episode's end
+    assert metrics.time_to(2, ends, 0.05) == (5.0, 1.25)  # 100 ticks of 50 ms
+    assert metrics.time_to(3, ends, 0.05) == (7.05, 2.0)
+    assert metrics.time_to(None, ends, 0.05) == (None, None)
+
+
+@pytest.mark.integration
+def test_a_study_stopped_by_sigterm_leaves_no_worker_running(tmp_path):
+    path = tmp_path / "long.toml"
+    study = STUDY.format(
+        scenario=SCENARIOS / "crossing3.toml",
+        other=SCENARIOS / "crossing3.toml",
+        runner="inprocess",
+    )
+    path.write_text(study.replace("seeds = [5]", f"seeds = {list(range(40))}"))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "swarm", "study", str(path), "--run-dir", str(tmp_path / "out")],
+        cwd=ROOT, stderr=subprocess.PIPE, text=True, start_new_session=True,
+    )  # fmt: skip
+    try:
+        for line in proc.stderr:  # the first finished run: both workers are busy with others
+            if "[1/80]" in line:
+                break
+        workers = psutil.Process(proc.pid).children()
+        assert len(workers) >= 2
+        proc.terminate()
+        assert proc.wait(timeout=30) != 0
+        _, alive = psutil.wait_procs(workers, timeout=30)
+        assert alive == [], f"still running after the study was stopped: {alive}"
+    finally:
+        with contextlib.suppress(ProcessLookupError):  # whatever of its group is left
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+        proc.stderr.close()

@@ -75,6 +75,11 @@ def test_swarm_up_runs_a_learning_swarm_of_separate_processes(procs, tmp_path):
     with np.load(tmp_path / "qtable.npz") as z:
         assert np.count_nonzero(z["values"]) == s["qserver"]["nonzero_entries"]
     assert (tmp_path / "episodes.csv").read_text().startswith("episode,robot,outcome")
+    with (tmp_path / "episode-times.csv").open() as f:
+        ends = list(csv.DictReader(f))
+    assert len(ends) == s["world"]["episodes"] > 0
+    ticks, walls = [int(e["tick"]) for e in ends], [float(e["wall_s"]) for e in ends]
+    assert ticks == sorted(ticks) and walls == sorted(walls) and ticks[-1] < int(TICKS)
     with (tmp_path / "robot-0-episodes.csv").open() as f:
         mine = list(csv.DictReader(f))
     assert (

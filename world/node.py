@@ -157,6 +157,8 @@ class WorldNode(Node):
         self.cmds: dict[int, tuple[Cmd, float]] = {}
         self.late: set[int] = set()
         """Live robots without a command (in time) for the last step: the next State says so."""
+        self.started = time.monotonic()
+        """When the run began (its first tick), for the episodes' wall-clock times."""
         self._csv = None
         if run_dir is not None:
             run_dir.mkdir(parents=True, exist_ok=True)
@@ -164,11 +166,17 @@ class WorldNode(Node):
             fields = [f.name for f in dataclasses.fields(EpisodeRecord)]
             self._csv = csv.DictWriter(self._csv_file, fieldnames=fields)
             self._csv.writeheader()
+            self._times_file = (run_dir / "episode-times.csv").open(
+                "w", newline="", encoding="utf-8"
+            )
+            self._times = csv.writer(self._times_file)
+            self._times.writerow(["episode", "tick", "wall_s"])
 
     def close(self) -> None:
         super().close()
         if self._csv is not None:
             self._csv_file.close()
+            self._times_file.close()
 
     def reject(self, sender: str, reason: str) -> None:
         self.stats.rejected += 1
@@ -292,11 +300,11 @@ class WorldNode(Node):
     def run(self, ticks: int, episodes: int) -> None:
         """Run until `ticks` ticks or `episodes` episodes (0: no limit) or a stop signal."""
         result = self.world.reset()
-        started = next_tick = time.monotonic()
+        self.started = next_tick = time.monotonic()
         try:
             self._loop(result, ticks, episodes, next_tick)
         finally:
-            self.stats.run_s = round(time.monotonic() - started, 3)
+            self.stats.run_s = round(time.monotonic() - self.started, 3)
 
     def _loop(self, result: StepResult, ticks: int, episodes: int, next_tick: float) -> None:
         clock = self.scenario.clock
@@ -385,6 +393,9 @@ class WorldNode(Node):
             for r in records:
                 self._csv.writerow(dataclasses.asdict(r))
             self._csv_file.flush()
+            wall_s = round(time.monotonic() - self.started, 3)
+            self._times.writerow([self.world.episode, self.world.tick, wall_s])
+            self._times_file.flush()
 
     def summary(self) -> dict:
         return {
