@@ -594,8 +594,8 @@ def report(study: Study, axes: tuple[Axis, ...], rows: list[dict], study_path: P
         f"{rows[0]['train_episodes']} training episodes and a greedy evaluation of the frozen table per run. "
         f"Values are medians over seeds with [min–max]. Episodes to {study.target:.0%}: first episode where the "
         f"success rate over the last {study.window} training episodes reaches it (– if never; n = seeds that did); "
-        "seconds to it: the simulated time of the episodes until then (each as long as its longest-running "
-        "robot) and the wall-clock time the runner took to get there (medians over the seeds that did). "
+        "seconds to it: simulated (world ticks until the end of that episode) and wall-clock (what the "
+        "runner took to get there), medians over the seeds that did. "
         "Wall s: the whole run, training and evaluation.",
         "",
         "| cell | runner | greedy success | greedy collision | episodes to target (n) | seconds to target, simulated / wall | wall s | staleness p50/p95 | updates dropped (injected) / lost |",
