@@ -153,6 +153,9 @@ def test_study_errors_name_the_field(tmp_path):
     bad.write_text('name = "x"\nscenario = "s.toml"\nepisodes = "many"\n')
     with pytest.raises(ConfigError, match="episodes: expected an integer"):
         load_study(bad)
+    bad.write_text('name = "x"\nscenario = "s.toml"\ncross_eval = ["nowhere.toml"]\n')
+    with pytest.raises(ConfigError, match=r"cross_eval\[0\]: no scenario file 'nowhere.toml'"):
+        load_study(bad)
 
 
 def test_scenario_and_preset_axes_expand_into_labelled_cells(tmp_path):
