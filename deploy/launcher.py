@@ -32,6 +32,7 @@ from pathlib import Path
 import zenoh
 from rich.console import Console
 
+from deploy import metrics
 from deploy.forkserver import ForkClient, ForkedProcess, ForkServerError, die_with_parent
 from deploy.injector import Injector, MergeWatch, Scheduled, describe, load_schedule
 from swarm.cli import (
@@ -669,7 +670,31 @@ def write_summary(
     if evaluation is not None:
         summary["eval"] = evaluation
     write_json(run_dir / "summary.json", summary)
+    _write_episode_staleness(run_dir)
     return summary
+
+
+def _write_episode_staleness(run_dir: Path) -> None:
+    """episode-staleness.csv: the Q service's batches (qserver-batches.csv) by robot and episode
+    (episode-times.csv)."""
+    try:
+        with (run_dir / "qserver-batches.csv").open(encoding="utf-8") as f:
+            batches = [
+                (int(r["robot"]), int(r["tick"]), int(r["transitions"]), int(r["staleness"]))
+                for r in csv.DictReader(f)
+            ]
+        with (run_dir / "episode-times.csv").open(encoding="utf-8") as f:
+            ends = [(int(r["episode"]), int(r["tick"])) for r in csv.DictReader(f)]
+    except (OSError, KeyError, ValueError) as exc:
+        console.print(f"[yellow]no episode-staleness.csv[/]: {exc}")
+        return
+    rows = metrics.episode_staleness(batches, ends)
+    with (run_dir / "episode-staleness.csv").open("w", newline="", encoding="utf-8") as f:
+        w = csv.DictWriter(
+            f, fieldnames=["robot", "episode", "transitions", "staleness_mean", "staleness_max"]
+        )
+        w.writeheader()
+        w.writerows(rows)
 
 
 def report(summary: dict, failed: list[str], run_dir: Path) -> None:

@@ -3,6 +3,7 @@ target, spread."""
 
 from __future__ import annotations
 
+import bisect
 import statistics
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
@@ -49,6 +50,36 @@ def time_to(
         return None, None
     tick, wall_s = ends[episodes - 1]
     return round((tick + 1) * tick_s, 2), wall_s
+
+
+def episode_staleness(
+    batches: Iterable[tuple[int, int, int, int]], ends: Sequence[tuple[int, int]]
+) -> list[dict[str, float | int]]:
+    """Per robot and episode, the transitions the Q service applied and how stale they were
+    (table versions applied beyond the one the robot acted on; mean over transitions, and max).
+
+    `batches` are (robot, tick sent, transitions, staleness); `ends` (episode, tick it ended at),
+    in order. A batch belongs to the episode whose ticks hold its tick; one after the last end,
+    to the episode that was still running when the run stopped."""
+    end_ticks = [tick for _, tick in ends]
+    acc: dict[tuple[int, int], list[int]] = {}
+    for robot, tick, n, stale in batches:
+        i = bisect.bisect_left(end_ticks, tick)
+        episode = ends[i][0] if i < len(ends) else (ends[-1][0] + 1 if ends else 0)
+        a = acc.setdefault((robot, episode), [0, 0, 0])
+        a[0] += n
+        a[1] += n * stale
+        a[2] = max(a[2], stale)
+    return [
+        {
+            "robot": robot,
+            "episode": episode,
+            "transitions": n,
+            "staleness_mean": round(total / n, 3) if n else 0.0,
+            "staleness_max": worst,
+        }
+        for (robot, episode), (n, total, worst) in sorted(acc.items())
+    ]
 
 
 def spread(values: Iterable[float | None]) -> dict[str, float | int | None]:

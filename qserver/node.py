@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import csv
 import logging
 import math
 import os
 import threading
 import time
 from pathlib import Path
+from typing import TextIO
 
 import zenoh
 
@@ -26,9 +28,17 @@ class QNode(Node):
     """Merges updates in arrival order (realtime) or per tick in robot-id order (lockstep)."""
 
     def __init__(
-        self, scenario: Scenario, session: zenoh.Session, keys: Keys, checkpoint: Path | None
+        self,
+        scenario: Scenario,
+        session: zenoh.Session,
+        keys: Keys,
+        checkpoint: Path | None,
+        batches: TextIO | None = None,
     ) -> None:
         super().__init__(session, log)
+        self.batches = None if batches is None else csv.writer(batches)
+        """Where every batch applied goes as a row (robot, tick, transitions, staleness)."""
+        self._batches_file = batches
         self.scenario = scenario
         self.keys = keys
         self.checkpoint = checkpoint
@@ -106,7 +116,10 @@ class QNode(Node):
         for delta in self.service.take_deltas():
             self.pub_delta[delta.table].put(encode(delta))
         if batches := self.service.applied:
-            self.pub_merged.send(lambda: Merged(tuple(batches)))
+            self.pub_merged.send(lambda: Merged(tuple(b[:5] for b in batches)))
+            if self.batches is not None:
+                self.batches.writerows((r, tick, n, stale) for r, tick, _, _, stale, n in batches)
+                self._batches_file.flush()
             batches.clear()
 
     def publish_stats(self) -> None:
@@ -243,7 +256,12 @@ def _serve(
     scenario: Scenario, session: zenoh.Session, keys: Keys, run_dir: Path | None, table: Path | None
 ) -> int:
     checkpoint = run_dir / "qtable.npz" if run_dir is not None else None
-    node = QNode(scenario, session, keys, checkpoint)
+    batches = None
+    if run_dir is not None:  # appended to when the service restarts within the run
+        batches = (run_dir / "qserver-batches.csv").open("a", newline="", encoding="utf-8")
+        if batches.tell() == 0:
+            batches.write("robot,tick,transitions,staleness\n")
+    node = QNode(scenario, session, keys, checkpoint, batches)
     node.inbox.stop_on_signals()
     try:
         if checkpoint is not None and checkpoint.exists():
@@ -262,6 +280,8 @@ def _serve(
         node.finish()
     finally:
         node.close()
+        if batches is not None:
+            batches.close()
         if run_dir is not None:
             write_json(run_dir / "qserver.json", node.summary())
     return 0

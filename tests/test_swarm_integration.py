@@ -80,6 +80,17 @@ def test_swarm_up_runs_a_learning_swarm_of_separate_processes(procs, tmp_path):
     assert len(ends) == s["world"]["episodes"] > 0
     ticks, walls = [int(e["tick"]) for e in ends], [float(e["wall_s"]) for e in ends]
     assert ticks == sorted(ticks) and walls == sorted(walls) and ticks[-1] < int(TICKS)
+    # Per robot and episode, the staleness of what the Q service applied: every transition once.
+    with (tmp_path / "episode-staleness.csv").open() as f:
+        stale = list(csv.DictReader(f))
+    for robot, counters in s["qserver"]["per_robot"].items():
+        mine = [r for r in stale if r["robot"] == robot]
+        assert sum(int(r["transitions"]) for r in mine) == counters["updates_applied"] > 0
+        hist = {int(k): v for k, v in counters["staleness"].items()}
+        assert sum(float(r["staleness_mean"]) * int(r["transitions"]) for r in mine) == (
+            pytest.approx(sum(k * v for k, v in hist.items()), abs=0.01 * len(mine))
+        )
+        assert max(int(r["staleness_max"]) for r in mine) == max(hist)
     with (tmp_path / "robot-0-episodes.csv").open() as f:
         mine = list(csv.DictReader(f))
     assert (
