@@ -680,9 +680,10 @@ def _write_episode_staleness(run_dir: Path) -> None:
     try:
         with (run_dir / "qserver-batches.csv").open(encoding="utf-8") as f:
             batches = [
-                (int(r["robot"]), int(r["tick"]), int(r["transitions"]), int(r["staleness"]))
+                (int(r["robot"]), int(r["seq"]), int(r["tick"]), int(r["transitions"]),
+                 int(r["staleness"]))
                 for r in csv.DictReader(f)
-            ]
+            ]  # fmt: skip
         with (run_dir / "episode-times.csv").open(encoding="utf-8") as f:
             ends = [(int(r["episode"]), int(r["tick"])) for r in csv.DictReader(f)]
     except (OSError, KeyError, ValueError) as exc:

@@ -53,17 +53,20 @@ def time_to(
 
 
 def episode_staleness(
-    batches: Iterable[tuple[int, int, int, int]], ends: Sequence[tuple[int, int]]
+    batches: Iterable[tuple[int, int, int, int, int]], ends: Sequence[tuple[int, int]]
 ) -> list[dict[str, float | int]]:
     """Per robot and episode, the transitions the Q service applied and how stale they were
     (table versions applied beyond the one the robot acted on; mean over transitions, and max).
 
-    `batches` are (robot, tick sent, transitions, staleness); `ends` (episode, tick it ended at),
-    in order. A batch belongs to the episode whose ticks hold its tick; one after the last end,
-    to the episode that was still running when the run stopped."""
+    `batches` are (robot, seq, tick sent, transitions, staleness), in the order applied; `ends`
+    (episode, tick it ended at), in order. A batch belongs to the episode whose ticks hold its
+    tick; one after the last end, to the episode that was still running when the run stopped. A
+    batch applied again (after the Q service restarted from a checkpoint that did not hold it)
+    counts once, as last applied, as the service's own counters do."""
+    last = {(robot, seq): (robot, tick, n, stale) for robot, seq, tick, n, stale in batches}
     end_ticks = [tick for _, tick in ends]
     acc: dict[tuple[int, int], list[int]] = {}
-    for robot, tick, n, stale in batches:
+    for robot, tick, n, stale in last.values():
         i = bisect.bisect_left(end_ticks, tick)
         episode = ends[i][0] if i < len(ends) else (ends[-1][0] + 1 if ends else 0)
         a = acc.setdefault((robot, episode), [0, 0, 0])

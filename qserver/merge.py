@@ -79,9 +79,9 @@ class QService:
         """Per robot, the sequence watermark of the last checkpoint, once the service keeps
         checkpoints: acknowledgements then say only what a crash cannot lose."""
         self.merged_tick = LOCKSTEP_NONE
-        self.applied: list[tuple[int, int, float, int, int, int]] | None = None
+        self.applied: list[tuple[int, int, float, int, int, int, int]] | None = None
         """When a list (the Q node's): each batch applied since it was last emptied, as a row
-        of `Merged.batches` followed by its number of transitions."""
+        of `Merged.batches` followed by its number of transitions and its sequence number."""
         self._changed: dict[int, set[tuple[int, int]]] = {t: set() for t in ids}
         self._published = dict(self.versions)
         self._acks_published: dict[int, dict[int, int]] = {t: {} for t in ids}
@@ -198,7 +198,7 @@ class QService:
         c.staleness[stale] += n
         if self.applied is not None:
             reward = sum(upd.rewards)
-            self.applied.append((upd.robot, upd.tick, reward, upd.actions[-1], stale, n))
+            self.applied.append((upd.robot, upd.tick, reward, upd.actions[-1], stale, n, upd.seq))
         return None
 
     def average(self) -> None:

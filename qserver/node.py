@@ -36,9 +36,8 @@ class QNode(Node):
         batches: TextIO | None = None,
     ) -> None:
         super().__init__(session, log)
-        self.batches = None if batches is None else csv.writer(batches)
-        """Where every batch applied goes as a row (robot, tick, transitions, staleness)."""
-        self._batches_file = batches
+        self.batches = batches
+        """Where every batch applied goes as a CSV row (robot, seq, tick, transitions, staleness)."""
         self.scenario = scenario
         self.keys = keys
         self.checkpoint = checkpoint
@@ -118,8 +117,10 @@ class QNode(Node):
         if batches := self.service.applied:
             self.pub_merged.send(lambda: Merged(tuple(b[:5] for b in batches)))
             if self.batches is not None:
-                self.batches.writerows((r, tick, n, stale) for r, tick, _, _, stale, n in batches)
-                self._batches_file.flush()
+                csv.writer(self.batches).writerows(
+                    (r, seq, tick, n, stale) for r, tick, _, _, stale, n, seq in batches
+                )
+                self.batches.flush()
             batches.clear()
 
     def publish_stats(self) -> None:
@@ -260,7 +261,7 @@ def _serve(
     if run_dir is not None:  # appended to when the service restarts within the run
         batches = (run_dir / "qserver-batches.csv").open("a", newline="", encoding="utf-8")
         if batches.tell() == 0:
-            batches.write("robot,tick,transitions,staleness\n")
+            batches.write("robot,seq,tick,transitions,staleness\n")
     node = QNode(scenario, session, keys, checkpoint, batches)
     node.inbox.stop_on_signals()
     try:

@@ -251,7 +251,10 @@ def test_a_study_stopped_by_sigterm_leaves_no_worker_running(tmp_path):
 
 def test_episode_staleness_puts_each_batch_in_the_episode_that_holds_its_tick():
     ends = [(0, 10), (1, 25)]  # (episode, tick it ended at)
-    batches = [(0, 3, 2, 0), (0, 10, 1, 3), (1, 11, 4, 1), (0, 20, 2, 2), (0, 30, 5, 1)]
+    batches = [  # (robot, seq, tick, transitions, staleness); robot 0's seq 3 applied twice
+        (0, 1, 3, 2, 0), (0, 2, 10, 1, 3), (1, 1, 11, 4, 1), (0, 3, 20, 2, 5), (0, 3, 20, 2, 2),
+        (0, 4, 30, 5, 1),
+    ]  # fmt: skip
     assert metrics.episode_staleness(batches, ends) == [
         {"robot": 0, "episode": 0, "transitions": 3, "staleness_mean": 1.0, "staleness_max": 3},
         {"robot": 0, "episode": 1, "transitions": 2, "staleness_mean": 2.0, "staleness_max": 2},
