@@ -530,7 +530,9 @@ def watch(
                 elif tag == "inject":
                     answer_inject(injector, payload)
                 elif tag == "hold":
-                    answer_hold(injector, payload, by_tick, merges)
+                    q = launcher.child("qserver").proc
+                    merging = q is not None and q.poll() is None
+                    answer_hold(injector, payload, by_tick, merges if merging else None)
                 elif tag in ("episode", "qstats"):
                     try:
                         msg = decode(
@@ -579,10 +581,15 @@ def answer_inject(injector: Injector, query: zenoh.Query) -> None:
 
 
 def answer_hold(
-    injector: Injector, query: zenoh.Query, by_tick: dict[int, list[Fault]], merges: MergeWatch
+    injector: Injector,
+    query: zenoh.Query,
+    by_tick: dict[int, list[Fault]],
+    merges: MergeWatch | None,
 ) -> None:
     """The world holds at a scheduled tick until its faults are carried out; the reply names
-    the robots killed, which the world marks failed at this very tick (lockstep replays)."""
+    the robots killed, which the world marks failed at this very tick (lockstep replays).
+    `merges` is None while the Q service is not running (killed by an earlier fault): there is
+    no merge to wait for then."""
     try:
         held = decode(query.payload.to_bytes(), Tick) if query.payload is not None else None
     except ProtocolError:
@@ -590,8 +597,10 @@ def answer_hold(
     killed = []
     if held is not None:
         due = by_tick.pop(held.tick, [])
-        if any(f.action in PROCESS_ACTIONS for f in due) and not merges.wait_for(
-            held.tick - 1, HOLD_MERGE_S
+        if (
+            merges is not None
+            and any(f.action in PROCESS_ACTIONS for f in due)
+            and not merges.wait_for(held.tick - 1, HOLD_MERGE_S)
         ):
             console.print(
                 f"[yellow]tick {held.tick}: the Q service has not merged the tick before[/yellow]"

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import csv
 import threading
 
 import numpy as np
@@ -187,6 +188,47 @@ def test_a_fault_schedule_replays_identically_in_lockstep(procs, tmp_path):
     assert (runs[0] / "episodes.csv").read_text() == (runs[1] / "episodes.csv").read_text()
     lat = sums[0]["world"]["command_latency_ms"]
     assert lat["1"]["p50"] >= 15 > lat["0"]["p50"]
+
+
+QSERVER_RESTART = """
+[[fault]]
+at = 40
+action = "kill"
+target = "qserver"
+[[fault]]
+at = 41
+action = "restart"
+target = "qserver"
+"""
+
+
+@pytest.mark.integration
+def test_batches_a_restarted_q_service_applies_again_count_once_per_episode(procs, tmp_path):
+    """The Q service is killed before its first checkpoint (none within the run), so the batches
+    its first life applied are resent and applied again: qserver-batches.csv lists them twice,
+    episode-staleness.csv once, as the service's own counters do."""
+    schedule = tmp_path / "faults.toml"
+    schedule.write_text(QSERVER_RESTART)
+    run = tmp_path / "run"
+    result = procs.run(
+        "up", CROSSING, "--ticks", "400", "--faults", str(schedule),
+        "--set", "learning.checkpoint_s=600", "--swarm", procs.swarm,
+        "--listen", free_endpoint(), "--run-dir", str(run), "--quiet",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    summary = read_json(run / "summary.json")
+    sent = sum(r["updates_sent"] for r in summary["robots"].values())
+    assert sent == summary["qserver"]["updates_applied"] > 0
+    with (run / "qserver-batches.csv").open() as f:
+        batches = [(r["robot"], r["seq"]) for r in csv.DictReader(f)]
+    again = {b for b in batches if batches.count(b) > 1}
+    assert {robot for robot, _ in again} == {"0", "1", "2"}  # the first life's batches, again
+    with (run / "episode-staleness.csv").open() as f:
+        stale = list(csv.DictReader(f))
+    for robot, counters in summary["qserver"]["per_robot"].items():
+        mine = [r for r in stale if r["robot"] == robot]
+        assert sum(int(r["transitions"]) for r in mine) == counters["updates_applied"]
+        assert max(int(r["staleness_max"]) for r in mine) == max(map(int, counters["staleness"]))
 
 
 @pytest.mark.integration
