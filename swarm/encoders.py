@@ -123,8 +123,8 @@ class KindSideEncoder(KindEncoder):
     """`kind` times the side the goal is on (left or right of the heading).
 
     The sensors read the same on both sides of a gap that cannot be passed, where the way round
-    is opposite; the goal's side tells the two apart. (On the narrow passage it did not remove
-    the timeouts: docs/RESULTS.md, the narrow study.)"""
+    is opposite; the goal's side tells the two apart. (It did not remove the timeouts of the
+    narrow passage's old 3 x 3 m arena, whose cause was the walls: docs/RESULTS.md.)"""
 
     def __init__(self, scenario: Scenario) -> None:
         super().__init__(scenario, with_goal=False)
