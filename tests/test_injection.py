@@ -216,6 +216,8 @@ def test_batches_a_restarted_q_service_applies_again_count_once_per_episode(proc
         "--listen", free_endpoint(), "--run-dir", str(run), "--quiet",
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
+    # The restart does not wait for a merge that the dead Q service cannot make.
+    assert "has not merged the tick before" not in result.stderr
     summary = read_json(run / "summary.json")
     sent = sum(r["updates_sent"] for r in summary["robots"].values())
     assert sent == summary["qserver"]["updates_applied"] > 0
