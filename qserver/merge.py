@@ -10,6 +10,7 @@ import dataclasses
 from collections import defaultdict
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -49,6 +50,23 @@ class RobotCounters:
     """Histogram: table version at apply minus the version the robot acted on -> transitions."""
 
 
+class Applied(NamedTuple):
+    """One batch the service applied: its `Merged` row (robot, tick, reward, action, staleness)
+    for observers, then what the run directory's batch log adds."""
+
+    robot: int
+    tick: int
+    reward: float
+    action: int
+    staleness: int
+    transitions: int
+    seq: int
+
+    @property
+    def merged(self) -> tuple[int, int, float, int, int]:
+        return (self.robot, self.tick, self.reward, self.action, self.staleness)
+
+
 class QService:
     """The score base: one Q-table shared by all robots, or one per robot (`independent`).
 
@@ -79,9 +97,8 @@ class QService:
         """Per robot, the sequence watermark of the last checkpoint, once the service keeps
         checkpoints: acknowledgements then say only what a crash cannot lose."""
         self.merged_tick = LOCKSTEP_NONE
-        self.applied: list[tuple[int, int, float, int, int, int, int]] | None = None
-        """When a list (the Q node's): each batch applied since it was last emptied, as a row
-        of `Merged.batches` followed by its number of transitions and its sequence number."""
+        self.applied: list[Applied] | None = None
+        """When a list (the Q node's): each batch applied since it was last emptied."""
         self._changed: dict[int, set[tuple[int, int]]] = {t: set() for t in ids}
         self._published = dict(self.versions)
         self._acks_published: dict[int, dict[int, int]] = {t: {} for t in ids}
@@ -197,8 +214,9 @@ class QService:
             self.versions[tid] += 1
         c.staleness[stale] += n
         if self.applied is not None:
-            reward = sum(upd.rewards)
-            self.applied.append((upd.robot, upd.tick, reward, upd.actions[-1], stale, n, upd.seq))
+            self.applied.append(
+                Applied(upd.robot, upd.tick, sum(upd.rewards), upd.actions[-1], stale, n, upd.seq)
+            )
         return None
 
     def average(self) -> None:

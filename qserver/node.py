@@ -115,10 +115,10 @@ class QNode(Node):
         for delta in self.service.take_deltas():
             self.pub_delta[delta.table].put(encode(delta))
         if batches := self.service.applied:
-            self.pub_merged.send(lambda: Merged(tuple(b[:5] for b in batches)))
+            self.pub_merged.send(lambda: Merged(tuple(b.merged for b in batches)))
             if self.batches is not None:
                 csv.writer(self.batches).writerows(
-                    (r, seq, tick, n, stale) for r, tick, _, _, stale, n, seq in batches
+                    (b.robot, b.seq, b.tick, b.transitions, b.staleness) for b in batches
                 )
                 self.batches.flush()
             batches.clear()
