@@ -6,8 +6,17 @@ own key and waits until every robot has sent it back; robots do nothing but answ
 emulator adds on top of this (physics, sensors, learning, the Q service) is what its ratio to
 the echo costs.
 
+`--flow emulator` adds what the emulator's lockstep tick crosses besides: a Q service process,
+a Tick from the world to it each tick, an Update from each robot to it with each answer, and a
+Delta from it to every robot once all of a tick's Updates are in; a robot answers tick t only
+once the Delta of tick t-1 has arrived, as the emulator's robots do. Messages have the sizes the
+emulator's have (docs/PERFORMANCE.md, "Bytes on each key"), and still nothing is computed: this is the
+ceiling of any implementation of the emulator's message flow on this machine. `--flow fused`
+is that flow with the Update inside the Cmd (one publication, which the world and the Q service
+both receive).
+
 Run alone: `python benchmarks/echo.py --robots 16 --ticks 3000` prints the world's JSON result.
-The same file is the world and robot processes (`--role world|robot`).
+The same file is the world, robot and Q service processes (`--role world|robot|qserver`).
 """
 
 from __future__ import annotations
@@ -32,6 +41,7 @@ from importlib.metadata import version
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import psutil
 import zenoh
 
@@ -41,6 +51,13 @@ MESSAGE = struct.Struct("<iq")
 """Robot id and tick; robots send the whole message back unchanged."""
 PAYLOAD_BYTES = 100
 PADDING = bytes(PAYLOAD_BYTES - MESSAGE.size)
+FLOWS = ("bare", "emulator", "fused")
+"""The message flows the echo can run (module docstring)."""
+OBS_BYTES, CMD_BYTES, UPDATE_BYTES, DELTA_BYTES = 61, 14, 16, 67
+"""The emulator's messages at 16 robots (benchmarks/bandwidth.py); its Tick is about 8 + N."""
+STOP_SIGNALS = {signal.SIGTERM, signal.SIGINT}
+QSERVER = "qserver"
+"""The Q service's name on the echo's liveliness key."""
 START_TIMEOUT_S = 90.0
 """How long the router may take to listen and the robots to join (64 starting on 2 cores)."""
 REPLY_TIMEOUT_S = 10.0
@@ -71,6 +88,17 @@ class EchoKeys:
     def alive(self, robot: int | str) -> str:
         return f"{self.root}/alive/{robot}"
 
+    def update(self, robot: int | str) -> str:
+        return f"{self.root}/robot/{robot}/update"
+
+    @property
+    def tick(self) -> str:
+        return f"{self.root}/tick"
+
+    @property
+    def delta(self) -> str:
+        return f"{self.root}/delta"
+
 
 def peer(endpoint: str, mesh: bool = True) -> ZenohArgs:
     """The emulator's peer layout: connect to the router, listen on an ephemeral loopback port;
@@ -82,26 +110,41 @@ def peer(endpoint: str, mesh: bool = True) -> ZenohArgs:
 # --- the world process ----------------------------------------------------------------------
 
 
-def run_world(z: ZenohArgs, keys: EchoKeys, robots: int, ticks: int, warmup: int) -> dict[str, Any]:
-    """Wait for every robot, warm up, then time `ticks` lockstep ticks."""
+def run_world(
+    z: ZenohArgs, keys: EchoKeys, robots: int, ticks: int, warmup: int, flow: str = "bare"
+) -> dict[str, Any]:
+    """Wait for every robot (and the Q service of a flow with one), warm up, then time `ticks`
+    lockstep ticks."""
     replies: queue.SimpleQueue[zenoh.Sample] = queue.SimpleQueue()
     joins: queue.SimpleQueue[zenoh.Sample] = queue.SimpleQueue()
     block = zenoh.CongestionControl.BLOCK
+    padding = PADDING if flow == "bare" else bytes(OBS_BYTES - MESSAGE.size)
+    tick_padding = bytes(max(0, 8 + robots - MESSAGE.size))
     with open_session(z) as session:
         pubs = [
             session.declare_publisher(keys.obs(i), congestion_control=block, express=True)
             for i in range(robots)
         ]
+        pub_tick = session.declare_publisher(keys.tick, congestion_control=block, express=True)
         decls = [
             session.declare_subscriber(keys.cmd("*"), replies.put),
             session.liveliness().declare_subscriber(keys.alive("*"), joins.put, history=True),
         ]
+
+        latencies: list[float] = []
+
+        def tick(t: int, timeout_s: float, resend_s: float | None) -> None:
+            if flow != "bare":
+                pub_tick.put(MESSAGE.pack(-1, t) + tick_padding)
+            timed = latencies if resend_s is None else None
+            _tick(pubs, replies, t, timeout_s, resend_s, padding, timed)
+
         try:
             began = time.monotonic()
-            _wait_for_robots(joins, keys, robots)
+            _wait_for_robots(joins, keys, robots + (flow != "bare"))
             joined = time.monotonic()
             for t in range(warmup):
-                _tick(pubs, replies, t, START_TIMEOUT_S, RESEND_S)
+                tick(t, START_TIMEOUT_S, RESEND_S)
             print(
                 f"echo world: {robots} robots joined in {joined - began:.1f} s, "
                 f"{warmup} warm-up ticks in {time.monotonic() - joined:.1f} s",
@@ -109,30 +152,35 @@ def run_world(z: ZenohArgs, keys: EchoKeys, robots: int, ticks: int, warmup: int
             )
             started = time.perf_counter()
             for t in range(warmup, warmup + ticks):
-                _tick(pubs, replies, t, REPLY_TIMEOUT_S, None)
+                tick(t, REPLY_TIMEOUT_S, None)
             seconds = time.perf_counter() - started
         finally:
             for d in decls:
                 d.undeclare()
     return {
+        "flow": flow,
         "robots": robots,
         "ticks": ticks,
         "warmup_ticks": warmup,
         "seconds": round(seconds, 4),
         "ticks_per_s": round(ticks / seconds, 1),
         "robot_steps_per_s": round(ticks * robots / seconds, 1),
+        "answer_ms": {
+            f"p{q}": round(1000 * float(np.percentile(latencies, q)), 3) for q in (50, 99)
+        },
     }
 
 
-def _wait_for_robots(joins: queue.SimpleQueue[zenoh.Sample], keys: EchoKeys, robots: int) -> None:
+def _wait_for_robots(joins: queue.SimpleQueue[zenoh.Sample], keys: EchoKeys, count: int) -> None:
+    """Until `count` liveliness tokens (the robots', and the Q service's if it runs) are there."""
     alive: set[str] = set()
     deadline = time.monotonic() + START_TIMEOUT_S
-    while len(alive) < robots:
+    while len(alive) < count:
         try:
             sample = joins.get(timeout=max(0.0, deadline - time.monotonic()))
         except queue.Empty:
             raise EchoError(
-                f"only {len(alive)} of {robots} robots joined within {START_TIMEOUT_S:g} s"
+                f"only {len(alive)} of {count} processes joined within {START_TIMEOUT_S:g} s"
             ) from None
         robot = str(sample.key_expr).removeprefix(keys.alive(""))
         if sample.kind == zenoh.SampleKind.PUT:
@@ -147,9 +195,14 @@ def _tick(
     tick: int,
     timeout_s: float,
     resend_s: float | None,
+    padding: bytes = PADDING,
+    latencies: list[float] | None = None,
 ) -> None:
-    """Publish one message per robot and wait until every robot has answered this tick."""
-    messages = [MESSAGE.pack(i, tick) + PADDING for i in range(len(pubs))]
+    """Publish one message per robot and wait until every robot has answered this tick; append
+    to `latencies` the seconds from the first publication to each robot's answer (what the
+    world's `command_latency_ms` measures in the emulator)."""
+    messages = [MESSAGE.pack(i, tick) + padding for i in range(len(pubs))]
+    sent = time.monotonic()
     for pub, message in zip(pubs, messages, strict=True):
         pub.put(message)
     missing = set(range(len(pubs)))
@@ -171,29 +224,126 @@ def _tick(
         except queue.Empty:
             continue
         robot, answered = MESSAGE.unpack_from(sample.payload.to_bytes())
-        if answered == tick:
+        if answered == tick and robot in missing:
             missing.discard(robot)
+            if latencies is not None:
+                latencies.append(time.monotonic() - sent)
 
 
 # --- a robot process ------------------------------------------------------------------------
 
 
+def _serve_until_stopped(
+    session: zenoh.Session, keys: EchoKeys, name: int | str, subs: list
+) -> None:
+    """Announce `name` and serve from zenoh's callback threads until SIGTERM or SIGINT."""
+    # Declared last: once the world sees the token, the subscriptions are on their way too.
+    token = session.liveliness().declare_token(keys.alive(name))
+    signal.sigwait(STOP_SIGNALS)
+    token.undeclare()
+    for sub in subs:
+        sub.undeclare()
+
+
+def block_stop_signals() -> None:
+    """Before zenoh starts its threads, which inherit the mask: otherwise the kernel may hand
+    SIGTERM to a zenoh thread and a main thread blocked on a queue never runs the handler (seen
+    here: 1 robot in 64 never stopped). `_serve_until_stopped`'s sigwait takes it instead."""
+    signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+
+
 def run_robot(z: ZenohArgs, keys: EchoKeys, robot: int) -> None:
     """Answer every message on the robot's key, from zenoh's callback thread, until SIGTERM."""
-    # Blocked before zenoh starts its threads, which inherit the mask: otherwise the kernel may
-    # hand SIGTERM to a zenoh thread and a main thread blocked on a queue never runs the handler
-    # (seen here: 1 robot in 64 never stopped). sigwait below takes it instead.
-    stop_signals = {signal.SIGTERM, signal.SIGINT}
-    signal.pthread_sigmask(signal.SIG_BLOCK, stop_signals)
+    block_stop_signals()
     block = zenoh.CongestionControl.BLOCK
     with open_session(z) as session:
         pub = session.declare_publisher(keys.cmd(robot), congestion_control=block, express=True)
         sub = session.declare_subscriber(keys.obs(robot), lambda sample: pub.put(sample.payload))
-        # Declared last: once the world sees the token, the subscription is on its way too.
-        token = session.liveliness().declare_token(keys.alive(robot))
-        signal.sigwait(stop_signals)
-        token.undeclare()
-        sub.undeclare()
+        _serve_until_stopped(session, keys, robot, [sub])
+
+
+def run_flow_robot(z: ZenohArgs, keys: EchoKeys, robot: int, warmup: int, flow: str) -> None:
+    """Answer tick t's message with a Cmd and an Update (`fused`: one Cmd carrying both) once
+    the Delta of tick t-1 has come; during the warm-up without waiting for it (a subscription
+    may reach its publisher a moment after the token)."""
+    block_stop_signals()
+    block = zenoh.CongestionControl.BLOCK
+    lock = threading.Lock()
+    merged = -1
+    waiting: int | None = None
+    fused = flow == "fused"
+    cmd_padding = bytes(CMD_BYTES + UPDATE_BYTES * fused - MESSAGE.size)
+    update_padding = bytes(UPDATE_BYTES - MESSAGE.size)
+    with open_session(z) as session:
+        pub_cmd = session.declare_publisher(keys.cmd(robot), congestion_control=block, express=True)
+        pub_update = session.declare_publisher(
+            keys.update(robot), congestion_control=block, express=True
+        )
+
+        def answer(tick: int) -> None:
+            pub_cmd.put(MESSAGE.pack(robot, tick) + cmd_padding)
+            if not fused:
+                pub_update.put(MESSAGE.pack(robot, tick) + update_padding)
+
+        def on_obs(sample: zenoh.Sample) -> None:
+            nonlocal waiting
+            _, tick = MESSAGE.unpack_from(sample.payload.to_bytes())
+            with lock:
+                ready = tick < warmup or merged >= tick - 1
+                if not ready:
+                    waiting = tick
+            if ready:
+                answer(tick)
+
+        def on_delta(sample: zenoh.Sample) -> None:
+            nonlocal merged, waiting
+            _, tick = MESSAGE.unpack_from(sample.payload.to_bytes())
+            with lock:
+                merged = max(merged, tick)
+                due, waiting = (
+                    (waiting, None)
+                    if waiting is not None and merged >= waiting - 1
+                    else (None, waiting)
+                )
+            if due is not None:
+                answer(due)
+
+        subs = [
+            session.declare_subscriber(keys.obs(robot), on_obs),
+            session.declare_subscriber(keys.delta, on_delta),
+        ]
+        _serve_until_stopped(session, keys, robot, subs)
+
+
+def run_flow_qserver(z: ZenohArgs, keys: EchoKeys, robots: int, flow: str) -> None:
+    """Publish the Delta of a tick once every robot's Update for it is in; take the world's
+    Ticks too, as the emulator's Q service does."""
+    block_stop_signals()
+    block = zenoh.CongestionControl.BLOCK
+    lock = threading.Lock()
+    arrived: dict[int, set[int]] = {}
+    padding = bytes(DELTA_BYTES - MESSAGE.size)
+    with open_session(z) as session:
+        pub = session.declare_publisher(keys.delta, congestion_control=block, express=True)
+
+        def on_update(sample: zenoh.Sample) -> None:
+            robot, tick = MESSAGE.unpack_from(sample.payload.to_bytes())
+            with lock:
+                got = arrived.setdefault(tick, set())
+                got.add(robot)
+                done = len(got) == robots
+                if done:
+                    for t in [t for t in arrived if t <= tick]:
+                        del arrived[t]
+            if done:
+                pub.put(MESSAGE.pack(-1, tick) + padding)
+
+        updates = keys.cmd("*") if flow == "fused" else keys.update("*")
+        subs = [
+            session.declare_subscriber(updates, on_update),
+            session.declare_subscriber(keys.tick, lambda sample: sample.payload.to_bytes()),
+        ]
+        _serve_until_stopped(session, keys, QSERVER, subs)
 
 
 # --- the layout: starting and stopping the processes ----------------------------------------
@@ -333,8 +483,11 @@ def exit_on_sigterm() -> None:
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
 
 
-def run_echo(robots: int, ticks: int, warmup: int, timeout_s: float = 600.0) -> dict[str, Any]:
-    """Run router, world and `robots` robots as separate processes; the world's result."""
+def run_echo(
+    robots: int, ticks: int, warmup: int, timeout_s: float = 600.0, flow: str = "bare"
+) -> dict[str, Any]:
+    """Run router, world, `robots` robots (and the Q service of a flow with one) as separate
+    processes; the world's result."""
     swarm = f"bench-{uuid.uuid4().hex[:12]}"
     endpoint = free_endpoint()
     me = [sys.executable, os.path.abspath(__file__)]
@@ -344,10 +497,12 @@ def run_echo(robots: int, ticks: int, warmup: int, timeout_s: float = 600.0) -> 
     others: list[subprocess.Popen] = []
     try:
         _wait_until_listening(router, START_TIMEOUT_S)
-        world_argv = [*me, "--role", "world", *common, "--robots", str(robots)]
-        world_argv += ["--ticks", str(ticks), "--warmup", str(warmup)]
+        common += ["--flow", flow, "--robots", str(robots), "--warmup", str(warmup)]
+        world_argv = [*me, "--role", "world", *common, "--ticks", str(ticks)]
         world = start(world_argv, stdout=subprocess.PIPE, text=True)
         others.append(world)
+        if flow != "bare":
+            others.append(start([*me, "--role", "qserver", *common]))
         others += [start([*me, "--role", "robot", "--id", str(i), *common]) for i in range(robots)]
         try:
             out, _ = world.communicate(timeout=timeout_s)
@@ -363,7 +518,8 @@ def run_echo(robots: int, ticks: int, warmup: int, timeout_s: float = 600.0) -> 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--role", choices=("run", "world", "robot"), default="run")
+    ap.add_argument("--role", choices=("run", "world", "robot", "qserver"), default="run")
+    ap.add_argument("--flow", choices=FLOWS, default="bare", help="message flow (module docstring)")
     ap.add_argument("--robots", type=int, default=4, metavar="N", help="robot processes")
     ap.add_argument("--ticks", type=int, default=5000, help="timed ticks (default: %(default)s)")
     ap.add_argument("--warmup", type=int, default=200, help="untimed first ticks")
@@ -372,14 +528,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--connect", help="router endpoint (--role world|robot)")
     ns = ap.parse_args(argv)
     try:
+        keys = EchoKeys(ns.swarm)
         if ns.role == "run":
             exit_on_sigterm()
-            result = run_echo(ns.robots, ns.ticks, ns.warmup)
+            result = run_echo(ns.robots, ns.ticks, ns.warmup, flow=ns.flow)
         elif ns.role == "world":
             exit_on_sigterm()
-            result = run_world(peer(ns.connect), EchoKeys(ns.swarm), ns.robots, ns.ticks, ns.warmup)
+            result = run_world(peer(ns.connect), keys, ns.robots, ns.ticks, ns.warmup, ns.flow)
+        elif ns.role == "qserver":
+            run_flow_qserver(peer(ns.connect), keys, ns.robots, ns.flow)
+            return 0
+        elif ns.flow == "bare":
+            run_robot(peer(ns.connect, mesh=False), keys, ns.id)
+            return 0
         else:
-            run_robot(peer(ns.connect, mesh=False), EchoKeys(ns.swarm), ns.id)
+            run_flow_robot(peer(ns.connect, mesh=False), keys, ns.id, ns.warmup, ns.flow)
             return 0
     except EchoError as exc:
         print(f"echo: error: {exc}", file=sys.stderr)

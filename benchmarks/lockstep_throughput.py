@@ -2,8 +2,10 @@
 
 For each N it runs `swarm up` on the random scenario with N robot processes and reads the
 world's counters from summary.json, samples the robots' resident memory while they run, then
-runs benchmarks/echo.py with the same process layout. One JSON document goes to stdout
-(progress to stderr):
+runs benchmarks/echo.py with the same process layout twice: the bare echo (the issue's ceiling)
+and the echo of the emulator's own message flow with nothing computed (`--flow emulator`, the
+ceiling of any implementation of that flow). One JSON document goes to stdout (progress to
+stderr):
 
     python benchmarks/lockstep_throughput.py --robots 4 16 64 --output bench.json
 """
@@ -159,6 +161,10 @@ def echo_warmup(ticks: int) -> int:
     return max(50, ticks // 5)
 
 
+def ratio(a: float, b: float) -> float:
+    return float(f"{a / b:.4g}")
+
+
 def measure(
     robots: int, emulator_ticks: int, echo_ticks: int, timeout_s: float, up_flags: tuple[str, ...]
 ) -> dict[str, Any]:
@@ -167,11 +173,16 @@ def measure(
     print(f"N={robots}: {emu['steps_per_s']:,.0f} robot-steps/s; echo", file=sys.stderr)
     echo = run_echo(robots, echo_ticks, echo_warmup(echo_ticks), timeout_s)
     print(f"N={robots}: echo {echo['robot_steps_per_s']:,.0f} robot-steps/s", file=sys.stderr)
+    flow = run_echo(robots, echo_ticks, echo_warmup(echo_ticks), timeout_s, flow="emulator")
+    print(f"N={robots}: flow echo {flow['robot_steps_per_s']:,.0f} robot-steps/s", file=sys.stderr)
     return {
         "robots": robots,
         "emulator_steps_per_s": round(emu["steps_per_s"], 1),
         "echo_steps_per_s": echo["robot_steps_per_s"],
-        "ratio": float(f"{emu['steps_per_s'] / echo['robot_steps_per_s']:.4g}"),
+        "ratio": ratio(emu["steps_per_s"], echo["robot_steps_per_s"]),
+        "flow_echo_steps_per_s": flow["robot_steps_per_s"],
+        "flow_echo_ratio": ratio(flow["robot_steps_per_s"], echo["robot_steps_per_s"]),
+        "ratio_to_flow_echo": ratio(emu["steps_per_s"], flow["robot_steps_per_s"]),
         "emulator_ticks": emu["ticks"],
         "echo_ticks": echo["ticks"],
         **{f"robot_{k}": v for k, v in (emu["memory"] or {}).items()},

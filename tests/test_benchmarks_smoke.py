@@ -41,6 +41,12 @@ def test_quick_benchmark_reports_both_rates_and_cleans_up() -> None:
         result["emulator_steps_per_s"] / result["echo_steps_per_s"], rel=1e-3
     )
     assert result["emulator_ticks"] > 0 and result["echo_ticks"] > 0
+    # The echo of the emulator's message flow ran too (its robots answered through its Q
+    # service's Deltas, or the world would have timed out).
+    assert result["flow_echo_steps_per_s"] > 0
+    assert result["flow_echo_ratio"] == pytest.approx(
+        result["flow_echo_steps_per_s"] / result["echo_steps_per_s"], rel=1e-3
+    )
 
 
 def run_swarm_script(*argv: str, timeout: float = 180) -> subprocess.CompletedProcess:
