@@ -9,9 +9,10 @@ the echo costs.
 `--flow emulator` adds what the emulator's lockstep tick crosses besides: a Q service process,
 a Tick from the world to it each tick, an Update from each robot to it with each answer, and a
 Delta from it to every robot once all of a tick's Updates are in; a robot answers tick t only
-once the Delta of tick t-1 has arrived, as the emulator's robots do. Messages have the sizes the
-emulator's have (docs/PERFORMANCE.md, "Bytes on each key"), and still nothing is computed: this is the
-ceiling of any implementation of the emulator's message flow on this machine. `--flow fused`
+once the Delta of tick t-1 has arrived, as the emulator's robots do. Messages have the sizes
+of the emulator's (docs/PERFORMANCE.md, "Bytes on each key"), and still nothing is computed:
+this is the ceiling of any implementation of the emulator's message flow on this machine.
+`--flow fused`
 is that flow with the Update inside the Cmd (one publication, which the world and the Q service
 both receive).
 
