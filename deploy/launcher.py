@@ -337,7 +337,10 @@ def evaluate(ns: argparse.Namespace) -> int:
 
 
 def eval_block(run_dir: Path, scenario: Scenario) -> dict:
-    """Rates over every robot-episode of the run, from episodes.csv."""
+    """Rates over every robot-episode of the run, from episodes.csv; `collision_with` splits the
+    collision rate by what the robots hit."""
+    from world.core import HITS
+
     try:
         with (run_dir / "episodes.csv").open(encoding="utf-8") as f:
             rows = list(csv.DictReader(f))
@@ -361,6 +364,9 @@ def eval_block(run_dir: Path, scenario: Scenario) -> dict:
                 if float(r["straight_distance"]) > 0
             ]
         ),
+        "collision_with": {
+            h: sum(r.get("hit") == h for r in rows) / n if n else None for h in HITS
+        },
     }
 
 

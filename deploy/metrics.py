@@ -21,6 +21,17 @@ def episode_rates(records: Iterable[tuple[int, str]]) -> list[dict[str, float]]:
     ]
 
 
+def hit_rates(records: Iterable[tuple[int, str]], hits: Sequence[str]) -> dict[str, float]:
+    """Mean over episodes of the fraction of its robots whose collision was with each of `hits`
+    (records: (episode, what the robot hit), '' for other outcomes); they add up to the mean
+    collision rate that `episode_rates` gives."""
+    by_episode: dict[int, list[str]] = defaultdict(list)
+    for episode, hit in records:
+        by_episode[episode].append(hit)
+    n = max(1, len(by_episode))
+    return {h: sum(got.count(h) / len(got) for got in by_episode.values()) / n for h in hits}
+
+
 def moving_mean(values: Sequence[float], window: int) -> list[float]:
     """Mean of the last `window` values at each point (fewer at the start)."""
     out, total = [], 0.0

@@ -43,6 +43,7 @@ from swarm.config import (
     scenario_from_dict,
 )
 from swarm.runtime import write_json
+from world.core import HITS
 
 if TYPE_CHECKING:
     from deploy.inprocess import InProcessRun
@@ -283,6 +284,8 @@ class Episodes:
 
     outcomes: list[tuple[int, str]]
     """(episode, outcome) per robot-episode."""
+    hits: list[tuple[int, str]]
+    """(episode, what the robot collided with) per robot-episode ('' if it did not)."""
     ends: list[tuple[int, float]]
     """Per episode in order: the world tick it ended at, wall seconds from the run's start."""
 
@@ -299,6 +302,13 @@ def greedy_rates(episodes: Episodes, prefix: str) -> dict[str, float]:
             ("timeout", "timeout"),
         )
     }
+
+
+def collision_partners(episodes: Episodes, prefix: str) -> dict[str, float]:
+    """`PREFIX_collision_<what>`: the share of collisions with robots, static obstacles, moving
+    obstacles and walls (adding up to `PREFIX_collision`)."""
+    rates = metrics.hit_rates(episodes.hits, HITS)
+    return {f"{prefix}_collision_{h}": rate for h, rate in rates.items()}
 
 
 def run_cell(cell: Cell) -> dict:
@@ -333,6 +343,7 @@ def run_cell(cell: Cell) -> dict:
         "wall_s_to_target": wall_s,
         "wall_s": round(time.perf_counter() - started, 2),
         **greedy_rates(evaluation, "greedy"),
+        **collision_partners(evaluation, "greedy"),
         **cross,
         **counters,
         "curve": curve,
@@ -370,7 +381,11 @@ class _InProcessRunner:
 
 
 def _episodes(run: InProcessRun) -> Episodes:
-    return Episodes([(r.episode, r.outcome) for r in run.records], run.episode_ends)
+    return Episodes(
+        [(r.episode, r.outcome) for r in run.records],
+        [(r.episode, r.hit) for r in run.records],
+        run.episode_ends,
+    )
 
 
 class _SwarmRunner:
@@ -448,10 +463,14 @@ def _swarm(cell: Cell, kind: str, base: str, args: list[str], run_dir: Path) -> 
             f"{cell.label} seed {cell.seed}: `{' '.join(cmd)}` failed: {done.stderr[-2000:]}"
         )
     with (run_dir / "episodes.csv").open(encoding="utf-8") as f:
-        outcomes = [(int(r["episode"]), r["outcome"]) for r in csv.DictReader(f)]
+        records = list(csv.DictReader(f))
     with (run_dir / "episode-times.csv").open(encoding="utf-8") as f:
         ends = [(int(r["tick"]), float(r["wall_s"])) for r in csv.DictReader(f)]
-    return Episodes(outcomes, ends)
+    return Episodes(
+        [(int(r["episode"]), r["outcome"]) for r in records],
+        [(int(r["episode"]), r["hit"]) for r in records],
+        ends,
+    )
 
 
 def _counters(sent: int, applied: int, dropped: int, staleness: dict[int, int]) -> dict:
@@ -610,10 +629,31 @@ def report(study: Study, axes: tuple[Axis, ...], rows: list[dict], study_path: P
             f"{_median(r['sim_s_to_target'] for r in g)} / {_median(r['wall_s_to_target'] for r in g)} | "
             f"{metrics.spread(r['wall_s'] for r in g)['median']:.1f} | {stale} | {sum(r['updates_dropped'] for r in g)} / {sum(r['updates_lost'] for r in g)} |"
         )
+    out += partners(rows)
     out += speedups(axes, rows)
     out += generalisation(study, rows)
     out += ["", "![learning curves](curves.png)", "", "![greedy evaluation](greedy.png)", ""]
     return "\n".join(out)
+
+
+def partners(rows: list[dict]) -> list[str]:
+    """What the greedy collisions were with, per cell (nothing if no cell collided)."""
+    if not any(r["greedy_collision"] for r in rows):
+        return []
+    lines = [
+        "",
+        "## What the greedy collisions were with",
+        "",
+        "Share of greedy robot-episodes ending in a collision with each kind of thing (adding up "
+        "to the greedy collision rate); medians over seeds with [min–max].",
+        "",
+        f"| cell | {' | '.join(h.replace('_', ' ') for h in HITS)} |",
+        f"|---|{'---|' * len(HITS)}",
+    ]
+    for label, g in by_label(rows).items():
+        got = [_fmt(metrics.spread(r[f"greedy_collision_{h}"] for r in g)) for h in HITS]
+        lines.append(f"| {label} | {' | '.join(got)} |")
+    return lines
 
 
 def generalisation(study: Study, rows: list[dict]) -> list[str]:

@@ -34,6 +34,15 @@ def test_episode_rates_and_windows_from_a_scripted_log():
     assert metrics.episodes_to([0.5] * 10, 0.9, 3) is None
 
 
+def test_collision_partner_rates_add_up_to_the_collision_rate():
+    hits = [(0, "robot"), (0, "robot"), (0, ""), (0, "wall"), (1, ""), (1, "obstacle")]
+    rates = metrics.hit_rates(hits, ("robot", "obstacle", "moving_obstacle", "wall"))
+    assert rates == {"robot": 0.25, "obstacle": 0.25, "moving_obstacle": 0.0, "wall": 0.125}
+    outcomes = [(e, "collision" if h else "reached") for e, h in hits]
+    collision = sum(r["collision"] for r in metrics.episode_rates(outcomes)) / 2
+    assert sum(rates.values()) == pytest.approx(collision)
+
+
 def test_spread_and_histogram_quantiles():
     assert metrics.spread([3, None, 1, 2]) == {"median": 2, "min": 1, "max": 3, "n": 3}
     assert metrics.spread([None]) == {"median": None, "min": None, "max": None, "n": 0}
@@ -111,6 +120,10 @@ def test_a_tiny_study_runs_end_to_end_and_both_runners_agree(procs, tmp_path):
         "greedy_success",
         "greedy_collision",
         "greedy_timeout",
+        "greedy_collision_robot",
+        "greedy_collision_obstacle",
+        "greedy_collision_moving_obstacle",
+        "greedy_collision_wall",
         "updates_sent",
         "updates_applied",
         "episodes_to_target",

@@ -286,6 +286,8 @@ def test_eval_runs_the_frozen_table_greedily_and_sends_no_update(procs, tmp_path
     assert ev["episodes"] == 5 and ev["robot_episodes"] == 15
     rates = ev["success_rate"] + ev["collision_rate"] + ev["timeout_rate"]
     assert rates == pytest.approx(1.0)
+    assert set(ev["collision_with"]) == {"robot", "obstacle", "moving_obstacle", "wall"}
+    assert sum(ev["collision_with"].values()) == pytest.approx(ev["collision_rate"])
     assert s["qserver"]["updates_received"] == 0
     assert all(r["updates_sent"] == 0 and r["explored"] == 0 for r in s["robots"].values())
     with np.load(table) as a, np.load(tmp_path / "eval" / "qtable.npz") as b:

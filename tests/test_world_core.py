@@ -111,7 +111,7 @@ def test_head_on_robots_both_collide_through_pymunk() -> None:
     assert last.events == [(EVENT_COLLISION, 0, 1), (EVENT_COLLISION, 1, 0)]
     assert last.episode_over
     assert math.dist((last.obs[0].x, last.obs[0].y), (last.obs[1].x, last.obs[1].y)) <= 0.2 + 1e-9
-    assert [r.outcome for r in world.records] == ["collision", "collision"]
+    assert [(r.outcome, r.hit) for r in world.records] == [("collision", "robot")] * 2
     state = world.state(last.events)
     assert state.ids == (0, 1) and state.status == (int(Status.COLLISION),) * 2
     assert state.events == ((EVENT_COLLISION, 0, 1), (EVENT_COLLISION, 1, 0))
@@ -126,7 +126,22 @@ def test_robot_driven_into_a_wall_collides() -> None:
     last = run(world, first, straight)[-1]
     assert last.obs[0].status == Status.COLLISION
     assert last.events == [(EVENT_COLLISION, 0, OTHER_WALL)]
-    assert world.records[0].outcome == "collision"
+    assert (world.records[0].outcome, world.records[0].hit) == ("collision", "wall")
+
+
+def test_robot_driven_into_a_static_obstacle_collides_and_the_record_says_with_what() -> None:
+    disc = {"kind": "circle", "center": [1.2, 1.0], "radius": 0.1}
+    sc = scenario(
+        [{"start": [0.5, 1.0], "goal": [1.5, 1.0]}, {"start": [0.5, 1.6], "goal": [0.6, 1.6]}],
+        obstacles=[disc],
+    )
+    world, first = started(sc)
+    last = run(world, first, straight)[-1]
+    assert (EVENT_COLLISION, 0, OTHER_OBSTACLE) in last.events
+    assert [(r.robot, r.outcome, r.hit) for r in world.records] == [
+        (0, "collision", "obstacle"),
+        (1, "reached", ""),
+    ]
 
 
 def test_robot_driven_into_a_moving_obstacle_collides() -> None:
@@ -136,6 +151,7 @@ def test_robot_driven_into_a_moving_obstacle_collides() -> None:
     assert world.state([]).movers == (1.5, 1.0)
     results = run(world, first, lambda obs, tick: {})
     assert results[-1].events == [(EVENT_COLLISION, 0, OTHER_OBSTACLE)]
+    assert world.records[0].hit == "moving_obstacle"  # the event says only "obstacle"
     # The mover covers 1.2 m less two radii at 0.025 m per tick before it touches the robot.
     assert len(results) - 1 == pytest.approx(40, abs=1)
 
@@ -185,7 +201,10 @@ def test_failed_robot_stays_as_an_obstacle_others_sense() -> None:
     assert world.state([]).y[1] == frozen.y[1]  # it does not move
     results = run(world, result, straight)
     assert results[-1].events == [(EVENT_COLLISION, 0, 1)]
-    assert [(r.robot, r.outcome) for r in world.records] == [(0, "collision"), (1, "failed")]
+    assert [(r.robot, r.outcome, r.hit) for r in world.records] == [
+        (0, "collision", "robot"),
+        (1, "failed", ""),
+    ]
 
     # Not joined again: it stays frozen through the next episode, without an observation.
     second = world.reset()

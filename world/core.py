@@ -39,6 +39,10 @@ SUBSTEPS = 2
 
 _ROBOT, _OBSTACLE, _WALL, _MOVER = 1, 2, 3, 4  # pymunk collision types
 _OTHER_OF_TYPE = {_OBSTACLE: OTHER_OBSTACLE, _WALL: OTHER_WALL, _MOVER: OTHER_OBSTACLE}
+HITS = ("robot", "obstacle", "moving_obstacle", "wall")
+"""What a collision can be with (`EpisodeRecord.hit`)."""
+_HIT_OF_TYPE = {_OBSTACLE: "obstacle", _WALL: "wall", _MOVER: "moving_obstacle"}
+"""`EpisodeRecord.hit` of a contact with a shape of each type other than a robot."""
 
 
 def _columns(fields: batch.BodyFields, *parts: batch.BodyFields) -> list[int]:
@@ -76,6 +80,10 @@ class EpisodeRecord:
     """Sum of its displacements, m."""
     straight_distance: float
     """|goal - start| of this episode (after jitter), m."""
+    hit: str = ""
+    """What a collision was with: 'robot', 'obstacle' (static), 'moving_obstacle' or 'wall';
+    '' for other outcomes. The protocol's events say only obstacle or wall; this tells what
+    robots run into, the first thing to know when they collide."""
 
 
 @dataclass(frozen=True)
@@ -198,6 +206,8 @@ class _Robot:
     start: tuple[float, float] = (0.0, 0.0)
     took_part: bool = False
     outcome: Status | None = None
+    hit: str = ""
+    """`EpisodeRecord.hit` of its last collision."""
 
 
 class _Mover:
@@ -453,6 +463,7 @@ class World:
                         ticks=int(self._ticks[i]),
                         path_length=float(self._path[i]),
                         straight_distance=math.dist(r.start, tuple(self._goal[i].tolist())),
+                        hit=r.hit if r.outcome == Status.COLLISION else "",
                     )
                 )
 
@@ -571,14 +582,15 @@ class World:
         robot = self._robot_of_shape[a]
         if b.collision_type == _ROBOT:
             other = self._robot_of_shape[b]
-            self._hit(robot, other)
-            self._hit(other, robot)
+            self._hit(robot, other, "robot")
+            self._hit(other, robot, "robot")
         else:
-            self._hit(robot, _OTHER_OF_TYPE[b.collision_type])
+            self._hit(robot, _OTHER_OF_TYPE[b.collision_type], _HIT_OF_TYPE[b.collision_type])
 
-    def _hit(self, robot: int, other: int) -> None:
+    def _hit(self, robot: int, other: int, what: str) -> None:
         if self._status[robot] == Status.RUNNING and robot not in self._hits:
             self._hits[robot] = other
+            self._robots[robot].hit = what
 
     # --- sensing -----------------------------------------------------------------------------
 
