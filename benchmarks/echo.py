@@ -42,7 +42,6 @@ from importlib.metadata import version
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import psutil
 import zenoh
 
@@ -155,6 +154,7 @@ def run_world(
             for t in range(warmup, warmup + ticks):
                 tick(t, REPLY_TIMEOUT_S, None)
             seconds = time.perf_counter() - started
+            cuts = statistics.quantiles(latencies, n=100, method="inclusive")
         finally:
             for d in decls:
                 d.undeclare()
@@ -166,10 +166,12 @@ def run_world(
         "seconds": round(seconds, 4),
         "ticks_per_s": round(ticks / seconds, 1),
         "robot_steps_per_s": round(ticks * robots / seconds, 1),
-        "answer_ms": {
-            f"p{q}": round(1000 * float(np.percentile(latencies, q)), 3) for q in (50, 99)
-        },
+        "answer_ms": {"p50": ms(cuts[49]), "p99": ms(cuts[98])},
     }
+
+
+def ms(seconds: float) -> float:
+    return round(1000 * seconds, 3)
 
 
 def _wait_for_robots(joins: queue.SimpleQueue[zenoh.Sample], keys: EchoKeys, count: int) -> None:
