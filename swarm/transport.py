@@ -11,7 +11,7 @@ import json
 import re
 import signal
 from dataclasses import dataclass
-from importlib import resources
+from importlib.util import find_spec
 from pathlib import Path
 
 import zenoh
@@ -97,8 +97,13 @@ def zenoh_args(ns: argparse.Namespace) -> ZenohArgs:
 
 
 def shipped_config(mode: str) -> Path:
-    """The zenoh config file deploy/zenoh/<mode>.json5 that the project ships."""
-    return Path(str(resources.files("deploy") / "zenoh" / f"{mode}.json5"))
+    """The zenoh config file deploy/zenoh/<mode>.json5 that the project ships. Found from the
+    package's spec, not `importlib.resources`, which imports tempfile, shutil, zipfile and the
+    compression modules into every process (1.5 MB resident in a fresh interpreter)."""
+    spec = find_spec("deploy")
+    if spec is None or not spec.submodule_search_locations:
+        raise TransportError("the deploy package (its zenoh configs) is not installed")
+    return Path(spec.submodule_search_locations[0]) / "zenoh" / f"{mode}.json5"
 
 
 def make_config(z: ZenohArgs) -> zenoh.Config:
