@@ -303,11 +303,9 @@ def run_flow_robot(z: ZenohArgs, keys: EchoKeys, robot: int, warmup: int, flow: 
             _, tick = MESSAGE.unpack_from(sample.payload.to_bytes())
             with lock:
                 merged = max(merged, tick)
-                due, waiting = (
-                    (waiting, None)
-                    if waiting is not None and merged >= waiting - 1
-                    else (None, waiting)
-                )
+                due = waiting if waiting is not None and merged >= waiting - 1 else None
+                if due is not None:
+                    waiting = None
             if due is not None:
                 answer(due)
 

@@ -11,25 +11,24 @@ from collections.abc import Iterable, Sequence
 OUTCOMES = ("reached", "collision", "timeout", "failed")
 
 
-def episode_rates(records: Iterable[tuple[int, str]]) -> list[dict[str, float]]:
-    """Per episode (in order): the fraction of its robots with each outcome."""
+def episode_rates(
+    records: Iterable[tuple[int, str]], kinds: Sequence[str] = OUTCOMES
+) -> list[dict[str, float]]:
+    """Per episode (in order): the fraction of its robots with each of `kinds` (outcomes, or
+    what a collision was with)."""
     by_episode: dict[int, list[str]] = defaultdict(list)
-    for episode, outcome in records:
-        by_episode[episode].append(outcome)
-    return [
-        {o: outs.count(o) / len(outs) for o in OUTCOMES} for _, outs in sorted(by_episode.items())
-    ]
+    for episode, kind in records:
+        by_episode[episode].append(kind)
+    return [{k: got.count(k) / len(got) for k in kinds} for _, got in sorted(by_episode.items())]
 
 
-def hit_rates(records: Iterable[tuple[int, str]], hits: Sequence[str]) -> dict[str, float]:
-    """Mean over episodes of the fraction of its robots whose collision was with each of `hits`
-    (records: (episode, what the robot hit), '' for other outcomes); they add up to the mean
-    collision rate that `episode_rates` gives."""
-    by_episode: dict[int, list[str]] = defaultdict(list)
-    for episode, hit in records:
-        by_episode[episode].append(hit)
-    n = max(1, len(by_episode))
-    return {h: sum(got.count(h) / len(got) for got in by_episode.values()) / n for h in hits}
+def mean_rates(
+    records: Iterable[tuple[int, str]], kinds: Sequence[str] = OUTCOMES
+) -> dict[str, float]:
+    """The mean over episodes of `episode_rates`: what a greedy evaluation reports."""
+    per_episode = episode_rates(records, kinds)
+    n = max(1, len(per_episode))
+    return {k: sum(e[k] for e in per_episode) / n for k in kinds}
 
 
 def moving_mean(values: Sequence[float], window: int) -> list[float]:

@@ -292,22 +292,15 @@ class Episodes:
 
 def greedy_rates(episodes: Episodes, prefix: str) -> dict[str, float]:
     """`PREFIX_success`, `_collision`, `_timeout`: the mean over episodes of each outcome's share."""
-    final = metrics.episode_rates(episodes.outcomes)
-    n = max(1, len(final))
-    return {
-        f"{prefix}_{name}": sum(e[outcome] for e in final) / n
-        for name, outcome in (
-            ("success", "reached"),
-            ("collision", "collision"),
-            ("timeout", "timeout"),
-        )
-    }
+    rates = metrics.mean_rates(episodes.outcomes)
+    names = {"success": "reached", "collision": "collision", "timeout": "timeout"}
+    return {f"{prefix}_{name}": rates[outcome] for name, outcome in names.items()}
 
 
 def collision_partners(episodes: Episodes, prefix: str) -> dict[str, float]:
     """`PREFIX_collision_<what>`: the share of collisions with robots, static obstacles, moving
     obstacles and walls (adding up to `PREFIX_collision`)."""
-    rates = metrics.hit_rates(episodes.hits, HITS)
+    rates = metrics.mean_rates(episodes.hits, HITS)
     return {f"{prefix}_collision_{h}": rate for h, rate in rates.items()}
 
 

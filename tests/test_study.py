@@ -36,7 +36,7 @@ def test_episode_rates_and_windows_from_a_scripted_log():
 
 def test_collision_partner_rates_add_up_to_the_collision_rate():
     hits = [(0, "robot"), (0, "robot"), (0, ""), (0, "wall"), (1, ""), (1, "obstacle")]
-    rates = metrics.hit_rates(hits, ("robot", "obstacle", "moving_obstacle", "wall"))
+    rates = metrics.mean_rates(hits, ("robot", "obstacle", "moving_obstacle", "wall"))
     assert rates == {"robot": 0.25, "obstacle": 0.25, "moving_obstacle": 0.0, "wall": 0.125}
     outcomes = [(e, "collision" if h else "reached") for e, h in hits]
     collision = sum(r["collision"] for r in metrics.episode_rates(outcomes)) / 2
