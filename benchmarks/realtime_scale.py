@@ -70,7 +70,9 @@ def robots_cpu_s(swarm: str) -> float:
     return total
 
 
-def run(robots: int, hz: float, seconds: float, timeout_s: float) -> dict[str, Any]:
+def run(
+    robots: int, hz: float, seconds: float, timeout_s: float, overrides: list[str]
+) -> dict[str, Any]:
     """One realtime `swarm up`; its logs are kept only if it fails."""
     swarm = f"bench-{uuid.uuid4().hex[:12]}"
     endpoint = free_endpoint()
@@ -79,6 +81,7 @@ def run(robots: int, hz: float, seconds: float, timeout_s: float) -> dict[str, A
     argv = [sys.executable, "-m", "swarm", "up", str(SCENARIO), "--robots", str(robots)]
     argv += ["--mode", "realtime", "--ticks", str(ticks), "--set", f"clock.tick_s={1 / hz!r}"]
     argv += ["--swarm", swarm, "--listen", endpoint, "--run-dir", str(run_dir), "--quiet"]
+    argv += [arg for kv in overrides for arg in ("--set", kv)]
     first, half = threading.Event(), threading.Event()
     first_at: list[float] = []
 
@@ -140,6 +143,13 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--seconds", type=float, default=30.0, help="of ticks per run (default: 30)")
     ap.add_argument("--timeout", type=float, default=300.0, help="seconds per wait (default: 300)")
     ap.add_argument("--output", type=Path, help="also write the JSON document here")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a scenario override passed to `swarm up` (repeatable), e.g. learning.publish_hz=10",
+    )
     ns = ap.parse_args(argv)
     if min(ns.robots) < 1 or ns.hz <= 0 or ns.seconds <= 0:
         ap.error("--robots must be at least 1, --hz and --seconds above 0")
@@ -152,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     results = []
     try:
         for n in ns.robots:
-            r = run(n, ns.hz, ns.seconds, ns.timeout)
+            r = run(n, ns.hz, ns.seconds, ns.timeout, ns.set)
             results.append(r)
             lat = r["latency_ms"]
             print(
@@ -170,6 +180,7 @@ def main(argv: list[str] | None = None) -> int:
         "machine": machine(),
         "scenario": SCENARIO.name,
         "seconds": ns.seconds,
+        "overrides": ns.set,
         "results": results,
     }
     emit(doc, ns.output)

@@ -66,7 +66,7 @@ def parts(n: int) -> dict[str, float]:
     payloads = [
         encode(Obs(t, 0, 0, x + 0.001 * t, y, 0.3, 0.25, *spec.goal, *sensed)) for t in range(n)
     ]
-    delta = encode(Delta(-1, 1, 2, 1, ((1, 2, 0.5),), ()))
+    delta = encode(Delta.of(-1, 1, 2, 1, ((1, 2, 0.5),), ()))
     spent = dict.fromkeys(PARTS, 0)
     clock = time.process_time_ns
     with tempfile.TemporaryDirectory() as run_dir:

@@ -17,7 +17,7 @@ import numpy as np
 from swarm.config import Scenario
 from swarm.encoders import make_encoder
 from swarm.protocol import LOCKSTEP_NONE, SHARED_TABLE, Delta, Table, Update
-from swarm.qlearning import N_ACTIONS, check_transitions, q_update_rows
+from swarm.qlearning import N_ACTIONS, check_transitions, delta_columns, q_update_rows
 
 
 class SeqTracker:
@@ -250,14 +250,18 @@ class QService:
         for tid in self.published:
             changed = self._changed[tid]
             table = self.tables[tid]
-            entries = tuple((s, a, float(table[s, a])) for s, a in sorted(changed))
             robots = None if tid == SHARED_TABLE else [tid]
             sent = self._acks_published[tid]
             acks = tuple((r, seq) for r, seq in self.acks(robots) if sent.get(r) != seq)
             sent.update(acks)
             out.append(
                 Delta(
-                    tid, self._published[tid], self.versions[tid], self.merged_tick, entries, acks
+                    tid,
+                    self._published[tid],
+                    self.versions[tid],
+                    self.merged_tick,
+                    *delta_columns(table, changed),
+                    acks,
                 )
             )
             self._published[tid] = self.versions[tid]

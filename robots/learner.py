@@ -29,7 +29,7 @@ from swarm.protocol import (
     Transition,
     Update,
 )
-from swarm.qlearning import N_ACTIONS, greedy, q_update, td_delta
+from swarm.qlearning import N_ACTIONS, delta_arrays, greedy, q_update, td_delta
 
 
 def wrap_angle(a: float) -> float:
@@ -162,14 +162,20 @@ class Learner:
 
     def check_delta(self, delta: Delta) -> str | None:
         """Why this delta cannot come from the Q service of this scenario, or None."""
-        low, high = self.value_bounds
-        # Summed TD deltas of several robots may overshoot a bound; the Q-learning merge may not.
-        bounded = self.scenario.learning.merge == "q_learning"
-        for s, a, value in delta.entries:
-            if not (0 <= s < self.replica.shape[0] and 0 <= a < N_ACTIONS):
-                return f"entry ({s}, {a}) outside the {self.replica.shape[0]} x {N_ACTIONS} table"
-            if bounded and not low <= value <= high:
-                return f"value {value:g} outside [{low:g}, {high:g}]"
+        states, actions, values = delta_arrays(delta)
+        if states.size:  # a few reductions: every robot checks every delta
+            n = self.replica.shape[0]
+            if states.max() >= n or max(delta.actions) >= N_ACTIONS:
+                i = int(((states >= n) | (actions >= N_ACTIONS)).argmax())
+                return f"entry ({states[i]}, {actions[i]}) outside the {n} x {N_ACTIONS} table"
+            low, high = self.value_bounds
+            # Summed TD deltas of several robots may overshoot a bound; the Q-learning merge may not.
+            if self.scenario.learning.merge != "q_learning":
+                low, high = -math.inf, math.inf
+            least, most = float(values.min()), float(values.max())
+            if not (low <= least and most <= high and math.isfinite(least) and math.isfinite(most)):
+                bad = values[~((values >= low) & (values <= high) & np.isfinite(values))][0]
+                return f"value {bad:g} outside [{low:g}, {high:g}]"
         if delta.base_version > delta.version:
             return f"base version {delta.base_version} after version {delta.version}"
         return None
@@ -187,8 +193,8 @@ class Learner:
             return True
         if delta.base_version != self.version:
             return False
-        for s, a, value in delta.entries:
-            self.replica[s, a] = value
+        states, actions, values = delta_arrays(delta)
+        self.replica[states, actions] = values
         self.version = delta.version
         self.merged_tick = max(self.merged_tick, delta.tick)
         self.stats.deltas_applied += 1

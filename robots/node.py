@@ -9,13 +9,13 @@ import logging
 import math
 import os
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from pathlib import Path
 
 import numpy as np
 import zenoh
 
-from robots.learner import Learner, RobotEpisode
+from robots.learner import Learner, RobotEpisode, RobotStats
 from swarm.config import Scenario
 from swarm.encoders import make_encoder
 from swarm.protocol import (
@@ -25,6 +25,7 @@ from swarm.protocol import (
     Motion,
     Obs,
     ProtocolError,
+    Status,
     Table,
     decode,
     encode,
@@ -36,8 +37,13 @@ ROBOT_STREAM = 2
 """Spawn key of the robots' random streams (with the robot id)."""
 ACK_WAIT_S = 5.0
 """How long a stopping robot waits for the Q service to acknowledge what it sent."""
-SNAPSHOT_S = 1.0
-"""How often a robot rewrites its counters file, which a restarted robot (`--resume`) continues."""
+DELTA_BACKLOG = 4
+"""Realtime: the most deltas a robot keeps unread between its steps. One that sits out its
+episode keeps only the newest and pulls the whole table when it acts again, instead of waking
+for, and decoding, every delta the Q service publishes meanwhile."""
+SNAPSHOT_S = 5.0
+"""How often a robot rewrites its counters file, which a restarted robot (`--resume`) continues
+(its update counters come exactly from its journal; a rewrite costs some 0.3 ms of CPU)."""
 RESUMED = (
     "ticks",
     "episodes",
@@ -53,6 +59,9 @@ RESUMED = (
 )
 """Counters a restarted robot takes over from its last counters file (the update counters come
 exactly from its journal instead)."""
+
+COUNTERS = tuple(f for f in dataclasses.fields(RobotStats) if f.name != "episodes_log")
+"""The learner's counters in the counters file (its episodes go to their own file)."""
 
 log = logging.getLogger("robot")
 
@@ -96,8 +105,10 @@ class IRLinks:
         self.cell = cell
         return cell
 
-    def broadcast(self, motion: Motion) -> None:
-        key = self.node.keys.motion(self.move_to(motion.x, motion.y), motion.robot)
+    def broadcast(self, obs: Obs) -> None:
+        """Send the robot's motion at `obs`, if any robot listens to its cell."""
+        robot = self.node.robot
+        key = self.node.keys.motion(self.move_to(obs.x, obs.y), robot)
         pub = self.pubs.get(key)
         if pub is None:
             pub = self.pubs[key] = LazyPublisher(
@@ -108,7 +119,7 @@ class IRLinks:
             )
             if len(self.pubs) > 4:
                 self.pubs.popitem(last=False)[1].undeclare()
-        pub.send(lambda: motion)
+        pub.send(lambda: Motion(robot, obs.tick, obs.x, obs.y, obs.heading, obs.speed))
 
     def hear(self, msg: Motion, key: str) -> str | None:
         """Keep a neighbour's broadcast; or why it is refused."""
@@ -188,13 +199,20 @@ class RobotNode(Node):
         self.subscribe(keys.obs(robot), "obs", self._on_obs, link="obs")
         # In lockstep a lost delta would stall the robot until its deadline and a pull would
         # fetch a table of the moment: q-link loss drops only the robot's own batches there.
-        self.subscribe(
-            keys.delta(self.table_id),
+        self.deltas: deque[zenoh.Sample] = deque(maxlen=None if self.lockstep else DELTA_BACKLOG)
+        """Deltas received, read at the robot's next step (lockstep: as they come)."""
+        self.wake_on_delta = self.lockstep
+        """Whether a delta wakes the main thread: when it waits for one (lockstep, stopping)."""
+        self.deltas_skipped = 0
+        self._skipped_read = 0
+        on_delta = self.on(
             "delta",
-            self._on_delta,
+            lambda _: self.read_deltas(),
             link="q",
             droppable=not self.lockstep,
+            deliver=self._delta_arrived,
         )
+        self._decls.append(self.session.declare_subscriber(keys.delta(self.table_id), on_delta))
         self.enqueue_ir = self.on("ir", self._on_ir, link="ir")
         self.accept_faults(keys.control(robot), scenario.seed, f"robot:{robot}", log)
         self.watch(keys.alive("qserver"), "qserver", self._on_qserver)
@@ -298,10 +316,29 @@ class RobotNode(Node):
         ):
             # `!=`, not `>`: a forged future tick must not stall the robot. The broadcast goes
             # out at once: it depends on nothing, and neighbours may be waiting for it.
-            self.links.broadcast(Motion(self.robot, obs.tick, obs.x, obs.y, obs.heading, obs.speed))
+            self.links.broadcast(obs)
             if self.waiting is not None:
                 self.superseded += 1  # realtime: a newer observation came before it was acted on
             self.waiting = (obs, time.monotonic() + self.scenario.clock.q_wait_s)
+
+    def _delta_arrived(self, sample: zenoh.Sample) -> None:
+        """On zenoh's thread: keep the delta for the next step, and wake the main thread only
+        if it waits for deltas."""
+        if len(self.deltas) == self.deltas.maxlen:
+            self.deltas_skipped += 1
+        self.deltas.append(sample)
+        if self.wake_on_delta:
+            self.inbox.put("delta")
+
+    def read_deltas(self) -> None:
+        if self.deltas_skipped != self._skipped_read:
+            # It sat out longer than its backlog: the oldest deltas are gone, so the rest are
+            # of no use before a pull, which brings every entry and acknowledgement.
+            self._skipped_read = self.deltas_skipped
+            self.deltas.clear()
+            self.pull_table()
+        while self.deltas:
+            self._on_delta(self.deltas.popleft())
 
     def _on_delta(self, sample: zenoh.Sample) -> None:
         delta = self.receive(sample, Delta)
@@ -370,13 +407,15 @@ class RobotNode(Node):
     def act(self, obs: Obs) -> None:
         self.last_tick = obs.tick
         self.waiting = None
+        self.read_deltas()
         self.apply_deltas(obs)
         neighbours = self.links.neighbours(obs, exact=self.exact_links)
         if neighbours is None:  # a broadcast did not come in time (counted as a stale act)
             neighbours = self.links.neighbours(obs, exact=False)
         cmd, _ = self.learner.step(obs, neighbours)
         self.pub_cmd.put(encode(cmd))  # first: the world waits for it
-        self.send_update(obs.tick)
+        # A robot whose episode ended acts no more until the next one: its batch goes now.
+        self.send_update(obs.tick, flush=Status(obs.status).finished)
         if self.files is not None:
             self.files.episodes(self.learner.stats.episodes_log)
             now = time.monotonic()
@@ -404,6 +443,8 @@ class RobotNode(Node):
         """On stop: send what is batched and wait (bounded) until the Q service acknowledged it."""
         if self.learner.batch:
             self.send_update(self.last_tick, flush=True)
+        self.wake_on_delta = True  # before reading: a delta that comes after wakes it
+        self.read_deltas()
         deadline = time.monotonic() + ACK_WAIT_S
         while self.unacked and self.qserver_alive and time.monotonic() < deadline:
             item = self.inbox.get(deadline - time.monotonic())
@@ -413,8 +454,8 @@ class RobotNode(Node):
             log.warning("%d batches not acknowledged by the Q service at exit", len(self.unacked))
 
     def summary(self) -> dict:
-        s = dataclasses.asdict(self.learner.stats)
-        s.pop("episodes_log")
+        stats = self.learner.stats
+        s = {f.name: getattr(stats, f.name) for f in COUNTERS}
         return {
             "pid": os.getpid(),
             "cpu_s": round(time.process_time(), 3),
@@ -425,6 +466,7 @@ class RobotNode(Node):
             "dropped_overflow": self.dropped_overflow,
             "obs_superseded": self.superseded,
             "resends": self.resends,
+            "deltas_skipped": self.deltas_skipped,
             "restarts": self.restarts,
             "table_version": self.learner.version,
             **(self.link_faults.counters() if self.link_faults else {}),

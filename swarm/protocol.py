@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import reprlib
+import struct
 import typing
 from dataclasses import dataclass
 from enum import IntEnum
@@ -22,7 +23,7 @@ from typing import Annotated, Any, ClassVar
 
 import msgpack
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 MAX_ARRAY = 1 << 20
 """Largest array a message may hold; larger ones are refused before they are allocated."""
 MAX_BIN = 64 << 20
@@ -30,7 +31,7 @@ MAX_BIN = 64 << 20
 MAX_CONTAINERS = 1 << 18
 """Most arrays and maps one message may hold in all: a nested empty array is one byte on the
 wire but some 60 bytes once decoded, so this bounds what a small payload can make a receiver
-allocate (the largest real message, a Delta of every entry, holds 4 per state)."""
+allocate (the most a real message holds is a Table's acknowledgements, an array per robot)."""
 INT_MAX = (1 << 63) - 1
 """Largest integer of any field: receivers may keep them in 64-bit arrays (checkpoints)."""
 
@@ -210,15 +211,72 @@ class Update:
 
 @dataclass(frozen=True, slots=True)
 class Delta:
-    """Q service -> robots: the table entries changed from `base_version` to `version`."""
+    """Q service -> robots: the table entries changed from `base_version` to `version`.
+
+    The entries travel as three packed little-endian columns (`DELTA_COLUMNS`): every robot
+    decodes every delta, and packed columns are checked and applied in a few array passes, not
+    one Python tuple per entry. `swarm.qlearning.delta_arrays` reads them with numpy."""
 
     KIND: ClassVar[Kind] = Kind.DELTA
     table: TableId
     base_version: int
     version: int
     tick: MergedTick
-    entries: tuple[tuple[int, int, float], ...]
+    states: bytes
+    """uint32 per entry, ascending (state, action)."""
+    actions: bytes
+    """uint8 per entry."""
+    values: bytes
+    """float64 per entry: the entry's value after this delta."""
     acks: tuple[tuple[int, int], ...]
+
+    @classmethod
+    def of(
+        cls,
+        table: int,
+        base_version: int,
+        version: int,
+        tick: int,
+        entries: tuple[tuple[int, int, float], ...] = (),
+        acks: tuple[tuple[int, int], ...] = (),
+    ) -> Delta:
+        """The Delta of these (state, action, value) rows."""
+        n = len(entries)
+        states, actions, values = zip(*entries, strict=True) if n else ((), (), ())
+        return cls(
+            table,
+            base_version,
+            version,
+            tick,
+            struct.pack(f"<{n}I", *states),
+            bytes(actions),
+            struct.pack(f"<{n}d", *values),
+            acks,
+        )
+
+    def unpaired(self) -> str | None:
+        """Why the columns do not make whole entries, or None (`decode` refuses such a delta)."""
+        n = len(self.actions)
+        if len(self.states) == 4 * n and len(self.values) == 8 * n:
+            return None
+        return (
+            f"columns of {len(self.states)}, {n} and {len(self.values)} bytes: "
+            "expected 4, 1 and 8 bytes per entry"
+        )
+
+    @property
+    def entries(self) -> tuple[tuple[int, int, float], ...]:
+        """The (state, action, value) rows."""
+        if why := self.unpaired():
+            raise ValueError(why)
+        n = len(self.actions)
+        states = struct.unpack(f"<{n}I", self.states)
+        values = struct.unpack(f"<{n}d", self.values)
+        return tuple(zip(states, self.actions, values, strict=True))
+
+
+DELTA_COLUMNS = (("states", "<u4"), ("actions", "u1"), ("values", "<f8"))
+"""Delta's packed columns and their element types (numpy notation)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -405,7 +463,10 @@ def decode(data: bytes | bytearray | memoryview, expected: type[Any]) -> Any:
             check(v, f"{expected.__name__}.{n}")
             for check, v, n in zip(_CHECKS[expected], values, names, strict=True)
         ]
-    return expected(*checked)
+    msg = expected(*checked)
+    if expected is Delta and (why := msg.unpaired()):
+        raise ProtocolError(f"Delta: {why}")
+    return msg
 
 
 class _Budget:

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from swarm.protocol import Transition
+from swarm.protocol import DELTA_COLUMNS, Delta, Transition
 
 N_ACTIONS = 4
 Table = np.ndarray | Mapping[int, list[float]] | list[list[float]]
@@ -86,6 +86,24 @@ def check_transition(
     if not lo <= r <= hi:
         return f"reward {r} outside [{lo}, {hi}]"
     return None
+
+
+_DELTA_DTYPES = tuple((name, np.dtype(code)) for name, code in DELTA_COLUMNS)
+
+
+def delta_arrays(delta: Delta) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A decoded Delta's states, actions and values, as read-only arrays over its columns."""
+    return tuple(np.frombuffer(getattr(delta, name), dtype) for name, dtype in _DELTA_DTYPES)
+
+
+def delta_columns(table: np.ndarray, cells: Iterable[tuple[int, int]]) -> tuple[bytes, ...]:
+    """A Delta's packed columns for these (state, action) cells of `table`, in ascending order."""
+    sa = np.array(sorted(cells), dtype=np.int64).reshape(-1, 2)
+    s, a = sa[:, 0], sa[:, 1]
+    values = table[s, a]
+    return tuple(
+        c.astype(t).tobytes() for c, (_, t) in zip((s, a, values), DELTA_COLUMNS, strict=True)
+    )
 
 
 def greedy(row: np.ndarray) -> int:

@@ -6,6 +6,7 @@ main thread alone and needs no locks.
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import os
@@ -207,20 +208,23 @@ class Node:
         handler: Callable[[Any], None],
         link: str | None = None,
         droppable: bool = True,
+        deliver: Callable[[Any], None] | None = None,
     ) -> zenoh.handlers.Callback:
         """Handle inbox items tagged `tag`; returns the callback that enqueues them, through
-        the faults of `link` if given (delays only, unless `droppable`)."""
+        the faults of `link` if given (delays only, unless `droppable`). With `deliver`, each
+        sample goes to it instead, on zenoh's thread, and it puts `tag` items in the inbox
+        when the main thread should wake."""
         self._handlers[tag] = handler
-        if link is None:
+        if link is None and deliver is None:
             return self.inbox.handler(tag)
-        put = self.inbox.put
+        put = deliver or functools.partial(self.inbox.put, tag)
 
         def arrive(sample: zenoh.Sample) -> None:
             faults = self.link_faults
-            if faults is None or not faults.faults:  # the common case, on every sample
-                put(tag, sample)
+            if link is None or faults is None or not faults.faults:  # on every sample
+                put(sample)
                 return
-            self.through(link, str(sample.key_expr), lambda: put(tag, sample), droppable)
+            self.through(link, str(sample.key_expr), lambda: put(sample), droppable)
 
         return zenoh.handlers.Callback(arrive, indirect=False)
 

@@ -68,9 +68,11 @@ def test_local_update_is_applied_to_the_replica_and_deltas_overwrite():
     cmd, _ = lrn.step(obs(0, 1.0), {})
     lrn.step(obs(1, 3.0, status=Status.REACHED), {})
     assert lrn.replica[0, cmd.action] == pytest.approx(0.4 * 2.0)
-    assert lrn.apply_delta(Delta(-1, 0, 3, 1, ((0, cmd.action, 1.5),), ()))
+    assert lrn.apply_delta(Delta.of(-1, 0, 3, 1, ((0, cmd.action, 1.5),), ()))
     assert lrn.replica[0, cmd.action] == 1.5 and lrn.version == 3 and lrn.merged_tick == 1
-    assert not lrn.apply_delta(Delta(-1, 5, 6, 2, (), ()))  # a gap: the robot must pull the table
+    assert not lrn.apply_delta(
+        Delta.of(-1, 5, 6, 2, (), ())
+    )  # a gap: the robot must pull the table
 
 
 def test_epsilon_greedy_explores_at_the_configured_rate():
@@ -139,11 +141,14 @@ def test_deltas_that_cannot_come_from_the_q_service_are_named():
     lrn = Learner(SCENARIO, 0, np.random.default_rng(0))
     low, high = lrn.value_bounds  # rewards -5 .. 2, gamma 0.9
     assert (low, high) == pytest.approx((-50.0, 20.0))
-    assert lrn.check_delta(Delta(-1, 0, 1, 0, ((0, 1, high),), ())) is None
-    assert "outside the 32 x 4" in lrn.check_delta(Delta(-1, 0, 1, 0, ((32, 0, 0.0),), ()))
-    assert "outside the 32 x 4" in lrn.check_delta(Delta(-1, 0, 1, 0, ((0, 4, 0.0),), ()))
-    assert "value 21" in lrn.check_delta(Delta(-1, 0, 1, 0, ((0, 0, 21.0),), ()))
-    assert "base version 5" in lrn.check_delta(Delta(-1, 5, 1, 0, (), ()))
+    assert lrn.check_delta(Delta.of(-1, 0, 1, 0, ((0, 1, high),), ())) is None
+    assert "outside the 32 x 4" in lrn.check_delta(Delta.of(-1, 0, 1, 0, ((32, 0, 0.0),), ()))
+    assert "outside the 32 x 4" in lrn.check_delta(Delta.of(-1, 0, 1, 0, ((0, 4, 0.0),), ()))
+    assert "value 21" in lrn.check_delta(Delta.of(-1, 0, 1, 0, ((0, 0, 21.0),), ()))
+    assert "value nan" in lrn.check_delta(
+        Delta.of(-1, 0, 1, 0, ((0, 0, 1.0), (1, 0, math.nan)), ())
+    )
+    assert "base version 5" in lrn.check_delta(Delta.of(-1, 5, 1, 0, (), ()))
 
 
 def test_the_merge_arithmetic_of_a_batch_is_that_of_each_transition_in_turn():

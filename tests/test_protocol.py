@@ -2,6 +2,7 @@
 
 import contextlib
 import math
+import struct
 
 import msgpack
 import pytest
@@ -38,7 +39,7 @@ SAMPLES = [
     Cmd(2, 3, 1, 0.25, -1.5),
     Motion(2, 3, 1.0, 2.0, 0.5, 0.25),
     Update.of(2, 7, 3, 11, ((1, 2, -0.1, 3, False), (3, 0, 2.0, 4, True))),
-    Delta(-1, 10, 12, 3, ((1, 2, -0.04),), ((2, 7),)),
+    Delta.of(-1, 10, 12, 3, ((1, 2, -0.04),), ((2, 7),)),
     Table(-1, 12, 3, 32, 4, b"\x00" * (32 * 4 * 8), ((2, 7),)),
     Tick(3, 1, (0, 1, 2)),
     State(
@@ -156,9 +157,9 @@ def test_keys_namespace_everything_and_parse_robot_ids():
         (Update.of(2, -7, 3, 11, ()), "Update.seq"),
         (Update.of(2, 1 << 63, 3, 11, ()), "Update.seq"),
         (Update.of(2, 7, 3, 11, ((1, -2, 0.0, 3, False),)), "Update.actions"),
-        (Delta(-2, 0, 1, 3, (), ()), "Delta.table"),
-        (Delta(-1, 0, 1, -2, (), ()), "Delta.tick"),
-        (Delta(-1, 0, 1, 3, (), ((0, -1),)), "Delta.acks"),
+        (Delta.of(-2, 0, 1, 3, (), ()), "Delta.table"),
+        (Delta.of(-1, 0, 1, -2, (), ()), "Delta.tick"),
+        (Delta.of(-1, 0, 1, 3, (), ((0, -1),)), "Delta.acks"),
         (Tick(-1, 0, (0,)), "Tick.tick"),
         (Obs(3, -1, 0, 1.0, 2.0, 0.5, 0.25, 3.0, 3.5, (0,) * 5, (0.5,) * 5, ()), "Obs.episode"),
         (
@@ -250,9 +251,22 @@ def test_fast_checks_accept_exactly_what_the_detailed_checks_accept(data):
 @pytest.mark.parametrize("rows", [1, 5, 6, 40])
 def test_rows_decode_alike_whether_few_or_many(rows):
     """Arrays of rows are checked row by row when short and column by column when long."""
-    msg = Delta(-1, 0, 1, 3, tuple((i, i % 4, -0.1 * i) for i in range(rows)), ((0, 1),))
+    msg = Delta.of(-1, 0, 1, 3, ((1, 2, 0.5),), tuple((i, 3 * i) for i in range(rows)))
     assert decode(encode(msg), Delta) == msg
     bad = msgpack.unpackb(encode(msg))
-    bad[6][-1][2] = math.inf
-    with pytest.raises(ProtocolError, match=r"Delta\.entries: expected a finite number"):
+    bad[-1][-1][1] = -1
+    with pytest.raises(ProtocolError, match=r"Delta\.acks: -1 outside"):
         decode(msgpack.packb(bad), Delta)
+
+
+def test_delta_entries_travel_as_packed_columns():
+    """A Delta's entries are three little-endian columns; columns that do not pair up are refused."""
+    entries = ((3, 1, -0.25), (7, 0, 1.5))
+    msg = Delta.of(-1, 4, 5, 2, entries, ())
+    assert msg.states == bytes([3, 0, 0, 0, 7, 0, 0, 0]) and msg.actions == bytes([1, 0])
+    assert msg.values == struct.pack("<2d", -0.25, 1.5)
+    assert decode(encode(msg), Delta).entries == entries
+    raw = msgpack.unpackb(encode(msg))
+    raw[8] = raw[8][:8]  # one value for two entries
+    with pytest.raises(ProtocolError, match=r"Delta: columns of 8, 2 and 8 bytes"):
+        decode(msgpack.packb(raw), Delta)

@@ -170,6 +170,27 @@ def test_realtime_swarm_up_balances_its_accounts(procs, tmp_path):
     assert sent > 0 and sent == s["qserver"]["updates_applied"]
 
 
+def test_realtime_robots_send_their_batch_when_their_episode_ends(procs, tmp_path):
+    """However long `learning.batch_ticks`, a robot's episode's transitions (its last one, the
+    outcome, above all) go to the Q service when the episode ends for it, not at its next one."""
+    result = procs.run(
+        "up", CROSSING, "--mode", "realtime", "--ticks", "240",
+        "--set", "clock.tick_s=0.02", "--set", "episode.max_ticks=60",
+        "--set", "learning.batch_ticks=100000", *procs.own(tmp_path), "--quiet",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    s = read_json(tmp_path / "summary.json")
+    with (tmp_path / "qserver-batches.csv").open() as f:
+        batches = [r.split(",") for r in f.read().splitlines()[1:]]
+    for robot, r in s["robots"].items():
+        finished = r["reached"] + r["collisions"] + r["timeouts"]
+        sent = [b for b in batches if b[0] == robot]
+        # one batch per finished episode, and the rest of the last one at the stop
+        assert finished >= 3 and finished <= len(sent) <= finished + 1, (robot, finished, sent)
+    sent = sum(r["updates_sent"] for r in s["robots"].values())
+    assert sent == s["qserver"]["updates_applied"]
+
+
 def test_ctrl_c_stops_the_whole_swarm_cleanly(procs, tmp_path):
     endpoint = free_endpoint()
     launcher = start_up(procs, tmp_path, endpoint, ticks=100000)

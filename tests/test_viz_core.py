@@ -63,7 +63,7 @@ def test_core_draws_ticks_links_sectors_events_and_the_table(tmp_path):
         assert view.state_fault(s) is None
         view.on_state(s, 10.0 + t)
         view.on_merged(Merged(tuple((r, t, -0.1, 0, 0) for r in (0, 1))), 10.0 + t)
-        view.on_delta(Delta(-1, t, t + 1, t, ((0, 1, -0.04 * (t + 1)),), ()), 10.0 + t)
+        view.on_delta(Delta.of(-1, t, t + 1, t, ((0, 1, -0.04 * (t + 1)),), ()), 10.0 + t)
     view.on_episode(Episode(0, 3, 4, 0, 2, 0, 0), 14.0)
     view.close(15.0)
     rec.disconnect()  # writes the file's footer
@@ -136,8 +136,8 @@ def test_a_delta_that_skips_a_version_asks_for_the_table(tmp_path):
     rec = rr.RecordingStream("test", recording_id="gap")
     rec.set_sinks(rr.FileSink(str(tmp_path / "gap.rrd")))
     view = SwarmView(load_scenario(SCENARIOS / "crossing3.toml"), rec, wall_clock=False)
-    assert view.on_delta(Delta(-1, 0, 1, 0, (), ()), 0.0)
-    assert not view.on_delta(Delta(-1, 5, 6, 0, (), ()), 0.0)
+    assert view.on_delta(Delta.of(-1, 0, 1, 0, (), ()), 0.0)
+    assert not view.on_delta(Delta.of(-1, 5, 6, 0, (), ()), 0.0)
     assert view.counters.table_gaps == 1
 
 

@@ -41,7 +41,7 @@ from swarm.protocol import (
     Status,
     Table,
 )
-from swarm.qlearning import N_ACTIONS
+from swarm.qlearning import N_ACTIONS, delta_arrays
 
 APP_ID = "zenoh-swarm"
 TRAIL_TICKS = 30
@@ -394,10 +394,9 @@ class SwarmView:
         if delta.base_version != self.versions[delta.table]:
             self.counters.table_gaps += 1
             return False
-        table = self.tables[delta.table]
-        for s, a, value in delta.entries:
-            if 0 <= s < self.n_states and 0 <= a < N_ACTIONS:
-                table[s, a] = value
+        states, actions, values = delta_arrays(delta)
+        keep = (states < self.n_states) & (actions < N_ACTIONS) & np.isfinite(values)
+        self.tables[delta.table][states[keep], actions[keep]] = values[keep]
         self.versions[delta.table] = delta.version
         return True
 
