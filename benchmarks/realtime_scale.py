@@ -54,7 +54,7 @@ from echo import (
 )
 
 from swarm.protocol import Keys, Tick, decode
-from swarm.transport import ZenohArgs, open_session
+from swarm.transport import TransportError, ZenohArgs, open_session
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIO = ROOT / "deploy" / "scenarios" / "random.toml"
@@ -84,6 +84,7 @@ def run(
     argv += [arg for kv in overrides for arg in ("--set", kv)]
     first, half = threading.Event(), threading.Event()
     first_at: list[float] = []
+    half_at: list[int] = []
 
     def heard(sample: Any) -> None:
         tick = decode(sample.payload.to_bytes(), Tick).tick
@@ -91,20 +92,46 @@ def run(
             first_at.append(time.monotonic())
             first.set()
         if tick >= ticks // 2:
+            half_at.append(tick)
             half.set()
 
     started = time.monotonic()
     with (run_dir / "up.out").open("wb") as out:
         up = start(argv, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT)
+
+    def exited() -> None:
+        """`swarm up` ended: nothing more will come, so stop waiting for ticks."""
+        up.wait()
+        first.set()
+        half.set()
+
+    threading.Thread(target=exited, daemon=True).start()
+
+    def check(what: str, heard: bool = False) -> None:
+        """Fail if `swarm up` ended before `what` was `heard`."""
+        if up.poll() is not None and not heard:
+            lines = (run_dir / "up.out").read_text(errors="replace").strip().splitlines()
+            last = lines[-1] if lines else "(no output)"
+            raise BenchmarkError(
+                f"swarm up exited with {up.returncode} before {what}: {last}; logs in {run_dir}"
+            )
+
     try:
         # The router comes up first; the session keeps trying it until then.
-        with open_session(ZenohArgs("client", (endpoint,), (), connect_timeout_s=60)) as s:
+        try:
+            session = open_session(ZenohArgs("client", (endpoint,), (), connect_timeout_s=60))
+        except TransportError:
+            check("its router was up")
+            raise
+        with session as s:
             sub = s.declare_subscriber(Keys(swarm).tick, heard)
             if not first.wait(timeout_s):
                 raise BenchmarkError(f"no tick within {timeout_s:g} s; logs in {run_dir}")
+            check("the first tick", bool(first_at))
             started_cpu_s = robots_cpu_s(swarm)
             if not half.wait(timeout_s):
                 raise BenchmarkError(f"the run stalled; logs in {run_dir}")
+            check("half of its ticks", bool(half_at))
             memory = memory_mb(robot_processes(swarm)) or {}
             sub.undeclare()
     except BaseException:

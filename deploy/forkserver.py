@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import ctypes
+import gc
 import importlib
 import json
 import os
@@ -274,6 +275,10 @@ def main() -> int:
     os.dup2(2, 1)
     for name in PRELOADED:
         importlib.import_module(name)
+    # What the imports made lives as long as the robots: in the permanent generation, no robot's
+    # collections traverse it, which would also copy every page they touch into each robot.
+    gc.collect()
+    gc.freeze()
     ForkServer(0, replies).serve()
     return 0
 

@@ -175,13 +175,17 @@ def override(text: str) -> tuple[str, str, object, str]:
 
 
 def scenario_from_args(ns: argparse.Namespace) -> Scenario:
-    scenario = load_scenario(ns.scenario, robots=ns.robots)
+    """The scenario file, then each --set, then --robots: a larger arena set on the command line
+    is where --robots N random robots are placed."""
+    scenario = load_scenario(ns.scenario)
     for section, name, value, _ in ns.overrides:
         if section not in SECTIONS:
             raise ConfigError(
                 f"--set {section}.{name}: no section {section!r} (one of {', '.join(SECTIONS)})"
             )
         scenario = scenario.replace(**{section: {name: value}}, source=f"--set {section}.{name}")
+    if ns.robots is not None:
+        scenario = scenario.with_robots(ns.robots)
     changes: dict = {}
     if ns.clock:
         changes["clock"] = {"mode": ns.clock}

@@ -118,8 +118,9 @@ class LearningConfig:
     sync_jitter_ticks: int = 0
     """Lockstep: each tick's merge reaches a robot a further 0..this many ticks late (uniform,
     from the robot's own seeded stream), in order: a later merge never overtakes an earlier one."""
-    batch_ticks: int = 1
-    """Realtime: a robot sends its transitions to the Q service every this many ticks."""
+    batch_ticks: int = 4
+    """Realtime: a robot sends its transitions to the Q service every this many ticks, and when
+    its episode ends (lockstep: one batch per tick)."""
     publish_hz: float = 20.0
     """Realtime: rate at which the Q service publishes table changes."""
     checkpoint_s: float = 1.0
@@ -291,6 +292,11 @@ class Scenario:
         if self.random is not None and not drawn:
             del d["robots"]
         return d
+
+    def with_robots(self, n: int) -> Scenario:
+        """Copy with its first `n` robots, or `n` random ones (`--robots`), validated again."""
+        source = f"--robots {n}"
+        return scenario_from_dict(_with_robot_count(self.to_dict(), n, source), source=source)
 
     def replace(self, source: str = "override", **sections: Any) -> Scenario:
         """Copy with some top-level fields or section fields changed, validated again."""

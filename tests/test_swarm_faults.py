@@ -146,7 +146,7 @@ def test_robots_learn_without_the_q_service_and_resend_when_it_comes(procs, tmp_
     sent = sum(r["updates_sent"] for r in stats)
     assert sent > 0 and sum(r["resends"] for r in stats) > 0
     # exactly once: a batch sent live just before its resend is dropped as a duplicate
-    # (batches of one transition here: realtime, learning.batch_ticks = 1)
+    # (realtime batches, every learning.batch_ticks ticks)
     assert sent == qs["updates_applied"]
     assert qs["duplicates"] <= sum(r["resends"] for r in stats)
     assert all(r["unacked"] == 0 for r in stats)
