@@ -162,19 +162,19 @@ class Learner:
 
     def check_delta(self, delta: Delta) -> str | None:
         """Why this delta cannot come from the Q service of this scenario, or None."""
-        states, actions, values = delta_arrays(delta)
-        if states.size:  # a few reductions: every robot checks every delta
+        states, actions, values = delta.columns()
+        if states:  # builtins on packed columns: every robot checks every delta
             n = self.replica.shape[0]
-            if states.max() >= n or max(delta.actions) >= N_ACTIONS:
-                i = int(((states >= n) | (actions >= N_ACTIONS)).argmax())
-                return f"entry ({states[i]}, {actions[i]}) outside the {n} x {N_ACTIONS} table"
+            if max(states) >= n or max(actions) >= N_ACTIONS:
+                pairs = zip(states, actions, strict=True)
+                s, a = next((s, a) for s, a in pairs if s >= n or a >= N_ACTIONS)
+                return f"entry ({s}, {a}) outside the {n} x {N_ACTIONS} table"
             low, high = self.value_bounds
             # Summed TD deltas of several robots may overshoot a bound; the Q-learning merge may not.
             if self.scenario.learning.merge != "q_learning":
                 low, high = -math.inf, math.inf
-            least, most = float(values.min()), float(values.max())
-            if not (low <= least and most <= high and math.isfinite(least) and math.isfinite(most)):
-                bad = values[~((values >= low) & (values <= high) & np.isfinite(values))][0]
+            if not (low <= min(values) and max(values) <= high and all(map(math.isfinite, values))):
+                bad = next(v for v in values if not (low <= v <= high and math.isfinite(v)))
                 return f"value {bad:g} outside [{low:g}, {high:g}]"
         if delta.base_version > delta.version:
             return f"base version {delta.base_version} after version {delta.version}"

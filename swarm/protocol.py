@@ -16,7 +16,9 @@ import dataclasses
 import math
 import reprlib
 import struct
+import sys
 import typing
+from array import array
 from dataclasses import dataclass
 from enum import IntEnum
 from typing import Annotated, Any, ClassVar
@@ -264,16 +266,25 @@ class Delta:
             "expected 4, 1 and 8 bytes per entry"
         )
 
+    def columns(self) -> tuple[array, bytes, array]:
+        """The states (uint32), actions (a byte each) and values (float64) in this machine's
+        byte order: their checks (min, max) run at C speed, with no numpy call per column."""
+        if why := self.unpaired():
+            raise ValueError(why)
+        states, values = array(_U32, self.states), array("d", self.values)
+        if sys.byteorder == "big":
+            states.byteswap()
+            values.byteswap()
+        return states, self.actions, values
+
     @property
     def entries(self) -> tuple[tuple[int, int, float], ...]:
         """The (state, action, value) rows."""
-        if why := self.unpaired():
-            raise ValueError(why)
-        n = len(self.actions)
-        states = struct.unpack(f"<{n}I", self.states)
-        values = struct.unpack(f"<{n}d", self.values)
-        return tuple(zip(states, self.actions, values, strict=True))
+        return tuple(zip(*self.columns(), strict=True))
 
+
+_U32 = next(code for code in "IL" if array(code).itemsize == 4)
+"""The array typecode of a 32-bit unsigned integer on this machine."""
 
 DELTA_COLUMNS = (("states", "<u4"), ("actions", "u1"), ("values", "<f8"))
 """Delta's packed columns and their element types (numpy notation)."""
