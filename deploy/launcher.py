@@ -33,7 +33,8 @@ import zenoh
 from rich.console import Console
 
 from deploy import metrics
-from deploy.forkserver import ForkClient, ForkedProcess, ForkServerError, die_with_parent
+from deploy.forkclient import ForkClient, ForkedProcess, ForkServerError
+from deploy.forkserver import die_with_parent
 from deploy.injector import Injector, MergeWatch, Scheduled, describe, load_schedule
 from swarm.cli import (
     override,

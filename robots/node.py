@@ -35,6 +35,12 @@ from swarm.transport import ZenohArgs, open_session
 
 ROBOT_STREAM = 2
 """Spawn key of the robots' random streams (with the robot id)."""
+ROBOT_ZENOH_RUNTIME = (
+    "(rx: (worker_threads: 1), acc: (worker_threads: 1), app: (worker_threads: 1))"
+)
+"""Zenoh's thread pools in a robot (`ZENOH_RUNTIME`, unless set already), one thread each: a
+robot has a link or two, and its callbacks take Python's lock in turn anyway (the defaults start
+two receiving, two accepting and two application threads)."""
 ACK_WAIT_S = 5.0
 """How long a stopping robot waits for the Q service to acknowledge what it sent."""
 DELTA_BACKLOG = 4
@@ -596,6 +602,7 @@ def main(
     resume: bool = False,
 ) -> int:
     keys = Keys(swarm)
+    os.environ.setdefault("ZENOH_RUNTIME", ROBOT_ZENOH_RUNTIME)
     session, scenario = _session(z, keys, wait_s)
     with session:
         if not 0 <= robot < scenario.n_robots:
