@@ -203,14 +203,14 @@ class RobotNode(Node):
         self.pub_cmd = self.publisher(keys.cmd(robot), lockstep=True, link="cmd")
         self.pub_update = self.publisher(keys.update(robot), lockstep=True)
         self.subscribe(keys.obs(robot), "obs", self._on_obs, link="obs")
-        # In lockstep a lost delta would stall the robot until its deadline and a pull would
-        # fetch a table of the moment: q-link loss drops only the robot's own batches there.
         self.deltas: deque[zenoh.Sample] = deque(maxlen=None if self.lockstep else DELTA_BACKLOG)
         """Deltas received, read at the robot's next step (lockstep: as they come)."""
         self.wake_on_delta = self.lockstep
         """Whether a delta wakes the main thread: when it waits for one (lockstep, stopping)."""
         self.deltas_skipped = 0
         self._skipped_read = 0
+        # In lockstep a lost delta would stall the robot until its deadline and a pull would
+        # fetch a table of the moment: q-link loss drops only the robot's own batches there.
         on_delta = self.on(
             "delta",
             lambda _: self.read_deltas(),
