@@ -17,8 +17,9 @@ For each N, runs `swarm up deploy/scenarios/random.toml --robots N` in realtime 
   first tick: starting), and the robots' CPU per robot-step after the first tick: the budget
   is 2 cores.
 
-The ceiling is the clock: one tick every 1 / hz seconds, each robot answering within the
-period. Progress goes to stderr:
+With `--repeat K` each N runs K times and `spread` gives the median, min and max of the
+figures that vary between runs. The ceiling is the clock: one tick every 1 / hz seconds, each
+robot answering within the period. Progress goes to stderr:
 
     python benchmarks/realtime_scale.py --robots 100 --hz 20
     python benchmarks/realtime_scale.py --robots 25 50 100 --hz 10
@@ -30,12 +31,14 @@ import argparse
 import contextlib
 import os
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -68,6 +71,23 @@ def robots_cpu_s(swarm: str) -> float:
             t = p.cpu_times()
             total += t.user + t.system
     return total
+
+
+ROUTER_WAIT_S = 60.0
+"""How long the benchmark waits for `swarm up`'s router to take its session."""
+
+
+def connect(endpoint: str, check: Callable[[str], None]) -> Any:
+    """A client session on `swarm up`'s router, which comes up first: tried in attempts of 2 s
+    until ROUTER_WAIT_S, each after `check` that swarm up is still running."""
+    deadline = time.monotonic() + ROUTER_WAIT_S
+    while True:
+        check("its router was up")
+        try:
+            return open_session(ZenohArgs("client", (endpoint,), (), connect_timeout_s=2))
+        except TransportError:
+            if time.monotonic() >= deadline:
+                raise
 
 
 def run(
@@ -117,13 +137,7 @@ def run(
             )
 
     try:
-        # The router comes up first; the session keeps trying it until then.
-        try:
-            session = open_session(ZenohArgs("client", (endpoint,), (), connect_timeout_s=60))
-        except TransportError:
-            check("its router was up")
-            raise
-        with session as s:
+        with connect(endpoint, check) as s:
             sub = s.declare_subscriber(Keys(swarm).tick, heard)
             if not first.wait(timeout_s):
                 raise BenchmarkError(f"no tick within {timeout_s:g} s; logs in {run_dir}")
@@ -163,12 +177,46 @@ def run(
     }
 
 
+SPREAD = {
+    "on_time": lambda r: r["on_time"],
+    "latency_p99_ms": lambda r: r["latency_ms"].get("p99", float("nan")),
+    "answered": lambda r: r["answered"],
+    "robot_cpu_ms_per_step": lambda r: r["robot_cpu_ms_per_step"],
+}
+"""What `spread` summarises over the runs of one N: realtime runs of the same code differ (the
+robots learn differently, so the load differs), and one run says little."""
+
+
+def spread(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per N: the median, min and max over its runs of each figure in SPREAD."""
+    out = []
+    for n in sorted({r["robots"] for r in results}):
+        runs = [r for r in results if r["robots"] == n]
+        row: dict[str, Any] = {"robots": n, "runs": len(runs)}
+        for name, get in SPREAD.items():
+            values = [get(r) for r in runs]
+            row[name] = {
+                "median": statistics.median(values),
+                "min": min(values),
+                "max": max(values),
+            }
+        out.append(row)
+    return out
+
+
 def parse(argv: list[str] | None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--robots", type=int, nargs="+", default=[100], metavar="N")
     ap.add_argument("--hz", type=float, default=20.0, help="tick rate (default: 20)")
     ap.add_argument("--seconds", type=float, default=30.0, help="of ticks per run (default: 30)")
     ap.add_argument("--timeout", type=float, default=300.0, help="seconds per wait (default: 300)")
+    ap.add_argument(
+        "--repeat",
+        type=int,
+        default=1,
+        metavar="K",
+        help="runs per N (default: 1); with more, `spread` gives their median, min and max",
+    )
     ap.add_argument("--output", type=Path, help="also write the JSON document here")
     ap.add_argument(
         "--set",
@@ -178,8 +226,8 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
         help="a scenario override passed to `swarm up` (repeatable), e.g. learning.publish_hz=10",
     )
     ns = ap.parse_args(argv)
-    if min(ns.robots) < 1 or ns.hz <= 0 or ns.seconds <= 0:
-        ap.error("--robots must be at least 1, --hz and --seconds above 0")
+    if min(ns.robots) < 1 or ns.hz <= 0 or ns.seconds <= 0 or ns.repeat < 1:
+        ap.error("--robots and --repeat must be at least 1, --hz and --seconds above 0")
     return ns
 
 
@@ -188,7 +236,7 @@ def main(argv: list[str] | None = None) -> int:
     exit_on_sigterm()
     results = []
     try:
-        for n in ns.robots:
+        for n in (n for n in ns.robots for _ in range(ns.repeat)):
             r = run(n, ns.hz, ns.seconds, ns.timeout, ns.set)
             results.append(r)
             lat = r["latency_ms"]
@@ -209,6 +257,7 @@ def main(argv: list[str] | None = None) -> int:
         "seconds": ns.seconds,
         "overrides": ns.set,
         "results": results,
+        "spread": spread(results) if ns.repeat > 1 else [],
     }
     emit(doc, ns.output)
     return 0

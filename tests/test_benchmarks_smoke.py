@@ -130,9 +130,16 @@ def test_bandwidth_benchmark_hears_every_kind_of_key() -> None:
 
 @pytest.mark.integration
 def test_realtime_scale_benchmark_reports_the_clock_and_the_start() -> None:
-    proc = run_swarm_script("benchmarks/realtime_scale.py", "--robots", "3", "--seconds", "3")
+    proc = run_swarm_script(
+        "benchmarks/realtime_scale.py", "--robots", "3", "--seconds", "3", "--repeat", "2"
+    )
     assert proc.returncode == 0, proc.stderr
-    (r,) = json.loads(proc.stdout)["results"]
+    doc = json.loads(proc.stdout)
+    r, again = doc["results"]
+    (spread,) = doc["spread"]
+    assert spread["robots"] == 3 and spread["runs"] == 2
+    both = sorted([r["on_time"], again["on_time"]])
+    assert [spread["on_time"]["min"], spread["on_time"]["max"]] == both
     assert r["robots"] == 3 and r["hz"] == 20 and r["ticks"] == 60
     assert 0 < r["first_tick_s"] < 60 and 0 <= r["on_time"] <= 1 and 0 <= r["answered"] <= 1
     assert r["latency_ms"]["n"] > 0 and r["latency_ms"]["p99"] >= r["latency_ms"]["p50"] > 0
@@ -140,6 +147,11 @@ def test_realtime_scale_benchmark_reports_the_clock_and_the_start() -> None:
     assert 0 < r["robot_uss_mb"] <= r["robot_pss_mb"] <= r["robot_rss_mb"]
     bad = run_script("benchmarks/realtime_scale.py", "--hz", "0")
     assert bad.returncode == 2 and "--hz and --seconds above 0" in bad.stderr
+    # A swarm that cannot start is named with swarm up's own error, not waited for.
+    cramped = ("--robots", "50", "--seconds", "1", "--set", "arena.width=1.0")
+    bad = run_swarm_script("benchmarks/realtime_scale.py", *cramped)
+    assert bad.returncode == 1 and "swarm up exited with 2" in bad.stderr
+    assert "cannot place 50 robots" in bad.stderr
 
 
 def test_scaling_plot_draws_both_benchmarks_and_names_a_bad_file(tmp_path) -> None:
