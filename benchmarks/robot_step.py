@@ -11,6 +11,7 @@ The ceiling is the echo robot's work in the same run: decode a payload and put o
 zenoh publisher (a session of its own with nobody else on it). Prints JSON:
 
     python benchmarks/robot_step.py --steps 5000
+    python benchmarks/robot_step.py --steps 5000 --delta-entries 100 --delta-acks 100
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ PARTS = (
     "journal",
     "decode_delta",
     "check_delta",
+    "apply_delta",
 )
 """The parts of a step, in the order a robot does them (robots/node.py)."""
 
@@ -55,9 +57,10 @@ def per_call_us(fn: Callable[[int], object], n: int) -> float:
     return round((time.process_time() - start) / n * 1e6, 2)
 
 
-def parts(n: int) -> dict[str, float]:
+def parts(n: int, entries: int = 1, acks: int = 0) -> dict[str, float]:
     """CPU µs per step of each part, in the order a robot does them, step after step (so each
-    batch holds one tick's transition, as in lockstep), less the clock's own cost."""
+    batch holds one tick's transition, as in lockstep), less the clock's own cost; each step's
+    Delta holds `entries` changed entries and `acks` acknowledgements."""
     scenario = load_scenario(SCENARIO, robots=16)
     learner = Learner(scenario, 3, np.random.default_rng(1))
     spec = scenario.robots[3]
@@ -66,7 +69,10 @@ def parts(n: int) -> dict[str, float]:
     payloads = [
         encode(Obs(t, 0, 0, x + 0.001 * t, y, 0.3, 0.25, *spec.goal, *sensed)) for t in range(n)
     ]
-    delta = encode(Delta.of(-1, 1, 2, 1, ((1, 2, 0.5),), ()))
+    n_states = learner.replica.shape[0]
+    cells = [(k * 7 % n_states, k % 4, -0.01 * k) for k in range(entries)]
+    acked = tuple((r, 10 + r) for r in range(acks))
+    deltas = [encode(Delta.of(-1, t, t + 1, t, tuple(sorted(cells)), acked)) for t in range(n)]
     spent = dict.fromkeys(PARTS, 0)
     clock = time.process_time_ns
     with tempfile.TemporaryDirectory() as run_dir:
@@ -90,13 +96,15 @@ def parts(n: int) -> dict[str, float]:
                 t7 = clock()
                 files.journal(learner, obs.tick, len(update.states), payload)
                 t8 = clock()
-                got = decode(delta, Delta)
+                got = decode(deltas[i], Delta)
                 t9 = clock()
                 learner.check_delta(got)
                 t10 = clock()
+                learner.apply_delta(got)
+                t11 = clock()
                 for part, dt in zip(
                     PARTS, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5, t7 - t6,
-                            t8 - t7, t9 - t8, t10 - t9), strict=True
+                            t8 - t7, t9 - t8, t10 - t9, t11 - t10), strict=True
                 ):  # fmt: skip
                     spent[part] += dt
         finally:
@@ -128,18 +136,35 @@ def echo_answer_us(n: int) -> float:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--steps", type=int, default=5000, help="calls per part (default: 5000)")
+    ap.add_argument(
+        "--delta-entries",
+        type=int,
+        default=1,
+        metavar="E",
+        help="entries in each step's Delta (default: 1; with 100 robots some 100 change a tick)",
+    )
+    ap.add_argument(
+        "--delta-acks",
+        type=int,
+        default=0,
+        metavar="A",
+        help="acknowledgements in each step's Delta (default: 0; one per robot after a checkpoint)",
+    )
     ap.add_argument("--output", type=Path, help="also write the JSON document here")
     ns = ap.parse_args(argv)
-    if ns.steps < 1:
-        print("error: --steps must be at least 1", file=sys.stderr)
+    if ns.steps < 1 or ns.delta_entries < 0 or ns.delta_acks < 0:
+        print("error: --steps must be at least 1, --delta-entries and --delta-acks at least 0",
+              file=sys.stderr)  # fmt: skip
         return 2
-    costs = parts(ns.steps)
+    costs = parts(ns.steps, ns.delta_entries, ns.delta_acks)
     total = round(sum(costs.values()), 1)
     echo = echo_answer_us(ns.steps)
     emit(
         {
             "machine": machine(),
             "steps": ns.steps,
+            "delta_entries": ns.delta_entries,
+            "delta_acks": ns.delta_acks,
             "cpu_us": costs,
             "robot_python_us_per_step": total,
             "echo_answer_us": echo,

@@ -104,11 +104,12 @@ def test_q_merge_benchmark_merges_every_transition() -> None:
 
 
 def test_robot_step_benchmark_times_every_part() -> None:
-    proc = run_script("benchmarks/robot_step.py", "--steps", "50")
+    proc = run_script("benchmarks/robot_step.py", "--steps", "50", "--delta-entries", "20")
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
     parts = doc["cpu_us"]
-    assert {"decode_obs", "learner_step", "encode_cmd", "decode_delta", "journal"} <= set(parts)
+    assert doc["delta_entries"] == 20 and doc["delta_acks"] == 0
+    assert {"decode_obs", "learner_step", "encode_cmd", "decode_delta", "apply_delta"} <= set(parts)
     assert all(v > 0 for v in parts.values()) and doc["echo_answer_us"] > 0
     assert doc["robot_python_us_per_step"] == pytest.approx(sum(parts.values()), abs=0.1)
     bad = run_script("benchmarks/robot_step.py", "--steps", "0")
