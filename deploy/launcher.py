@@ -349,14 +349,14 @@ def eval_block(run_dir: Path, scenario: Scenario) -> dict:
         rows = []
     n = len(rows)
     reached = [r for r in rows if r["outcome"] == "reached"]
-    rate = lambda outcome: sum(r["outcome"] == outcome for r in rows) / n if n else None  # noqa: E731
+    share = lambda field, value: sum(r.get(field) == value for r in rows) / n if n else None  # noqa: E731
     mean = lambda xs: statistics.fmean(xs) if xs else None  # noqa: E731
     return {
         "episodes": len({r["episode"] for r in rows}),
         "robot_episodes": n,
-        "success_rate": rate("reached"),
-        "collision_rate": rate("collision"),
-        "timeout_rate": rate("timeout"),
+        "success_rate": share("outcome", "reached"),
+        "collision_rate": share("outcome", "collision"),
+        "timeout_rate": share("outcome", "timeout"),
         "mean_time_to_goal": mean([int(r["ticks"]) * scenario.clock.tick_s for r in reached]),
         "mean_path_ratio": mean(
             [
@@ -365,9 +365,7 @@ def eval_block(run_dir: Path, scenario: Scenario) -> dict:
                 if float(r["straight_distance"]) > 0
             ]
         ),
-        "collision_with": {
-            h: sum(r.get("hit") == h for r in rows) / n if n else None for h in HITS
-        },
+        "collision_with": {h: share("hit", h) for h in HITS},
     }
 
 

@@ -217,7 +217,7 @@ class Delta:
 
     The entries travel as three packed little-endian columns (`DELTA_COLUMNS`): every robot
     decodes every delta, and packed columns are checked and applied in a few array passes, not
-    one Python tuple per entry. `swarm.qlearning.delta_arrays` reads them with numpy."""
+    one Python tuple per entry (`columns`; `swarm.qlearning.delta_arrays` for numpy)."""
 
     KIND: ClassVar[Kind] = Kind.DELTA
     table: TableId

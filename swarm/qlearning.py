@@ -88,12 +88,10 @@ def check_transition(
     return None
 
 
-_DELTA_DTYPES = tuple((name, np.dtype(code)) for name, code in DELTA_COLUMNS)
-
-
 def delta_arrays(delta: Delta) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A decoded Delta's states, actions and values, as read-only arrays over its columns."""
-    return tuple(np.frombuffer(getattr(delta, name), dtype) for name, dtype in _DELTA_DTYPES)
+    """A decoded Delta's states, actions and values (`Delta.columns`) as numpy arrays."""
+    states, actions, values = delta.columns()
+    return np.asarray(states), np.frombuffer(actions, np.uint8), np.asarray(values)
 
 
 def delta_columns(table: np.ndarray, cells: Iterable[tuple[int, int]]) -> tuple[bytes, ...]:
