@@ -338,15 +338,20 @@ def evaluate(ns: argparse.Namespace) -> int:
 
 
 def eval_block(run_dir: Path, scenario: Scenario) -> dict:
-    """Rates over every robot-episode of the run, from episodes.csv; `collision_with` splits the
-    collision rate by what the robots hit."""
-    from world.core import HITS
-
+    """`outcome_rates` of the run's episodes.csv."""
     try:
         with (run_dir / "episodes.csv").open(encoding="utf-8") as f:
             rows = list(csv.DictReader(f))
     except OSError:
         rows = []
+    return outcome_rates(rows, scenario)
+
+
+def outcome_rates(rows: list[dict], scenario: Scenario) -> dict:
+    """Rates over robot-episodes (episodes.csv rows, or EpisodeRecord fields); `collision_with`
+    splits the collision rate by what the robots hit."""
+    from world.core import HITS
+
     n = len(rows)
     reached = [r for r in rows if r["outcome"] == "reached"]
     share = lambda field, value: sum(r.get(field) == value for r in rows) / n if n else None  # noqa: E731

@@ -1,0 +1,314 @@
+"""ORCA with full knowledge of the world: what a planner reaches in a scene the paper's robots
+learn in, with the same bodies, speeds and unicycle kinematics.
+
+    python -m deploy.orca deploy/scenarios/dynamic8.toml --episodes 100 [--seed 0] [--sensed]
+
+Each tick every running robot's velocity comes from ORCA (RVO2, through pyrvo) over the true
+positions and velocities of every robot and moving obstacle, with the static obstacles and the
+walls as polygons. A robot turns towards that velocity at most `robot.max_turn_rate_deg_s` and
+drives at its projection on the new heading. Its preferred velocity points at its goal at
+`robot.max_speed`. It drives the world core in process, as deploy.inprocess does, and writes
+nothing: it prints what `swarm eval` puts under "eval".
+
+Static obstacles are in the way of every straight path in dynamic8, and ORCA alone stops in
+front of them, so the preferred velocity points at the next waypoint of a roadmap round them
+(RVO2's roadmap example); `--no-roadmap` heads straight for the goal instead.
+
+It is an oracle, not a robot: it sees all around, knows the map, and knows every body's motion,
+so it bounds what the scene and the kinematics allow, not what five IR sectors allow.
+`--sensed` takes some of that away: ORCA then avoids only the robots and moving obstacles
+within IR link range (a robot hears its neighbours' motion over its IR links). Static
+obstacles and walls are avoided 0.5 s ahead either way (0.25 m at full speed, within IR range),
+and the roadmap still knows the whole map.
+"""
+
+from __future__ import annotations
+
+import argparse
+import heapq
+import json
+import math
+import sys
+from collections.abc import Sequence
+from dataclasses import asdict
+
+import numpy as np
+
+try:
+    import pyrvo
+except ModuleNotFoundError:  # an optional dependency: say which install brings it
+    raise SystemExit("deploy.orca needs pyrvo: pip install -e '.[baselines]'") from None
+
+from deploy.launcher import outcome_rates
+from swarm.cli import add_scenario_args, scenario_from_args
+from swarm.config import BoxObstacle, CircleObstacle, ConfigError, Scenario
+from world.core import Commands, EpisodeRecord, Observations, World
+from world.node import WORLD_STREAM
+
+ORCA_STREAM = 7
+"""Random stream of the perturbations (the world has its own)."""
+TIME_HORIZON_S = 2.0
+"""How far ahead ORCA keeps robots and moving obstacles apart."""
+TIME_HORIZON_OBST_S = 0.5
+"""How far ahead ORCA keeps robots off static obstacles and walls."""
+MAX_NEIGHBOURS = 16
+CIRCLE_SIDES = 16
+"""Sides of the polygon a circular obstacle becomes (drawn round the circle, not inside it)."""
+MARGIN = 0.08
+"""Metres added to every body's radius for ORCA, by default."""
+PERTURBATION = 0.01
+"""Standard deviation of the noise on each preferred velocity, as a fraction of max_speed."""
+PARKED = 1.0e3
+"""Where agents wait that are not in the arena this tick (robots that finished)."""
+
+
+def polygon(obstacle: CircleObstacle | BoxObstacle) -> list[tuple[float, float]]:
+    """The obstacle as a counter-clockwise polygon that contains it, in metres."""
+    cx, cy = obstacle.center
+    if isinstance(obstacle, CircleObstacle):
+        r = obstacle.radius / math.cos(math.pi / CIRCLE_SIDES)
+        angles = [2 * math.pi * k / CIRCLE_SIDES for k in range(CIRCLE_SIDES)]
+        return [(cx + r * math.cos(a), cy + r * math.sin(a)) for a in angles]
+    a = math.radians(obstacle.angle_deg)
+    c, s = math.cos(a), math.sin(a)
+    hw, hh = obstacle.size[0] / 2, obstacle.size[1] / 2
+    return [
+        (cx + c * x - s * y, cy + s * x + c * y)
+        for x, y in ((-hw, -hh), (hw, -hh), (hw, hh), (-hw, hh))
+    ]
+
+
+def walls(width: float, height: float, thickness: float = 1.0) -> list[list[tuple[float, float]]]:
+    """The arena's four walls as boxes just outside it, counter-clockwise."""
+    t = thickness
+    boxes = [(-t, -t, width + t, 0.0), (-t, height, width + t, height + t)]
+    boxes += [(-t, 0.0, 0.0, height), (width, 0.0, width + t, height)]
+    return [[(x0, y0), (x1, y0), (x1, y1), (x0, y1)] for x0, y0, x1, y1 in boxes]
+
+
+class Roadmap:
+    """Shortest paths round the static obstacles, as in RVO2's roadmap example: nodes just
+    outside each obstacle's corners, edges where a robot passes between them, and per goal each
+    node's distance to it (Dijkstra). ORCA alone stops in front of an obstacle between a robot
+    and its goal; the roadmap gives it the way round."""
+
+    def __init__(
+        self,
+        sim: pyrvo.RVOSimulator,
+        polygons: list[list[tuple[float, float]]],
+        radius: float,
+        clearance: float,
+        bounds: tuple[float, float],
+    ) -> None:
+        self.sim, self.radius = sim, radius
+        nodes = []
+        for poly in polygons:
+            cx = sum(x for x, _ in poly) / len(poly)
+            cy = sum(y for _, y in poly) / len(poly)
+            for x, y in poly[:: max(1, len(poly) // 8)]:
+                d = math.hypot(x - cx, y - cy)
+                node = (x + (x - cx) / d * clearance, y + (y - cy) / d * clearance)
+                if (
+                    radius <= node[0] <= bounds[0] - radius
+                    and radius <= node[1] <= bounds[1] - radius
+                ):
+                    nodes.append(node)
+        self.nodes = nodes
+        self.edges = [
+            [(j, math.dist(a, b)) for j, b in enumerate(nodes) if j != i and self.sees(a, b)]
+            for i, a in enumerate(nodes)
+        ]
+
+    def sees(self, a: tuple[float, float], b: tuple[float, float]) -> bool:
+        return self.sim.query_visibility(a, b, self.radius)
+
+    def to_goal(self, goal: tuple[float, float]) -> list[float]:
+        """Each node's path length to `goal` (inf where there is none)."""
+        dist = [math.inf] * len(self.nodes)
+        heap = [(math.dist(n, goal), i) for i, n in enumerate(self.nodes) if self.sees(n, goal)]
+        heapq.heapify(heap)
+        while heap:
+            d, i = heapq.heappop(heap)
+            if d >= dist[i]:
+                continue
+            dist[i] = d
+            for j, w in self.edges[i]:
+                if d + w < dist[j]:
+                    heapq.heappush(heap, (d + w, j))
+        return dist
+
+    def waypoint(
+        self, at: tuple[float, float], goal: tuple[float, float], dist: list[float]
+    ) -> tuple[float, float]:
+        """Where to head from `at`: the goal if in sight, else the visible node on the
+        shortest way to it (the goal itself when no node is in sight)."""
+        if self.sees(at, goal):
+            return goal
+        best, target = math.inf, goal
+        for node, d in zip(self.nodes, dist, strict=True):
+            if d < math.inf and math.dist(at, node) + d < best and self.sees(at, node):
+                best, target = math.dist(at, node) + d, node
+        return target
+
+
+class OrcaDriver:
+    """Commands for every running robot from one ORCA step over the world's true state.
+
+    One RVO2 agent per robot, then one per moving obstacle. A moving obstacle's agent is put
+    where the obstacle is and given its velocity every tick, and what ORCA would have it do is
+    thrown away; ORCA still expects it to take half of each avoidance, so `margin` (metres)
+    widens every body to make up for that and for the unicycle's lag behind ORCA's velocity.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        rng: np.random.Generator,
+        sensed: bool = False,
+        margin: float = MARGIN,
+        roadmap: bool = True,
+    ) -> None:
+        rc = scenario.robot
+        self.dt = scenario.clock.tick_s
+        self.max_speed = rc.max_speed
+        self.max_turn = math.radians(max(rc.turn_rate_deg_s, rc.max_turn_rate_deg_s))
+        neighbour_dist = (
+            rc.link_range if sensed else math.hypot(scenario.arena.width, scenario.arena.height)
+        )
+        self.sim = pyrvo.RVOSimulator(
+            self.dt,
+            neighbour_dist,
+            MAX_NEIGHBOURS,
+            TIME_HORIZON_S,
+            TIME_HORIZON_OBST_S,
+            rc.radius + margin,
+            rc.max_speed,
+        )
+        polygons = [polygon(obstacle) for obstacle in scenario.obstacles]
+        for poly in [*polygons, *walls(scenario.arena.width, scenario.arena.height)]:
+            self.sim.add_obstacle(poly)
+        self.sim.process_obstacles()
+        self.roadmap = Roadmap(
+            self.sim,
+            polygons,
+            rc.radius + margin,
+            2 * (rc.radius + margin),
+            (scenario.arena.width, scenario.arena.height),
+        )
+        self.use_roadmap = roadmap
+        self._to_goal: dict[tuple[float, float], list[float]] = {}
+        self.rng = rng
+        self.n_robots = scenario.n_robots
+        for i in range(self.n_robots):
+            self.sim.add_agent((PARKED + i, PARKED))
+        for mover in scenario.moving_obstacles:
+            agent = self.sim.add_agent((PARKED, PARKED + 1 + mover.radius))
+            self.sim.set_agent_radius(agent, mover.radius + margin)
+            self.sim.set_agent_max_speed(agent, mover.speed)
+        self._movers_before: np.ndarray | None = None
+
+    def commands(self, obs: Observations, movers: Sequence[float]) -> Commands:
+        """Commands for the robots of `obs` given the moving obstacles' flat (x, y) positions."""
+        now = np.asarray(movers, dtype=float).reshape(-1, 2)
+        before = self._movers_before if self._movers_before is not None else now
+        velocity = (now - before) / self.dt
+        self._movers_before = now
+        for k, (p, v) in enumerate(zip(now, velocity, strict=True)):
+            agent = self.n_robots + k
+            self.sim.set_agent_position(agent, tuple(p))
+            self.sim.set_agent_velocity(agent, tuple(v))
+            self.sim.set_agent_pref_velocity(agent, tuple(v))
+        robots = sorted(obs)
+        for i in range(self.n_robots):
+            if i not in obs:
+                self.sim.set_agent_position(i, (PARKED + 3 * i, PARKED))
+                self.sim.set_agent_velocity(i, (0.0, 0.0))
+                self.sim.set_agent_pref_velocity(i, (0.0, 0.0))
+        for i in robots:
+            o = obs[i]
+            self.sim.set_agent_position(i, (o.x, o.y))
+            self.sim.set_agent_velocity(
+                i, (o.speed * math.cos(o.heading), o.speed * math.sin(o.heading))
+            )
+            goal = (o.goal_x, o.goal_y)
+            wx, wy = goal
+            if self.use_roadmap:
+                if goal not in self._to_goal:
+                    self._to_goal[goal] = self.roadmap.to_goal(goal)
+                wx, wy = self.roadmap.waypoint((o.x, o.y), goal, self._to_goal[goal])
+            gx, gy = wx - o.x, wy - o.y
+            distance = math.hypot(gx, gy)
+            speed = min(self.max_speed, distance / self.dt) / max(distance, 1e-9)
+            # A little noise breaks the perfect symmetry of robots that meet head on.
+            nx, ny = self.rng.normal(0.0, PERTURBATION * self.max_speed, 2)
+            self.sim.set_agent_pref_velocity(i, (gx * speed + nx, gy * speed + ny))
+        self.sim.do_step()
+        speed, turn = np.zeros(len(robots)), np.zeros(len(robots))
+        for row, i in enumerate(robots):
+            v = self.sim.get_agent_velocity(i)
+            heading = obs[i].heading
+            error = math.remainder(math.atan2(v.y, v.x) - heading, math.tau)
+            turn[row] = max(-self.max_turn, min(self.max_turn, error / self.dt))
+            left = error - turn[row] * self.dt
+            speed[row] = math.hypot(v.x, v.y) * max(0.0, math.cos(left))
+        return Commands(np.asarray(robots, dtype=np.intp), speed, turn)
+
+
+def run(
+    scenario: Scenario,
+    episodes: int,
+    sensed: bool = False,
+    margin: float = MARGIN,
+    roadmap: bool = True,
+) -> list[EpisodeRecord]:
+    """`episodes` episodes of the scenario driven by ORCA; the world's records of them."""
+    world = World(scenario, np.random.default_rng([scenario.seed, WORLD_STREAM]))
+    for i in range(scenario.n_robots):
+        world.join(i)
+    rng = np.random.default_rng([scenario.seed, ORCA_STREAM])
+    for _ in range(episodes):
+        driver = OrcaDriver(scenario, rng, sensed, margin, roadmap)
+        result = world.reset()
+        while not result.episode_over:
+            movers = world.state([]).movers
+            result = world.step(driver.commands(result.obs, movers))
+    return world.records
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m deploy.orca", description=__doc__)
+    add_scenario_args(parser, ("--clock",))
+    parser.add_argument(
+        "--sensed", action="store_true", help="only what is within IR range of each robot"
+    )
+    parser.add_argument(
+        "--margin",
+        type=float,
+        default=MARGIN,
+        help=f"metres added to every body's radius for ORCA (default {MARGIN})",
+    )
+    parser.add_argument(
+        "--no-roadmap",
+        dest="roadmap",
+        action="store_false",
+        help="head straight for the goal (ORCA alone, no way round static obstacles)",
+    )
+    ns = parser.parse_args(argv)
+    try:
+        scenario = scenario_from_args(ns)
+    except ConfigError as e:
+        parser.error(str(e))
+    if ns.ticks:
+        parser.error("--ticks: ORCA runs whole episodes; give --episodes")
+    if ns.margin < 0:
+        parser.error(f"--margin must be >= 0, got {ns.margin}")
+    records = run(scenario, ns.episodes or 100, ns.sensed, ns.margin, ns.roadmap)
+    rates = outcome_rates([asdict(r) for r in records], scenario)
+    head = {"scenario": scenario.name, "seed": scenario.seed, "sensed": ns.sensed}
+    head |= {"margin": ns.margin, "roadmap": ns.roadmap}
+    print(json.dumps(head | rates, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
