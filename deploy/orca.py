@@ -1,14 +1,15 @@
 """ORCA with full knowledge of the world: what a planner reaches in a scene the paper's robots
 learn in, with the same bodies, speeds and unicycle kinematics.
 
-    python -m deploy.orca deploy/scenarios/dynamic8.toml --episodes 100 [--seed 0] [--sensed]
+    python -m deploy.orca deploy/scenarios/dynamic8.toml --episodes 100 --seeds 0 1 2 3 [--sensed]
 
 Each tick every running robot's velocity comes from ORCA (RVO2, through pyrvo) over the true
 positions and velocities of every robot and moving obstacle, with the static obstacles and the
 walls as polygons. A robot turns towards that velocity at most `robot.max_turn_rate_deg_s` and
 drives at its projection on the new heading. Its preferred velocity points at its goal at
-`robot.max_speed`. It drives the world core in process, as deploy.inprocess does, and writes
-nothing: it prints what `swarm eval` puts under "eval".
+`robot.max_speed`. It drives the world core in process, as deploy.inprocess does, and prints
+what `swarm eval` puts under "eval" (into RUN_DIR/orca.json as well with --run-dir); with
+--seeds, one such block per seed and the median, min and max of each rate.
 
 Static obstacles are in the way of every straight path in dynamic8, and ORCA alone stops in
 front of them, so the preferred velocity points at the next waypoint of a roadmap round them
@@ -40,7 +41,8 @@ except ModuleNotFoundError:  # an optional dependency: say which install brings 
     raise SystemExit("deploy.orca needs pyrvo: pip install -e '.[baselines]'") from None
 
 from deploy.launcher import outcome_rates
-from swarm.cli import add_scenario_args, scenario_from_args
+from deploy.metrics import spread
+from swarm.cli import add_scenario_args, non_negative, scenario_from_args
 from swarm.config import BoxObstacle, CircleObstacle, ConfigError, Scenario
 from world.core import Commands, EpisodeRecord, Observations, World
 from world.node import WORLD_STREAM
@@ -58,6 +60,14 @@ MARGIN = 0.08
 """Metres added to every body's radius for ORCA, by default."""
 PERTURBATION = 0.01
 """Standard deviation of the noise on each preferred velocity, as a fraction of max_speed."""
+SPREAD = (
+    "success_rate",
+    "collision_rate",
+    "timeout_rate",
+    "mean_time_to_goal",
+    "mean_path_ratio",
+)
+"""What --seeds summarises over the seeds."""
 PARKED = 1.0e3
 """Where agents wait that are not in the arena this tick (robots that finished)."""
 
@@ -276,8 +286,19 @@ def run(
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m deploy.orca", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="python -m deploy.orca",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     add_scenario_args(parser, ("--clock",))
+    parser.add_argument(
+        "--seeds",
+        type=non_negative,
+        nargs="+",
+        metavar="S",
+        help="one run per seed, then the median, min and max of each rate over them",
+    )
     parser.add_argument(
         "--sensed", action="store_true", help="only what is within IR range of each robot"
     )
@@ -294,19 +315,35 @@ def main(argv: list[str] | None = None) -> int:
         help="head straight for the goal (ORCA alone, no way round static obstacles)",
     )
     ns = parser.parse_args(argv)
+    if ns.ticks:
+        parser.error("--ticks: ORCA runs whole episodes; give --episodes")
+    if ns.clock:
+        parser.error("--clock: ORCA drives the world core in process, tick by tick")
+    if ns.seeds and ns.seed is not None:
+        parser.error("give --seed or --seeds, not both")
+    if ns.margin < 0:
+        parser.error(f"--margin must be >= 0, got {ns.margin}")
     try:
         scenario = scenario_from_args(ns)
     except ConfigError as e:
         parser.error(str(e))
-    if ns.ticks:
-        parser.error("--ticks: ORCA runs whole episodes; give --episodes")
-    if ns.margin < 0:
-        parser.error(f"--margin must be >= 0, got {ns.margin}")
-    records = run(scenario, ns.episodes or 100, ns.sensed, ns.margin, ns.roadmap)
-    rates = outcome_rates([asdict(r) for r in records], scenario)
-    head = {"scenario": scenario.name, "seed": scenario.seed, "sensed": ns.sensed}
-    head |= {"margin": ns.margin, "roadmap": ns.roadmap}
-    print(json.dumps(head | rates, indent=2))
+    runs = []
+    for seed in ns.seeds or [scenario.seed]:
+        seeded = scenario.replace(seed=seed)
+        records = run(seeded, ns.episodes or 100, ns.sensed, ns.margin, ns.roadmap)
+        runs.append({"seed": seed, **outcome_rates([asdict(r) for r in records], seeded)})
+    out: dict = {"scenario": scenario.name, "sensed": ns.sensed, "margin": ns.margin}
+    out["roadmap"] = ns.roadmap
+    if ns.seeds:
+        out["runs"] = runs
+        out["spread"] = {k: spread(r[k] for r in runs) for k in SPREAD}
+    else:
+        out |= runs[0]
+    text = json.dumps(out, indent=2)
+    print(text)
+    if ns.run_dir:
+        ns.run_dir.mkdir(parents=True, exist_ok=True)
+        (ns.run_dir / "orca.json").write_text(text + "\n", encoding="utf-8")
     return 0
 
 

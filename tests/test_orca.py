@@ -45,12 +45,26 @@ def test_roadmap_distances_go_round_a_box() -> None:
     assert node in roadmap.nodes and node[0] < 1.5 and abs(node[1] - 2.0) > 0.5
 
 
-def test_the_cli_prints_the_rates_and_refuses_bad_flags(capsys: pytest.CaptureFixture) -> None:
-    assert orca.main([str(SCENARIOS / "crossing3.toml"), "--episodes", "2", "--seed", "5"]) == 0
+def test_the_cli_prints_the_rates_and_refuses_bad_flags(
+    capsys: pytest.CaptureFixture, tmp_path: Path
+) -> None:
+    crossing = str(SCENARIOS / "crossing3.toml")
+    assert orca.main([crossing, "--episodes", "2", "--seed", "5", "--run-dir", str(tmp_path)]) == 0
     out = json.loads(capsys.readouterr().out)
     assert (out["seed"], out["episodes"], out["success_rate"]) == (5, 2, 1.0)
-    for flags, says in ((["--margin", "-1"], "--margin"), (["--ticks", "9"], "--ticks")):
+    assert json.loads((tmp_path / "orca.json").read_text()) == out
+    assert orca.main([crossing, "--episodes", "1", "--seeds", "4", "5"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert [r["seed"] for r in out["runs"]] == [4, 5]
+    assert out["spread"]["success_rate"] == {"median": 1.0, "min": 1.0, "max": 1.0, "n": 2}
+    bad = (
+        (["--margin", "-1"], "--margin"),
+        (["--ticks", "9"], "--ticks"),
+        (["--seed", "1", "--seeds", "2"], "--seeds"),
+        (["--set", "robot.radius=-1"], "robot.radius"),
+    )
+    for flags, says in bad:
         with pytest.raises(SystemExit) as exit_:
-            orca.main([str(SCENARIOS / "crossing3.toml"), *flags])
+            orca.main([crossing, *flags])
         assert exit_.value.code == 2
         assert says in capsys.readouterr().err
