@@ -5,15 +5,16 @@ learn in, with the same bodies, speeds and unicycle kinematics.
 
 Each tick every running robot's velocity comes from ORCA (RVO2, through pyrvo) over the true
 positions and velocities of every robot and moving obstacle, with the static obstacles and the
-walls as polygons. A robot turns towards that velocity at most `robot.max_turn_rate_deg_s` and
-drives at its projection on the new heading. Its preferred velocity points at its goal at
-`robot.max_speed`. It drives the world core in process, as deploy.inprocess does, and prints
+walls as polygons. A robot turns towards that velocity as fast as the world lets it (the larger
+of `robot.turn_rate_deg_s` and `robot.max_turn_rate_deg_s`) and drives at its projection on the
+new heading. Its preferred velocity points at its goal, or at the roadmap's next waypoint to
+it, at `robot.max_speed`. It drives the world core in process, as deploy.inprocess does, and prints
 what `swarm eval` puts under "eval" (into RUN_DIR/orca.json as well with --run-dir); with
 --seeds, one such block per seed and the median, min and max of each rate.
 
 Static obstacles are in the way of every straight path in dynamic8, and ORCA alone stops in
-front of them, so the preferred velocity points at the next waypoint of a roadmap round them
-(RVO2's roadmap example); `--no-roadmap` heads straight for the goal instead.
+front of them, hence the roadmap round them (RVO2's roadmap example); `--no-roadmap` heads
+straight for the goal instead.
 
 It is an oracle, not a robot: it sees all around, knows the map, and knows every body's motion,
 so it bounds what the scene and the kinematics allow, not what five IR sectors allow.
@@ -30,7 +31,6 @@ import heapq
 import json
 import math
 import sys
-from collections.abc import Sequence
 from dataclasses import asdict
 
 import numpy as np
@@ -44,8 +44,10 @@ from deploy.launcher import outcome_rates
 from deploy.metrics import spread
 from swarm.cli import add_scenario_args, non_negative, scenario_from_args
 from swarm.config import BoxObstacle, CircleObstacle, ConfigError, Scenario
-from world.core import Commands, EpisodeRecord, Observations, World
+from swarm.protocol import Obs, State
+from world.core import Commands, EpisodeRecord, Mover, Observations, World, box_corners
 from world.node import WORLD_STREAM
+from world.sensors import wrap_angle
 
 ORCA_STREAM = 7
 """Random stream of the perturbations (the world has its own)."""
@@ -53,7 +55,6 @@ TIME_HORIZON_S = 2.0
 """How far ahead ORCA keeps robots and moving obstacles apart."""
 TIME_HORIZON_OBST_S = 0.5
 """How far ahead ORCA keeps robots off static obstacles and walls."""
-MAX_NEIGHBOURS = 16
 CIRCLE_SIDES = 16
 """Sides of the polygon a circular obstacle becomes (drawn round the circle, not inside it)."""
 MARGIN = 0.08
@@ -68,6 +69,8 @@ SPREAD = (
     "mean_path_ratio",
 )
 """What --seeds summarises over the seeds."""
+ROADMAP_CORNERS = 8
+"""At most this many roadmap nodes per obstacle (every other corner of a circle's polygon)."""
 PARKED = 1.0e3
 """Where agents wait that are not in the arena this tick (robots that finished)."""
 
@@ -79,13 +82,7 @@ def polygon(obstacle: CircleObstacle | BoxObstacle) -> list[tuple[float, float]]
         r = obstacle.radius / math.cos(math.pi / CIRCLE_SIDES)
         angles = [2 * math.pi * k / CIRCLE_SIDES for k in range(CIRCLE_SIDES)]
         return [(cx + r * math.cos(a), cy + r * math.sin(a)) for a in angles]
-    a = math.radians(obstacle.angle_deg)
-    c, s = math.cos(a), math.sin(a)
-    hw, hh = obstacle.size[0] / 2, obstacle.size[1] / 2
-    return [
-        (cx + c * x - s * y, cy + s * x + c * y)
-        for x, y in ((-hw, -hh), (hw, -hh), (hw, hh), (-hw, hh))
-    ]
+    return [(float(x), float(y)) for x, y in box_corners(obstacle)]
 
 
 def walls(width: float, height: float, thickness: float = 1.0) -> list[list[tuple[float, float]]]:
@@ -115,7 +112,7 @@ class Roadmap:
         for poly in polygons:
             cx = sum(x for x, _ in poly) / len(poly)
             cy = sum(y for _, y in poly) / len(poly)
-            for x, y in poly[:: max(1, len(poly) // 8)]:
+            for x, y in poly[:: max(1, len(poly) // ROADMAP_CORNERS)]:
                 d = math.hypot(x - cx, y - cy)
                 node = (x + (x - cx) / d * clearance, y + (y - cy) / d * clearance)
                 if (
@@ -164,10 +161,12 @@ class Roadmap:
 class OrcaDriver:
     """Commands for every running robot from one ORCA step over the world's true state.
 
-    One RVO2 agent per robot, then one per moving obstacle. A moving obstacle's agent is put
-    where the obstacle is and given its velocity every tick, and what ORCA would have it do is
-    thrown away; ORCA still expects it to take half of each avoidance, so `margin` (metres)
-    widens every body to make up for that and for the unicycle's lag behind ORCA's velocity.
+    One RVO2 agent per robot, then one per moving obstacle. Every tick each agent is put where
+    its body is: a running robot with its velocity and the way to its goal, a robot that stands
+    in the arena (parked, failed, absent) still, a moving obstacle with the velocity that takes
+    it to its next position. What ORCA would have a moving obstacle do is thrown away; ORCA
+    still expects it to take half of each avoidance, so `margin` (metres) widens every body to
+    make up for that and for the unicycle's lag behind ORCA's velocity.
     """
 
     def __init__(
@@ -182,86 +181,98 @@ class OrcaDriver:
         self.dt = scenario.clock.tick_s
         self.max_speed = rc.max_speed
         self.max_turn = math.radians(max(rc.turn_rate_deg_s, rc.max_turn_rate_deg_s))
-        neighbour_dist = (
-            rc.link_range if sensed else math.hypot(scenario.arena.width, scenario.arena.height)
-        )
+        self.rng = rng
+        self.n_robots = scenario.n_robots
+        self.movers = [Mover(m) for m in scenario.moving_obstacles]
+        width, height = scenario.arena.width, scenario.arena.height
         self.sim = pyrvo.RVOSimulator(
             self.dt,
-            neighbour_dist,
-            MAX_NEIGHBOURS,
+            rc.link_range if sensed else math.hypot(width, height),
+            self.n_robots + len(self.movers),  # every agent may be a neighbour
             TIME_HORIZON_S,
             TIME_HORIZON_OBST_S,
             rc.radius + margin,
             rc.max_speed,
         )
         polygons = [polygon(obstacle) for obstacle in scenario.obstacles]
-        for poly in [*polygons, *walls(scenario.arena.width, scenario.arena.height)]:
+        for poly in [*polygons, *walls(width, height)]:
             self.sim.add_obstacle(poly)
         self.sim.process_obstacles()
-        self.roadmap = Roadmap(
-            self.sim,
-            polygons,
-            rc.radius + margin,
-            2 * (rc.radius + margin),
-            (scenario.arena.width, scenario.arena.height),
+        body = rc.radius + margin
+        self.roadmap = (
+            Roadmap(self.sim, polygons, body, 2 * body, (width, height)) if roadmap else None
         )
-        self.use_roadmap = roadmap
         self._to_goal: dict[tuple[float, float], list[float]] = {}
-        self.rng = rng
-        self.n_robots = scenario.n_robots
         for i in range(self.n_robots):
-            self.sim.add_agent((PARKED + i, PARKED))
-        for mover in scenario.moving_obstacles:
-            agent = self.sim.add_agent((PARKED, PARKED + 1 + mover.radius))
+            self.sim.add_agent(parked(i))
+        for k, mover in enumerate(scenario.moving_obstacles):
+            agent = self.sim.add_agent(parked(self.n_robots + k))
             self.sim.set_agent_radius(agent, mover.radius + margin)
             self.sim.set_agent_max_speed(agent, mover.speed)
-        self._movers_before: np.ndarray | None = None
+        self._ticks = 0
 
-    def commands(self, obs: Observations, movers: Sequence[float]) -> Commands:
-        """Commands for the robots of `obs` given the moving obstacles' flat (x, y) positions."""
-        now = np.asarray(movers, dtype=float).reshape(-1, 2)
-        before = self._movers_before if self._movers_before is not None else now
-        velocity = (now - before) / self.dt
-        self._movers_before = now
-        for k, (p, v) in enumerate(zip(now, velocity, strict=True)):
-            agent = self.n_robots + k
-            self.sim.set_agent_position(agent, tuple(p))
-            self.sim.set_agent_velocity(agent, tuple(v))
-            self.sim.set_agent_pref_velocity(agent, tuple(v))
-        robots = sorted(obs)
+    def reset(self) -> None:
+        """A new episode: the moving obstacles are back at their first waypoint."""
+        self._ticks = 0
+
+    def commands(self, state: State, obs: Observations) -> Commands:
+        """Commands for the robots of `obs`, given the State of the same tick."""
+        t = self._ticks * self.dt
+        self._ticks += 1
+        for k, mover in enumerate(self.movers):
+            now, then = mover.at(t), mover.at(t + self.dt)
+            velocity = tuple((then - now) / self.dt)
+            self.set_agent(self.n_robots + k, tuple(now), velocity, velocity)
+        standing = dict(zip(state.ids, zip(state.x, state.y, strict=True), strict=True))
         for i in range(self.n_robots):
             if i not in obs:
-                self.sim.set_agent_position(i, (PARKED + 3 * i, PARKED))
-                self.sim.set_agent_velocity(i, (0.0, 0.0))
-                self.sim.set_agent_pref_velocity(i, (0.0, 0.0))
+                self.set_agent(i, standing.get(i, parked(i)), (0.0, 0.0), (0.0, 0.0))
+        robots = sorted(obs)
         for i in robots:
             o = obs[i]
-            self.sim.set_agent_position(i, (o.x, o.y))
-            self.sim.set_agent_velocity(
-                i, (o.speed * math.cos(o.heading), o.speed * math.sin(o.heading))
-            )
-            goal = (o.goal_x, o.goal_y)
-            wx, wy = goal
-            if self.use_roadmap:
-                if goal not in self._to_goal:
-                    self._to_goal[goal] = self.roadmap.to_goal(goal)
-                wx, wy = self.roadmap.waypoint((o.x, o.y), goal, self._to_goal[goal])
-            gx, gy = wx - o.x, wy - o.y
-            distance = math.hypot(gx, gy)
-            speed = min(self.max_speed, distance / self.dt) / max(distance, 1e-9)
-            # A little noise breaks the perfect symmetry of robots that meet head on.
-            nx, ny = self.rng.normal(0.0, PERTURBATION * self.max_speed, 2)
-            self.sim.set_agent_pref_velocity(i, (gx * speed + nx, gy * speed + ny))
+            velocity = (o.speed * math.cos(o.heading), o.speed * math.sin(o.heading))
+            self.set_agent(i, (o.x, o.y), velocity, self.preferred(o))
         self.sim.do_step()
         speed, turn = np.zeros(len(robots)), np.zeros(len(robots))
         for row, i in enumerate(robots):
             v = self.sim.get_agent_velocity(i)
-            heading = obs[i].heading
-            error = math.remainder(math.atan2(v.y, v.x) - heading, math.tau)
+            size = math.hypot(v.x, v.y)
+            if size < 1e-9:  # stopped: keep the heading
+                continue
+            error = float(wrap_angle(math.atan2(v.y, v.x) - obs[i].heading))
             turn[row] = max(-self.max_turn, min(self.max_turn, error / self.dt))
-            left = error - turn[row] * self.dt
-            speed[row] = math.hypot(v.x, v.y) * max(0.0, math.cos(left))
+            speed[row] = size * max(0.0, math.cos(error - turn[row] * self.dt))
         return Commands(np.asarray(robots, dtype=np.intp), speed, turn)
+
+    def preferred(self, o: Obs) -> tuple[float, float]:
+        """Towards the goal, or the roadmap's next waypoint to it, at full speed or less."""
+        goal = (o.goal_x, o.goal_y)
+        wx, wy = goal
+        if self.roadmap is not None:
+            if goal not in self._to_goal:
+                self._to_goal[goal] = self.roadmap.to_goal(goal)
+            wx, wy = self.roadmap.waypoint((o.x, o.y), goal, self._to_goal[goal])
+        gx, gy = wx - o.x, wy - o.y
+        scale = min(self.max_speed, math.hypot(gx, gy) / self.dt) / max(math.hypot(gx, gy), 1e-9)
+        # A little noise breaks the perfect symmetry of robots that meet head on.
+        nx, ny = self.rng.normal(0.0, PERTURBATION * self.max_speed, 2)
+        return gx * scale + nx, gy * scale + ny
+
+    def set_agent(
+        self,
+        agent: int,
+        position: tuple[float, float],
+        velocity: tuple[float, float],
+        preferred: tuple[float, float],
+    ) -> None:
+        self.sim.set_agent_position(agent, position)
+        self.sim.set_agent_velocity(agent, velocity)
+        self.sim.set_agent_pref_velocity(agent, preferred)
+
+
+def parked(agent: int) -> tuple[float, float]:
+    """Where an agent waits that has no body in the arena, far from the arena and each other."""
+    return (PARKED + 3 * agent, PARKED)
 
 
 def run(
@@ -275,13 +286,14 @@ def run(
     world = World(scenario, np.random.default_rng([scenario.seed, WORLD_STREAM]))
     for i in range(scenario.n_robots):
         world.join(i)
-    rng = np.random.default_rng([scenario.seed, ORCA_STREAM])
+    driver = OrcaDriver(
+        scenario, np.random.default_rng([scenario.seed, ORCA_STREAM]), sensed, margin, roadmap
+    )
     for _ in range(episodes):
-        driver = OrcaDriver(scenario, rng, sensed, margin, roadmap)
+        driver.reset()
         result = world.reset()
         while not result.episode_over:
-            movers = world.state([]).movers
-            result = world.step(driver.commands(result.obs, movers))
+            result = world.step(driver.commands(world.state([]), result.obs))
     return world.records
 
 
@@ -321,8 +333,10 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--clock: ORCA drives the world core in process, tick by tick")
     if ns.seeds and ns.seed is not None:
         parser.error("give --seed or --seeds, not both")
-    if ns.margin < 0:
-        parser.error(f"--margin must be >= 0, got {ns.margin}")
+    if not (math.isfinite(ns.margin) and ns.margin >= 0):
+        parser.error(f"--margin: expected metres >= 0, got {ns.margin}")
+    if ns.episodes == 0:
+        parser.error("--episodes: ORCA needs at least 1 (default 100)")
     try:
         scenario = scenario_from_args(ns)
     except ConfigError as e:
@@ -332,8 +346,12 @@ def main(argv: list[str] | None = None) -> int:
         seeded = scenario.replace(seed=seed)
         records = run(seeded, ns.episodes or 100, ns.sensed, ns.margin, ns.roadmap)
         runs.append({"seed": seed, **outcome_rates([asdict(r) for r in records], seeded)})
-    out: dict = {"scenario": scenario.name, "sensed": ns.sensed, "margin": ns.margin}
-    out["roadmap"] = ns.roadmap
+    out: dict = {
+        "scenario": scenario.name,
+        "sensed": ns.sensed,
+        "margin": ns.margin,
+        "roadmap": ns.roadmap,
+    }
     if ns.seeds:
         out["runs"] = runs
         out["spread"] = {k: spread(r[k] for r in runs) for k in SPREAD}

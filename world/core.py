@@ -210,7 +210,7 @@ class _Robot:
     """`EpisodeRecord.hit` of its last collision."""
 
 
-class _Mover:
+class Mover:
     """A moving obstacle's ping-pong trajectory along its waypoints at constant speed."""
 
     def __init__(self, spec: MovingObstacle) -> None:
@@ -266,12 +266,12 @@ class World:
         self._in_arena = np.zeros(n, dtype=bool)
         self._leaving: list[int] = []
         """Robots that finished at this tick; parked or removed when the next step begins."""
-        self._movers = [_Mover(m) for m in scenario.moving_obstacles]
+        self._movers = [Mover(m) for m in scenario.moving_obstacles]
         self._discs = np.array(
             [(*o.center, o.radius) for o in scenario.obstacles if isinstance(o, CircleObstacle)],
             dtype=float,
         ).reshape(-1, 3)
-        self._boxes = [_box_corners(o) for o in scenario.obstacles if isinstance(o, BoxObstacle)]
+        self._boxes = [box_corners(o) for o in scenario.obstacles if isinstance(o, BoxObstacle)]
         w, h = scenario.arena.width, scenario.arena.height
         self._walls = [((0, 0), (w, 0)), ((w, 0), (w, h)), ((w, h), (0, h)), ((0, h), (0, 0))]
         box_edges = [(*c[i], *c[(i + 1) % 4]) for c in self._boxes for i in range(4)]
@@ -690,7 +690,7 @@ def _freeze(body: pymunk.Body) -> None:
     body.velocity = (0.0, 0.0)
 
 
-def _box_corners(box: BoxObstacle) -> np.ndarray:
+def box_corners(box: BoxObstacle) -> np.ndarray:
     """The box's four corners, counter-clockwise, in metres."""
     a = math.radians(box.angle_deg)
     rot = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
