@@ -72,7 +72,7 @@ SPREAD = (
 ROADMAP_CORNERS = 8
 """At most this many roadmap nodes per obstacle (every other corner of a circle's polygon)."""
 PARKED = 1.0e3
-"""Where agents wait that are not in the arena this tick (robots that finished)."""
+"""Where agents wait that have no body in the arena (robots that left it, or never entered)."""
 
 
 def polygon(obstacle: CircleObstacle | BoxObstacle) -> list[tuple[float, float]]:
@@ -153,8 +153,9 @@ class Roadmap:
             return goal
         best, target = math.inf, goal
         for node, d in zip(self.nodes, dist, strict=True):
-            if d < math.inf and math.dist(at, node) + d < best and self.sees(at, node):
-                best, target = math.dist(at, node) + d, node
+            via = math.dist(at, node) + d
+            if via < best and self.sees(at, node):
+                best, target = via, node
         return target
 
 
@@ -180,7 +181,7 @@ class OrcaDriver:
         rc = scenario.robot
         self.dt = scenario.clock.tick_s
         self.max_speed = rc.max_speed
-        self.max_turn = math.radians(max(rc.turn_rate_deg_s, rc.max_turn_rate_deg_s))
+        self.max_turn = rc.turn_limit
         self.rng = rng
         self.n_robots = scenario.n_robots
         self.movers = [Mover(m) for m in scenario.moving_obstacles]
@@ -253,7 +254,8 @@ class OrcaDriver:
                 self._to_goal[goal] = self.roadmap.to_goal(goal)
             wx, wy = self.roadmap.waypoint((o.x, o.y), goal, self._to_goal[goal])
         gx, gy = wx - o.x, wy - o.y
-        scale = min(self.max_speed, math.hypot(gx, gy) / self.dt) / max(math.hypot(gx, gy), 1e-9)
+        distance = math.hypot(gx, gy)
+        scale = min(self.max_speed, distance / self.dt) / max(distance, 1e-9)
         # A little noise breaks the perfect symmetry of robots that meet head on.
         nx, ny = self.rng.normal(0.0, PERTURBATION * self.max_speed, 2)
         return gx * scale + nx, gy * scale + ny

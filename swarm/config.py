@@ -63,6 +63,11 @@ class RobotConfig:
     """IR sensing and link range in metres, measured from the robot's edge."""
 
     @property
+    def turn_limit(self) -> float:
+        """The largest turn rate the world carries out, whatever the command, in rad/s."""
+        return math.radians(max(self.turn_rate_deg_s, self.max_turn_rate_deg_s))
+
+    @property
     def link_range(self) -> float:
         """Centre-to-centre distance within which two robots' IR links hear each other."""
         return self.ir_range + 2 * self.radius

@@ -281,7 +281,7 @@ class World:
         r = scenario.robot
         self._sensor_angles = np.radians(np.asarray(r.sensor_angles_deg, dtype=float))
         self._half_width = math.radians(r.sensor_half_width_deg)
-        self._max_turn = math.radians(max(r.turn_rate_deg_s, r.max_turn_rate_deg_s))
+        self._max_turn = r.turn_limit
         self._space = pymunk.Space()
         self._mover_bodies: list[pymunk.Body] = []
         self._robot_of_shape: dict[pymunk.Shape, int] = {}
