@@ -56,7 +56,7 @@ def measure(robots: int, ticks: int, timeout_s: float) -> dict:
             counts[kind] += 1
 
     with tempfile.TemporaryDirectory(prefix="bench-") as run_dir:
-        argv = [sys.executable, "-m", "swarm", "up", str(SCENARIO), "--robots", str(robots)]
+        argv = [sys.executable, "-m", "cli", "up", str(SCENARIO), "--robots", str(robots)]
         argv += ["--ticks", str(ticks), "--swarm", swarm, "--listen", endpoint]
         argv += ["--run-dir", run_dir, "--quiet"]
         out = Path(run_dir) / "up.out"

@@ -28,7 +28,7 @@ import numpy as np
 import zenoh
 from echo import free_endpoint, start, stop
 
-from deploy.injector import ask_launcher
+from launch.injector import ask_launcher
 from swarm.faults import FaultError, make_fault
 from swarm.protocol import Keys
 from swarm.transport import ZenohArgs, open_session
@@ -73,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     endpoint = free_endpoint()
     run_dir = Path(tempfile.mkdtemp(prefix="chaos-"))
     up = start(
-        [sys.executable, "-m", "swarm", "up", str(SCENARIO), "--robots", str(ns.robots),
+        [sys.executable, "-m", "cli", "up", str(SCENARIO), "--robots", str(ns.robots),
          "--mode", "realtime", "--ticks", "100000000", "--swarm", swarm, "--listen", endpoint,
          "--run-dir", str(run_dir), "--quiet"],
         stderr=(run_dir / "up.err").open("wb"),

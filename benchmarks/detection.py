@@ -97,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     run_dir = Path(tempfile.mkdtemp(prefix="detection-"))
     extra = ["--zenoh-config", str(ns.zenoh_config)] if ns.zenoh_config else []
     up = start(
-        [sys.executable, "-m", "swarm", "up", str(SCENARIO), "--mode", "realtime", "--ticks",
+        [sys.executable, "-m", "cli", "up", str(SCENARIO), "--mode", "realtime", "--ticks",
          "1000000", "--swarm", swarm, "--listen", free_endpoint(), "--run-dir", str(run_dir),
          "--quiet", *extra],
         stderr=(run_dir / "up.err").open("wb"),

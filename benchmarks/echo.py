@@ -24,13 +24,11 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import ctypes
 import json
 import os
 import platform
 import queue
 import signal
-import socket
 import statistics
 import struct
 import subprocess
@@ -45,7 +43,8 @@ from typing import Any
 import psutil
 import zenoh
 
-from swarm.transport import ZenohArgs, open_session
+from swarm.runtime import die_with_parent
+from swarm.transport import ZenohArgs, free_endpoint, open_session
 
 MESSAGE = struct.Struct("<iq")
 """Robot id and tick; robots send the whole message back unchanged."""
@@ -350,19 +349,6 @@ def run_flow_qserver(z: ZenohArgs, keys: EchoKeys, robots: int, flow: str) -> No
 # --- the layout: starting and stopping the processes ----------------------------------------
 
 
-def free_endpoint() -> str:
-    """A loopback TCP endpoint on a port that was free a moment ago."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
-
-
-def _die_with_parent() -> None:
-    """Runs in the child before exec: die if the benchmark dies, even by SIGKILL."""
-    with contextlib.suppress(OSError, AttributeError):
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-
-
 def start(argv: list[str], **popen: Any) -> subprocess.Popen:
     """Start a process in a process group of its own, so stopping it reaches all it started."""
     popen.setdefault("stdout", subprocess.DEVNULL)
@@ -370,7 +356,7 @@ def start(argv: list[str], **popen: Any) -> subprocess.Popen:
         argv,
         stdin=subprocess.DEVNULL,
         start_new_session=True,
-        preexec_fn=_die_with_parent,
+        preexec_fn=die_with_parent,
         **popen,
     )
 
@@ -493,7 +479,7 @@ def run_echo(
     endpoint = free_endpoint()
     me = [sys.executable, os.path.abspath(__file__)]
     common = ["--swarm", swarm, "--connect", endpoint]
-    router_argv = [sys.executable, "-m", "swarm", "router", "--swarm", swarm, "--listen", endpoint]
+    router_argv = [sys.executable, "-m", "cli", "router", "--swarm", swarm, "--listen", endpoint]
     router = start(router_argv, stderr=subprocess.PIPE, text=True)
     others: list[subprocess.Popen] = []
     try:

@@ -92,7 +92,7 @@ def run_emulator(
     """One `swarm up` run in lockstep; its logs are kept only if it fails."""
     swarm = f"bench-{uuid.uuid4().hex[:12]}"
     run_dir = Path(tempfile.mkdtemp(prefix="bench-"))
-    argv = [sys.executable, "-m", "swarm", "up", str(SCENARIO), "--robots", str(robots)]
+    argv = [sys.executable, "-m", "cli", "up", str(SCENARIO), "--robots", str(robots)]
     argv += ["--ticks", str(ticks), "--swarm", swarm, "--listen", free_endpoint()]
     argv += ["--run-dir", str(run_dir), "--quiet", *up_flags]
     with (run_dir / "up.out").open("wb") as out:

@@ -98,7 +98,7 @@ def run(
     endpoint = free_endpoint()
     ticks = max(1, round(seconds * hz))
     run_dir = Path(tempfile.mkdtemp(prefix="bench-rt-"))
-    argv = [sys.executable, "-m", "swarm", "up", str(SCENARIO), "--robots", str(robots)]
+    argv = [sys.executable, "-m", "cli", "up", str(SCENARIO), "--robots", str(robots)]
     argv += ["--mode", "realtime", "--ticks", str(ticks), "--set", f"clock.tick_s={1 / hz!r}"]
     argv += ["--swarm", swarm, "--listen", endpoint, "--run-dir", str(run_dir), "--quiet"]
     argv += [arg for kv in overrides for arg in ("--set", kv)]

@@ -32,7 +32,7 @@ def run(scenario: Path, robots: int, ticks: int, viz: bool, timeout_s: float) ->
     """One `swarm up` in lockstep; its logs are kept only if it fails."""
     swarm = f"bench-{uuid.uuid4().hex[:12]}"
     run_dir = Path(tempfile.mkdtemp(prefix="bench-viz-"))
-    argv = [sys.executable, "-m", "swarm", "up", str(scenario), "--robots", str(robots)]
+    argv = [sys.executable, "-m", "cli", "up", str(scenario), "--robots", str(robots)]
     argv += ["--mode", "lockstep", "--ticks", str(ticks), "--swarm", swarm]
     argv += ["--listen", free_endpoint(), "--run-dir", str(run_dir), "--quiet"]
     if viz:

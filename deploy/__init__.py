@@ -1,1 +1,1 @@
-"""Deployment: scenario files, zenoh config files and the launcher of a whole swarm."""
+"""Data a swarm is deployed with: scenarios, studies, fault schedules, zenoh configs."""

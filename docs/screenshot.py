@@ -39,7 +39,7 @@ def main() -> int:
         raise SystemExit(f"error: {why}")
     run_dir = Path(tempfile.mkdtemp(prefix="screenshot-"))
     web, grpc = free_port(), free_port()
-    argv = [sys.executable, "-m", "swarm", "up", str(ns.scenario), "--mode", "realtime"]
+    argv = [sys.executable, "-m", "cli", "up", str(ns.scenario), "--mode", "realtime"]
     argv += ["--ticks", "1000000", "--swarm", f"shot-{uuid.uuid4().hex[:8]}"]
     argv += ["--listen", free_endpoint(), "--run-dir", str(run_dir)]
     argv += ["--viz", f"serve={web}:{grpc}"]

@@ -2,6 +2,7 @@
 
 import sys
 
-from swarm.cli import main
+from qserver.command import COMMAND
+from swarm.args import main
 
-sys.exit(main(["qserver", *sys.argv[1:]]))
+sys.exit(main([COMMAND], prog="python -m qserver"))

@@ -12,8 +12,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from swarm import seeding
 from swarm.config import Scenario
-from swarm.encoders import Encoder, make_encoder
+from swarm.encoders import Encoder, goal_bearing, make_encoder
 from swarm.protocol import (
     IR_FREE,
     IR_OBSTACLE,
@@ -24,17 +25,13 @@ from swarm.protocol import (
     Delta,
     Motion,
     Obs,
+    Outcome,
     Status,
     Table,
     Transition,
     Update,
 )
 from swarm.qlearning import N_ACTIONS, delta_arrays, greedy, q_update, td_delta
-
-
-def wrap_angle(a: float) -> float:
-    """Angle in [-pi, pi]."""
-    return math.remainder(a, math.tau)
 
 
 @dataclass
@@ -65,7 +62,7 @@ class RobotEpisode:
     """What a robot saw of one of its episodes."""
 
     episode: int
-    outcome: str
+    outcome: Outcome
     ticks: int
     reward: float
     table_version: int
@@ -82,6 +79,11 @@ class Learner:
     (timeout) by the world; terminal transitions do not bootstrap, truncated ones do.
     """
 
+    @classmethod
+    def for_robot(cls, scenario: Scenario, robot: int) -> Learner:
+        """Robot `robot`'s learner, drawing from its seed's streams (`swarm.seeding`)."""
+        return cls(scenario, robot, seeding.robot(scenario.seed, robot))
+
     def __init__(
         self,
         scenario: Scenario,
@@ -93,9 +95,9 @@ class Learner:
         self.scenario = scenario
         self.robot = robot
         self.rng = rng
-        self.loss_rng = loss_rng or np.random.default_rng([scenario.seed, 3, robot])
+        self.loss_rng = loss_rng or seeding.update_loss(scenario.seed, robot)
         """Draws the emulated update loss, apart from `rng` so exploration does not change."""
-        self.jitter_rng = jitter_rng or np.random.default_rng([scenario.seed, 4, robot])
+        self.jitter_rng = jitter_rng or seeding.sync_jitter(scenario.seed, robot)
         """Draws the emulated jitter of the merges' arrival (`learning.sync_jitter_ticks`)."""
         self._arrived = -1
         """With jitter: the last merged tick that has reached this robot."""
@@ -321,11 +323,7 @@ class Learner:
         return update
 
     def _count_outcome(self, status: Status) -> None:
-        self._episode.outcome = {
-            Status.REACHED: "reached",
-            Status.COLLISION: "collision",
-            Status.TIMEOUT: "timeout",
-        }.get(status, "failed")
+        self._episode.outcome = status.outcome
         if status is Status.REACHED:
             self.stats.reached += 1
         elif status is Status.COLLISION:
@@ -364,7 +362,7 @@ class Learner:
         if action in (Action.TURN_L, Action.TURN_R):
             rate = math.radians(cfg.turn_rate_deg_s)
             return cfg.max_speed * cfg.turn_speed_factor, rate if action is Action.TURN_L else -rate
-        bearing = wrap_angle(math.atan2(obs.goal_y - obs.y, obs.goal_x - obs.x) - obs.heading)
+        bearing = goal_bearing(obs)
         max_rate = math.radians(cfg.max_turn_rate_deg_s)
         turn = max(-max_rate, min(max_rate, bearing / self.scenario.clock.tick_s))
         speed = cfg.max_speed * (1.0 if action is Action.IGNORE else cfg.follow_speed_factor)

@@ -12,7 +12,6 @@ import time
 from collections import OrderedDict, deque
 from pathlib import Path
 
-import numpy as np
 import zenoh
 
 from robots.learner import Learner, RobotEpisode, RobotStats
@@ -33,8 +32,6 @@ from swarm.protocol import (
 from swarm.runtime import STOP, LazyPublisher, Node, fetch_scenario, liveliness_put, write_json
 from swarm.transport import ZenohArgs, open_session
 
-ROBOT_STREAM = 2
-"""Spawn key of the robots' random streams (with the robot id)."""
 ROBOT_ZENOH_RUNTIME = (
     "(rx: (worker_threads: 1), acc: (worker_threads: 1), app: (worker_threads: 1))"
 )
@@ -178,9 +175,7 @@ class RobotNode(Node):
         super().__init__(session, log)
         self.robot = robot
         self.keys = keys
-        self.learner = Learner(
-            scenario, robot, np.random.default_rng([scenario.seed, ROBOT_STREAM, robot])
-        )
+        self.learner = Learner.for_robot(scenario, robot)
         self.lockstep = scenario.clock.mode == "lockstep"
         self.table_id = robot if scenario.learning.sharing == "independent" else SHARED_TABLE
         listen = self.learner.encoder.uses_neighbours

@@ -18,11 +18,19 @@ from typing import Any, Literal
 
 import numpy as np
 
+from swarm import seeding
+
 Vec2 = tuple[float, float]
 
 
 SECTIONS = ("arena", "robot", "learning", "clock", "episode", "run")
 """The scenario's tables of settings (what `--set SECTION.FIELD=VALUE` may change)."""
+
+
+EncoderName = Literal[
+    "paper", "goal", "bands", "kind", "kind_bands", "kind_side", "motion", "motion_goal"
+]
+"""The state encoders a scenario may name (`swarm.encoders.ENCODERS` holds one of each)."""
 
 
 class ConfigError(ValueError):
@@ -89,8 +97,9 @@ class LearningConfig:
     """Reward for a step that increases the distance to the target."""
     reward_collision: float = -5.0
     """Reward on a collision."""
-    encoder: str = "paper"
-    """State encoder name (see swarm.encoders.ENCODERS); 'paper' is the 5-bit occupancy pattern."""
+    encoder: EncoderName = "paper"
+    """State encoder name (swarm.encoders implements each); 'paper' is the 5-bit occupancy
+    pattern."""
     sharing: Literal["shared", "independent"] = "shared"
     """One score base for all robots, or one table per robot (the no-sharing baseline)."""
     action_ticks: int = 1
@@ -388,7 +397,7 @@ def scenario_from_dict(raw: dict[str, Any], source: str, drawn: bool = False) ->
         elif scenario.robots:
             raise ConfigError(f"{source}: give either [[robots]] or [random], not both")
         else:
-            rng = np.random.default_rng([scenario.seed, 0x5EED])
+            rng = seeding.random_robots(scenario.seed)
             scenario = dataclasses.replace(
                 scenario,
                 robots=random_robots(scenario.random, scenario.arena, scenario.robot, rng, source),
@@ -505,8 +514,6 @@ def _validate(s: Scenario, source: str) -> None:
         if not ok:
             raise ConfigError(f"{source}: {path}: expected {expected}, got {_show(value)}")
 
-    from swarm.encoders import ENCODERS  # local: encoders import config types
-
     check(bool(s.name) and "/" not in s.name, "name", "a non-empty name without '/'", s.name)
     for sec, names in (
         ("arena", ("width", "height")),
@@ -558,12 +565,6 @@ def _validate(s: Scenario, source: str) -> None:
         "learning.epsilon_decay_episodes",
         "a non-negative integer",
         lrn.epsilon_decay_episodes,
-    )
-    check(
-        lrn.encoder in ENCODERS,
-        "learning.encoder",
-        f"one of {', '.join(sorted(ENCODERS))}",
-        lrn.encoder,
     )
     check(
         lrn.sync_delay_ticks >= 0,

@@ -25,7 +25,8 @@ import math
 from collections.abc import Callable, Mapping
 from typing import Protocol
 
-from swarm.config import Scenario
+from swarm import geometry
+from swarm.config import EncoderName, Scenario
 from swarm.protocol import IR_FREE, Motion, Obs
 
 
@@ -42,10 +43,13 @@ GOAL_BINS = 4
 """Goal bearing relative to the heading: ahead (within 45 degrees), left, right, behind."""
 
 
+def goal_bearing(obs: Obs) -> float:
+    """The goal's bearing from the robot, in [-pi, pi], positive to its left."""
+    return geometry.bearing(obs.x, obs.y, obs.heading, obs.goal_x, obs.goal_y)
+
+
 def goal_bin(obs: Obs) -> int:
-    bearing = math.remainder(
-        math.atan2(obs.goal_y - obs.y, obs.goal_x - obs.x) - obs.heading, math.tau
-    )
+    bearing = goal_bearing(obs)
     if abs(bearing) <= math.pi / 4:
         return 0
     if abs(bearing) >= 3 * math.pi / 4:
@@ -55,10 +59,7 @@ def goal_bin(obs: Obs) -> int:
 
 def goal_side(obs: Obs) -> int:
     """0 when the goal lies to the left of the heading (or straight ahead), 1 to the right."""
-    bearing = math.remainder(
-        math.atan2(obs.goal_y - obs.y, obs.goal_x - obs.x) - obs.heading, math.tau
-    )
-    return 0 if bearing >= 0 else 1
+    return 0 if goal_bearing(obs) >= 0 else 1
 
 
 class SectorEncoder:
@@ -173,7 +174,7 @@ class MotionEncoder(SectorEncoder):
         return digits
 
 
-ENCODERS: dict[str, Callable[[Scenario], Encoder]] = {
+ENCODERS: dict[EncoderName, Callable[[Scenario], Encoder]] = {
     "paper": PaperEncoder,
     "goal": lambda s: SectorEncoder(s, with_goal=True),
     "bands": lambda s: BandsEncoder(s, with_goal=False),

@@ -20,7 +20,7 @@ import sys
 import typing
 from array import array
 from dataclasses import dataclass
-from enum import IntEnum
+from enum import IntEnum, StrEnum
 from typing import Annotated, Any, ClassVar
 
 import msgpack
@@ -76,6 +76,37 @@ class Status(IntEnum):
     @property
     def finished(self) -> bool:
         return self is not Status.RUNNING
+
+    @property
+    def outcome(self) -> Outcome:
+        """How an episode that ended in this status is logged (FAILED for any that did not
+        end it by reaching, colliding or timing out)."""
+        return _OUTCOME_OF.get(self, Outcome.FAILED)
+
+
+class Outcome(StrEnum):
+    """How a robot's episode ended, as episode logs, summaries and studies name it."""
+
+    REACHED = "reached"
+    COLLISION = "collision"
+    TIMEOUT = "timeout"
+    FAILED = "failed"
+
+
+_OUTCOME_OF = {
+    Status.REACHED: Outcome.REACHED,
+    Status.COLLISION: Outcome.COLLISION,
+    Status.TIMEOUT: Outcome.TIMEOUT,
+}
+
+
+class Hit(StrEnum):
+    """What a collision was with (an episode record's `hit`; '' when there was none)."""
+
+    ROBOT = "robot"
+    OBSTACLE = "obstacle"
+    MOVING_OBSTACLE = "moving_obstacle"
+    WALL = "wall"
 
 
 class Action(IntEnum):

@@ -6,6 +6,8 @@ main thread alone and needs no locks.
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import functools
 import json
 import logging
@@ -348,3 +350,9 @@ class Node:
         for d in reversed(self._decls):
             d.undeclare()
         self._decls.clear()
+
+
+def die_with_parent() -> None:
+    """Die if the parent process dies (PR_SET_PDEATHSIG): in a child before it execs or runs."""
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)

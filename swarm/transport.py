@@ -10,6 +10,7 @@ import argparse
 import json
 import re
 import signal
+import socket
 from dataclasses import dataclass
 from importlib.util import find_spec
 from pathlib import Path
@@ -150,3 +151,10 @@ def open_session(z: ZenohArgs) -> zenoh.Session:
         ) from None
     finally:
         signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+
+
+def free_endpoint() -> str:
+    """A loopback TCP endpoint on a port that was free a moment ago."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"

@@ -6,7 +6,6 @@ import contextlib
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import uuid
@@ -15,14 +14,10 @@ from pathlib import Path
 import psutil
 import pytest
 
+from swarm.transport import free_endpoint
+
 ROOT = Path(__file__).parent.parent
 SCENARIOS = ROOT / "deploy" / "scenarios"
-
-
-def free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
 def wait_for_router(endpoint: str) -> None:
@@ -34,7 +29,7 @@ def wait_for_router(endpoint: str) -> None:
 
 
 def swarm_cmd(*args: str) -> list[str]:
-    return [sys.executable, "-m", "swarm", *args]
+    return [sys.executable, "-m", "cli", *args]
 
 
 def processes_of(swarm: str) -> list[psutil.Process]:

@@ -1,10 +1,12 @@
 """Scenario loading: defaults from the paper, and errors that name the file, the field and why."""
 
+import argparse
 from pathlib import Path
 
 import pytest
 
-from swarm.cli import parser, scenario_from_args
+from launch.commands import UP
+from swarm.args import scenario_from_args
 from swarm.config import ConfigError, load_scenario, scenario_from_dict
 
 SCENARIOS = sorted(Path(__file__).parent.parent.joinpath("deploy", "scenarios").glob("*.toml"))
@@ -130,14 +132,20 @@ def test_missing_file_and_too_many_robots(tmp_path):
         load_scenario(write(tmp_path, MINIMAL), robots=5)
 
 
+def up_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="swarm up")
+    UP.add_args(p)
+    return p
+
+
 def test_robots_are_placed_in_the_arena_the_command_line_sets():
     """`--robots N` comes after every `--set`: a larger arena is where N random robots go."""
     random_toml = str(Path(__file__).parent.parent / "deploy" / "scenarios" / "random.toml")
-    args = ["up", random_toml, "--robots", "150"]
+    args = [random_toml, "--robots", "150"]
     with pytest.raises(ConfigError, match=r"--robots 150: .*cannot place 150 robots"):
-        scenario_from_args(parser().parse_args(args))
+        scenario_from_args(up_parser().parse_args(args))
     wide = ["--set", "arena.width=7.5", "--set", "arena.height=7.5"]
-    s = scenario_from_args(parser().parse_args([*args, *wide]))
+    s = scenario_from_args(up_parser().parse_args([*args, *wide]))
     assert s.n_robots == 150 and s.arena.width == 7.5
     assert all(0 < r.start[0] < 7.5 and 0 < r.goal[1] < 7.5 for r in s.robots)
     assert max(r.start[0] for r in s.robots) > 6.0  # the whole arena is used

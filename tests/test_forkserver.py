@@ -8,7 +8,7 @@ import time
 import psutil
 import pytest
 
-from deploy.forkclient import ForkClient, ForkServerError
+from launch.forkclient import ForkClient, ForkServerError
 from tests.conftest import free_endpoint, wait_for_router
 
 pytestmark = pytest.mark.integration

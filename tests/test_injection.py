@@ -9,7 +9,7 @@ import threading
 import numpy as np
 import pytest
 
-from deploy.injector import load_schedule
+from launch.injector import load_schedule
 from swarm.config import ConfigError
 from swarm.faults import Delayer, FaultError, LinkFaults, check_fault, make_fault
 from swarm.protocol import Keys

@@ -7,7 +7,7 @@ import tomllib
 import numpy as np
 import pytest
 
-from deploy.inprocess import run_lockstep
+from lab.inprocess import run_lockstep
 from swarm.config import load_scenario
 from tests.conftest import SCENARIOS, free_endpoint, read_json
 

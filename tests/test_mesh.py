@@ -17,10 +17,10 @@ TICKS_FIRST = 30
 
 
 def role(p: psutil.Process) -> str:
-    """`robot 0`, `world`, ... or the module a helper runs (`deploy.forkserver`)."""
+    """`robot 0`, `world`, ... or the module a helper runs (`launch.forkserver`)."""
     cmd = p.cmdline()
     at = cmd.index("-m") + 1
-    if cmd[at] != "swarm":
+    if cmd[at] != "cli":
         return cmd[at]
     return " ".join(cmd[at + 1 : at + 3]) if cmd[at + 1] == "robot" else cmd[at + 1]
 

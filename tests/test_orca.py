@@ -11,7 +11,7 @@ import pytest
 
 pytest.importorskip("pyrvo")
 
-from deploy import orca
+from lab import orca
 from swarm.config import load_scenario
 from world.core import World
 

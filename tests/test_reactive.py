@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from deploy import reactive
-from deploy.inprocess import run_lockstep
+from lab import reactive
+from lab.inprocess import run_lockstep
 from qserver import store
 from qserver.merge import QService
 from swarm.config import load_scenario

@@ -11,7 +11,7 @@ import sys
 import psutil
 import pytest
 
-from deploy import metrics
+from swarm import metrics
 from tests.conftest import ROOT, SCENARIOS
 
 
@@ -80,7 +80,7 @@ def run_study(tmp_path, runner):
     )
     out = tmp_path / runner
     done = subprocess.run(
-        [sys.executable, "-m", "swarm", "study", str(path), "--run-dir", str(out)],
+        [sys.executable, "-m", "cli", "study", str(path), "--run-dir", str(out)],
         cwd=ROOT, capture_output=True, text=True, timeout=300, start_new_session=True,
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
@@ -141,7 +141,7 @@ def test_a_tiny_study_runs_end_to_end_and_both_runners_agree(procs, tmp_path):
     "path", sorted((ROOT / "deploy" / "studies").glob("*.toml")), ids=lambda p: p.stem
 )
 def test_shipped_studies_load_and_expand_into_valid_cells(path, tmp_path):
-    from deploy.study import cells, load_study
+    from lab.study import cells, load_study
 
     study, axes = load_study(path)
     todo = cells(study, axes, (path.parent / study.scenario).resolve(), True, str(path), tmp_path)
@@ -152,7 +152,7 @@ def test_shipped_studies_load_and_expand_into_valid_cells(path, tmp_path):
 
 
 def test_study_errors_name_the_field(tmp_path):
-    from deploy.study import load_study
+    from lab.study import load_study
     from swarm.config import ConfigError
 
     bad = tmp_path / "bad.toml"
@@ -172,7 +172,7 @@ def test_study_errors_name_the_field(tmp_path):
 
 
 def test_scenario_and_preset_axes_expand_into_labelled_cells(tmp_path):
-    from deploy.study import cells, load_study
+    from lab.study import cells, load_study
 
     study = tmp_path / "s.toml"
     study.write_text(
@@ -216,7 +216,7 @@ def test_scenario_and_preset_axes_expand_into_labelled_cells(tmp_path):
     ],
 )
 def test_axis_errors_name_the_value(tmp_path, axis, reason):
-    from deploy.study import load_study
+    from lab.study import load_study
     from swarm.config import ConfigError
 
     bad = tmp_path / "bad.toml"
@@ -242,7 +242,7 @@ def test_a_study_stopped_by_sigterm_leaves_no_worker_running(tmp_path):
     )
     path.write_text(study.replace("seeds = [5]", f"seeds = {list(range(40))}"))
     proc = subprocess.Popen(
-        [sys.executable, "-m", "swarm", "study", str(path), "--run-dir", str(tmp_path / "out")],
+        [sys.executable, "-m", "cli", "study", str(path), "--run-dir", str(tmp_path / "out")],
         cwd=ROOT, stderr=subprocess.PIPE, text=True, start_new_session=True,
     )  # fmt: skip
     try:

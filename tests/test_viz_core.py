@@ -11,7 +11,7 @@ import rerun as rr
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from swarm.cli import VizSink, check_viz_sinks, serve_ports, viz_sink, web_viewer_url
+from swarm.args import VizSink, check_viz_sinks, serve_ports, viz_sink, web_viewer_url
 from swarm.config import ConfigError, load_scenario
 from swarm.faults import make_fault
 from swarm.protocol import (

@@ -22,7 +22,7 @@ from typing import Any
 import rerun as rr
 import zenoh
 
-from swarm.cli import VizSink, grpc_url, serve_ports, web_viewer_url
+from swarm.args import VizSink, grpc_url, serve_ports, web_viewer_url
 from swarm.faults import LINK_ACTIONS, FaultError, check_fault
 from swarm.protocol import (
     SHARED_TABLE,

@@ -2,6 +2,7 @@
 
 import sys
 
-from swarm.cli import main
+from swarm.args import main
+from world.command import COMMAND
 
-sys.exit(main(["world", *sys.argv[1:]]))
+sys.exit(main([COMMAND], prog="python -m world"))

@@ -17,7 +17,9 @@ import numpy as np
 import pymunk
 import pymunk.batch as batch
 
+from swarm import seeding
 from swarm.config import BoxObstacle, CircleObstacle, MovingObstacle, RobotSpec, Scenario
+from swarm.geometry import box_corners, wrap_angle
 from swarm.protocol import (
     EVENT_COLLISION,
     EVENT_REACHED,
@@ -28,20 +30,20 @@ from swarm.protocol import (
     OTHER_REACHED,
     OTHER_WALL,
     Cmd,
+    Hit,
     Obs,
+    Outcome,
     State,
     Status,
 )
-from world.sensors import near_pairs, sense, wrap_angle
+from world.sensors import near_pairs, sense
 
 SUBSTEPS = 2
 """Physics substeps per tick (robots move at most max_speed * tick_s / SUBSTEPS per substep)."""
 
 _ROBOT, _OBSTACLE, _WALL, _MOVER = 1, 2, 3, 4  # pymunk collision types
 _OTHER_OF_TYPE = {_OBSTACLE: OTHER_OBSTACLE, _WALL: OTHER_WALL, _MOVER: OTHER_OBSTACLE}
-HITS = ("robot", "obstacle", "moving_obstacle", "wall")
-"""What a collision can be with (`EpisodeRecord.hit`)."""
-_HIT_OF_TYPE = {_OBSTACLE: "obstacle", _WALL: "wall", _MOVER: "moving_obstacle"}
+_HIT_OF_TYPE = {_OBSTACLE: Hit.OBSTACLE, _WALL: Hit.WALL, _MOVER: Hit.MOVING_OBSTACLE}
 """`EpisodeRecord.hit` of a contact with a shape of each type other than a robot."""
 
 
@@ -58,12 +60,6 @@ _READ_COLUMNS = _columns(_READ, _F.ANGLE, _F.POSITION, _F.VELOCITY)
 _WRITE = _F.ANGLE | _F.VELOCITY
 _WRITE_COLUMNS = _columns(_WRITE, _F.ANGLE, _F.VELOCITY)
 """angle, vx, vy of a body written in one batch."""
-_OUTCOME = {
-    Status.REACHED: "reached",
-    Status.COLLISION: "collision",
-    Status.TIMEOUT: "timeout",
-    Status.FAILED: "failed",
-}
 
 
 @dataclass
@@ -72,17 +68,16 @@ class EpisodeRecord:
 
     episode: int
     robot: int
-    outcome: str
-    """'reached' | 'collision' | 'timeout' | 'failed'."""
+    outcome: Outcome
     ticks: int
     """Ticks the robot ran before its episode ended for it."""
     path_length: float
     """Sum of its displacements, m."""
     straight_distance: float
     """|goal - start| of this episode (after jitter), m."""
-    hit: str = ""
-    """What a collision was with: 'robot', 'obstacle' (static), 'moving_obstacle' or 'wall';
-    '' for other outcomes. The protocol's events say only obstacle or wall; this tells what
+    hit: Hit | str = ""
+    """What a collision was with (a `Hit`: a robot, a static or moving obstacle, a wall); ''
+    for other outcomes. The protocol's events say only obstacle or wall; this tells what
     robots run into, the first thing to know when they collide."""
 
 
@@ -249,6 +244,11 @@ class World:
     in numpy arrays indexed by robot id, and bodies are read and written through pymunk's
     batch API: a tick driven by `Commands` has no Python loop over robots.
     """
+
+    @classmethod
+    def for_scenario(cls, scenario: Scenario) -> World:
+        """The world of `scenario`, drawing from its seed's world stream (`swarm.seeding`)."""
+        return cls(scenario, seeding.world(scenario.seed))
 
     def __init__(self, scenario: Scenario, rng: np.random.Generator) -> None:
         self.scenario = scenario
@@ -459,7 +459,7 @@ class World:
                     EpisodeRecord(
                         episode=self.episode,
                         robot=i,
-                        outcome=_OUTCOME[r.outcome],
+                        outcome=r.outcome.outcome,
                         ticks=int(self._ticks[i]),
                         path_length=float(self._path[i]),
                         straight_distance=math.dist(r.start, tuple(self._goal[i].tolist())),
@@ -582,8 +582,8 @@ class World:
         robot = self._robot_of_shape[a]
         if b.collision_type == _ROBOT:
             other = self._robot_of_shape[b]
-            self._hit(robot, other, "robot")
-            self._hit(other, robot, "robot")
+            self._hit(robot, other, Hit.ROBOT)
+            self._hit(other, robot, Hit.ROBOT)
         else:
             self._hit(robot, _OTHER_OF_TYPE[b.collision_type], _HIT_OF_TYPE[b.collision_type])
 
@@ -688,11 +688,3 @@ def _typed(shape: pymunk.Shape, collision_type: int) -> pymunk.Shape:
 def _freeze(body: pymunk.Body) -> None:
     body.body_type = pymunk.Body.KINEMATIC
     body.velocity = (0.0, 0.0)
-
-
-def box_corners(box: BoxObstacle) -> np.ndarray:
-    """The box's four corners, counter-clockwise, in metres."""
-    a = math.radians(box.angle_deg)
-    rot = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
-    half = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * np.asarray(box.size) / 2
-    return np.asarray(box.center, dtype=float) + half @ rot.T

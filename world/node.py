@@ -32,9 +32,6 @@ from swarm.runtime import Node, liveliness_put, write_json
 from swarm.transport import ZenohArgs, open_session
 from world.core import EpisodeRecord, StepResult, World
 
-WORLD_STREAM = 1
-"""Spawn key of the world's random stream (robots use 2, with their id)."""
-
 HOLD_S = 60.0
 """How long the world waits at a scheduled tick for the launcher to carry out its faults."""
 
@@ -136,7 +133,7 @@ class WorldNode(Node):
         self.latency = CommandLatency(scenario.n_robots)
         self.scenario = scenario
         self.keys = keys
-        self.world = World(scenario, np.random.default_rng([scenario.seed, WORLD_STREAM]))
+        self.world = World.for_scenario(scenario)
         self.stats = WorldStats()
         self.alive: set[int] = set()
         self.qserver_alive = False

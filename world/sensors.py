@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from swarm.geometry import wrap_angle
 from swarm.protocol import IR_FREE as FREE
 from swarm.protocol import IR_OBSTACLE as OBSTACLE
 from swarm.protocol import IR_ROBOT as ROBOT
@@ -28,11 +29,6 @@ _CELLS_PER_ITEM = 4
 """At most about this many grid cells per indexed item: sparse scenes get wider cells."""
 _SMALL_GRID = 256
 """Below this many (point, centre) pairs every pair is a candidate: cheaper than a grid."""
-
-
-def wrap_angle(a: np.ndarray | float) -> np.ndarray:
-    """Angles wrapped to (-pi, pi]."""
-    return np.pi - np.mod(np.pi - np.asarray(a, dtype=float), 2 * np.pi)
 
 
 def sense(

@@ -4,7 +4,7 @@ stop them all, and write summary.json.
 All children share one process group of their own (not the launcher's, so Ctrl-C reaches only
 the launcher, which then stops them in order); a final SIGKILL of that group leaves nothing
 behind, and each child also dies with the launcher (PR_SET_PDEATHSIG). Robots are forked
-from `deploy.forkserver` (in the same group), unless `--exec-robots`.
+from `launch.forkserver` (in the same group), unless `--exec-robots`.
 """
 
 from __future__ import annotations
@@ -18,7 +18,6 @@ import os
 import shlex
 import signal
 import socket
-import statistics
 import subprocess
 import sys
 import threading
@@ -32,11 +31,10 @@ from pathlib import Path
 import zenoh
 from rich.console import Console
 
-from deploy import metrics
-from deploy.forkclient import ForkClient, ForkedProcess, ForkServerError
-from deploy.forkserver import die_with_parent
-from deploy.injector import Injector, MergeWatch, Scheduled, describe, load_schedule
-from swarm.cli import (
+from launch.forkclient import ForkClient, ForkedProcess, ForkServerError
+from launch.injector import Injector, MergeWatch, Scheduled, describe, load_schedule
+from swarm import evaluation, metrics
+from swarm.args import (
     override,
     scenario_from_args,
     serve_ports,
@@ -46,7 +44,7 @@ from swarm.cli import (
 from swarm.config import ConfigError, Scenario
 from swarm.faults import PROCESS_ACTIONS, FaultError, Target
 from swarm.protocol import Episode, Fault, Keys, ProtocolError, QStats, Tick, decode, encode
-from swarm.runtime import Inbox, liveliness_put, write_json
+from swarm.runtime import Inbox, die_with_parent, liveliness_put, write_json
 from swarm.transport import DEFAULT_ENDPOINT, TransportError, ZenohArgs, open_session
 
 STOP_TIMEOUT_S = 15.0
@@ -185,7 +183,7 @@ class Launcher:
         else:
             with child.log.open("ab" if append else "wb") as out:
                 child.proc = subprocess.Popen(
-                    [sys.executable, "-m", "swarm", *child.argv],
+                    [sys.executable, "-m", "cli", *child.argv],
                     stdin=subprocess.DEVNULL,
                     stdout=out,
                     stderr=subprocess.STDOUT,
@@ -326,14 +324,17 @@ def evaluate(ns: argparse.Namespace) -> int:
         raise ConfigError(f"{ns.table}: --table: no such file")
     if ns.jitter < 0 or ns.heading_jitter < 0:
         raise ConfigError("--jitter and --heading-jitter must be >= 0")
+    settings = evaluation.greedy_settings(ns.jitter, ns.heading_jitter)
     ns.overrides = [
         *ns.overrides,
-        override("learning.frozen=true"),
-        override(f"episode.start_jitter={ns.jitter!r}"),
-        override(f"episode.heading_jitter_deg={ns.heading_jitter!r}"),
+        *(
+            override(f"{section}.{name}={json.dumps(value)}")
+            for section, fields in settings.items()
+            for name, value in fields.items()
+        ),
     ]
     if ns.ticks is None and ns.episodes is None:
-        ns.episodes = 100
+        ns.episodes = evaluation.EPISODES
     return up(ns, qserver_args=("--table", str(ns.table.resolve())), kind="eval")
 
 
@@ -344,34 +345,7 @@ def eval_block(run_dir: Path, scenario: Scenario) -> dict:
             rows = list(csv.DictReader(f))
     except OSError:
         rows = []
-    return outcome_rates(rows, scenario)
-
-
-def outcome_rates(rows: list[dict], scenario: Scenario) -> dict:
-    """Rates over robot-episodes (episodes.csv rows, or EpisodeRecord fields); `collision_with`
-    splits the collision rate by what the robots hit."""
-    from world.core import HITS
-
-    n = len(rows)
-    reached = [r for r in rows if r["outcome"] == "reached"]
-    share = lambda field, value: sum(r.get(field) == value for r in rows) / n if n else None  # noqa: E731
-    mean = lambda xs: statistics.fmean(xs) if xs else None  # noqa: E731
-    return {
-        "episodes": len({r["episode"] for r in rows}),
-        "robot_episodes": n,
-        "success_rate": share("outcome", "reached"),
-        "collision_rate": share("outcome", "collision"),
-        "timeout_rate": share("outcome", "timeout"),
-        "mean_time_to_goal": mean([int(r["ticks"]) * scenario.clock.tick_s for r in reached]),
-        "mean_path_ratio": mean(
-            [
-                float(r["path_length"]) / float(r["straight_distance"])
-                for r in reached
-                if float(r["straight_distance"]) > 0
-            ]
-        ),
-        "collision_with": {h: share("hit", h) for h in HITS},
-    }
+    return evaluation.outcome_rates(rows, scenario)
 
 
 def up(ns: argparse.Namespace, qserver_args: tuple[str, ...] = (), kind: str = "up") -> int:

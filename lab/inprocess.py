@@ -16,11 +16,9 @@ import numpy as np
 
 from qserver.merge import LockstepMerger, QService
 from robots.learner import Learner
-from robots.node import ROBOT_STREAM
 from swarm.config import Scenario
 from swarm.protocol import SHARED_TABLE, Motion
 from world.core import EpisodeRecord, World
-from world.node import WORLD_STREAM
 
 
 @dataclass
@@ -51,11 +49,8 @@ def run_lockstep(
     from `tables` (table id -> values, as a Q service loads them) if given."""
     if not ticks and not episodes:
         raise ValueError("give ticks or episodes")
-    world = World(scenario, np.random.default_rng([scenario.seed, WORLD_STREAM]))
-    learners = [
-        Learner(scenario, i, np.random.default_rng([scenario.seed, ROBOT_STREAM, i]))
-        for i in range(scenario.n_robots)
-    ]
+    world = World.for_scenario(scenario)
+    learners = [Learner.for_robot(scenario, i) for i in range(scenario.n_robots)]
     service = QService(scenario)
     if tables is not None:
         service.restore(tables, dict.fromkeys(tables, 0), {}, [])

@@ -1,6 +1,6 @@
 """A hand-written reactive rule saved as a Q-table: the baseline a learnt table should beat.
 
-    python -m deploy.reactive rule.npz [--encoder kind]
+    python -m lab.reactive rule.npz [--encoder kind]
     swarm eval deploy/scenarios/dynamic8.toml --table rule.npz --episodes 50
 
 The table's greedy action in every state: Ignore when the three front sectors (45, 0 and -45
@@ -24,7 +24,7 @@ from swarm.config import load_scenario
 from swarm.encoders import ENCODERS, SectorEncoder, make_encoder
 from swarm.protocol import SHARED_TABLE, Action
 
-BASE = Path(__file__).resolve().parent / "scenarios" / "crossing3.toml"
+BASE = Path(__file__).resolve().parent.parent / "deploy" / "scenarios" / "crossing3.toml"
 """Any scenario does: it only gives the table its sensors and its shape."""
 
 
@@ -49,7 +49,7 @@ def table(encoder: SectorEncoder) -> np.ndarray:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m deploy.reactive", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m lab.reactive", description=__doc__)
     parser.add_argument("out", type=Path, help="where to write the table (a qtable.npz)")
     parser.add_argument("--encoder", default="kind", choices=sorted(ENCODERS))
     ns = parser.parse_args(argv)

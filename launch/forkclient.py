@@ -1,4 +1,4 @@
-"""The launcher's end of the robots' fork server (`deploy.forkserver`, whose docstring gives the
+"""The launcher's end of the robots' fork server (`launch.forkserver`, whose docstring gives the
 protocol): kept apart so that the server, and every robot forked from it, never imports what
 only the launcher needs (subprocess and its threads)."""
 
@@ -16,7 +16,8 @@ import threading
 from pathlib import Path
 from typing import IO, Any
 
-from deploy.forkserver import START_S, die_with_parent
+from launch.forkserver import START_S
+from swarm.runtime import die_with_parent
 
 
 class ForkServerError(RuntimeError):
@@ -59,7 +60,7 @@ class ForkClient:
     def __init__(self, swarm: str, log: Path, process_group: int) -> None:
         with log.open("wb") as err:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "deploy.forkserver", "--swarm", swarm],
+                [sys.executable, "-m", "launch.forkserver", "--swarm", swarm],
                 stdin=subprocess.PIPE,
                 stdout=subprocess.PIPE,
                 stderr=err,

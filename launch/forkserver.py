@@ -19,7 +19,6 @@ with the launcher.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import ctypes
 import gc
 import importlib
@@ -33,7 +32,9 @@ from typing import Any
 
 import setproctitle
 
-import swarm.cli
+from robots.command import COMMAND as ROBOT
+from swarm import args
+from swarm.runtime import die_with_parent
 
 PRELOADED = ("robots.node", "numpy.random", "shutil")
 """What the server imports before it forks (after `swarm`, which sets the environment numpy
@@ -44,16 +45,10 @@ START_S = 30.0
 """How long the launcher waits for the server to answer a request."""
 
 
-def die_with_parent() -> None:
-    """Die if the parent process dies (PR_SET_PDEATHSIG): in a child before it execs or runs."""
-    with contextlib.suppress(OSError, AttributeError):
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)
-
-
 def _run_child(argv: list[str], out: int, server_fds: tuple[int, ...]) -> int:
     """What a forked robot runs: `swarm ARGV` with its output on `out`."""
     # What `ps` and psutil show, so the robot reads as the process the launcher printed.
-    setproctitle.setproctitle(" ".join([sys.executable, "-m", "swarm", *argv]))
+    setproctitle.setproctitle(" ".join([sys.executable, "-m", "cli", *argv]))
     signal.set_wakeup_fd(-1)
     signal.signal(signal.SIGCHLD, signal.SIG_DFL)
     die_with_parent()
@@ -65,7 +60,7 @@ def _run_child(argv: list[str], out: int, server_fds: tuple[int, ...]) -> int:
         os.close(fd)
     sys.argv = ["swarm", *argv]
     try:
-        code: Any = swarm.cli.main(argv)
+        code: Any = args.main([ROBOT], argv[1:], prog="swarm robot")
     except SystemExit as exc:
         code = exc.code
     except BaseException:
@@ -148,7 +143,7 @@ class ForkServer:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(prog="python -m deploy.forkserver", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m launch.forkserver", description=__doc__)
     parser.add_argument("--swarm", required=True, help="the swarm it serves (for ps and cleanup)")
     parser.parse_args()
     # The protocol's own descriptor, before anything can print: stdout goes to stderr.

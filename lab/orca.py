@@ -1,14 +1,14 @@
 """ORCA with full knowledge of the world: what a planner reaches in a scene the paper's robots
 learn in, with the same bodies, speeds and unicycle kinematics.
 
-    python -m deploy.orca deploy/scenarios/dynamic8.toml --episodes 100 --seeds 0 1 2 3 [--sensed]
+    python -m lab.orca deploy/scenarios/dynamic8.toml --episodes 100 --seeds 0 1 2 3 [--sensed]
 
 Each tick every running robot's velocity comes from ORCA (RVO2, through pyrvo) over the true
 positions and velocities of every robot and moving obstacle, with the static obstacles and the
 walls as polygons. A robot turns towards that velocity as fast as the world lets it (the larger
 of `robot.turn_rate_deg_s` and `robot.max_turn_rate_deg_s`) and drives at its projection on the
 new heading. Its preferred velocity points at its goal, or at the roadmap's next waypoint to
-it, at `robot.max_speed`. It drives the world core in process, as deploy.inprocess does, and prints
+it, at `robot.max_speed`. It drives the world core in process, as lab.inprocess does, and prints
 what `swarm eval` puts under "eval" (into RUN_DIR/orca.json as well with --run-dir); with
 --seeds, one such block per seed and the median, min and max of each rate.
 
@@ -38,19 +38,17 @@ import numpy as np
 try:
     import pyrvo
 except ModuleNotFoundError:  # an optional dependency: say which install brings it
-    raise SystemExit("deploy.orca needs pyrvo: pip install -e '.[baselines]'") from None
+    raise SystemExit("lab.orca needs pyrvo: pip install -e '.[baselines]'") from None
 
-from deploy.launcher import outcome_rates
-from deploy.metrics import spread
-from swarm.cli import add_scenario_args, non_negative, scenario_from_args
+from swarm import seeding
+from swarm.args import add_scenario_args, non_negative, scenario_from_args
 from swarm.config import BoxObstacle, CircleObstacle, ConfigError, Scenario
+from swarm.evaluation import outcome_rates
+from swarm.geometry import box_corners, wrap_angle
+from swarm.metrics import spread
 from swarm.protocol import Obs, State
-from world.core import Commands, EpisodeRecord, Mover, Observations, World, box_corners
-from world.node import WORLD_STREAM
-from world.sensors import wrap_angle
+from world.core import Commands, EpisodeRecord, Mover, Observations, World
 
-ORCA_STREAM = 7
-"""Random stream of the perturbations (the world has its own)."""
 TIME_HORIZON_S = 2.0
 """How far ahead ORCA keeps robots and moving obstacles apart."""
 TIME_HORIZON_OBST_S = 0.5
@@ -285,12 +283,10 @@ def run(
     roadmap: bool = True,
 ) -> list[EpisodeRecord]:
     """`episodes` episodes of the scenario driven by ORCA; the world's records of them."""
-    world = World(scenario, np.random.default_rng([scenario.seed, WORLD_STREAM]))
+    world = World.for_scenario(scenario)
     for i in range(scenario.n_robots):
         world.join(i)
-    driver = OrcaDriver(
-        scenario, np.random.default_rng([scenario.seed, ORCA_STREAM]), sensed, margin, roadmap
-    )
+    driver = OrcaDriver(scenario, seeding.orca(scenario.seed), sensed, margin, roadmap)
     for _ in range(episodes):
         driver.reset()
         result = world.reset()
@@ -301,7 +297,7 @@ def run(
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m deploy.orca",
+        prog="python -m lab.orca",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

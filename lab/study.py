@@ -31,9 +31,8 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
-from deploy import metrics
-from deploy.forkserver import die_with_parent
 from qserver import store
+from swarm import metrics
 from swarm.config import (
     SECTIONS,
     ConfigError,
@@ -42,11 +41,13 @@ from swarm.config import (
     load_scenario,
     scenario_from_dict,
 )
-from swarm.runtime import write_json
-from world.core import HITS
+from swarm.evaluation import greedy_scenario
+from swarm.protocol import Hit, Outcome
+from swarm.runtime import die_with_parent, write_json
+from swarm.transport import free_endpoint
 
 if TYPE_CHECKING:
-    from deploy.inprocess import InProcessRun
+    from lab.inprocess import InProcessRun
 
 
 @dataclass(frozen=True)
@@ -260,13 +261,8 @@ def cells(
 
 
 def eval_scenario(scenario: Scenario, jitter: float) -> Scenario:
-    return scenario.replace(
-        learning={"frozen": True},
-        episode={
-            "start_jitter": max(scenario.episode.start_jitter, jitter),
-            "heading_jitter_deg": 10.0,
-        },
-    )
+    """A cell's greedy evaluation: jittered at least as much as the scenario's own episodes."""
+    return greedy_scenario(scenario, max(scenario.episode.start_jitter, jitter))
 
 
 def cross_scenario(trained: Scenario, path: str) -> Scenario:
@@ -293,14 +289,14 @@ class Episodes:
 def greedy_rates(episodes: Episodes, prefix: str) -> dict[str, float]:
     """`PREFIX_success`, `_collision`, `_timeout`: the mean over episodes of each outcome's share."""
     rates = metrics.mean_rates(episodes.outcomes)
-    names = {"success": "reached", "collision": "collision", "timeout": "timeout"}
+    names = {"success": Outcome.REACHED, "collision": Outcome.COLLISION, "timeout": Outcome.TIMEOUT}
     return {f"{prefix}_{name}": rates[outcome] for name, outcome in names.items()}
 
 
 def collision_partners(episodes: Episodes, prefix: str) -> dict[str, float]:
     """`PREFIX_collision_<what>`: the share of collisions with robots, static obstacles, moving
     obstacles and walls (adding up to `PREFIX_collision`)."""
-    rates = metrics.mean_rates(episodes.hits, HITS)
+    rates = metrics.mean_rates(episodes.hits, tuple(Hit))
     return {f"{prefix}_collision_{h}": rate for h, rate in rates.items()}
 
 
@@ -345,7 +341,7 @@ def run_cell(cell: Cell) -> dict:
 
 class _InProcessRunner:
     def train_and_eval(self, cell: Cell, scenario: Scenario) -> tuple[Episodes, Episodes, dict]:
-        from deploy.inprocess import run_lockstep
+        from lab.inprocess import run_lockstep
 
         run = run_lockstep(scenario, episodes=cell.episodes)
         store.save(run.service, Path(cell.table))
@@ -363,7 +359,7 @@ class _InProcessRunner:
 
     def evaluate(self, cell: Cell, scenario: Scenario) -> Episodes:
         """Greedy episodes of the cell's saved table in `scenario`, loaded as `swarm eval` loads it."""
-        from deploy.inprocess import run_lockstep
+        from lab.inprocess import run_lockstep
         from qserver.merge import QService
 
         ev = eval_scenario(scenario, cell.jitter)
@@ -439,8 +435,8 @@ def _eval_args(cell: Cell, scenario: Scenario) -> list[str]:
 def _swarm(cell: Cell, kind: str, base: str, args: list[str], run_dir: Path) -> Episodes:
     """Run `swarm KIND BASE ARGS` as its own process tree; its episodes.csv and episode-times.csv."""
     cmd = [
-        sys.executable, "-m", "swarm", kind, base, *args, "--seed", str(cell.seed),
-        "--swarm", f"study-{uuid.uuid4().hex[:10]}", "--listen", _free_endpoint(),
+        sys.executable, "-m", "cli", kind, base, *args, "--seed", str(cell.seed),
+        "--swarm", f"study-{uuid.uuid4().hex[:10]}", "--listen", free_endpoint(),
         "--run-dir", str(run_dir), "--quiet",
     ]  # fmt: skip
     done = subprocess.run(
@@ -475,14 +471,6 @@ def _counters(sent: int, applied: int, dropped: int, staleness: dict[int, int]) 
         "staleness_p50": metrics.histogram_quantile(staleness, 0.5),
         "staleness_p95": metrics.histogram_quantile(staleness, 0.95),
     }
-
-
-def _free_endpoint() -> str:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
 # --- writing the results --------------------------------------------------------------------------
@@ -640,11 +628,11 @@ def partners(rows: list[dict]) -> list[str]:
         "Share of greedy robot-episodes ending in a collision with each kind of thing (adding up "
         "to the greedy collision rate); medians over seeds with [min–max].",
         "",
-        f"| cell | {' | '.join(h.replace('_', ' ') for h in HITS)} |",
-        f"|---|{'---|' * len(HITS)}",
+        f"| cell | {' | '.join(h.replace('_', ' ') for h in Hit)} |",
+        f"|---|{'---|' * len(Hit)}",
     ]
     for label, g in by_label(rows).items():
-        got = [_fmt(metrics.spread(r[f"greedy_collision_{h}"] for r in g)) for h in HITS]
+        got = [_fmt(metrics.spread(r[f"greedy_collision_{h}"] for r in g)) for h in Hit]
         lines.append(f"| {label} | {' | '.join(got)} |")
     return lines
 

@@ -8,7 +8,9 @@ import statistics
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
 
-OUTCOMES = ("reached", "collision", "timeout", "failed")
+from swarm.protocol import Outcome
+
+OUTCOMES = tuple(Outcome)
 
 
 def episode_rates(

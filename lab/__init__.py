@@ -1,0 +1,1 @@
+"""Experiments on the cores, in process: studies, the in-process lockstep runner, baselines."""

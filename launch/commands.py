@@ -1,0 +1,196 @@
+"""The commands that start and steer a swarm: `swarm router`, `swarm up`, `swarm eval`,
+`swarm inject`."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from swarm.args import (
+    Command,
+    add_scenario_args,
+    add_viz_arg,
+    check_viz_sinks,
+)
+from swarm.config import ConfigError
+from swarm.faults import (
+    LINK_ACTIONS,
+    LINKS,
+    PARTITION_LINKS,
+    PROCESS_ACTIONS,
+    FaultError,
+    Target,
+    make_fault,
+)
+from swarm.protocol import Keys
+from swarm.runtime import Inbox
+from swarm.transport import add_zenoh_args, open_session, zenoh_args
+
+log = logging.getLogger("swarm")
+
+
+def add_launch_args(p: argparse.ArgumentParser) -> None:
+    """Flags of the commands that launch a whole swarm."""
+    add_scenario_args(p, ("--mode", "--clock"))
+    p.add_argument(
+        "--swarm", default="default", help="swarm name; namespaces every key (default: %(default)s)"
+    )
+    p.add_argument(
+        "--listen",
+        default=None,
+        metavar="ENDPOINT",
+        help="router endpoint (default: tcp/127.0.0.1:7447)",
+    )
+    p.add_argument(
+        "--zenoh-mode",
+        choices=("peer", "client"),
+        default="peer",
+        help="zenoh mode of world, Q service and robots",
+    )
+    p.add_argument(
+        "--exec-robots",
+        action="store_true",
+        help="start each robot as a new interpreter, not forked from one that imported the robot "
+        "code once (slower to start; no memory shared between robots)",
+    )
+    p.add_argument(
+        "--zenoh-config",
+        type=Path,
+        metavar="FILE",
+        help="zenoh JSON5 config for world, Q service and robots (default: deploy/zenoh/<mode>.json5)",
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.add_argument(
+        "--faults",
+        type=Path,
+        metavar="FILE",
+        help="TOML schedule of faults to inject ([[fault]] at = TICK or at_s = S, ...)",
+    )
+    add_viz_arg(p, "save without FILE: swarm.rrd in the run directory")
+
+
+def add_eval_args(p: argparse.ArgumentParser) -> None:
+    add_launch_args(p)
+    p.add_argument(
+        "--table", type=Path, required=True, help="the table to evaluate (qtable.npz of a run)"
+    )
+    p.add_argument(
+        "--jitter",
+        type=float,
+        default=0.1,
+        metavar="M",
+        help="start/goal jitter in metres (default: %(default)s)",
+    )
+    p.add_argument(
+        "--heading-jitter",
+        type=float,
+        default=10.0,
+        metavar="DEG",
+        help="start heading jitter (default: %(default)s)",
+    )
+
+
+def run_up(ns: argparse.Namespace) -> int:
+    from launch.launcher import up
+
+    check_viz_sinks(ns.viz)
+    return up(ns)
+
+
+def run_eval(ns: argparse.Namespace) -> int:
+    from launch.launcher import evaluate
+
+    check_viz_sinks(ns.viz)
+    return evaluate(ns)
+
+
+def add_inject_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("action", choices=PROCESS_ACTIONS + LINK_ACTIONS, help="what to inject")
+    p.add_argument("target", help="robot:<id>, qserver, world or router")
+    p.add_argument("--ms", type=float, default=0.0, help="latency: delay in milliseconds")
+    p.add_argument("--jitter", type=float, default=0.0, help="latency: +- uniform jitter in ms")
+    p.add_argument("--p", type=float, default=1.0, help="loss: probability (default: 1)")
+    p.add_argument(
+        "--link",
+        action="append",
+        choices=(*LINKS, "all"),
+        help="the robot's links to act on (repeatable; default: all)",
+    )
+    p.add_argument(
+        "--from", dest="peer", default="", choices=tuple(PARTITION_LINKS), help="partition: from"
+    )
+    add_zenoh_args(p, default_mode="client")
+
+
+def run_inject(ns: argparse.Namespace) -> int:
+    """`swarm inject`: checked before anything is sent; a refused fault changes nothing."""
+    from launch.injector import NoLauncher, ask_launcher, forward
+
+    try:
+        fault = make_fault(
+            ns.action,
+            ns.target,
+            tuple(ns.link or ("all",)),
+            ns.ms,
+            ns.jitter,
+            ns.p if ns.action == "loss" else 0.0,
+            ns.peer,
+        )
+    except FaultError as exc:
+        raise ConfigError(str(exc)) from None
+    keys = Keys(ns.swarm)
+    with open_session(zenoh_args(ns)) as session:
+        try:
+            try:
+                answer = ask_launcher(session, keys, fault, timeout_s=10.0)
+            except NoLauncher:
+                target = Target.parse(fault.target)
+                if fault.action in PROCESS_ACTIONS or target.robot is None:
+                    raise
+                answer = forward(session, keys, target.robot, fault)
+        except FaultError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 1
+    print(answer)
+    return 0
+
+
+def run_router(ns: argparse.Namespace) -> int:
+    """A Python zenoh session in router mode is the router; it runs until SIGTERM or Ctrl-C."""
+    z = zenoh_args(ns)
+    inbox = Inbox()
+    inbox.stop_on_signals()
+    with open_session(z):
+        log.info("router of swarm %r listening on %s", ns.swarm, ", ".join(z.listen))
+        inbox.get(None)
+    return 0
+
+
+ROUTER = Command(
+    "router",
+    "the zenoh router every process connects to",
+    lambda p: add_zenoh_args(p, default_mode="router"),
+    run_router,
+    log_name=lambda ns: "router",
+)
+INJECT = Command(
+    "inject",
+    "inject a fault into a running swarm",
+    add_inject_args,
+    run_inject,
+    description="Process faults (kill, pause, resume, restart) are carried out by the swarm's "
+    "`swarm up` launcher; link faults (latency, loss, partition, heal) by the robot itself, "
+    "through the launcher when there is one (which logs them), else directly.",
+    log_name=lambda ns: "inject",
+)
+UP = Command(
+    "up", "start a whole swarm: router, world, Q service and every robot", add_launch_args, run_up
+)
+EVAL = Command(
+    "eval",
+    "evaluate a saved table greedily (frozen, epsilon 0) in a whole swarm",
+    add_eval_args,
+    run_eval,
+)

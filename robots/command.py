@@ -1,0 +1,27 @@
+"""`swarm robot ID` (and `python -m robots ID`): its flags, and what runs it."""
+
+from __future__ import annotations
+
+import argparse
+
+from swarm.args import Command, add_process_args, non_negative
+from swarm.transport import zenoh_args
+
+
+def add_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("id", type=non_negative, help="robot id (0-based index in the scenario)")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="a restart: continue the counters this robot left in --run-dir",
+    )
+    add_process_args(p, "the robot's counters")
+
+
+def run(ns: argparse.Namespace) -> int:
+    from robots.node import main
+
+    return main(ns.id, zenoh_args(ns), ns.swarm, ns.run_dir, ns.wait, ns.resume)
+
+
+COMMAND = Command("robot", "one robot", add_args, run, log_name=lambda ns: f"robot-{ns.id}")

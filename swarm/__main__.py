@@ -1,5 +1,0 @@
-import sys
-
-from swarm.cli import main
-
-sys.exit(main())

@@ -1,0 +1,55 @@
+"""What a greedy evaluation is, for `swarm eval`, the studies and the baselines alike: the
+scenario it runs (the table frozen, epsilon 0, starts jittered) and the rates it reports."""
+
+from __future__ import annotations
+
+import statistics
+from typing import Any
+
+from swarm.config import Scenario
+from swarm.protocol import Hit, Outcome
+
+EPISODES = 100
+"""Greedy episodes of `swarm eval` without --episodes or --ticks."""
+HEADING_JITTER_DEG = 10.0
+"""Start heading jitter of a greedy evaluation unless told otherwise."""
+
+
+def greedy_settings(start_jitter: float, heading_jitter_deg: float) -> dict[str, dict[str, Any]]:
+    """The scenario fields a greedy evaluation sets, by section: a frozen table (epsilon 0, no
+    update sent) and jittered starts and goals, so it is not one memorised trajectory."""
+    return {
+        "learning": {"frozen": True},
+        "episode": {"start_jitter": start_jitter, "heading_jitter_deg": heading_jitter_deg},
+    }
+
+
+def greedy_scenario(
+    scenario: Scenario, start_jitter: float, heading_jitter_deg: float = HEADING_JITTER_DEG
+) -> Scenario:
+    return scenario.replace(**greedy_settings(start_jitter, heading_jitter_deg))
+
+
+def outcome_rates(rows: list[dict], scenario: Scenario) -> dict:
+    """Rates over robot-episodes (episodes.csv rows, or EpisodeRecord fields); `collision_with`
+    splits the collision rate by what the robots hit."""
+    n = len(rows)
+    reached = [r for r in rows if r["outcome"] == Outcome.REACHED]
+    share = lambda field, value: sum(r.get(field) == value for r in rows) / n if n else None  # noqa: E731
+    mean = lambda xs: statistics.fmean(xs) if xs else None  # noqa: E731
+    return {
+        "episodes": len({r["episode"] for r in rows}),
+        "robot_episodes": n,
+        "success_rate": share("outcome", Outcome.REACHED),
+        "collision_rate": share("outcome", Outcome.COLLISION),
+        "timeout_rate": share("outcome", Outcome.TIMEOUT),
+        "mean_time_to_goal": mean([int(r["ticks"]) * scenario.clock.tick_s for r in reached]),
+        "mean_path_ratio": mean(
+            [
+                float(r["path_length"]) / float(r["straight_distance"])
+                for r in reached
+                if float(r["straight_distance"]) > 0
+            ]
+        ),
+        "collision_with": {h.value: share("hit", h) for h in Hit},
+    }
