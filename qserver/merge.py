@@ -16,7 +16,7 @@ import numpy as np
 
 from swarm.config import Scenario
 from swarm.encoders import make_encoder
-from swarm.protocol import LOCKSTEP_NONE, SHARED_TABLE, Delta, Table, Update
+from swarm.protocol import LOCKSTEP_NONE, SHARED_TABLE, Delta, Table, Update, published_tables
 from swarm.qlearning import N_ACTIONS, check_transitions, delta_columns, q_update_rows
 
 
@@ -85,7 +85,7 @@ class QService:
         self.alpha, self.gamma = lrn.alpha, lrn.gamma
         self.reward_bounds = lrn.reward_bounds
         robots = list(range(scenario.n_robots))
-        self.published = robots if self.independent else [SHARED_TABLE]
+        self.published = published_tables(lrn.sharing, scenario.n_robots)
         """The tables robots follow (deltas, queries); `average` also keeps one per robot."""
         ids = self.published + (robots if self.merge == "average" else [])
         self.tables = {t: np.zeros((self.n_states, N_ACTIONS)) for t in ids}

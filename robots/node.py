@@ -18,7 +18,6 @@ from robots.learner import Learner, RobotEpisode, RobotStats
 from swarm.config import Scenario
 from swarm.encoders import make_encoder
 from swarm.protocol import (
-    SHARED_TABLE,
     Delta,
     Keys,
     Motion,
@@ -28,6 +27,7 @@ from swarm.protocol import (
     Table,
     decode,
     encode,
+    followed_table,
 )
 from swarm.runtime import STOP, LazyPublisher, Node, fetch_scenario, liveliness_put, write_json
 from swarm.transport import ZenohArgs, open_session
@@ -177,7 +177,7 @@ class RobotNode(Node):
         self.keys = keys
         self.learner = Learner.for_robot(scenario, robot)
         self.lockstep = scenario.clock.mode == "lockstep"
-        self.table_id = robot if scenario.learning.sharing == "independent" else SHARED_TABLE
+        self.table_id = followed_table(scenario.learning.sharing, robot)
         listen = self.learner.encoder.uses_neighbours
         self.exact_links = exact = self.lockstep and listen
         self.links = IRLinks(self, margin=2 if exact else 1, lazy=not exact, listen=listen)

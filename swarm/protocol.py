@@ -129,6 +129,18 @@ NO_ACTION = -1
 """Action of a command that moves nothing (the robot's episode has ended)."""
 SHARED_TABLE = -1
 """Table id of the one shared score base; independent tables use the robot id."""
+
+
+def followed_table(sharing: str, robot: int) -> int:
+    """The table robot `robot` acts on, pulls and takes the deltas of (`learning.sharing`)."""
+    return robot if sharing == "independent" else SHARED_TABLE
+
+
+def published_tables(sharing: str, n_robots: int) -> list[int]:
+    """The tables the Q service publishes, one per robot or the one shared."""
+    return sorted({followed_table(sharing, r) for r in range(n_robots)})
+
+
 LOCKSTEP_NONE = -1
 """`tick` of a delta merged outside lockstep."""
 

@@ -40,6 +40,7 @@ from swarm.protocol import (
     State,
     Status,
     Table,
+    published_tables,
 )
 from swarm.qlearning import N_ACTIONS, delta_arrays
 
@@ -253,7 +254,7 @@ class SwarmView:
         self._last_qstats: tuple[float, int] | None = None
         self._text: list[tuple[int, float, str, str]] = []
         self.n_states = make_encoder(scenario).n_states
-        ids = range(self.n) if scenario.learning.sharing == "independent" else [SHARED_TABLE]
+        ids = published_tables(scenario.learning.sharing, self.n)
         self.tables = {tid: np.zeros((self.n_states, N_ACTIONS)) for tid in ids}
         self.versions = dict.fromkeys(ids, 0)
         self._table_logged: dict[int, int] = dict.fromkeys(ids, -1)

@@ -16,7 +16,6 @@ import zenoh
 from swarm.config import Scenario
 from swarm.protocol import (
     NO_ACTION,
-    SHARED_TABLE,
     Action,
     Cmd,
     Config,
@@ -27,6 +26,7 @@ from swarm.protocol import (
     Tick,
     decode,
     encode,
+    followed_table,
 )
 from swarm.runtime import Node, liveliness_put, write_json
 from swarm.transport import ZenohArgs, open_session
@@ -249,7 +249,7 @@ class WorldNode(Node):
         """Lockstep: a world that (re)starts while the Q service has merged ticks of an earlier
         world continues after them, so the merge's tick order and the robots' table versions
         stay valid (a restarted world resumes the swarm; its episodes start anew)."""
-        table = SHARED_TABLE if self.scenario.learning.sharing == "shared" else 0
+        table = followed_table(self.scenario.learning.sharing, 0)
         for reply in self.session.get(self.keys.table(table), timeout=2.0):
             if reply.ok is None:
                 continue
