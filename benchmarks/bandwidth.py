@@ -22,7 +22,8 @@ import uuid
 from collections import defaultdict
 from pathlib import Path
 
-from echo import free_endpoint, peer, start, stop
+from common import free_endpoint, start, stop
+from echo import peer
 
 from swarm.protocol import Keys
 from swarm.transport import open_session

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import zenoh
-from echo import free_endpoint, start, stop
+from common import free_endpoint, start, stop
 
 from launch.injector import ask_launcher
 from swarm.faults import FaultError, make_fault

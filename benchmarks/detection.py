@@ -24,7 +24,7 @@ from datetime import datetime
 from pathlib import Path
 
 import psutil
-from echo import BenchmarkError, free_endpoint, start, stop
+from common import BenchmarkError, free_endpoint, start, stop
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIO = ROOT / "deploy" / "scenarios" / "crossing3.toml"

@@ -23,10 +23,8 @@ The same file is the world, robot and Q service processes (`--role world|robot|q
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
-import platform
 import queue
 import signal
 import statistics
@@ -36,15 +34,12 @@ import sys
 import threading
 import time
 import uuid
-from importlib.metadata import version
-from pathlib import Path
 from typing import Any
 
-import psutil
 import zenoh
+from common import exit_on_sigterm, free_endpoint, start, stop
 
-from swarm.runtime import die_with_parent
-from swarm.transport import ZenohArgs, free_endpoint, open_session
+from swarm.transport import ZenohArgs, open_session
 
 MESSAGE = struct.Struct("<iq")
 """Robot id and tick; robots send the whole message back unchanged."""
@@ -64,8 +59,6 @@ REPLY_TIMEOUT_S = 10.0
 RESEND_S = 0.5
 """Warm-up only: republish to robots that have not answered, as a robot's subscription may reach
 the world a moment after its liveliness token."""
-STOP_TIMEOUT_S = 10.0
-"""How long a process may take to exit after SIGTERM before its process group is killed."""
 
 
 class EchoError(RuntimeError):
@@ -349,38 +342,6 @@ def run_flow_qserver(z: ZenohArgs, keys: EchoKeys, robots: int, flow: str) -> No
 # --- the layout: starting and stopping the processes ----------------------------------------
 
 
-def start(argv: list[str], **popen: Any) -> subprocess.Popen:
-    """Start a process in a process group of its own, so stopping it reaches all it started."""
-    popen.setdefault("stdout", subprocess.DEVNULL)
-    return subprocess.Popen(
-        argv,
-        stdin=subprocess.DEVNULL,
-        start_new_session=True,
-        preexec_fn=die_with_parent,
-        **popen,
-    )
-
-
-def _signal_group(proc: subprocess.Popen, sig: signal.Signals) -> None:
-    with contextlib.suppress(ProcessLookupError):
-        os.killpg(proc.pid, sig)
-
-
-def stop(procs: list[subprocess.Popen], timeout_s: float = STOP_TIMEOUT_S) -> None:
-    """SIGTERM each process group, then SIGKILL the groups of those still running at the deadline."""
-    running = [p for p in procs if p.poll() is None]
-    for p in running:
-        _signal_group(p, signal.SIGTERM)
-    deadline = time.monotonic() + timeout_s
-    for p in running:
-        try:
-            p.wait(timeout=max(0.0, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            print(f"echo: pid {p.pid} outlived SIGTERM by {timeout_s:g} s: killed", file=sys.stderr)
-            _signal_group(p, signal.SIGKILL)
-            p.wait()
-
-
 def _wait_until_listening(router: subprocess.Popen, timeout_s: float) -> None:
     """Block until the router logs that it listens (its stderr is drained from then on)."""
     lines: list[str] = []
@@ -397,77 +358,6 @@ def _wait_until_listening(router: subprocess.Popen, timeout_s: float) -> None:
     ready.wait(timeout_s)
     if not any("listening" in line for line in lines):
         raise EchoError("the router did not start:\n" + "".join(lines))
-
-
-def swarm_processes(swarm: str) -> list[psutil.Process]:
-    """Every process whose command line names this swarm (`--swarm NAME`)."""
-    found = []
-    for p in psutil.process_iter(["cmdline"]):
-        cmd = p.info["cmdline"] or []
-        if "--swarm" in cmd and swarm in cmd:
-            found.append(p)
-    return found
-
-
-def robot_processes(swarm: str) -> list[psutil.Process]:
-    """The robot processes of this swarm (`swarm robot ID --swarm NAME`)."""
-    return [p for p in swarm_processes(swarm) if "robot" in p.info["cmdline"]]
-
-
-def memory_mb(procs: list[psutil.Process]) -> dict[str, float] | None:
-    """Median resident (RSS), proportional (PSS) and unique (USS) memory of `procs` in MiB;
-    None unless every one was read. RSS counts every page a process maps, shared or not: a
-    robot forked from `swarm up`'s fork server counts what it shares with the server and its
-    siblings; PSS splits shared pages among their users, USS counts only its own."""
-    infos = []
-    for p in procs:
-        with contextlib.suppress(psutil.Error):
-            infos.append(p.memory_full_info())
-    if not procs or len(infos) < len(procs):
-        return None
-    return {
-        f"{k}_mb": round(statistics.median(getattr(m, k) for m in infos) / 2**20, 1)
-        for k in ("rss", "pss", "uss")
-    }
-
-
-class BenchmarkError(RuntimeError):
-    """A run failed; the message says where its logs are."""
-
-
-def finish_up(up: subprocess.Popen, timeout_s: float, run_dir: Path) -> dict[str, Any]:
-    """Wait for a `swarm up` run, stop its process group whatever happens; its summary.json."""
-    try:
-        up.wait(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        raise BenchmarkError(f"the run outlived {timeout_s:g} s; logs in {run_dir}") from None
-    finally:
-        stop([up])
-    if up.returncode != 0:
-        raise BenchmarkError(f"swarm up exited with code {up.returncode}; logs in {run_dir}")
-    return json.loads((run_dir / "summary.json").read_text(encoding="utf-8"))
-
-
-def machine() -> dict[str, Any]:
-    """What a benchmark's figures depend on besides the code."""
-    return {
-        "cpus": os.cpu_count(),
-        "python": platform.python_version(),
-        "zenoh": version("eclipse-zenoh"),
-    }
-
-
-def emit(doc: dict[str, Any], output: Path | None) -> None:
-    """Print a benchmark's JSON document, and write it to `output` too if given."""
-    text = json.dumps(doc, indent=2)
-    print(text)
-    if output:
-        output.write_text(text + "\n", encoding="utf-8")
-
-
-def exit_on_sigterm() -> None:
-    """Turn SIGTERM into SystemExit, so the finally blocks stop every process started so far."""
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
 
 
 def run_echo(

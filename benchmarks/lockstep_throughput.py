@@ -23,20 +23,19 @@ import uuid
 from pathlib import Path
 from typing import Any
 
-from echo import (
+from common import (
     BenchmarkError,
-    EchoError,
     emit,
     exit_on_sigterm,
     free_endpoint,
     machine,
     memory_mb,
     robot_processes,
-    run_echo,
     start,
     stop,
     swarm_processes,
 )
+from echo import EchoError, run_echo
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIO = ROOT / "deploy" / "scenarios" / "random.toml"

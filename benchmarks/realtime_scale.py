@@ -43,7 +43,7 @@ from pathlib import Path
 from typing import Any
 
 import psutil
-from echo import (
+from common import (
     BenchmarkError,
     emit,
     exit_on_sigterm,

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import msgpack
 import numpy as np
-from echo import emit, machine
+from common import emit, machine
 
 from robots.learner import Learner
 from robots.node import RobotFiles

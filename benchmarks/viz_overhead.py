@@ -23,7 +23,7 @@ from importlib.metadata import version
 from pathlib import Path
 from typing import Any
 
-from echo import BenchmarkError, emit, exit_on_sigterm, finish_up, free_endpoint, machine, start
+from common import BenchmarkError, emit, exit_on_sigterm, finish_up, free_endpoint, machine, start
 
 ROOT = Path(__file__).resolve().parent.parent
 

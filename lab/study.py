@@ -4,7 +4,7 @@ cell, into a results table, learning curves, plots and a short report.
 A study file names a base scenario, the seeds, the training and evaluation episodes, and axes
 whose values multiply into cells (`field = "learning.sharing"`, or `field = "robots"`). Cells
 run in lockstep, in parallel on `--jobs` processes, with the in-process runner (identical to the
-multi-process swarm, see deploy/inprocess.py) or, with `runner = "swarm"`, as real `swarm up` and
+multi-process swarm, see lab/inprocess.py) or, with `runner = "swarm"`, as real `swarm up` and
 `swarm eval` process trees. The report says which runner produced each cell.
 """
 
