@@ -23,6 +23,7 @@ import rerun.blueprint as rrb
 from swarm.config import BoxObstacle, CircleObstacle, Scenario
 from swarm.encoders import make_encoder
 from swarm.faults import LinkFault, LinkFaults
+from swarm.geometry import box_corners
 from swarm.protocol import (
     EVENT_COLLISION,
     EVENT_REACHED,
@@ -953,8 +954,6 @@ def _order(item: tuple[str, Liveness]) -> tuple[int, int]:
 
 
 def _box_outline(box: BoxObstacle) -> list[tuple[float, float]]:
-    a = math.radians(box.angle_deg)
-    c, s = math.cos(a), math.sin(a)
-    hw, hh = box.size[0] / 2, box.size[1] / 2
-    corners = [(-hw, -hh), (hw, -hh), (hw, hh), (-hw, hh), (-hw, -hh)]
-    return [(box.center[0] + x * c - y * s, box.center[1] + x * s + y * c) for x, y in corners]
+    """The box's corners as a closed line strip."""
+    corners = box_corners(box).tolist()
+    return [tuple(c) for c in [*corners, corners[0]]]
