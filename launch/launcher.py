@@ -10,17 +10,11 @@ from `launch.forkserver` (in the same group), unless `--exec-robots`.
 from __future__ import annotations
 
 import argparse
-import contextlib
-import csv
 import json
 import math
-import os
 import shlex
 import signal
 import socket
-import subprocess
-import sys
-import threading
 import time
 import uuid
 from collections import deque
@@ -29,11 +23,11 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 import zenoh
-from rich.console import Console
 
-from launch.forkclient import ForkClient, ForkedProcess, ForkServerError
 from launch.injector import Injector, MergeWatch, Scheduled, describe, load_schedule
-from swarm import evaluation, metrics
+from launch.summary import eval_block, report, write_summary
+from launch.supervisor import Child, Launcher, LaunchError, console
+from swarm import evaluation
 from swarm.args import (
     override,
     scenario_from_args,
@@ -44,11 +38,9 @@ from swarm.args import (
 from swarm.config import ConfigError, Scenario
 from swarm.faults import PROCESS_ACTIONS, FaultError, Target
 from swarm.protocol import Episode, Fault, Keys, ProtocolError, QStats, Tick, decode, encode
-from swarm.runtime import Inbox, die_with_parent, liveliness_put, write_json
+from swarm.runtime import liveliness_put, write_json
 from swarm.transport import DEFAULT_ENDPOINT, TransportError, ZenohArgs, open_session
 
-STOP_TIMEOUT_S = 15.0
-"""How long a process may take to exit after SIGTERM before it is killed."""
 ROUTER_START_S = 20.0
 """How long the launcher waits for the router it started to accept connections."""
 VIZ_START_S = 60.0
@@ -57,21 +49,6 @@ HOLD_MERGE_S = 10.0
 """How long a scheduled process fault waits for the Q service to merge the tick before it."""
 WINDOW = 50
 """Episodes in the moving window of the progress rates."""
-
-console = Console(stderr=True, highlight=False)
-
-
-@dataclass
-class Child:
-    name: str
-    argv: list[str]
-    log: Path
-    proc: subprocess.Popen | ForkedProcess | None = None
-    stopped_by_us: bool = False
-    killed: bool = False
-    injected: set[int] = field(default_factory=set)
-    """Pids of this child's lives that an injected fault ended (not failures)."""
-    restarts: int = 0
 
 
 @dataclass
@@ -157,116 +134,6 @@ def recording_id(run_dir: Path) -> str:
     return f"{run_dir.name}-{uuid.uuid5(uuid.NAMESPACE_URL, str(run_dir.resolve())).hex[:8]}"
 
 
-class LaunchError(RuntimeError):
-    """A process the swarm needs did not start; the message says which and why."""
-
-
-class Launcher:
-    def __init__(self, children: list[Child]) -> None:
-        self.children = children
-        self.inbox = Inbox()
-        self.group: int | None = None
-        self.forks: ForkClient | None = None
-        """Where robots are forked from, once `start_fork_server` ran (else each is exec'd)."""
-
-    def start_fork_server(self, swarm: str, log: Path) -> None:
-        """Start the robots' fork server in the swarm's process group (the first child's)."""
-        assert self.group is not None
-        self.forks = ForkClient(swarm, log, self.group)
-
-    def start(self, child: Child, append: bool = False) -> None:
-        if self.forks is not None and child.name.startswith("robot-"):
-            try:
-                child.proc = self.forks.fork(child.argv, child.log, append)
-            except ForkServerError as exc:
-                raise LaunchError(str(exc)) from None
-        else:
-            with child.log.open("ab" if append else "wb") as out:
-                child.proc = subprocess.Popen(
-                    [sys.executable, "-m", "cli", *child.argv],
-                    stdin=subprocess.DEVNULL,
-                    stdout=out,
-                    stderr=subprocess.STDOUT,
-                    process_group=0 if self.group is None else self.group,
-                    preexec_fn=die_with_parent,
-                )
-        if self.group is None:
-            self.group = child.proc.pid
-        threading.Thread(target=self._watch, args=(child, child.proc), daemon=True).start()
-
-    def _watch(self, child: Child, proc: subprocess.Popen | ForkedProcess) -> None:
-        # Ctrl-C and SIGTERM must reach the main thread: a signal the kernel hands to this
-        # thread would leave the main thread blocked on its inbox (seen with --quiet).
-        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
-        proc.wait()
-        self.inbox.put("exit", (child, proc))
-
-    def child(self, name: str) -> Child:
-        for c in self.children:
-            if c.name == name:
-                return c
-        raise FaultError(f"{name}: no such process in this swarm")
-
-    def signal_process(self, name: str, sig: signal.Signals) -> str:
-        """An injected kill, pause or resume; a kill waits until the process is gone."""
-        c = self.child(name)
-        if c.proc is None or c.proc.poll() is not None:
-            raise FaultError(f"{name} is not running")
-        if sig == signal.SIGKILL:
-            c.injected.add(c.proc.pid)
-        c.proc.send_signal(sig)
-        if sig == signal.SIGKILL:
-            c.proc.wait()
-        verb = {signal.SIGKILL: "killed", signal.SIGSTOP: "paused", signal.SIGCONT: "resumed"}
-        return f"{name} (pid {c.proc.pid}) {verb[sig]}"
-
-    def restart(self, name: str) -> str:
-        """Kill the process if it still runs, then start it again; a robot resumes its
-        counters and sequence numbers, a Q service loads its checkpoint."""
-        c = self.child(name)
-        old = c.proc
-        if old is not None and old.poll() is None:
-            c.injected.add(old.pid)
-            old.send_signal(signal.SIGCONT)  # a paused process cannot die before it runs
-            old.kill()
-            old.wait()
-        if name.startswith("robot-") and "--resume" not in c.argv:
-            c.argv = [*c.argv, "--resume"]
-        self.start(c, append=True)
-        c.restarts += 1
-        return f"{name} restarted (pid {old.pid if old else None} -> {c.proc.pid})"
-
-    def stop(self, names: list[str]) -> None:
-        """SIGTERM these children, then wait for them; SIGKILL any that outlives the timeout."""
-        chosen = [
-            c
-            for c in self.children
-            if c.name in names and c.proc is not None and c.proc.poll() is None
-        ]
-        for c in chosen:
-            c.stopped_by_us = True
-            c.proc.send_signal(signal.SIGTERM)
-            c.proc.send_signal(signal.SIGCONT)  # a paused process must run to stop
-        deadline = time.monotonic() + STOP_TIMEOUT_S
-        for c in chosen:
-            try:
-                c.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                console.print(
-                    f"[red]{c.name} did not stop within {STOP_TIMEOUT_S:g} s: killed[/red]"
-                )
-                c.killed = True
-                c.proc.kill()
-                c.proc.wait()
-
-    def kill_group(self) -> None:
-        if self.forks is not None:
-            self.forks.close()
-        if self.group is not None:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(self.group, signal.SIGKILL)
-
-
 def check_port_free(endpoint: str) -> None:
     """Refuse at once a tcp endpoint someone already listens on (else we would join their router)."""
     proto, _, address = endpoint.partition("/")
@@ -336,16 +203,6 @@ def evaluate(ns: argparse.Namespace) -> int:
     if ns.ticks is None and ns.episodes is None:
         ns.episodes = evaluation.EPISODES
     return up(ns, qserver_args=("--table", str(ns.table.resolve())), kind="eval")
-
-
-def eval_block(run_dir: Path, scenario: Scenario) -> dict:
-    """`outcome_rates` of the run's episodes.csv."""
-    try:
-        with (run_dir / "episodes.csv").open(encoding="utf-8") as f:
-            rows = list(csv.DictReader(f))
-    except OSError:
-        rows = []
-    return evaluation.outcome_rates(rows, scenario)
 
 
 def up(ns: argparse.Namespace, qserver_args: tuple[str, ...] = (), kind: str = "up") -> int:
@@ -598,111 +455,3 @@ def answer_hold(
     else:
         query.reply_err(b"refused: expected a Tick")
     query.drop()
-
-
-def _read(path: Path) -> dict:
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return {}
-
-
-def _journal_totals(path: Path) -> dict:
-    """A robot's exact update counters from its journal (its counters file may be up to a
-    second old if the robot was killed)."""
-    try:
-        with path.open(encoding="utf-8") as f:
-            rows = list(csv.DictReader(f))
-    except OSError:
-        return {}
-    if not rows:
-        return {}
-    return {k: int(rows[-1][k]) for k in ("updates_sent", "updates_dropped")}
-
-
-def write_summary(
-    run_dir: Path, scenario: Scenario, children: list[Child], evaluation: dict | None
-) -> dict:
-    world, q = _read(run_dir / "world.json"), _read(run_dir / "qserver.json")
-    pids = {c.name: c.proc.pid if c.proc else None for c in children}
-    codes = {c.name: c.proc.returncode if c.proc else None for c in children}
-    robots = {}
-    for i in range(scenario.n_robots):
-        r = _read(run_dir / f"robot-{i}.json") | _journal_totals(run_dir / f"robot-{i}-updates.csv")
-        robots[str(i)] = {
-            "pid": pids.get(f"robot-{i}"),
-            "exit_code": codes.get(f"robot-{i}"),
-            **{k: v for k, v in r.items() if k != "pid"},
-        }
-    summary = {
-        "scenario": scenario.name,
-        "mode": scenario.clock.mode,
-        "seed": scenario.seed,
-        "n_robots": scenario.n_robots,
-        "world": {
-            "pid": pids["world"],
-            "exit_code": codes["world"],
-            **{k: v for k, v in world.items() if k != "pid"},
-        },
-        "qserver": {
-            "pid": pids["qserver"],
-            "exit_code": codes["qserver"],
-            **{k: v for k, v in q.items() if k not in ("pid", "robots")},
-            "per_robot": q.get("robots", {}),
-        },
-        "robots": robots,
-        "router": {"pid": pids["router"], "exit_code": codes["router"]},
-    }
-    if "viz" in pids:
-        counters = _read(run_dir / "viz.json")
-        summary["viz"] = {
-            "pid": pids["viz"],
-            "exit_code": codes["viz"],
-            **{k: v for k, v in counters.items() if k != "pid"},
-        }
-    if evaluation is not None:
-        summary["eval"] = evaluation
-    write_json(run_dir / "summary.json", summary)
-    _write_episode_staleness(run_dir)
-    return summary
-
-
-def _write_episode_staleness(run_dir: Path) -> None:
-    """episode-staleness.csv: the Q service's batches (qserver-batches.csv) by robot and episode
-    (episode-times.csv)."""
-    try:
-        with (run_dir / "qserver-batches.csv").open(encoding="utf-8") as f:
-            batches = [
-                (int(r["robot"]), int(r["seq"]), int(r["tick"]), int(r["transitions"]),
-                 int(r["staleness"]))
-                for r in csv.DictReader(f)
-            ]  # fmt: skip
-        with (run_dir / "episode-times.csv").open(encoding="utf-8") as f:
-            ends = [(int(r["episode"]), int(r["tick"])) for r in csv.DictReader(f)]
-    except (OSError, KeyError, ValueError) as exc:
-        console.print(f"[yellow]no episode-staleness.csv[/]: {exc}")
-        return
-    rows = metrics.episode_staleness(batches, ends)
-    with (run_dir / "episode-staleness.csv").open("w", newline="", encoding="utf-8") as f:
-        w = csv.DictWriter(
-            f, fieldnames=["robot", "episode", "transitions", "staleness_mean", "staleness_max"]
-        )
-        w.writeheader()
-        w.writerows(rows)
-
-
-def report(summary: dict, failed: list[str], run_dir: Path) -> None:
-    w, q, robots = summary["world"], summary["qserver"], summary["robots"].values()
-    sent = sum(r.get("updates_sent", 0) for r in robots)
-    dropped = sum(r.get("updates_dropped", 0) for r in robots)
-    reached = sum(r.get("reached", 0) for r in robots)
-    coll = sum(r.get("collisions", 0) for r in robots)
-    console.print(
-        f"ticks {w.get('ticks')}, episodes {w.get('episodes')}, late commands {w.get('late_commands')}; "
-        f"robots reached {reached}, collided {coll}; updates sent {sent}, applied {q.get('updates_applied')}, "
-        f"dropped by injected loss {dropped}, "
-        f"Q version {q.get('version')}"
-    )
-    if failed:
-        console.print(f"[red]failed: {', '.join(failed)} (logs in {run_dir})[/red]")
-    console.print(f"summary: {run_dir / 'summary.json'}")
