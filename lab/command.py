@@ -18,7 +18,7 @@ def add_args(p: argparse.ArgumentParser) -> None:
 
 
 def run(ns: argparse.Namespace) -> int:
-    from lab.study import main
+    from lab.sweep import main
 
     return main(ns)
 

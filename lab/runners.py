@@ -1,0 +1,247 @@
+"""How one cell of a study is trained and evaluated: in process, or as real `swarm up` and
+`swarm eval` process trees, with the same figures for the same seed."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from qserver import store
+from swarm import metrics
+from swarm.config import (
+    Scenario,
+    load_scenario,
+    scenario_from_dict,
+)
+from swarm.evaluation import greedy_scenario
+from swarm.protocol import Hit, Outcome
+from swarm.runtime import die_with_parent
+from swarm.transport import free_endpoint
+
+if TYPE_CHECKING:
+    from lab.inprocess import InProcessRun
+
+
+from lab.study import Cell, flat_settings
+
+
+def eval_scenario(scenario: Scenario, jitter: float) -> Scenario:
+    """A cell's greedy evaluation: jittered at least as much as the scenario's own episodes."""
+    return greedy_scenario(scenario, max(scenario.episode.start_jitter, jitter))
+
+
+def cross_scenario(trained: Scenario, path: str) -> Scenario:
+    """The world of the scenario at `path` (arena, obstacles, robots, episode rules) with the
+    robot and learning settings of a run trained in `trained`: the same robots, elsewhere."""
+    d = load_scenario(path).to_dict()
+    mine = trained.to_dict()
+    d.update(robot=mine["robot"], learning=mine["learning"], seed=trained.seed)
+    return scenario_from_dict(d, source=f"{path}, with the robots of {trained.name}")
+
+
+@dataclass(frozen=True)
+class Episodes:
+    """What a run's episodes came to, as either runner reports it."""
+
+    outcomes: list[tuple[int, str]]
+    """(episode, outcome) per robot-episode."""
+    hits: list[tuple[int, str]]
+    """(episode, what the robot collided with) per robot-episode ('' if it did not)."""
+    ends: list[tuple[int, float]]
+    """Per episode in order: the world tick it ended at, wall seconds from the run's start."""
+
+
+def greedy_rates(episodes: Episodes, prefix: str) -> dict[str, float]:
+    """`PREFIX_success`, `_collision`, `_timeout`: the mean over episodes of each outcome's share."""
+    rates = metrics.mean_rates(episodes.outcomes)
+    names = {"success": Outcome.REACHED, "collision": Outcome.COLLISION, "timeout": Outcome.TIMEOUT}
+    return {f"{prefix}_{name}": rates[outcome] for name, outcome in names.items()}
+
+
+def collision_partners(episodes: Episodes, prefix: str) -> dict[str, float]:
+    """`PREFIX_collision_<what>`: the share of collisions with robots, static obstacles, moving
+    obstacles and walls (adding up to `PREFIX_collision`)."""
+    rates = metrics.mean_rates(episodes.hits, tuple(Hit))
+    return {f"{prefix}_collision_{h}": rate for h, rate in rates.items()}
+
+
+def run_cell(cell: Cell) -> dict:
+    """Train, then evaluate greedily (in other scenarios too); the row of the results table and
+    the learning curve."""
+    scenario = scenario_from_dict(cell.scenario, source=cell.label)
+    started = time.perf_counter()
+    runner = _SwarmRunner() if cell.runner == "swarm" else _InProcessRunner()
+    train, evaluation, counters = runner.train_and_eval(cell, scenario)
+    cross: dict[str, float] = {}
+    for path in cell.cross_eval:
+        if path == cell.base:
+            outcomes = evaluation
+        elif scenario.learning.sharing == "shared":
+            outcomes = runner.cross_eval(cell, scenario, path)
+        else:
+            continue  # independent tables belong to robots that the other scenario may not have
+        cross |= greedy_rates(outcomes, f"cross_{Path(path).stem}")
+    curve = metrics.episode_rates(train.outcomes)
+    success = [e["reached"] for e in curve]
+    episodes_to = metrics.episodes_to(success, cell.target, cell.window)
+    sim_s, wall_s = metrics.time_to(episodes_to, train.ends, scenario.clock.tick_s)
+    return {
+        "label": cell.label,
+        "seed": cell.seed,
+        "runner": cell.runner,
+        "robots": scenario.n_robots,
+        **dict(cell.columns),
+        "train_episodes": len(curve),
+        "episodes_to_target": episodes_to,
+        "sim_s_to_target": sim_s,
+        "wall_s_to_target": wall_s,
+        "wall_s": round(time.perf_counter() - started, 2),
+        **greedy_rates(evaluation, "greedy"),
+        **collision_partners(evaluation, "greedy"),
+        **cross,
+        **counters,
+        "curve": curve,
+    }
+
+
+class _InProcessRunner:
+    def train_and_eval(self, cell: Cell, scenario: Scenario) -> tuple[Episodes, Episodes, dict]:
+        from lab.inprocess import run_lockstep
+
+        run = run_lockstep(scenario, episodes=cell.episodes)
+        store.save(run.service, Path(cell.table))
+        staleness: dict[int, int] = {}
+        for c in run.service.robots.values():
+            for k, v in c.staleness.items():
+                staleness[k] = staleness.get(k, 0) + v
+        sent = sum(learner.stats.updates_sent for learner in run.learners)
+        dropped = sum(learner.stats.updates_dropped for learner in run.learners)
+        counters = _counters(sent, run.service.totals()["updates_applied"], dropped, staleness)
+        return _episodes(run), self.evaluate(cell, scenario), counters
+
+    def cross_eval(self, cell: Cell, trained: Scenario, path: str) -> Episodes:
+        return self.evaluate(cell, cross_scenario(trained, path))
+
+    def evaluate(self, cell: Cell, scenario: Scenario) -> Episodes:
+        """Greedy episodes of the cell's saved table in `scenario`, loaded as `swarm eval` loads it."""
+        from lab.inprocess import run_lockstep
+        from qserver.merge import QService
+
+        ev = eval_scenario(scenario, cell.jitter)
+        service = QService(ev)
+        store.load(service, Path(cell.table), resume=False)
+        tables = {t: v.copy() for t, v in service.tables.items()}
+        return _episodes(run_lockstep(ev, episodes=cell.eval_episodes, tables=tables))
+
+
+def _episodes(run: InProcessRun) -> Episodes:
+    return Episodes(
+        [(r.episode, r.outcome) for r in run.records],
+        [(r.episode, r.hit) for r in run.records],
+        run.episode_ends,
+    )
+
+
+class _SwarmRunner:
+    """The same cell as real process trees: `swarm up`, then `swarm eval` on its table."""
+
+    def train_and_eval(self, cell: Cell, scenario: Scenario) -> tuple[Episodes, Episodes, dict]:
+        settings = []
+        for name, value in flat_settings(cell.settings):
+            settings += (
+                ["--robots", str(value)]
+                if name == "robots"
+                else ["--set", f"{name}={json.dumps(value)}"]
+            )
+        with tempfile.TemporaryDirectory(prefix="study-") as tmp:
+            up = Path(tmp) / "up"
+            train = _swarm(cell, "up", cell.base, [*settings, "--episodes", str(cell.episodes)], up)
+            summary = json.loads((up / "summary.json").read_text())
+            shutil.copyfile(up / "qtable.npz", cell.table)
+            evaluation = _swarm(
+                cell,
+                "eval",
+                cell.base,
+                [*settings, *_eval_args(cell, scenario)],
+                Path(tmp) / "eval",
+            )
+        sent = sum(r.get("updates_sent", 0) for r in summary["robots"].values())
+        dropped = sum(r.get("updates_dropped", 0) for r in summary["robots"].values())
+        staleness: dict[int, int] = {}
+        for r in summary["qserver"].get("per_robot", {}).values():
+            for k, v in r["staleness"].items():
+                staleness[int(k)] = staleness.get(int(k), 0) + v
+        counters = _counters(sent, summary["qserver"]["updates_applied"], dropped, staleness)
+        return train, evaluation, counters
+
+    def cross_eval(self, cell: Cell, trained: Scenario, path: str) -> Episodes:
+        """`swarm eval` in the scenario at `path` with every robot and learning field of the
+        trained run set on the command line, so that the file's own do not apply."""
+        settings = [
+            f"--set={section}.{k}={json.dumps(v)}"
+            for section in ("robot", "learning")
+            for k, v in trained.to_dict()[section].items()
+        ]
+        args = [*settings, *_eval_args(cell, cross_scenario(trained, path))]
+        with tempfile.TemporaryDirectory(prefix="study-") as tmp:
+            return _swarm(cell, "eval", path, args, Path(tmp) / "eval")
+
+
+def _eval_args(cell: Cell, scenario: Scenario) -> list[str]:
+    """`swarm eval` flags for the greedy episodes of the cell's table, jittered as in process."""
+    ev = eval_scenario(scenario, cell.jitter)
+    return [
+        "--episodes", str(cell.eval_episodes), "--table", cell.table,
+        "--jitter", repr(ev.episode.start_jitter),
+        "--heading-jitter", repr(ev.episode.heading_jitter_deg),
+    ]  # fmt: skip
+
+
+def _swarm(cell: Cell, kind: str, base: str, args: list[str], run_dir: Path) -> Episodes:
+    """Run `swarm KIND BASE ARGS` as its own process tree; its episodes.csv and episode-times.csv."""
+    cmd = [
+        sys.executable, "-m", "cli", kind, base, *args, "--seed", str(cell.seed),
+        "--swarm", f"study-{uuid.uuid4().hex[:10]}", "--listen", free_endpoint(),
+        "--run-dir", str(run_dir), "--quiet",
+    ]  # fmt: skip
+    done = subprocess.run(
+        cmd,
+        capture_output=True,
+        text=True,
+        start_new_session=True,
+        timeout=3600,
+        preexec_fn=die_with_parent,
+    )
+    if done.returncode != 0:
+        raise RuntimeError(
+            f"{cell.label} seed {cell.seed}: `{' '.join(cmd)}` failed: {done.stderr[-2000:]}"
+        )
+    with (run_dir / "episodes.csv").open(encoding="utf-8") as f:
+        records = list(csv.DictReader(f))
+    with (run_dir / "episode-times.csv").open(encoding="utf-8") as f:
+        ends = [(int(r["tick"]), float(r["wall_s"])) for r in csv.DictReader(f)]
+    return Episodes(
+        [(int(r["episode"]), r["outcome"]) for r in records],
+        [(int(r["episode"]), r["hit"]) for r in records],
+        ends,
+    )
+
+
+def _counters(sent: int, applied: int, dropped: int, staleness: dict[int, int]) -> dict:
+    return {
+        "updates_sent": sent,
+        "updates_applied": applied,
+        "updates_dropped": dropped,
+        "updates_lost": sent - applied - dropped,
+        "staleness_p50": metrics.histogram_quantile(staleness, 0.5),
+        "staleness_p95": metrics.histogram_quantile(staleness, 0.95),
+    }
