@@ -141,6 +141,9 @@ def check_port_free(endpoint: str) -> None:
     if proto != "tcp" or not port.isdigit():
         return
     with socket.socket(socket.AF_INET6 if ":" in host.strip("[]") else socket.AF_INET) as s:
+        # As a listener binds: the connections of a run that just ended, in TIME_WAIT, do not
+        # stop it, and only a live listener on the port does.
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind((host.strip("[]"), int(port)))
         except OSError as exc:
