@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from launch.forkserver import START_S
+from swarm.log import last_words
 from swarm.runtime import die_with_parent
 
 
@@ -116,10 +117,8 @@ class ForkClient:
             except (OSError, queue.Empty):
                 reply = None
         if reply is None:
-            text = self.log.read_text(encoding="utf-8", errors="replace").strip().splitlines()
             raise ForkServerError(
-                f"the robots' fork server did not answer: {text[-1] if text else 'no output'} "
-                f"(see {self.log})"
+                f"the robots' fork server did not answer: {last_words(self.log)} (see {self.log})"
             )
         if "error" in reply:
             raise ForkServerError(f"the robots' fork server refused {argv}: {reply['error']}")

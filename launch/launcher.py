@@ -23,6 +23,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 import zenoh
+from rich.markup import escape
 
 from launch.injector import Injector, MergeWatch, Scheduled, describe, load_schedule
 from launch.summary import eval_block, report, write_summary
@@ -37,6 +38,7 @@ from swarm.args import (
 )
 from swarm.config import ConfigError, Scenario
 from swarm.faults import PROCESS_ACTIONS, FaultError, Target
+from swarm.log import last_words
 from swarm.protocol import Episode, Fault, Keys, ProtocolError, QStats, Tick, decode, encode
 from swarm.runtime import liveliness_put, write_json
 from swarm.transport import DEFAULT_ENDPOINT, TransportError, ZenohArgs, open_session
@@ -156,10 +158,7 @@ def connect_observer(router: Child, endpoint: str):
         return open_session(ZenohArgs("client", (endpoint,), (), connect_timeout_s=ROUTER_START_S))
     except TransportError:
         if router.proc is not None and router.proc.poll() is not None:
-            lines = router.log.read_text(encoding="utf-8", errors="replace").strip().splitlines()
-            raise TransportError(
-                f"the router did not start: {lines[-1] if lines else 'no output'}"
-            ) from None
+            raise TransportError(f"the router did not start: {last_words(router.log)}") from None
         raise
 
 
@@ -180,9 +179,9 @@ def wait_for_viz(launcher: Launcher, session, keys: Keys, viz: Child) -> None:
                 return
             if tag == "exit":
                 child, _ = payload
-                lines = child.log.read_text(encoding="utf-8", errors="replace").strip()
-                last = lines.splitlines()[-1] if lines else "no output"
-                raise LaunchError(f"{child.name} exited before the swarm started: {last}")
+                raise LaunchError(
+                    f"{child.name} exited before the swarm started: {last_words(child.log)}"
+                )
         raise LaunchError(f"the viewer did not come up within {VIZ_START_S:g} s; see {viz.log}")
     finally:
         sub.undeclare()
@@ -366,7 +365,9 @@ def watch(
                         launcher.restart("router")
                         continue
                     console.print(
-                        f"[red]{child.name} exited unexpectedly with code {proc.returncode}; see {child.log}[/red]"
+                        f"[red]{child.name} exited unexpectedly with code {proc.returncode}: "
+                        f"{escape(last_words(child.log))} (see {child.log})[/red]",
+                        soft_wrap=True,
                     )
                     failed.append(child.name)
                     if child.name == "qserver":

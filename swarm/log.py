@@ -42,3 +42,14 @@ class Rejections:
             self.log.warning(
                 "dropped a message from %s (%d so far): %s", sender, self.count[sender], reason
             )
+
+
+def last_words(path: Path) -> str:
+    """Why a process that wrote `path` ended: its last `error:` line, else its last line (a
+    traceback's last line names the exception), else 'no output'."""
+    try:
+        lines = path.read_text(encoding="utf-8", errors="replace").strip().splitlines()
+    except OSError:
+        return "no output"
+    errors = [line for line in lines if line.startswith("error:")]
+    return (errors or lines or ["no output"])[-1].strip()
