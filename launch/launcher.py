@@ -28,6 +28,8 @@ from rich.markup import escape
 from launch.injector import Injector, MergeWatch, Scheduled, describe, load_schedule
 from launch.summary import eval_block, report, write_summary
 from launch.supervisor import Child, Launcher, LaunchError, console
+from qserver import store
+from qserver.merge import QService
 from swarm import evaluation
 from swarm.args import (
     override,
@@ -204,6 +206,9 @@ def evaluate(ns: argparse.Namespace) -> int:
     ]
     if ns.ticks is None and ns.episodes is None:
         ns.episodes = evaluation.EPISODES
+    # The table as the Q service will load it, before any process starts: a file that is no
+    # table, or one of another encoder or sharing, is one clear line and exit code 2.
+    store.load(QService(scenario_from_args(ns)), ns.table, resume=False)
     return up(ns, qserver_args=("--table", str(ns.table.resolve())), kind="eval")
 
 

@@ -19,7 +19,7 @@ ALLOWED = {
     "robots": {"swarm"},
     "qserver": {"swarm"},
     "viz": {"swarm"},
-    "launch": {"swarm", "robots"},  # the fork server runs robot processes
+    "launch": {"swarm", "robots", "qserver"},  # the fork server runs robots; eval checks its table
     "lab": {"swarm", "world", "robots", "qserver"},  # the cores, in process
     "deploy": set(),  # data: scenarios, studies, fault schedules, zenoh configs
     "cli": {"swarm", "world", "robots", "qserver", "viz", "launch", "lab"},
