@@ -14,6 +14,7 @@ from pathlib import Path
 from lab.report import write_outputs
 from lab.runners import run_cell
 from lab.study import cells, load_study
+from swarm.log import elapsed_and_eta
 from swarm.runtime import die_with_parent, write_json
 
 
@@ -46,7 +47,7 @@ def main(ns: argparse.Namespace) -> int:
         for row in pool.map(run_cell, todo):
             rows.append(row)
             print(
-                f"  [{len(rows)}/{len(todo)}] {row['label']} seed {row['seed']}: greedy success {row['greedy_success']:.0%}, collision {row['greedy_collision']:.0%} ({row['wall_s']:.0f} s)",
+                f"  [{len(rows)}/{len(todo)}] {row['label']} seed {row['seed']}: greedy success {row['greedy_success']:.0%}, collision {row['greedy_collision']:.0%} ({row['wall_s']:.0f} s; {elapsed_and_eta(time.perf_counter() - started, len(rows), len(todo))})",
                 file=sys.stderr,
             )
     write_outputs(study, axes, rows, run_dir, study_path)

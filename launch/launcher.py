@@ -40,7 +40,7 @@ from swarm.args import (
 )
 from swarm.config import ConfigError, Scenario
 from swarm.faults import PROCESS_ACTIONS, FaultError, Target
-from swarm.log import last_words
+from swarm.log import elapsed_and_eta, last_words
 from swarm.protocol import Episode, Fault, Keys, ProtocolError, QStats, Tick, decode, encode
 from swarm.runtime import liveliness_put, write_json
 from swarm.transport import DEFAULT_ENDPOINT, TransportError, ZenohArgs, open_session
@@ -60,6 +60,9 @@ class Progress:
     """What the terminal shows, fed by the world's episode messages and the Q service's stats."""
 
     episodes: int = 0
+    tick: int = 0
+    """The world tick the last episode ended at."""
+    started: float = field(default_factory=time.monotonic)
     outcomes: deque = field(default_factory=lambda: deque(maxlen=WINDOW))
     q_applied: int = 0
     q_rate: float = 0.0
@@ -67,6 +70,7 @@ class Progress:
 
     def on_episode(self, e: Episode) -> None:
         self.episodes += 1
+        self.tick = e.tick
         n = max(1, e.reached + e.collisions + e.timeouts + e.failed)
         self.outcomes.append((e.reached / n, e.collisions / n))
 
@@ -77,13 +81,19 @@ class Progress:
         self._last_q = (now, q.updates_applied)
         self.q_applied = q.updates_applied
 
-    def line(self, total: int) -> str:
+    def line(self, episodes: int, ticks: int) -> str:
+        """The progress line of a run that stops after `episodes` episodes or `ticks` ticks
+        (0: no limit), whichever it reaches first."""
         succ = sum(s for s, _ in self.outcomes) / len(self.outcomes) if self.outcomes else 0.0
         coll = sum(c for _, c in self.outcomes) / len(self.outcomes) if self.outcomes else 0.0
-        of = f"/{total}" if total else ""
+        of = f"/{episodes}" if episodes else ""
+        share = max(
+            self.episodes / episodes if episodes else 0.0, self.tick / ticks if ticks else 0.0
+        )
         return (
             f"episodes {self.episodes}{of}  success {succ:6.1%}  collisions {coll:6.1%} "
-            f"(last {len(self.outcomes)})  Q updates {self.q_applied} ({self.q_rate:,.0f}/s)"
+            f"(last {len(self.outcomes)})  Q updates {self.q_applied} ({self.q_rate:,.0f}/s)  "
+            + elapsed_and_eta(time.monotonic() - self.started, share, 1.0 if share else 0.0)
         )
 
 
@@ -340,7 +350,6 @@ def watch(
     for s in faults.schedule:
         if s.at_tick is not None:
             by_tick.setdefault(s.at_tick, []).append(s.fault)
-    total = episodes or 0
     period = 0.5 if console.is_terminal else 5.0
     next_print = math.inf if quiet else time.monotonic() + period
     try:
@@ -393,7 +402,7 @@ def watch(
                     progress.on_episode(msg) if tag == "episode" else progress.on_qstats(msg)
             if time.monotonic() >= next_print:
                 end = "\r" if console.is_terminal else "\n"
-                console.file.write(progress.line(total) + end)
+                console.file.write(progress.line(episodes, ticks) + end)
                 console.file.flush()
                 next_print = time.monotonic() + period
     except KeyboardInterrupt:
@@ -403,7 +412,7 @@ def watch(
             d.undeclare()
         injector.close()
         if not quiet:
-            console.file.write(progress.line(total) + "\n")
+            console.file.write(progress.line(episodes, ticks) + "\n")
     return False
 
 

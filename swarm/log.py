@@ -6,6 +6,7 @@ import logging
 import sys
 import time
 from collections import Counter
+from datetime import timedelta
 from pathlib import Path
 
 
@@ -53,3 +54,12 @@ def last_words(path: Path) -> str:
         return "no output"
     errors = [line for line in lines if line.startswith("error:")]
     return (errors or lines or ["no output"])[-1].strip()
+
+
+def elapsed_and_eta(elapsed_s: float, done: float, total: float) -> str:
+    """`elapsed 0:01:05, ETA 0:03:10` for `done` of `total` (ticks, episodes, runs) so far; the
+    ETA assumes the rest goes at the rate so far, and is left out until there is a rate."""
+    text = f"elapsed {timedelta(seconds=round(elapsed_s))}"
+    if total > 0 and 0 < done < total:
+        text += f", ETA {timedelta(seconds=round(elapsed_s * (total - done) / done))}"
+    return text
