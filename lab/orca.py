@@ -8,7 +8,7 @@ positions and velocities of every robot and moving obstacle, with the static obs
 walls as polygons. A robot turns towards that velocity as fast as the world lets it (the larger
 of `robot.turn_rate_deg_s` and `robot.max_turn_rate_deg_s`) and drives at its projection on the
 new heading. Its preferred velocity points at its goal, or at the roadmap's next waypoint to
-it, at `robot.max_speed`. It drives the world core in process, as lab.inprocess does, and prints
+it, at `robot.max_speed`. It drives the world core in process (lab.loop), and prints
 what `swarm eval` puts under "eval" (into RUN_DIR/orca.json as well with --run-dir); with
 --seeds, one such block per seed and the median, min and max of each rate.
 
@@ -40,14 +40,15 @@ try:
 except ModuleNotFoundError:  # an optional dependency: say which install brings it
     raise SystemExit("lab.orca needs pyrvo: pip install -e '.[baselines]'") from None
 
+from lab import loop
 from swarm import seeding
 from swarm.args import add_scenario_args, non_negative, scenario_from_args
 from swarm.config import BoxObstacle, CircleObstacle, ConfigError, Scenario
 from swarm.evaluation import outcome_rates
 from swarm.geometry import box_corners, wrap_angle
 from swarm.metrics import spread
-from swarm.protocol import Obs, State
-from world.core import Commands, EpisodeRecord, Mover, Observations, World
+from swarm.protocol import Cmd, Obs, State
+from world.core import Commands, EpisodeRecord, Mover, Observations, StepResult, World
 
 TIME_HORIZON_S = 2.0
 """How far ahead ORCA keeps robots and moving obstacles apart."""
@@ -287,11 +288,14 @@ def run(
     for i in range(scenario.n_robots):
         world.join(i)
     driver = OrcaDriver(scenario, seeding.orca(scenario.seed), sensed, margin, roadmap)
-    for _ in range(episodes):
-        driver.reset()
-        result = world.reset()
-        while not result.episode_over:
-            result = world.step(driver.commands(world.state([]), result.obs))
+
+    def drive(result: StepResult) -> Commands | dict[int, Cmd]:
+        # An episode's last tick needs no commands (a reset follows), so no ORCA step draws noise.
+        if result.episode_over:
+            return {}
+        return driver.commands(world.state([]), result.obs)
+
+    loop.run(world, drive, episodes=episodes, on_episode=driver.reset)
     return world.records
 
 

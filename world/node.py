@@ -1,4 +1,5 @@
-"""The world process: wires world.core.World to zenoh and runs the clock (lockstep or realtime)."""
+"""The world process: wires the world core's run (world/run.py) to zenoh and keeps its clock:
+it publishes each tick and waits for the commands (lockstep) or for the next period (realtime)."""
 
 from __future__ import annotations
 
@@ -19,7 +20,6 @@ from swarm.protocol import (
     Action,
     Cmd,
     Config,
-    Episode,
     Keys,
     ProtocolError,
     Table,
@@ -30,7 +30,8 @@ from swarm.protocol import (
 )
 from swarm.runtime import Node, liveliness_put, write_json
 from swarm.transport import ZenohArgs, open_session
-from world.core import EpisodeRecord, StepResult, World
+from world.core import EpisodeRecord, World
+from world.run import EpisodeEnd, Run
 
 HOLD_S = 60.0
 """How long the world waits at a scheduled tick for the launcher to carry out its faults."""
@@ -96,8 +97,6 @@ class CommandLatency:
 
 @dataclasses.dataclass
 class WorldStats:
-    ticks: int = 0
-    episodes: int = 0
     late_commands: int = 0
     stale_commands: int = 0
     rejected: int = 0
@@ -118,7 +117,7 @@ class WorldStats:
 
 
 class WorldNode(Node):
-    """Publishes observations, collects commands and steps the world core."""
+    """Publishes each tick, collects the commands and hands them to the run of the world core."""
 
     def __init__(
         self,
@@ -134,6 +133,8 @@ class WorldNode(Node):
         self.scenario = scenario
         self.keys = keys
         self.world = World.for_scenario(scenario)
+        self.progress = Run(self.world)
+        """The run's ticks and episodes: what each tick does with the world, in both clock modes."""
         self.stats = WorldStats()
         self.alive: set[int] = set()
         self.qserver_alive = False
@@ -282,37 +283,36 @@ class WorldNode(Node):
             return
         log.warning("tick %d: no launcher answered on %s; going on", held.tick, self.keys.hold)
 
-    def publish(self, result: StepResult) -> None:
-        world = self.world
-        if world.tick in self.hold_at:
+    def publish(self) -> None:
+        """The current tick's Tick, each robot's observation and the State (after any hold)."""
+        if self.world.tick in self.hold_at:
             self.hold()
-        # Only robots still alive are expected to act (one killed at a hold is not).
-        acting = tuple(sorted(r for r in result.obs if r in self.alive))
-        self.pub_tick.put(encode(Tick(world.tick, world.episode, acting)))
-        self.latency.sent(world.tick, time.monotonic())
-        for robot, obs in result.obs.items():
+        self.pub_tick.put(encode(self.progress.announcement(self.alive)))
+        self.latency.sent(self.world.tick, time.monotonic())
+        for robot, obs in self.progress.result.obs.items():
             self.pub_obs[robot].put(encode(obs))
-        self.pub_state.send(lambda: world.state(result.events, result.obs, self.late))
+        self.pub_state.send(lambda: self.progress.state(self.late))
 
     def run(self, ticks: int, episodes: int) -> None:
         """Run until `ticks` ticks or `episodes` episodes (0: no limit) or a stop signal."""
-        result = self.world.reset()
+        self.progress.start(ticks, episodes)
         self.started = next_tick = time.monotonic()
         try:
-            self._loop(result, ticks, episodes, next_tick)
+            self._loop(next_tick)
         finally:
             self.stats.run_s = round(time.monotonic() - self.started, 3)
 
-    def _loop(self, result: StepResult, ticks: int, episodes: int, next_tick: float) -> None:
-        clock = self.scenario.clock
+    def _loop(self, next_tick: float) -> None:
+        clock, run = self.scenario.clock, self.progress
         while not self.stopping:
             if self.lockstep:
                 self.cmds.clear()
             elif time.monotonic() - next_tick > LATE_TICK * clock.tick_s:
                 self.stats.late_ticks += 1
-            self.publish(result)
+            self.publish()
+            observed = set(run.result.obs)
             if self.lockstep:
-                self.late = self._collect_lockstep(set(result.obs), clock.cmd_timeout_s)
+                self.late = self._collect_lockstep(observed, clock.cmd_timeout_s)
                 commands = {r: c for r, (c, _) in self.cmds.items()}
                 self.stats.robot_steps += len(commands)
             else:
@@ -325,17 +325,15 @@ class WorldNode(Node):
                 commands = {
                     r: c for r, (c, at) in self.cmds.items() if now - at <= clock.cmd_max_age_s
                 }
-                self.stats.robot_steps += len(result.obs)
-                self.late = (set(result.obs) & self.alive) - set(commands)
+                self.stats.robot_steps += len(observed)
+                self.late = (observed & self.alive) - set(commands)
                 self.stats.missed_commands += len(self.late)
-            self.stats.ticks += 1
-            if result.episode_over:
-                self._episode_done()
-                if episodes and self.stats.episodes >= episodes:
-                    break
-            if ticks and self.stats.ticks >= ticks:
+            end = run.end_tick()
+            if end is not None:
+                self._episode_done(end)
+            if run.done:
                 break
-            result = self.world.reset() if result.episode_over else self.world.step(commands)
+            run.advance(commands)
 
     def _collect_lockstep(self, awaiting: set[int], timeout_s: float) -> set[int]:
         """Wait for the commands of the live robots of `awaiting`; the robots that sent none."""
@@ -365,39 +363,22 @@ class WorldNode(Node):
                 return
             self.handle(self.inbox.get(left))
 
-    def _episode_done(self) -> None:
-        self.stats.episodes += 1
-        records = [r for r in self.world.records if r.episode == self.world.episode]
-        counts = {
-            o: sum(r.outcome == o for r in records)
-            for o in ("reached", "collision", "timeout", "failed")
-        }
-        ticks = max((r.ticks for r in records), default=0)
-        self.pub_episode.put(
-            encode(
-                Episode(
-                    self.world.episode,
-                    self.world.tick,
-                    ticks,
-                    counts["reached"],
-                    counts["collision"],
-                    counts["timeout"],
-                    counts["failed"],
-                )
-            )
-        )
+    def _episode_done(self, end: EpisodeEnd) -> None:
+        self.pub_episode.put(encode(end.message))
         if self._csv is not None:
-            for r in records:
+            for r in end.records:
                 self._csv.writerow(dataclasses.asdict(r))
             self._csv_file.flush()
             wall_s = round(time.monotonic() - self.started, 3)
-            self._times.writerow([self.world.episode, self.world.tick, wall_s])
+            self._times.writerow([end.message.episode, end.message.tick, wall_s])
             self._times_file.flush()
 
     def summary(self) -> dict:
         return {
             "pid": os.getpid(),
             "cpu_s": round(time.process_time(), 3),
+            "ticks": self.progress.ticks,
+            "episodes": self.progress.episodes,
             **dataclasses.asdict(self.stats),
             "rejected_by_sender": dict(self.rejections.count),
             "command_latency_ms": self.latency.summary(),
@@ -423,7 +404,8 @@ def main(
                 node.continue_ticks()
             log.info("running %s in %s mode", scenario.name, scenario.clock.mode)
             node.run(ticks, episodes)
-            log.info("done after %d ticks, %d episodes", node.stats.ticks, node.stats.episodes)
+            run = node.progress
+            log.info("done after %d ticks, %d episodes", run.ticks, run.episodes)
         finally:
             node.close()
             if run_dir is not None:
