@@ -10,8 +10,9 @@ import sys
 import psutil
 import pytest
 
-from tests.conftest import ROOT
+from tests.helpers import ROOT
 
+pytestmark = pytest.mark.integration  # every test runs a benchmark script, a process of its own
 SWARM_PREFIX = "bench-"
 """Every swarm the benchmark starts (emulator and echo) is named bench-<uuid>."""
 
@@ -27,7 +28,6 @@ def benchmark_processes() -> list[psutil.Process]:
     return found
 
 
-@pytest.mark.integration
 def test_quick_benchmark_reports_both_rates_and_cleans_up() -> None:
     proc = run_swarm_script("benchmarks/lockstep_throughput.py", "--quick", timeout=120)
     assert proc.returncode == 0, proc.stderr
@@ -116,7 +116,6 @@ def test_robot_step_benchmark_times_every_part() -> None:
     assert bad.returncode == 2 and "--steps must be at least 1" in bad.stderr
 
 
-@pytest.mark.integration
 def test_bandwidth_benchmark_hears_every_kind_of_key() -> None:
     proc = run_swarm_script("benchmarks/bandwidth.py", "--robots", "3", "--ticks", "60")
     assert proc.returncode == 0, proc.stderr
@@ -129,11 +128,12 @@ def test_bandwidth_benchmark_hears_every_kind_of_key() -> None:
         assert result["keys"][kind]["bytes_per_robot_per_tick"] > 0
 
 
-@pytest.mark.integration
 def test_realtime_scale_benchmark_reports_the_clock_and_the_start() -> None:
+    # Its waits (for the first tick, half the run, the end) fail the script at --timeout.
     proc = run_swarm_script(
-        "benchmarks/realtime_scale.py", "--robots", "3", "--seconds", "3", "--repeat", "2"
-    )
+        "benchmarks/realtime_scale.py", "--robots", "3", "--seconds", "3", "--repeat", "2",
+        "--timeout", "60",
+    )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
     r, again = doc["results"]
@@ -142,7 +142,7 @@ def test_realtime_scale_benchmark_reports_the_clock_and_the_start() -> None:
     both = sorted([r["on_time"], again["on_time"]])
     assert [spread["on_time"]["min"], spread["on_time"]["max"]] == both
     assert r["robots"] == 3 and r["hz"] == 20 and r["ticks"] == 60
-    assert 0 < r["first_tick_s"] < 60 and 0 <= r["on_time"] <= 1 and 0 <= r["answered"] <= 1
+    assert r["first_tick_s"] > 0 and 0 <= r["on_time"] <= 1 and 0 <= r["answered"] <= 1
     assert r["latency_ms"]["n"] > 0 and r["latency_ms"]["p99"] >= r["latency_ms"]["p50"] > 0
     assert r["robot_rss_mb"] > 10 and r["robot_cpu_ms_per_step"] > 0
     assert 0 < r["robot_uss_mb"] <= r["robot_pss_mb"] <= r["robot_rss_mb"]

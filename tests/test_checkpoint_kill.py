@@ -22,7 +22,7 @@ from qserver.merge import QService
 from swarm.config import load_scenario, scenario_from_dict
 from swarm.protocol import SHARED_TABLE, Keys, Update
 from swarm.transport import ZenohArgs, open_session
-from tests.conftest import ROOT, SCENARIOS, free_endpoint, wait_for_router
+from tests.helpers import ROOT, SCENARIOS, free_endpoint, wait_for_router
 
 pytestmark = pytest.mark.integration
 

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import signal
-import time
 
 import psutil
 import pytest
 
 from launch.forkclient import ForkClient, ForkServerError
-from tests.conftest import free_endpoint, wait_for_router
+from tests.helpers import free_endpoint, wait_for_router, wait_until
 
 pytestmark = pytest.mark.integration
 
@@ -54,9 +53,7 @@ def test_a_forked_robot_is_its_own_process_and_dies_with_the_server(procs, serve
         p = psutil.Process(r.pid)
         assert p.ppid() == server.proc.pid
         # As `ps` shows it, once the child has set its title: the command `swarm up` printed.
-        deadline = time.monotonic() + 30
-        while p.cmdline()[-8:] != argv and time.monotonic() < deadline:
-            time.sleep(0.05)
+        wait_until(lambda p=p: p.cmdline()[-8:] == argv, f"title {argv} of robot {p.pid}")
         assert p.cmdline()[-8:] == argv
     robots[0].send_signal(signal.SIGTERM)
     assert robots[0].wait(30) == -signal.SIGTERM

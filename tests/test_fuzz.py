@@ -26,12 +26,19 @@ broadcast, a batch with the next sequence number) is not sent: nothing on the wi
 a message, so such forgeries are for zenoh access control to stop. Beside the messages come
 liveliness tokens of robots that do not exist (`01` would alias robot 1) and table queries for
 ids that name no table, which must get an error reply.
+
+Before the random messages go a few picked by hand (`hand_picked`), among them a burst of bad
+commands on one key, which the world's log reports once (it rate-limits by sender). The decoder
+itself meets random bytes here too, without a swarm (`test_random_bytes_...`, hypothesis), and
+the array bombs that must be refused before they are allocated.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
+import re
 import signal
 import threading
 import typing
@@ -46,6 +53,8 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from swarm.config import Scenario, scenario_from_dict
 from swarm.encoders import make_encoder
@@ -62,6 +71,7 @@ from swarm.protocol import (
     Episode,
     Fault,
     Keys,
+    Kind,
     Motion,
     Obs,
     ProtocolError,
@@ -73,10 +83,8 @@ from swarm.protocol import (
     encode,
 )
 from swarm.qlearning import N_ACTIONS
-from tests.conftest import SCENARIOS, free_endpoint, processes_of, read_json
-from tests.test_swarm_faults import observer
+from tests.helpers import SCENARIOS, free_endpoint, observer, processes_of, read_json
 
-pytestmark = pytest.mark.integration
 ROUND = 250
 """Messages sent between two waits for the swarm to merge one more tick: the fuzz runs while
 the swarm learns, and no receiver is buried under a backlog."""
@@ -607,6 +615,51 @@ def set_at(raw: list, path: tuple, value: Any) -> None:
     raw[path[-1]] = value
 
 
+def hand_picked(keys: Keys, every: list[Target]) -> list[tuple[Target, bytes]]:
+    """Bad messages picked by hand, sent once each before the random ones. The first `BURST`
+    are bad commands on robot 0's key in a row: the world logs that sender once for them."""
+    at = {t.key: t for t in every}
+    cmd, update, obs, delta, tick = (
+        at[k]
+        for k in (keys.cmd(0), keys.update(0), keys.obs(0), keys.delta(SHARED_TABLE), keys.tick)
+    )
+    bad_cmds = [
+        b"\x00\xff garbage",
+        msgpack.packb([SCHEMA_VERSION + 5, int(Kind.CMD), 0, 1, 0, 0.5, 0.0]),
+        msgpack.packb([SCHEMA_VERSION, int(Kind.CMD), 0, 1, 0, math.nan, 0.0]),
+        msgpack.packb({"robot": 0}),
+        encode(Cmd(1, 1, 0, 0.5, 0.0)),  # robot 1's command on robot 0's key
+    ]
+    assert len(bad_cmds) == BURST
+    bad_updates = [
+        b"not msgpack at all \xc1",
+        msgpack.packb(
+            [SCHEMA_VERSION, int(Kind.UPDATE), 0, 1, 1, 0, [[1, 2, math.inf, 3, False]], []]
+        ),
+        encode(Update.of(0, 10**6, 1, 0, ((10**4, 0, 0.0, 1, False),))),  # state out of range
+        encode(Update.of(0, 10**6, 1, 0, ((1, 7, 0.0, 1, False),))),  # action out of range
+        encode(Update.of(1, 10**6, 1, 0, ((1, 1, 0.0, 1, False),))),  # robot 1 on robot 0's key
+        encode(Update.of(0, 10**6, 1, 0, ((1, 1, 50.0, 1, False),))),  # reward out of bounds
+    ]
+    bad_robot_inputs = [b"\x93\x01\x01", msgpack.packb([SCHEMA_VERSION, int(Kind.OBS), "x"])]
+    # 7 IR readings where the crossing's robots have 5
+    bad_obs = [encode(Obs(10**9, 0, 0, 1.0, 1.0, 0.0, 0.0, 2.0, 2.0, (0,) * 7, (0.5,) * 7, ()))]
+    bad_ticks = [b"\xc1", encode(Tick(10**12, 0, (0,))), encode(Tick(60, 0, (0, 99)))]
+    return [
+        *((cmd, d) for d in bad_cmds),
+        *((update, d) for d in bad_updates),
+        *((t, d) for d in bad_robot_inputs for t in (obs, delta)),
+        *((obs, d) for d in bad_obs),
+        *((tick, d) for d in bad_ticks),
+    ]
+
+
+BURST = 5
+"""The bad commands `hand_picked` sends in a row on robot 0's key."""
+DROPPED = re.compile(r"dropped a message from (\S+) \((\d+) so far\)")
+
+
+@pytest.mark.integration
 def test_fuzz_every_key_while_the_swarm_learns(procs, tmp_path, fuzz_messages, fuzz_seed):
     endpoint = free_endpoint()
     launcher = procs.start(
@@ -624,6 +677,9 @@ def test_fuzz_every_key_while_the_swarm_learns(procs, tmp_path, fuzz_messages, f
         view.fuzz_begins()
         fuzzer = Fuzzer(np.random.default_rng(fuzz_seed), scenario, view, expected)
         every = targets(keys, scenario)
+        for target, data in hand_picked(keys, every):
+            session.put(target.key, data, **BLOCK)
+            expected.refused(target)
         for start in range(0, fuzz_messages, ROUND):
             tick = view.merged_tick
             for i in range(start, min(start + ROUND, fuzz_messages)):
@@ -652,6 +708,7 @@ def test_fuzz_every_key_while_the_swarm_learns(procs, tmp_path, fuzz_messages, f
     print(f"fuzz: {expected.sent.total()} messages, seed {fuzz_seed}: {dict(expected.sent)}")
     assert expected.sent.total() == fuzz_messages
     check_run(tmp_path, scenario, expected)
+    check_world_log(tmp_path, keys, expected)
 
 
 def forge_ids_and_ask(session: zenoh.Session, keys: Keys, fuzzer: Fuzzer, n_robots: int) -> None:
@@ -702,3 +759,39 @@ def check_run(run_dir: Path, scenario: Scenario, expected: Expected) -> None:
     assert np.all(np.isfinite(values))
     assert values.min() >= lo / (1 - gamma) and values.max() <= hi / (1 - gamma)
     assert np.count_nonzero(values) > 0
+
+
+def check_world_log(run_dir: Path, keys: Keys, expected: Expected) -> None:
+    """The world logs each sender whose messages it drops, at once and then rate-limited: the
+    burst of bad commands on robot 0's key once, and fewer lines than drops in all."""
+    logged: dict[str, list[int]] = {}
+    for sender, so_far in DROPPED.findall((run_dir / "world.log").read_text(encoding="utf-8")):
+        logged.setdefault(sender, []).append(int(so_far))
+    assert set(logged) == set(expected.world)
+    assert all(counts[0] == 1 for counts in logged.values()), logged
+    assert all(n > BURST for n in logged[keys.cmd(0)][1:]), logged[keys.cmd(0)]
+    assert sum(map(len, logged.values())) < expected.world.total()
+
+
+# --- the decoder alone ---------------------------------------------------------------------------
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=200))
+def test_random_bytes_never_escape_as_another_exception(data):
+    for cls in MESSAGES.values():
+        with contextlib.suppress(ProtocolError):
+            decode(data, cls)
+
+
+def test_huge_arrays_are_refused_before_allocation():
+    data = b"\x92\x01\xdd\xff\xff\xff\xff"  # [1, array32 of 4 billion]
+    with pytest.raises(ProtocolError):
+        decode(data, Update)
+
+
+def test_nested_empty_arrays_cannot_claim_unbounded_memory():
+    """One byte per empty array on the wire: the count of arrays is bounded, not only each length."""
+    data = b"\x92\x01" + b"\xdd" + MAX_CONTAINERS.to_bytes(4, "big") + b"\x90" * MAX_CONTAINERS
+    with pytest.raises(ProtocolError, match=f"more than {MAX_CONTAINERS} arrays"):
+        decode(data, Update)

@@ -13,11 +13,16 @@ from launch.injector import load_schedule
 from swarm.config import ConfigError
 from swarm.faults import Delayer, FaultError, LinkFaults, check_fault, make_fault
 from swarm.protocol import Keys
-from tests.conftest import SCENARIOS, free_endpoint, processes_of, read_json
-from tests.test_swarm_faults import observer, start_up, wait_for_tick
-
-CROSSING = str(SCENARIOS / "crossing3.toml")
-
+from tests.helpers import (
+    CROSSING,
+    SCENARIOS,
+    free_endpoint,
+    observer,
+    processes_of,
+    read_json,
+    start_up,
+    wait_for_tick,
+)
 
 # --- the link stage ----------------------------------------------------------------------------
 
@@ -150,6 +155,13 @@ def assert_balanced(summary):
     assert summary["qserver"]["duplicates"] == 0
 
 
+def assert_only_robot_1_held_back_commands(summary):
+    """Robot 1's latency fault held back its commands, and no other robot's (by the robots'
+    own counts: how much later the others' commands come depends on the machine's load)."""
+    delayed = {r: s.get("delayed_by_link", {}).get("cmd", 0) for r, s in summary["robots"].items()}
+    assert delayed.pop("1") > 0 and set(delayed.values()) == {0}, delayed
+
+
 def start_realtime(procs, run_dir, endpoint, ticks):
     """`swarm up` of the crossing in realtime at 50 Hz, in the background."""
     return procs.start(
@@ -187,7 +199,8 @@ def test_a_fault_schedule_replays_identically_in_lockstep(procs, tmp_path):
         assert np.array_equal(a["values"], b["values"])
     assert (runs[0] / "episodes.csv").read_text() == (runs[1] / "episodes.csv").read_text()
     lat = sums[0]["world"]["command_latency_ms"]
-    assert lat["1"]["p50"] >= 15 > lat["0"]["p50"]
+    assert lat["1"]["p50"] >= 15  # robot 1's commands are held back 15 ms from tick 20
+    assert_only_robot_1_held_back_commands(sums[0])
 
 
 QSERVER_RESTART = """
@@ -259,7 +272,8 @@ def test_live_injection_delays_one_robot_and_restarts_another(procs, tmp_path):
     r2 = summary["robots"]["2"]
     assert r2["restarts"] == 1 and r2["exit_code"] == 0
     lat = summary["world"]["command_latency_ms"]
-    assert lat["1"]["p50"] >= 60 > 3 * lat["0"]["p50"]
+    assert lat["1"]["p50"] >= 60  # robot 1's commands are held back 60 ms for most of the run
+    assert_only_robot_1_held_back_commands(summary)
     log = (tmp_path / "faults.csv").read_text()
     assert "latency robot:1" in log and "kill robot:2" in log and "restart robot:2" in log
     assert "refused: target robot:7" in log

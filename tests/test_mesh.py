@@ -10,8 +10,9 @@ import pytest
 
 from swarm.protocol import Keys, Tick, decode
 from swarm.transport import ZenohArgs, open_session
-from tests.conftest import SCENARIOS, processes_of
+from tests.helpers import SCENARIOS, processes_of
 
+pytestmark = pytest.mark.integration
 TICKS_FIRST = 30
 """Ticks the swarm runs before its links are read (gossip introduces peers within the first)."""
 

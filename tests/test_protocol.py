@@ -1,6 +1,6 @@
-"""Wire protocol: every message round-trips; malformed or foreign bytes are refused with a reason."""
+"""Wire protocol: every message round-trips; malformed or foreign bytes are refused with a reason
+(random bytes and array bombs: tests/test_fuzz.py)."""
 
-import contextlib
 import math
 import struct
 
@@ -10,7 +10,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from swarm.protocol import (
-    MAX_CONTAINERS,
     MESSAGES,
     SCHEMA_VERSION,
     SHARED_TABLE,
@@ -121,20 +120,6 @@ def test_bad_messages_are_refused_with_a_reason(data, cls, reason):
         decode(data, cls)
 
 
-def test_huge_arrays_are_refused_before_allocation():
-    data = b"\x92\x01\xdd\xff\xff\xff\xff"  # [1, array32 of 4 billion]
-    with pytest.raises(ProtocolError):
-        decode(data, Update)
-
-
-@settings(max_examples=300, deadline=None)
-@given(st.binary(max_size=200))
-def test_random_bytes_never_escape_as_another_exception(data):
-    for cls in MESSAGES.values():
-        with contextlib.suppress(ProtocolError):
-            decode(data, cls)
-
-
 def test_keys_namespace_everything_and_parse_robot_ids():
     k = Keys("t1")
     assert k.obs(3) == "swarm/t1/robot/3/obs"
@@ -181,13 +166,6 @@ def test_version_and_kind_must_be_integers():
     for head in ([1.0, int(Kind.CMD)], [True, int(Kind.CMD)], [SCHEMA_VERSION, 2.0]):
         with pytest.raises(ProtocolError, match=r"schema version|kind"):
             decode(msgpack.packb([*head, *fields]), Cmd)
-
-
-def test_nested_empty_arrays_cannot_claim_unbounded_memory():
-    """One byte per empty array on the wire: the count of arrays is bounded, not only each length."""
-    data = b"\x92\x01" + b"\xdd" + MAX_CONTAINERS.to_bytes(4, "big") + b"\x90" * MAX_CONTAINERS
-    with pytest.raises(ProtocolError, match=f"more than {MAX_CONTAINERS} arrays"):
-        decode(data, Update)
 
 
 def test_huge_values_are_shown_short():

@@ -10,7 +10,7 @@ from qserver.merge import QService
 from swarm.config import load_scenario
 from swarm.encoders import make_encoder
 from swarm.protocol import SHARED_TABLE, Action
-from tests.conftest import SCENARIOS
+from tests.helpers import SCENARIOS
 
 
 def test_rule_goes_straight_when_the_front_is_free_and_turns_away_otherwise():

@@ -12,7 +12,7 @@ import psutil
 import pytest
 
 from swarm import metrics
-from tests.conftest import ROOT, SCENARIOS
+from tests.helpers import ROOT, SCENARIOS
 
 
 def test_episode_rates_and_windows_from_a_scripted_log():

@@ -1,104 +1,24 @@
-"""The running swarm under bad input, a dead robot, an absent Q service, and in realtime mode."""
+"""The running swarm with a dead robot, an absent Q service, in realtime mode and under Ctrl-C
+(bad input: tests/test_fuzz.py)."""
 
 from __future__ import annotations
 
-import math
-import queue
 import signal
 
-import msgpack
-import numpy as np
 import pytest
 
-from swarm.protocol import SCHEMA_VERSION, Cmd, Keys, Kind, Obs, Tick, Update, decode, encode
-from swarm.transport import ZenohArgs, open_session
-from tests.conftest import SCENARIOS, free_endpoint, processes_of, read_json
+from swarm.protocol import Keys
+from tests.helpers import (
+    CROSSING,
+    free_endpoint,
+    observer,
+    processes_of,
+    read_json,
+    start_up,
+    wait_for_tick,
+)
 
 pytestmark = pytest.mark.integration
-CROSSING = str(SCENARIOS / "crossing3.toml")
-
-
-def start_up(procs, run_dir, endpoint, ticks):
-    """`swarm up` of the crossing in the background, logging to run_dir/up.out."""
-    return procs.start(
-        "up", CROSSING, "--ticks", str(ticks), "--swarm", procs.swarm, "--listen", endpoint,
-        "--run-dir", str(run_dir), "--quiet", log=run_dir / "up.out",
-    )  # fmt: skip
-
-
-def observer(endpoint):
-    return open_session(ZenohArgs("peer", (endpoint,), ("tcp/127.0.0.1:0",), connect_timeout_s=30))
-
-
-def wait_for_tick(session, keys, tick, timeout=60.0):
-    """Block until the world announces `tick` (an event, with a deadline)."""
-    q: queue.SimpleQueue = queue.SimpleQueue()
-    sub = session.declare_subscriber(
-        keys.tick, lambda s: q.put(decode(s.payload.to_bytes(), Tick).tick)
-    )
-    try:
-        while True:
-            if q.get(timeout=timeout) >= tick:
-                return
-    finally:
-        sub.undeclare()
-
-
-def test_garbage_on_every_key_is_dropped_and_counted_while_learning_goes_on(procs, tmp_path):
-    endpoint = free_endpoint()
-    launcher = start_up(procs, tmp_path, endpoint, ticks=600)
-    keys = Keys(procs.swarm)
-    bad_cmds = [
-        b"\x00\xff garbage",
-        msgpack.packb([SCHEMA_VERSION + 5, int(Kind.CMD), 0, 1, 0, 0.5, 0.0]),
-        msgpack.packb([SCHEMA_VERSION, int(Kind.CMD), 0, 1, 0, math.nan, 0.0]),
-        msgpack.packb({"robot": 0}),
-        encode(Cmd(1, 1, 0, 0.5, 0.0)),  # robot 1's command on robot 0's key
-    ]
-    bad_updates = [
-        b"not msgpack at all \xc1",
-        msgpack.packb(
-            [SCHEMA_VERSION, int(Kind.UPDATE), 0, 1, 1, 0, [[1, 2, math.inf, 3, False]], []]
-        ),
-        encode(Update.of(0, 10**6, 1, 0, ((10**4, 0, 0.0, 1, False),))),  # state out of range
-        encode(Update.of(0, 10**6, 1, 0, ((1, 7, 0.0, 1, False),))),  # action out of range
-        encode(Update.of(1, 10**6, 1, 0, ((1, 1, 0.0, 1, False),))),  # robot 1 on robot 0's key
-        encode(Update.of(0, 10**6, 1, 0, ((1, 1, 50.0, 1, False),))),  # reward out of bounds
-    ]
-    bad_robot_inputs = [b"\x93\x01\x01", msgpack.packb([SCHEMA_VERSION, int(Kind.OBS), "x"])]
-    bad_obs = [encode(Obs(10**9, 0, 0, 1.0, 1.0, 0.0, 0.0, 2.0, 2.0, (0,) * 7, (0.5,) * 7, ()))]
-    bad_ticks = [b"\xc1", encode(Tick(10**12, 0, (0,))), encode(Tick(60, 0, (0, 99)))]
-    with observer(endpoint) as s:
-        wait_for_tick(s, keys, 50)
-        for data in bad_cmds:
-            s.put(keys.cmd(0), data)
-        for data in bad_updates:
-            s.put(keys.update(0), data)
-        for data in bad_robot_inputs:
-            s.put(keys.obs(0), data)
-            s.put(keys.delta("shared"), data)
-        for data in bad_obs:
-            s.put(keys.obs(0), data)
-        for data in bad_ticks:
-            s.put(keys.tick, data)
-    assert launcher.wait(timeout=180) == 0, (tmp_path / "up.out").read_text()
-    summary = read_json(tmp_path / "summary.json")
-    assert summary["world"]["rejected"] == len(bad_cmds)
-    assert summary["world"]["rejected_by_sender"] == {keys.cmd(0): len(bad_cmds)}
-    assert summary["qserver"]["rejected"] == len(bad_updates) + len(bad_ticks)
-    assert summary["robots"]["0"]["rejected"] == 2 * len(bad_robot_inputs) + len(bad_obs)
-    assert all(summary["robots"][r]["rejected"] == len(bad_robot_inputs) for r in ("1", "2"))
-    sent = sum(r["updates_sent"] for r in summary["robots"].values())
-    assert sent == summary["qserver"]["updates_applied"] and summary["world"]["ticks"] == 600
-    with np.load(tmp_path / "qtable.npz") as z:
-        values = z["values"]
-    assert (
-        np.all(np.isfinite(values))
-        and values.min() >= -5 / (1 - 0.9)
-        and values.max() <= 2 / (1 - 0.9)
-    )
-    log = (tmp_path / "world.log").read_text()
-    assert log.count("dropped a message from") == 1  # rate-limited: once per sender
 
 
 def test_a_killed_robot_is_marked_failed_and_the_swarm_goes_on(procs, tmp_path):

@@ -3,20 +3,22 @@
 from __future__ import annotations
 
 import csv
-import time
+import subprocess
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import psutil
 import pytest
 
-from tests.conftest import SCENARIOS, free_endpoint, read_json, wait_for_router
+from swarm.transport import CONNECT_TIMEOUT_S
+from tests.helpers import CROSSING, free_endpoint, read_json, wait_for_router
 
 pytestmark = pytest.mark.integration
-CROSSING = str(SCENARIOS / "crossing3.toml")
 TICKS = "400"
 
 
-def up(procs, run_dir, *extra, endpoint=None):
+def up(procs, run_dir, *extra, endpoint=None, timeout=240):
     return procs.run(
         "up",
         CROSSING,
@@ -30,6 +32,7 @@ def up(procs, run_dir, *extra, endpoint=None):
         str(run_dir),
         "--quiet",
         *extra,
+        timeout=timeout,
     )
 
 
@@ -42,11 +45,40 @@ def assert_accounting(summary):
     assert all(r["unacked"] == 0 and r["dropped_overflow"] == 0 for r in robots.values())
 
 
-def test_swarm_up_runs_a_learning_swarm_of_separate_processes(procs, tmp_path):
-    result = up(procs, tmp_path)
+@dataclass(frozen=True)
+class Run:
+    """One `swarm up` of the crossing, which the tests below read."""
+
+    result: subprocess.CompletedProcess
+    dir: Path
+    summary: dict
+    pids: set[int]
+    """Every process of the swarm, by the summary."""
+    alive: list[int]
+    """Those still running right after `swarm up` exited (pids are not yet reused)."""
+
+
+@pytest.fixture(scope="module")
+def run(module_procs, tmp_path_factory) -> Run:
+    run_dir = tmp_path_factory.mktemp("up")
+    result = up(module_procs, run_dir)
     assert result.returncode == 0, result.stderr
-    assert "swarm robot 2 " in result.stderr  # the command lines to run by hand are printed
-    s = read_json(tmp_path / "summary.json")
+    s = read_json(run_dir / "summary.json")
+    pids = {
+        s["world"]["pid"],
+        s["qserver"]["pid"],
+        s["router"]["pid"],
+        *(r["pid"] for r in s["robots"].values()),
+    }
+    return Run(result, run_dir, s, pids, [p for p in pids if psutil.pid_exists(p)])
+
+
+def test_swarm_up_prints_the_command_lines_to_run_by_hand(run):
+    assert "swarm robot 2 " in run.result.stderr
+
+
+def test_the_summary_reports_every_process(run):
+    s = run.summary
     assert {"scenario", "mode", "seed", "world", "qserver", "robots"} <= set(s)
     assert {"pid", "ticks", "episodes", "late_commands"} <= set(s["world"])
     assert {
@@ -61,29 +93,46 @@ def test_swarm_up_runs_a_learning_swarm_of_separate_processes(procs, tmp_path):
     assert set(s["robots"]) == {"0", "1", "2"}
     for r in s["robots"].values():
         assert {"pid", "ticks", "episodes", "reached", "collisions", "updates_sent"} <= set(r)
-    pids = {
-        s["world"]["pid"],
-        s["qserver"]["pid"],
-        s["router"]["pid"],
-        *(r["pid"] for r in s["robots"].values()),
-    }
-    assert len(pids) >= 6
-    assert s["world"]["ticks"] == int(TICKS) and s["world"]["late_commands"] == 0
-    assert_accounting(s)
-    assert s["qserver"]["nonzero_entries"] > 0 and s["qserver"]["version"] > 0
-    assert not any(psutil.pid_exists(p) for p in pids)
-    with np.load(tmp_path / "qtable.npz") as z:
-        assert np.count_nonzero(z["values"]) == s["qserver"]["nonzero_entries"]
-    assert (tmp_path / "episodes.csv").read_text().startswith("episode,robot,outcome")
-    with (tmp_path / "episode-times.csv").open() as f:
+
+
+def test_every_part_is_a_process_of_its_own_and_none_outlives_the_run(run):
+    assert len(run.pids) >= 6
+    assert run.alive == []
+
+
+def test_the_world_runs_every_tick_with_no_late_command(run):
+    assert run.summary["world"]["ticks"] == int(TICKS)
+    assert run.summary["world"]["late_commands"] == 0
+
+
+def test_every_update_sent_is_applied_once(run):
+    assert_accounting(run.summary)
+
+
+def test_the_saved_table_is_the_one_the_q_service_learned(run):
+    q = run.summary["qserver"]
+    assert q["nonzero_entries"] > 0 and q["version"] > 0
+    with np.load(run.dir / "qtable.npz") as z:
+        assert np.count_nonzero(z["values"]) == q["nonzero_entries"]
+
+
+def test_the_episode_log_has_its_header(run):
+    assert (run.dir / "episodes.csv").read_text().startswith("episode,robot,outcome")
+
+
+def test_episode_times_list_every_episode_in_order(run):
+    with (run.dir / "episode-times.csv").open() as f:
         ends = list(csv.DictReader(f))
-    assert len(ends) == s["world"]["episodes"] > 0
+    assert len(ends) == run.summary["world"]["episodes"] > 0
     ticks, walls = [int(e["tick"]) for e in ends], [float(e["wall_s"]) for e in ends]
     assert ticks == sorted(ticks) and walls == sorted(walls) and ticks[-1] < int(TICKS)
-    # Per robot and episode, the staleness of what the Q service applied: every transition once.
-    with (tmp_path / "episode-staleness.csv").open() as f:
+
+
+def test_episode_staleness_holds_every_applied_transition_once(run):
+    """Per robot and episode, the staleness of what the Q service applied."""
+    with (run.dir / "episode-staleness.csv").open() as f:
         stale = list(csv.DictReader(f))
-    for robot, counters in s["qserver"]["per_robot"].items():
+    for robot, counters in run.summary["qserver"]["per_robot"].items():
         mine = [r for r in stale if r["robot"] == robot]
         assert sum(int(r["transitions"]) for r in mine) == counters["updates_applied"] > 0
         hist = {int(k): v for k, v in counters["staleness"].items()}
@@ -91,14 +140,13 @@ def test_swarm_up_runs_a_learning_swarm_of_separate_processes(procs, tmp_path):
             pytest.approx(sum(k * v for k, v in hist.items()), abs=0.01 * len(mine))
         )
         assert max(int(r["staleness_max"]) for r in mine) == max(hist)
-    with (tmp_path / "robot-0-episodes.csv").open() as f:
+
+
+def test_a_robots_episode_log_has_a_row_per_finished_episode(run):
+    r0 = run.summary["robots"]["0"]
+    with (run.dir / "robot-0-episodes.csv").open() as f:
         mine = list(csv.DictReader(f))
-    assert (
-        len(mine)
-        == s["robots"]["0"]["reached"]
-        + s["robots"]["0"]["collisions"]
-        + s["robots"]["0"]["timeouts"]
-    )
+    assert len(mine) == r0["reached"] + r0["collisions"] + r0["timeouts"]
     assert {
         "episode",
         "outcome",
@@ -222,20 +270,24 @@ def test_a_bad_scenario_fails_fast_and_starts_nothing(procs, tmp_path):
     assert not (tmp_path / "run").exists()
 
 
-def test_port_in_use_and_unreachable_router_fail_within_seconds(procs, tmp_path):
+GIVES_UP_S = 60
+"""Deadline for a process that cannot listen or connect to exit. It gives up at once (port in
+use) or after its connect timeout (`CONNECT_TIMEOUT_S`, which its message names), never waits
+for ever; how fast it does on a loaded machine is for no test to time."""
+
+
+def test_port_in_use_and_unreachable_router_fail_and_say_why(procs, tmp_path):
     endpoint = free_endpoint()
     router = procs.start("router", "--swarm", procs.swarm, "--listen", endpoint)
     wait_for_router(endpoint)  # the first router holds the port
-    t0 = time.monotonic()
-    result = procs.run("router", "--swarm", procs.swarm, "--listen", endpoint, timeout=30)
+    result = procs.run("router", "--swarm", procs.swarm, "--listen", endpoint, timeout=GIVES_UP_S)
     assert result.returncode == 1 and "address already in use" in result.stderr
-    assert time.monotonic() - t0 < 15
-    t0 = time.monotonic()
+    unreachable = free_endpoint()
     result = procs.run(
-        "robot", "0", "--swarm", procs.swarm, "--connect", free_endpoint(), timeout=30
+        "robot", "0", "--swarm", procs.swarm, "--connect", unreachable, timeout=GIVES_UP_S
     )
     assert result.returncode == 1 and "cannot reach" in result.stderr
-    assert time.monotonic() - t0 < 15
+    assert f"cannot reach {unreachable} within {CONNECT_TIMEOUT_S:g} s" in result.stderr
     router.terminate()
     assert router.wait(timeout=10) == 0
 
@@ -244,10 +296,8 @@ def test_swarm_up_on_a_port_in_use_says_so_and_leaves_nothing(procs, tmp_path):
     endpoint = free_endpoint()
     router = procs.start("router", "--swarm", procs.swarm, "--listen", endpoint)
     wait_for_router(endpoint)
-    t0 = time.monotonic()
-    result = up(procs, tmp_path, endpoint=endpoint)
+    result = up(procs, tmp_path, endpoint=endpoint, timeout=GIVES_UP_S)
     assert result.returncode == 1 and "address already in use" in result.stderr
-    assert time.monotonic() - t0 < 30
     router.terminate()
     assert router.wait(timeout=10) == 0
 
@@ -273,9 +323,8 @@ def test_run_process_left_running_is_detected(procs):
     procs.started.clear()
 
 
-def test_eval_runs_the_frozen_table_greedily_and_sends_no_update(procs, tmp_path):
-    assert up(procs, tmp_path / "train").returncode == 0
-    table = tmp_path / "train" / "qtable.npz"
+def test_eval_runs_the_frozen_table_greedily_and_sends_no_update(procs, tmp_path, run):
+    table = run.dir / "qtable.npz"  # what the module's run learned
     result = procs.run(
         "eval", CROSSING, "--table", str(table), "--episodes", "5", "--swarm", procs.swarm,
         "--listen", free_endpoint(), "--run-dir", str(tmp_path / "eval"), "--quiet",

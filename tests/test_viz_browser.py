@@ -5,14 +5,13 @@ from __future__ import annotations
 import os
 import signal
 import socket
-import time
 from pathlib import Path
 
 import pytest
 
 from swarm.config import load_scenario
 from tests import webviewer
-from tests.conftest import SCENARIOS
+from tests.helpers import SCENARIOS, wait_until
 from viz.view import robot_colours
 
 pytestmark = [
@@ -28,15 +27,15 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def wait_for_line(path: Path, needle: str, deadline: float) -> str:
-    """The first line of a growing log file that contains `needle`."""
-    while time.monotonic() < deadline:
-        if path.exists():
-            for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
-                if needle in line:
-                    return line
-        time.sleep(0.2)  # polling a file another process writes; the deadline bounds it
-    raise AssertionError(f"{path} never said {needle!r}")
+def wait_for_line(path: Path, needle: str, timeout: float) -> str:
+    """The first line of a growing log file (another process's) that contains `needle`."""
+
+    def line() -> str | None:
+        text = path.read_text(encoding="utf-8", errors="replace") if path.exists() else ""
+        return next((x for x in text.splitlines() if needle in x), None)
+
+    wait_until(lambda: line() is not None, f"{needle!r} in {path}", timeout)
+    return line()
 
 
 @pytest.mark.timeout(170)
@@ -56,7 +55,7 @@ def test_served_web_viewer_draws_the_robots(procs, tmp_path):
         f"serve={web}:{grpc}",
         log=tmp_path / "up.out",
     )
-    line = wait_for_line(tmp_path / "viz.out", "web viewer at", time.monotonic() + 60)
+    line = wait_for_line(tmp_path / "viz.out", "web viewer at", 60)
     url = line.split("web viewer at ", 1)[1].strip()
     assert url.startswith(f"http://127.0.0.1:{web}/?url=")
     shot = tmp_path / "viewer.png"

@@ -24,8 +24,7 @@ from swarm.protocol import (
     State,
     Status,
 )
-from tests.conftest import SCENARIOS
-from tests.test_viz_recording import by_tick, read_rrd
+from tests.helpers import SCENARIOS, by_tick, read_rrd
 from viz.view import LINK_CLEAN, LINK_CUT, LINK_DELAYED, LINK_LOSSY, SwarmView
 
 

@@ -5,35 +5,16 @@ from __future__ import annotations
 
 import subprocess
 from collections import defaultdict
-from pathlib import Path
 
 import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
 from swarm.protocol import IR_FREE, IR_OBSTACLE, IR_ROBOT
-from tests.conftest import SCENARIOS, read_json
+from tests.helpers import SCENARIOS, by_tick, read_json, read_rrd
 from viz.view import LINK_CLEAN, LINK_DELAYED
 
 pytestmark = pytest.mark.integration
-
-
-def read_rrd(path: Path) -> dict[str, list[dict]]:
-    """Every row of every temporal or static chunk, by entity path."""
-    rows: dict[str, list[dict]] = defaultdict(list)
-    for chunk in RrdReader(str(path)).stream():
-        record = chunk.to_record_batch()
-        if "log_time" in record.schema.names:  # nanosecond timestamps; not needed here
-            record = record.drop_columns(["log_time"])
-        batch = record.to_pydict()
-        n = len(batch["rerun.controls.RowId"])
-        rows[chunk.entity_path] += [{k: v[i] for k, v in batch.items()} for i in range(n)]
-    return rows
-
-
-def by_tick(rows: list[dict], component: str) -> dict[int, list]:
-    return {r["tick"]: r[component] for r in rows if r.get(component) is not None}
-
 
 FAULT_FROM, FAULT_UNTIL = 20, 120
 """Robot 0's IR link is delayed from this tick until this one (healed there)."""
