@@ -8,17 +8,18 @@ staleness other than `learning.sync_delay_ticks` and `learning.sync_jitter_ticks
 
 from __future__ import annotations
 
+import functools
 import math
-import time
 from dataclasses import dataclass
 
 import numpy as np
 
+from lab import loop
 from qserver.merge import LockstepMerger, QService
 from robots.learner import Learner
 from swarm.config import Scenario
-from swarm.protocol import SHARED_TABLE, Motion
-from world.core import EpisodeRecord, World
+from swarm.protocol import Cmd, Motion
+from world.core import EpisodeRecord, StepResult, World
 
 
 @dataclass
@@ -39,6 +40,11 @@ class InProcessRun:
         return self.world.records
 
 
+def pull_table(learner: Learner, service: QService) -> None:
+    """What a robot that missed a table version does: load the whole table of the moment."""
+    learner.load_table(service.snapshot(learner.table_id))
+
+
 def run_lockstep(
     scenario: Scenario,
     ticks: int = 0,
@@ -47,23 +53,22 @@ def run_lockstep(
 ) -> InProcessRun:
     """Run until `ticks` ticks or `episodes` episodes (at least one of them non-zero), starting
     from `tables` (table id -> values, as a Q service loads them) if given."""
-    if not ticks and not episodes:
-        raise ValueError("give ticks or episodes")
     world = World.for_scenario(scenario)
-    learners = [Learner.for_robot(scenario, i) for i in range(scenario.n_robots)]
+    # Its robots are lockstep ones whatever the scenario's clock: one batch a tick, deltas due.
+    robots = scenario.replace(clock={"mode": "lockstep"})
+    learners = [Learner.for_robot(robots, i) for i in range(scenario.n_robots)]
     service = QService(scenario)
     if tables is not None:
         service.restore(tables, dict.fromkeys(tables, 0), {}, [])
         for learner in learners:
             learner.load_table(service.snapshot(service.table_of(learner.robot)))
+    pulls = [functools.partial(pull_table, learner, service) for learner in learners]
     merger = LockstepMerger(service, timeout_s=math.inf)
     for i in range(scenario.n_robots):
         world.join(i)
-    done_ticks = done_episodes = 0
-    ends: list[tuple[int, float]] = []
-    started = time.perf_counter()
-    result = world.reset()
-    while True:
+
+    def drive(result: StepResult) -> dict[int, Cmd]:
+        """One lockstep tick of every robot, then the merge of the tick, as the processes do."""
         merger.on_tick(world.tick, sorted(result.obs), now=0.0)
         broadcasts = {
             r: Motion(r, o.tick, o.x, o.y, o.heading, o.speed) for r, o in result.obs.items()
@@ -71,22 +76,15 @@ def run_lockstep(
         commands = {}
         for robot in sorted(result.obs):
             obs, learner = result.obs[robot], learners[robot]
-            learner.sync(obs.tick)
             neighbours = {j: broadcasts[j] for j in sorted(obs.ir_peers)}
-            commands[robot], _ = learner.step(obs, neighbours)
-            merger.on_update(learner.outgoing(obs.tick, lockstep=True))
+            commands[robot], update = learner.act(obs, neighbours, pulls[robot])
+            merger.on_update(update)
         while merger.merge_next(math.inf) is not None:
             for delta in service.take_deltas():
                 for learner in learners:
-                    if delta.table in (SHARED_TABLE, learner.robot):
-                        learner.pending.append(delta)
-        done_ticks += 1
-        if result.episode_over:
-            ends.append((world.tick, round(time.perf_counter() - started, 3)))
-            done_episodes += 1
-            if episodes and done_episodes >= episodes:
-                break
-        if ticks and done_ticks >= ticks:
-            break
-        result = world.reset() if result.episode_over else world.step(commands)
-    return InProcessRun(world, learners, service, done_ticks, done_episodes, ends)
+                    if delta.table == learner.table_id:
+                        learner.receive(delta)
+        return commands
+
+    ran = loop.run(world, drive, ticks, episodes)
+    return InProcessRun(world, learners, service, ran.ticks, ran.episodes, ran.episode_ends)

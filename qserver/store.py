@@ -95,7 +95,9 @@ def load(service: QService, path: Path, resume: bool) -> None:
     """Restore tables and versions into `service` (whose shape must match); with `resume` (the same
     run restarting) also the robots' sequence watermarks, so resent batches are not applied twice."""
     if path.is_file() and not zipfile.is_zipfile(path):
-        raise CheckpointError(f"{path}: not a Q-table checkpoint (an .npz file); refusing to start")
+        raise CheckpointError(
+            f"{path}: damaged or not a Q-table checkpoint (no .npz file); refusing to start"
+        )
     try:
         with np.load(path, allow_pickle=False) as z:
             ids, values, versions = z["ids"], z["values"], z["versions"]

@@ -1,17 +1,19 @@
 """The robot's learner: rewards, epsilon-greedy Q-learning on a replica, and the four actions.
 
-Pure: no zenoh. The adapter in robots/node.py feeds it observations and table deltas.
+Pure: no zenoh. The adapter in robots/node.py, and lab/inprocess.py in its place, feed it
+observations (`act`) and table deltas (`receive`): both run the same step.
 """
 
 from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from robots.outbox import Outbox
 from swarm import seeding
 from swarm.config import Scenario
 from swarm.encoders import Encoder, goal_bearing, make_encoder
@@ -30,6 +32,7 @@ from swarm.protocol import (
     Table,
     Transition,
     Update,
+    followed_table,
 )
 from swarm.qlearning import N_ACTIONS, delta_arrays, greedy, q_update, td_delta
 
@@ -94,6 +97,9 @@ class Learner:
     ) -> None:
         self.scenario = scenario
         self.robot = robot
+        self.lockstep = scenario.clock.mode == "lockstep"
+        self.table_id = followed_table(scenario.learning.sharing, robot)
+        """The table it acts on, pulls and takes the deltas of."""
         self.rng = rng
         self.loss_rng = loss_rng or seeding.update_loss(scenario.seed, robot)
         """Draws the emulated update loss, apart from `rng` so exploration does not change."""
@@ -114,8 +120,8 @@ class Learner:
         self.batch: list[Transition] = []
         self.batch_deltas: list[float] = []
         self.batch_age = 0
-        self.seq = 0
-        """Sequence number of the last non-empty batch sent."""
+        self.outbox = Outbox(robot, scenario.learning.max_unacked)
+        """Its batches' sequence numbers, and those not acknowledged yet."""
         self.stats = RobotStats()
         self._episode = RobotEpisode(-1, "", 0, 0.0, 0, 0, 0)
         self._prev: tuple[int, int, int, float, int] | None = None
@@ -162,6 +168,17 @@ class Learner:
         may span the gap."""
         self._prev = None
 
+    def receive(self, delta: Delta) -> str | None:
+        """Take in a delta of the followed table: its acknowledgements at once, its entries at
+        the step it is due (`sync`); or why it is refused, counted in `rejected`."""
+        why = self.check_delta(delta)
+        if why:
+            self.stats.rejected += 1
+            return why
+        self.outbox.take_acks(delta.acks)
+        self.pending.append(delta)
+        return None
+
     def check_delta(self, delta: Delta) -> str | None:
         """Why this delta cannot come from the Q service of this scenario, or None."""
         states, actions, values = delta.columns()
@@ -202,7 +219,9 @@ class Learner:
         self.stats.deltas_applied += 1
         return True
 
-    def load_table(self, table: Table) -> None:
+    def load_table(self, table: Table, resume: bool = False) -> None:
+        """Take the whole table and its acknowledgements (`Outbox.take_acks`, which `resume`
+        passes on); ValueError if it does not fit this scenario."""
         values = np.frombuffer(table.values, dtype="<f8")
         if (
             table.n_states != self.replica.shape[0]
@@ -220,6 +239,7 @@ class Learner:
         self.pending = [d for d in self.pending if d.version > table.version]
         self.merged_tick = max(self.merged_tick, table.tick)
         self.stats.table_pulls += 1
+        self.outbox.take_acks(table.acks, resume)
 
     # --- one tick ---------------------------------------------------------------------------
 
@@ -233,6 +253,30 @@ class Learner:
         if obs.status not in (Status.RUNNING, Status.REACHED, Status.COLLISION, Status.TIMEOUT):
             return f"status {obs.status} is not one a robot is sent"
         return None
+
+    def act(
+        self,
+        obs: Obs,
+        neighbours: Mapping[int, Motion],
+        pull: Callable[[], object],
+        lose: Callable[[], bool] | None = None,
+    ) -> tuple[Cmd, Update | None]:
+        """One tick of the robot, on a checked observation (`check`): apply the deltas due,
+        pulling the whole table through `pull` if a version was missed; learn and choose
+        (`step`); and the batch to send now, if any (`send`, which asks `lose`)."""
+        if not self.sync(obs.tick if self.lockstep else None):
+            pull()
+        cmd, _ = self.step(obs, neighbours)
+        # A robot whose episode ended acts no more until the next one: its batch goes now.
+        return cmd, self.send(obs.tick, Status(obs.status).finished, lose)
+
+    def send(
+        self, tick: int, flush: bool = False, lose: Callable[[], bool] | None = None
+    ) -> Update | None:
+        """The batch to send now (`outgoing`). `lose`, asked only when there is a batch, says
+        whether an injected link fault loses it (the adapter's faults draw only then)."""
+        lost = lose is not None and bool(self.batch) and lose()
+        return self.outgoing(tick, self.lockstep, flush, lost)
 
     def reward(self, status: Status, distance: float, prev_distance: float) -> float:
         lrn = self.scenario.learning
@@ -312,8 +356,7 @@ class Learner:
                 self.stats.updates_dropped += len(self.batch)
                 self.batch, self.batch_deltas, self.batch_age = [], [], 0
                 return Update.of(self.robot, 0, tick, self.version, ()) if lockstep else None
-            self.seq += 1
-            seq = self.seq
+            seq = self.outbox.number()
         update = Update.of(
             self.robot, seq, tick, self.version, tuple(self.batch), tuple(self.batch_deltas)
         )

@@ -23,11 +23,10 @@ from swarm.protocol import (
     Motion,
     Obs,
     ProtocolError,
-    Status,
     Table,
+    Update,
     decode,
     encode,
-    followed_table,
 )
 from swarm.runtime import STOP, LazyPublisher, Node, fetch_scenario, liveliness_put, write_json
 from swarm.transport import ZenohArgs, open_session
@@ -176,8 +175,8 @@ class RobotNode(Node):
         self.robot = robot
         self.keys = keys
         self.learner = Learner.for_robot(scenario, robot)
-        self.lockstep = scenario.clock.mode == "lockstep"
-        self.table_id = followed_table(scenario.learning.sharing, robot)
+        self.lockstep = self.learner.lockstep
+        self.table_id = self.learner.table_id
         listen = self.learner.encoder.uses_neighbours
         self.exact_links = exact = self.lockstep and listen
         self.links = IRLinks(self, margin=2 if exact else 1, lazy=not exact, listen=listen)
@@ -185,11 +184,9 @@ class RobotNode(Node):
         self.world_alive = False
         self.waiting: tuple[Obs, float] | None = None
         self.last_tick = -1
-        self.acked = 0
-        self.unacked: OrderedDict[int, bytes] = OrderedDict()
-        self.dropped_overflow = 0
+        self.hold = 0.0
+        """Seconds an injected fault holds back the batch leaving now (`lose_update`)."""
         self.superseded = 0
-        self.resends = 0
         self.restarts = 0
         self.files = files
         self._snapshot_at = 0.0
@@ -238,62 +235,47 @@ class RobotNode(Node):
             if reply.ok is None:
                 continue
             try:
-                table = decode(reply.ok.payload.to_bytes(), Table)
-                self.learner.load_table(table)
+                self.learner.load_table(decode(reply.ok.payload.to_bytes(), Table), resume)
             except (ProtocolError, ValueError) as exc:
                 self.reject(self.keys.table(self.table_id), str(exc))
                 continue
-            self._take_acks(table.acks, resume)
             return True
         return False
 
-    def _take_acks(self, acks: tuple[tuple[int, int], ...], resume: bool = False) -> None:
-        """Forget the batches acknowledged; with `resume` (the table pulled before the robot
-        announced itself) also continue the sequence numbers an earlier life used. Only then:
-        a forged acknowledgement in a delta must not make the robot skip numbers."""
-        for robot, seq in acks:
-            if robot != self.robot:
-                continue
-            if resume:
-                self.learner.seq = max(self.learner.seq, seq)
-            if seq > self.acked and seq <= self.learner.seq:
-                self.acked = seq
-                while self.unacked and next(iter(self.unacked)) <= seq:
-                    self.unacked.popitem(last=False)
+    def pull_missed(self) -> None:
+        """The learner missed a table version: the deltas that follow it are of no use."""
+        log.info("missed a table version after %d: pulling the table", self.learner.version)
+        self.pull_table()
 
     def resend_unacked(self) -> None:
         key = self.keys.update(self.robot)
-        for payload in self.unacked.values():
-            if self.through("q", key, lambda p=payload: self.pub_update.put(p)):
-                self.resends += 1
+        self.learner.outbox.resend(lambda p: self.through("q", key, lambda: self.pub_update.put(p)))
 
-    def send_update(self, tick: int, flush: bool = False) -> None:
-        """Publish the learner's batch, keeping non-empty ones until they are acknowledged.
-
-        An injected fault on the `q` link decides first: a lost batch is counted and not sent
-        (in lockstep its tick is still closed with an empty batch), a delayed one goes later.
-        """
+    def lose_update(self) -> bool:
+        """Whether an injected fault on the `q` link loses the batch leaving now (asked only of
+        a batch with transitions: an empty lockstep batch just closes the tick); a delay it
+        draws instead goes to `hold`."""
         key = self.keys.update(self.robot)
-        # Only a batch with transitions can be lost or held back: an empty lockstep batch
-        # just closes the tick.
-        delay = self.link_faults.fate("q", key) if self.link_faults and self.learner.batch else 0.0
-        stats = self.learner.stats
-        dropped = stats.updates_dropped
-        update = self.learner.outgoing(tick, self.lockstep, flush, lost=delay is None)
-        if update is None and stats.updates_dropped == dropped:
+        self.hold = self.link_faults.fate("q", key) if self.link_faults else 0.0
+        return self.hold is None
+
+    def send_update(self, update: Update | None, tick: int, dropped: int) -> None:
+        """Journal and publish what the learner's batch became (`dropped`: its `updates_dropped`
+        before), keeping numbered batches until they are acknowledged: a lost batch is
+        journaled and not sent (in lockstep its tick is still closed with an empty batch), a
+        held one goes later."""
+        delay, self.hold = self.hold, 0.0
+        lost = self.learner.stats.updates_dropped - dropped
+        if update is None and not lost:
             return
         payload = b"" if update is None else encode(update)
-        if self.files is not None and (stats.updates_dropped > dropped or update.seq):
-            lost = stats.updates_dropped - dropped
+        if self.files is not None and (lost or update.seq):
             sent = b"" if lost else payload
             self.files.journal(self.learner, tick, lost or len(update.states), sent)
         if update is None:
             return
         if update.seq:
-            self.unacked[update.seq] = payload
-            if len(self.unacked) > self.scenario.learning.max_unacked:
-                self.unacked.popitem(last=False)
-                self.dropped_overflow += 1
+            self.learner.outbox.keep(update.seq, payload)
         if delay:
             self.delayer.later(delay, lambda: self.pub_update.put(payload))
         else:
@@ -343,14 +325,8 @@ class RobotNode(Node):
 
     def _on_delta(self, sample: zenoh.Sample) -> None:
         delta = self.receive(sample, Delta)
-        if delta is None:
-            return
-        why = self.learner.check_delta(delta)
-        if why:
-            self.reject(str(sample.key_expr), why)
-            return
-        self._take_acks(delta.acks)
-        self.learner.pending.append(delta)
+        if delta is not None and (why := self.learner.receive(delta)):
+            super().reject(str(sample.key_expr), why)  # the learner counted it
 
     def _on_ir(self, sample: zenoh.Sample) -> None:
         msg = self.receive(sample, Motion)
@@ -362,7 +338,7 @@ class RobotNode(Node):
         if self.qserver_alive and not was:
             log.info(
                 "Q service up: pulling the table, resending %d unacknowledged batches",
-                len(self.unacked),
+                len(self.learner.outbox.unacked),
             )
             self.pull_table()
             self.resend_unacked()
@@ -400,23 +376,17 @@ class RobotNode(Node):
             return True
         return False
 
-    def apply_deltas(self, obs: Obs) -> None:
-        if not self.learner.sync(obs.tick if self.lockstep else None):
-            log.info("missed a table version after %d: pulling the table", self.learner.version)
-            self.pull_table()
-
     def act(self, obs: Obs) -> None:
         self.last_tick = obs.tick
         self.waiting = None
         self.read_deltas()
-        self.apply_deltas(obs)
         neighbours = self.links.neighbours(obs, exact=self.exact_links)
         if neighbours is None:  # a broadcast did not come in time (counted as a stale act)
             neighbours = self.links.neighbours(obs, exact=False)
-        cmd, _ = self.learner.step(obs, neighbours)
+        dropped = self.learner.stats.updates_dropped
+        cmd, update = self.learner.act(obs, neighbours, self.pull_missed, self.lose_update)
         self.pub_cmd.put(encode(cmd))  # first: the world waits for it
-        # A robot whose episode ended acts no more until the next one: its batch goes now.
-        self.send_update(obs.tick, flush=Status(obs.status).finished)
+        self.send_update(update, obs.tick, dropped)
         if self.files is not None:
             self.files.episodes(self.learner.stats.episodes_log)
             now = time.monotonic()
@@ -443,30 +413,33 @@ class RobotNode(Node):
     def drain(self) -> None:
         """On stop: send what is batched and wait (bounded) until the Q service acknowledged it."""
         if self.learner.batch:
-            self.send_update(self.last_tick, flush=True)
+            dropped = self.learner.stats.updates_dropped
+            update = self.learner.send(self.last_tick, flush=True, lose=self.lose_update)
+            self.send_update(update, self.last_tick, dropped)
         self.wake_on_delta = True  # before reading: a delta that comes after wakes it
         self.read_deltas()
         deadline = time.monotonic() + ACK_WAIT_S
-        while self.unacked and self.qserver_alive and time.monotonic() < deadline:
+        outbox = self.learner.outbox
+        while outbox.unacked and self.qserver_alive and time.monotonic() < deadline:
             item = self.inbox.get(deadline - time.monotonic())
             if item is not None and item[0] not in ("obs", STOP):  # acks and liveliness only
                 self.handle(item)
-        if self.unacked:
-            log.warning("%d batches not acknowledged by the Q service at exit", len(self.unacked))
+        if outbox.unacked:
+            log.warning("%d batches not acknowledged by the Q service at exit", len(outbox.unacked))
 
     def summary(self) -> dict:
-        stats = self.learner.stats
+        stats, outbox = self.learner.stats, self.learner.outbox
         s = {f.name: getattr(stats, f.name) for f in COUNTERS}
         return {
             "pid": os.getpid(),
             "cpu_s": round(time.process_time(), 3),
             **s,
-            "seq": self.learner.seq,
-            "acked": self.acked,
-            "unacked": len(self.unacked),
-            "dropped_overflow": self.dropped_overflow,
+            "seq": outbox.seq,
+            "acked": outbox.acked,
+            "unacked": len(outbox.unacked),
+            "dropped_overflow": outbox.dropped_overflow,
             "obs_superseded": self.superseded,
-            "resends": self.resends,
+            "resends": outbox.resends,
             "deltas_skipped": self.deltas_skipped,
             "restarts": self.restarts,
             "table_version": self.learner.version,
@@ -534,27 +507,30 @@ class RobotFiles:
         for name in RESUMED:
             if name in old:
                 setattr(stats, name, type(getattr(stats, name))(old[name]))
-        node.resends = int(old.get("resends", 0))
-        node.dropped_overflow = int(old.get("dropped_overflow", 0))
+        seq = 0
         if self._old_journal:
             last = self._old_journal[-1]
             stats.updates_sent = int(last["updates_sent"])
             stats.updates_dropped = int(last["updates_dropped"])
-            node.learner.seq = int(last["seq"] or 0)
+            seq = int(last["seq"] or 0)
         # The batches of the earlier life, kept for a resend until the Q service acknowledges
         # them (the table pulled next trims what it already holds): a robot killed with
         # unacknowledged batches in memory loses none of them.
-        keep = node.scenario.learning.max_unacked
-        for row in self._old_journal[-keep:]:
-            if row.get("payload"):
-                node.unacked[int(row["seq"])] = bytes.fromhex(row["payload"])
+        outbox = node.learner.outbox
+        batches = [
+            (int(row["seq"]), bytes.fromhex(row["payload"]))
+            for row in self._old_journal[-outbox.max_unacked :]
+            if row.get("payload")
+        ]
+        resends, overflow = int(old.get("resends", 0)), int(old.get("dropped_overflow", 0))
+        outbox.resume(seq, batches, resends, overflow)
         self._old_journal = []
         return int(old.get("restarts", 0))
 
     def journal(self, learner: Learner, tick: int, transitions: int, payload: bytes) -> None:
         """One batch, before it leaves: `payload` (the encoded Update) if sent, empty if lost."""
-        s = learner.stats
-        row = [learner.seq, tick, transitions, int(not payload), s.updates_sent, s.updates_dropped]
+        s, seq = learner.stats, learner.outbox.seq
+        row = [seq, tick, transitions, int(not payload), s.updates_sent, s.updates_dropped]
         self._journal.writerow([*row, payload.hex()])
         self._journal_f.flush()
 

@@ -206,3 +206,45 @@ def test_jitter_keeps_the_needed_tick_within_delay_and_delay_plus_jitter():
     assert needed == sorted(needed)
     lags = [t - 1 - n for t, n in enumerate(needed) if t > 10]
     assert min(lags) >= 2 and max(lags) <= 2 + 4 and len(set(lags)) > 2
+
+
+def test_act_applies_the_due_deltas_and_pulls_the_table_after_a_missed_version():
+    lrn = Learner(SCENARIO, 0, np.random.default_rng(0))  # lockstep: acts at t on tick t-1's merge
+    pulls = []
+    assert lrn.receive(Delta.of(-1, 0, 1, 0, ((0, 1, 0.5),), ())) is None
+    assert lrn.receive(Delta.of(-1, 1, 2, 1, ((0, 2, 0.7),), ())) is None
+    cmd, update = lrn.act(obs(1, 1.0), {}, lambda: pulls.append(1))
+    assert lrn.version == 1 and lrn.replica[0, 1] == 0.5 and lrn.replica[0, 2] == 0.0
+    assert pulls == [] and cmd.tick == 1 and update.seq == 0  # the tick closes, empty
+    lrn.receive(Delta.of(-1, 5, 6, 2, (), ()))  # versions 2..5 never came
+    _, update = lrn.act(obs(3, 0.9), {}, lambda: pulls.append(1))
+    assert pulls == [1] and lrn.version == 2
+    assert update.seq == 1 and update.states == (0,)  # the first transition, numbered
+
+
+def test_receive_takes_acknowledgements_and_refuses_what_cannot_be_a_delta():
+    lrn = Learner(SCENARIO, 0, np.random.default_rng(0))
+    lrn.step(obs(0, 1.0), {})
+    lrn.step(obs(1, 0.9), {})
+    assert lrn.outgoing(1, lockstep=True).seq == 1
+    assert "outside the 32 x 4" in lrn.receive(Delta.of(-1, 0, 1, 0, ((32, 0, 0.0),), ((0, 1),)))
+    assert lrn.stats.rejected == 1 and lrn.pending == [] and lrn.outbox.acked == 0
+    assert lrn.receive(Delta.of(-1, 0, 1, 0, (), ((1, 4), (0, 1)))) is None
+    assert lrn.outbox.acked == 1 and len(lrn.pending) == 1
+
+
+def test_a_batch_lost_to_an_injected_fault_is_counted_and_takes_no_number():
+    lrn = Learner(SCENARIO, 0, np.random.default_rng(0))
+    asked = []
+
+    def lose() -> bool:
+        asked.append(1)
+        return True
+
+    _, update = lrn.act(obs(0, 1.0), {}, lambda: None, lose)  # no transition yet: not asked
+    assert asked == [] and update.seq == 0
+    _, update = lrn.act(obs(1, 0.9), {}, lambda: None, lose)
+    assert asked == [1] and update.seq == 0 and update.states == ()  # lockstep: still closes
+    assert lrn.stats.updates_sent == 1 and lrn.stats.updates_dropped == 1
+    _, update = lrn.act(obs(2, 1.0), {}, lambda: None)
+    assert update.seq == 1 and lrn.outbox.seq == 1
