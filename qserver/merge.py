@@ -84,6 +84,10 @@ class QService:
         self.merge = lrn.merge
         self.alpha, self.gamma = lrn.alpha, lrn.gamma
         self.reward_bounds = lrn.reward_bounds
+        self.rewards = lrn.rewards
+        self.window = lrn.max_unacked
+        """How far past a robot's last contiguous batch its sequence numbers may be: an honest
+        robot numbers no batch beyond `max_unacked` unacknowledged ones."""
         robots = list(range(scenario.n_robots))
         self.published = published_tables(lrn.sharing, scenario.n_robots)
         """The tables robots follow (deltas, queries); `average` also keeps one per robot."""
@@ -157,6 +161,12 @@ class QService:
         why = check_transitions(upd.columns, self.n_states, self.reward_bounds)
         if why:
             return why
+        _, _, rewards, _, terminals = upd.columns
+        wrong = set(zip(rewards, map(bool, terminals), strict=True)) - self.rewards
+        if wrong:
+            r, t = min(wrong)
+            kind = "a terminal" if t else "a non-terminal"
+            return f"reward {r:g} on {kind} transition, which the scenario's rewards never give"
         if self.merge == "td_delta":
             if len(upd.deltas) != n:
                 return f"{len(upd.deltas)} TD deltas for {n} transitions"
@@ -179,9 +189,16 @@ class QService:
             return None  # an empty lockstep marker: nothing to apply
         c = self.robots[upd.robot]
         n = len(upd.states)
+        tracker = self.seqs.setdefault(upd.robot, SeqTracker())
+        if upd.seq > tracker.watermark + self.window:
+            self.rejected_messages += 1
+            c.rejected += n
+            return (
+                f"sequence number {upd.seq} is more than {self.window} (learning.max_unacked) "
+                f"past robot {upd.robot}'s last contiguous batch, {tracker.watermark}"
+            )
         c.batches += 1
         c.updates_received += n
-        tracker = self.seqs.setdefault(upd.robot, SeqTracker())
         if tracker.seen(upd.seq):
             c.duplicates += n
             return None

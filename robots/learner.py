@@ -340,23 +340,27 @@ class Learner:
         """The batch to send now, if any: in lockstep one per tick (empty ones too, so the Q
         service can close the tick); otherwise every `learning.batch_ticks` ticks, or on `flush`.
 
-        A batch lost on the way (`lost`, an injected link fault, or `learning.update_loss`) is
-        counted in `updates_dropped` and takes no sequence number, so nothing waits for it."""
+        A batch lost on the way (`lost`, an injected link fault, or `learning.update_loss`), or
+        one beyond `learning.max_unacked` unacknowledged ones (`Outbox.number`), is counted in
+        `updates_dropped` and takes no sequence number, so nothing waits for it."""
         self.batch_age += 1
         due = flush or self.batch_age >= self.scenario.learning.batch_ticks
         if not lockstep and (not self.batch or not due):
             return None
-        seq = 0
+        seq: int | None = 0
         if self.batch:
             self.stats.updates_sent += len(self.batch)
-            if lost or (
-                self.scenario.learning.update_loss
-                and self.loss_rng.random() < self.scenario.learning.update_loss
+            if (
+                lost
+                or (
+                    self.scenario.learning.update_loss
+                    and self.loss_rng.random() < self.scenario.learning.update_loss
+                )
+                or (seq := self.outbox.number()) is None
             ):
                 self.stats.updates_dropped += len(self.batch)
                 self.batch, self.batch_deltas, self.batch_age = [], [], 0
                 return Update.of(self.robot, 0, tick, self.version, ()) if lockstep else None
-            seq = self.outbox.number()
         update = Update.of(
             self.robot, seq, tick, self.version, tuple(self.batch), tuple(self.batch_deltas)
         )

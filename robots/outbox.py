@@ -14,8 +14,11 @@ class Outbox:
     """Sequence numbers and the batches the Q service has not acknowledged yet.
 
     A batch is resent until acknowledged (the service merges each sequence number once), so a
-    Q service that restarts from its checkpoint loses nothing; at most `max_unacked` are kept,
-    the oldest dropped and counted beyond that, so a service gone for good costs bounded memory.
+    Q service that restarts from its checkpoint loses nothing. At most `max_unacked` batches
+    wait for acknowledgement: a new one beyond them is dropped before it takes a number, and
+    counted, so a service gone for good costs bounded memory, and sequence numbers stay
+    contiguous and within `max_unacked` of the last acknowledged (the Q service refuses any
+    further ahead, as no honest robot sends them).
     """
 
     def __init__(self, robot: int, max_unacked: int) -> None:
@@ -30,18 +33,18 @@ class Outbox:
         self.dropped_overflow = 0
         self.resends = 0
 
-    def number(self) -> int:
-        """The sequence number of a new non-empty batch."""
+    def number(self) -> int | None:
+        """The sequence number of a new non-empty batch, or None (counted in `dropped_overflow`)
+        while `max_unacked` numbered batches wait for acknowledgement."""
+        if self.seq - self.acked >= self.max_unacked:
+            self.dropped_overflow += 1
+            return None
         self.seq += 1
         return self.seq
 
     def keep(self, seq: int, payload: bytes) -> None:
-        """Hold batch `seq` (encoded) until it is acknowledged; beyond `max_unacked` the oldest
-        goes, counted in `dropped_overflow`."""
+        """Hold batch `seq` (encoded) until it is acknowledged."""
         self.unacked[seq] = payload
-        if len(self.unacked) > self.max_unacked:
-            self.unacked.popitem(last=False)
-            self.dropped_overflow += 1
 
     def take_acks(self, acks: Iterable[tuple[int, int]], resume: bool = False) -> None:
         """Forget the batches acknowledged (robot, seq); with `resume` (the table pulled before

@@ -144,6 +144,19 @@ class LearningConfig:
     """Update batches a robot keeps for resending until the Q service acknowledges them."""
 
     @property
+    def rewards(self) -> frozenset[tuple[float, bool]]:
+        """Every (reward, terminal) a transition of the robots' learner can carry: a terminal
+        one the collision's or the target's reward, any other the step's (away, or 0)."""
+        return frozenset(
+            {
+                (self.reward_collision, True),
+                (self.reward_reached, True),
+                (self.reward_away, False),
+                (0.0, False),
+            }
+        )
+
+    @property
     def reward_bounds(self) -> tuple[float, float]:
         """The smallest and largest reward of one step (0 included: a step may earn nothing)."""
         rewards = (self.reward_collision, self.reward_away, self.reward_reached, 0.0)

@@ -4,18 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-# Re-exported: some test modules import these from here (new code imports tests.helpers).
-from tests.helpers import (  # noqa: F401
-    ROOT,
-    SCENARIOS,
-    Procs,
-    free_endpoint,
-    processes_of,
-    read_json,
-    swarm_cmd,
-    swarm_name,
-    wait_for_router,
-)
+from tests.helpers import Procs, swarm_name
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:

@@ -9,7 +9,7 @@ import pytest
 
 from lab.inprocess import run_lockstep
 from swarm.config import load_scenario
-from tests.conftest import SCENARIOS, free_endpoint, read_json
+from tests.helpers import SCENARIOS, free_endpoint, read_json
 
 PAPER = 'encoder="paper"', "action_ticks=1", 'free_space="learn"', "epsilon_decay_episodes=0"
 

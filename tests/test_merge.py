@@ -54,6 +54,44 @@ def test_bad_batches_are_rejected_whole_and_the_table_is_untouched():
     assert q.rejected_messages == 5 and q.totals()["updates_applied"] == 0
 
 
+def test_rewards_the_scenario_never_gives_are_refused():
+    """A reward within the bounds is still refused unless the learner could give it: a terminal
+    transition carries the collision's or the target's reward, any other the step's or 0."""
+    q = service()
+    for transition, why in [
+        ((0, 0, -1.0, 1, False), "reward -1 on a non-terminal"),
+        ((0, 0, -5.0, 1, False), "reward -5 on a non-terminal"),  # a collision that goes on
+        ((0, 0, -0.1, 1, True), "reward -0.1 on a terminal"),
+        ((0, 0, 0.0, 1, True), "reward 0 on a terminal"),
+    ]:
+        assert why in q.apply(Update.of(0, 1, 0, 0, (transition,)))
+    assert q.robots[0].rejected == 4 and q.totals()["updates_applied"] == 0
+    for seq, transition in enumerate(
+        [
+            (0, 0, -5.0, 1, True),
+            (0, 0, 2.0, 1, True),
+            (0, 0, -0.1, 1, False),
+            (0, 0, 0.0, 1, False),
+        ],
+        start=1,
+    ):
+        assert q.apply(Update.of(0, seq, 0, 0, (transition,))) is None
+
+
+def test_a_sequence_number_no_honest_robot_sends_is_refused_and_counted():
+    """An honest robot numbers no batch more than max_unacked past its last acknowledged one,
+    so a forged 10**9 must not be applied (nor make the robot's real batches duplicates)."""
+    q = service()
+    window = q.scenario.learning.max_unacked
+    t = ((0, 0, 0.0, 1, False),)
+    assert "more than" in q.apply(Update.of(0, 10**9, 0, 0, t))
+    assert "more than" in q.apply(Update.of(0, window + 1, 0, 0, t))
+    assert q.apply(Update.of(0, window, 0, 0, t)) is None  # in the window: a gap below it
+    assert q.apply(Update.of(0, 1, 0, 0, t)) is None and q.robots[0].duplicates == 0
+    c = q.robots[0]
+    assert (c.rejected, c.updates_applied, q.rejected_messages) == (2, 2, 2)
+
+
 def test_staleness_counts_versions_applied_since_the_robot_acted():
     q = service()
     q.apply(Update.of(0, 1, 0, 0, ((0, 0, 0.0, 1, False),)))
@@ -216,7 +254,7 @@ def test_average_merge_learns_apart_then_averages_into_the_shared_table():
     (d,) = q.take_deltas()
     assert len(d.entries) == q.n_states * 4 and d.version == 1
     q.apply(
-        Update.of(0, 2, 0, 0, ((0, 0, 0.0, 0, True),))
+        Update.of(0, 2, 0, 0, ((0, 0, 0.0, 0, False),))
     )  # acted on version 0: one averaging missed
     assert dict(q.robots[0].staleness) == {0: 1, 1: 1}
 

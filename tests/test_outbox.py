@@ -49,14 +49,17 @@ def test_a_restarted_q_service_gets_again_what_its_checkpoint_lacks():
     assert not box.unacked
 
 
-def test_beyond_max_unacked_the_oldest_batch_goes_and_is_counted():
+def test_beyond_max_unacked_a_new_batch_takes_no_number_and_is_counted():
+    """Numbers stay contiguous and within max_unacked of the last acknowledged one, the window
+    the Q service accepts (qserver.merge.QService.window)."""
     box = Outbox(robot=0, max_unacked=2)
-    sent(box, 3)
-    assert list(box.unacked) == [2, 3] and box.dropped_overflow == 1
     sent(box, 2)
-    assert list(box.unacked) == [4, 5] and box.dropped_overflow == 3
+    assert box.number() is None and box.number() is None
+    assert list(box.unacked) == [1, 2] and box.dropped_overflow == 2 and box.seq == 2
+    box.take_acks(((0, 1),))
+    assert box.number() == 3 and box.number() is None and box.dropped_overflow == 3
     box.resend(lambda p: True)
-    assert box.resends == 2
+    assert box.resends == 1  # batch 2; batch 3 was numbered but not kept by this test
 
 
 def test_sequence_numbers_follow_the_acknowledgements_of_the_table_pulled_on_resume():

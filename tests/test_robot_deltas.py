@@ -12,7 +12,7 @@ from robots.node import DELTA_BACKLOG, RobotNode
 from swarm.config import scenario_from_dict
 from swarm.protocol import SHARED_TABLE, Delta, Keys, Table, encode
 from swarm.transport import ZenohArgs, open_session
-from tests.conftest import free_endpoint
+from tests.helpers import free_endpoint
 
 pytestmark = pytest.mark.integration
 

@@ -25,7 +25,7 @@ from swarm.protocol import (
 from swarm.protocol import IR_FREE as FREE
 from swarm.protocol import IR_OBSTACLE as OBSTACLE
 from swarm.protocol import IR_ROBOT as ROBOT
-from tests.conftest import SCENARIOS
+from tests.helpers import SCENARIOS
 from world.core import StepResult, World
 
 

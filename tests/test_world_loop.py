@@ -11,7 +11,7 @@ import pytest
 from lab import loop
 from swarm.config import Scenario, load_scenario, scenario_from_dict
 from swarm.protocol import Action, Cmd, Episode, Status
-from tests.conftest import SCENARIOS
+from tests.helpers import SCENARIOS
 from world.core import StepResult, World
 from world.run import Run
 
