@@ -25,7 +25,7 @@ from pathlib import Path
 from common import free_endpoint, start, stop
 from echo import peer
 
-from swarm.protocol import Keys
+from swarm.keys import Keys
 from swarm.transport import open_session
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -30,7 +30,7 @@ from common import free_endpoint, start, stop
 
 from launch.injector import ask_launcher
 from swarm.faults import FaultError, make_fault
-from swarm.protocol import Keys
+from swarm.keys import Keys
 from swarm.transport import ZenohArgs, open_session
 
 ROOT = Path(__file__).resolve().parent.parent

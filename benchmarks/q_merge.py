@@ -22,8 +22,9 @@ from pathlib import Path
 import numpy as np
 
 from qserver.merge import QService
+from swarm.codec import decode, encode
 from swarm.config import load_scenario
-from swarm.protocol import Update, decode, encode
+from swarm.protocol import Update
 from swarm.qlearning import q_update_rows
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "deploy" / "scenarios"
@@ -33,16 +34,19 @@ TARGET = 500_000
 
 def batches(service: QService, size: int, total: int, rng: np.random.Generator) -> list[bytes]:
     n_states, robots = service.n_states, service.scenario.n_robots
-    rewards = (0.0, -0.1, 2.0, -5.0)
+    lrn = service.scenario.learning
+    steps, ends = (0.0, lrn.reward_away), (lrn.reward_reached, lrn.reward_collision)
     out = []
     for i in range(max(1, total // size)):
         transitions = tuple(
             (
                 int(rng.integers(n_states)),
                 int(rng.integers(4)),
-                rewards[int(rng.integers(4))],
+                ends[int(rng.integers(2))]
+                if (done := bool(rng.random() < 0.05))
+                else steps[int(rng.integers(2))],
                 int(rng.integers(n_states)),
-                bool(rng.random() < 0.05),
+                done,
             )
             for _ in range(size)
         )

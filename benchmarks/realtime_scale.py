@@ -56,7 +56,9 @@ from common import (
     stop,
 )
 
-from swarm.protocol import Keys, Tick, decode
+from swarm.codec import decode
+from swarm.keys import Keys
+from swarm.protocol import Tick
 from swarm.transport import TransportError, ZenohArgs, open_session
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -29,8 +29,9 @@ from common import emit, machine
 
 from robots.learner import Learner
 from robots.node import RobotFiles
+from swarm.codec import decode, encode
 from swarm.config import load_scenario
-from swarm.protocol import Delta, Motion, Obs, decode, encode
+from swarm.protocol import Delta, Motion, Obs
 from swarm.transport import ZenohArgs, open_session
 
 SCENARIO = Path(__file__).resolve().parent.parent / "deploy" / "scenarios" / "random.toml"

@@ -24,7 +24,7 @@ from swarm.faults import (
     Target,
     make_fault,
 )
-from swarm.protocol import Keys
+from swarm.keys import Keys
 from swarm.runtime import Inbox
 from swarm.transport import add_zenoh_args, open_session, zenoh_args
 

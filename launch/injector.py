@@ -20,9 +20,11 @@ from typing import Any
 
 import zenoh
 
+from swarm.codec import decode, encode
 from swarm.config import ConfigError
 from swarm.faults import FaultError, Target, check_fault, make_fault
-from swarm.protocol import Delta, Fault, Keys, ProtocolError, Tick, decode, encode
+from swarm.keys import Keys
+from swarm.protocol import Delta, Fault, ProtocolError, Tick
 
 CONTROL_TIMEOUT_S = 3.0
 """How long a robot may take to answer a link fault."""

@@ -38,10 +38,12 @@ from swarm.args import (
     stop_condition,
     web_viewer_url,
 )
+from swarm.codec import decode, encode
 from swarm.config import ConfigError, Scenario
 from swarm.faults import PROCESS_ACTIONS, FaultError, Target
+from swarm.keys import Keys
 from swarm.log import elapsed_and_eta, last_words
-from swarm.protocol import Episode, Fault, Keys, ProtocolError, QStats, Tick, decode, encode
+from swarm.protocol import Episode, Fault, ProtocolError, QStats, Tick
 from swarm.runtime import liveliness_put, write_json
 from swarm.transport import DEFAULT_ENDPOINT, TransportError, ZenohArgs, open_session
 

@@ -158,6 +158,13 @@ class QService:
         n = len(upd.states)
         if upd.seq < 0 or (upd.seq == 0) != (n == 0):
             return f"sequence number {upd.seq} with {n} transitions"
+        tracker = self.seqs.get(upd.robot)
+        watermark = tracker.watermark if tracker is not None else 0
+        if upd.seq > watermark + self.window:  # the watermark only grows: true at apply too
+            return (
+                f"sequence number {upd.seq} is more than {self.window} (learning.max_unacked) "
+                f"past robot {upd.robot}'s last contiguous batch, {watermark}"
+            )
         why = check_transitions(upd.columns, self.n_states, self.reward_bounds)
         if why:
             return why
@@ -190,13 +197,6 @@ class QService:
         c = self.robots[upd.robot]
         n = len(upd.states)
         tracker = self.seqs.setdefault(upd.robot, SeqTracker())
-        if upd.seq > tracker.watermark + self.window:
-            self.rejected_messages += 1
-            c.rejected += n
-            return (
-                f"sequence number {upd.seq} is more than {self.window} (learning.max_unacked) "
-                f"past robot {upd.robot}'s last contiguous batch, {tracker.watermark}"
-            )
         c.batches += 1
         c.updates_received += n
         if tracker.seen(upd.seq):

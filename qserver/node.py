@@ -15,8 +15,10 @@ import zenoh
 
 from qserver import store
 from qserver.merge import LockstepMerger, QService
+from swarm.codec import encode
 from swarm.config import Scenario
-from swarm.protocol import Keys, Merged, QStats, Tick, Update, encode
+from swarm.keys import Keys
+from swarm.protocol import Merged, QStats, Tick, Update
 from swarm.runtime import Node, fetch_scenario, liveliness_put, write_json
 from swarm.transport import ZenohArgs, open_session
 

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from robots.order import ObsOrder
 from robots.outbox import Outbox
 from swarm import seeding
 from swarm.config import Scenario
@@ -56,6 +57,9 @@ class RobotStats:
     table_pulls: int = 0
     stale_acts: int = 0
     rejected: int = 0
+    obs_out_of_order: int = 0
+    """Observations refused because they cannot follow the last one acted on (robots/order.py;
+    also counted in `rejected`)."""
     episodes_log: list[RobotEpisode] = field(default_factory=list)
     """One entry per finished episode (not written to the counters file)."""
 
@@ -126,6 +130,8 @@ class Learner:
         self._episode = RobotEpisode(-1, "", 0, 0.0, 0, 0, 0)
         self._prev: tuple[int, int, int, float, int] | None = None
         """The decision in force: episode, state, action, distance at decision, ticks held."""
+        self.order = ObsOrder(scenario.episode.max_ticks)
+        """The episode and tick acted on last, which the next observation must follow."""
 
     # --- the table replica ------------------------------------------------------------------
 
@@ -167,6 +173,7 @@ class Learner:
         """The world vanished: a world that comes back starts new episodes, so no transition
         may span the gap."""
         self._prev = None
+        self.order.forget()
 
     def receive(self, delta: Delta) -> str | None:
         """Take in a delta of the followed table: its acknowledgements at once, its entries at
@@ -244,7 +251,8 @@ class Learner:
     # --- one tick ---------------------------------------------------------------------------
 
     def check(self, obs: Obs) -> str | None:
-        """Why this observation cannot come from the world of this scenario, or None."""
+        """Why this observation cannot come from the world of this scenario, or cannot follow the
+        last one acted on (counted in `obs_out_of_order`), or None."""
         n = len(self.scenario.robot.sensor_angles_deg)
         if len(obs.ir_kind) != n or len(obs.ir_dist) != n:
             return f"{len(obs.ir_kind)} IR kinds and {len(obs.ir_dist)} distances, expected {n}"
@@ -252,7 +260,10 @@ class Learner:
             return f"IR kinds {obs.ir_kind} outside {{0, 1, 2}}"
         if obs.status not in (Status.RUNNING, Status.REACHED, Status.COLLISION, Status.TIMEOUT):
             return f"status {obs.status} is not one a robot is sent"
-        return None
+        why = self.order.refuse(obs.episode, obs.tick)
+        if why:
+            self.stats.obs_out_of_order += 1
+        return why
 
     def act(
         self,
@@ -295,6 +306,7 @@ class Learner:
         """
         lrn = self.scenario.learning
         status = Status(obs.status)
+        self.order.acted(obs.episode, obs.tick)
         prev = self._prev if self._prev is not None and self._prev[0] == obs.episode else None
         if prev is None:
             self.stats.episodes += 1

@@ -15,19 +15,11 @@ from pathlib import Path
 import zenoh
 
 from robots.learner import Learner, RobotEpisode, RobotStats
+from swarm.codec import decode, encode
 from swarm.config import Scenario
 from swarm.encoders import make_encoder
-from swarm.protocol import (
-    Delta,
-    Keys,
-    Motion,
-    Obs,
-    ProtocolError,
-    Table,
-    Update,
-    decode,
-    encode,
-)
+from swarm.keys import Keys
+from swarm.protocol import Delta, Motion, Obs, ProtocolError, Table, Update
 from swarm.runtime import STOP, LazyPublisher, Node, fetch_scenario, liveliness_put, write_json
 from swarm.transport import ZenohArgs, open_session
 
@@ -58,6 +50,7 @@ RESUMED = (
     "table_pulls",
     "stale_acts",
     "rejected",
+    "obs_out_of_order",
 )
 """Counters a restarted robot takes over from its last counters file (the update counters come
 exactly from its journal instead)."""

@@ -16,8 +16,8 @@ from pathlib import Path
 from urllib.parse import quote
 
 from swarm.config import SECTIONS, ConfigError, Scenario, load_scenario
+from swarm.keys import Keys
 from swarm.log import setup_logging
-from swarm.protocol import Keys
 from swarm.transport import TransportError, add_zenoh_args
 
 

@@ -29,7 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from swarm.protocol import Fault, parse_id
+from swarm.keys import parse_id
+from swarm.protocol import Fault
 
 LINKS = ("ir", "cmd", "obs", "q")
 PROCESS_ACTIONS = ("kill", "pause", "resume", "restart")

@@ -22,10 +22,12 @@ from typing import Any
 
 import zenoh
 
+from swarm.codec import decode, encode
 from swarm.config import ConfigError, Scenario, scenario_from_dict
 from swarm.faults import LINK_ACTIONS, Delayer, FaultError, LinkFaults, check_fault
+from swarm.keys import Keys
 from swarm.log import Rejections
-from swarm.protocol import Config, Fault, Keys, ProtocolError, decode, encode
+from swarm.protocol import Config, Fault, ProtocolError
 
 STOP = "stop"
 

@@ -18,6 +18,12 @@ def pytest_addoption(parser: pytest.Parser) -> None:
     group.addoption(
         "--fuzz-seed", type=int, default=1, help="seed of the fuzz messages (default: %(default)s)"
     )
+    group.addoption(
+        "--fuzz-mode",
+        choices=("lockstep", "realtime"),
+        default="lockstep",
+        help="clock of the swarm tests/test_fuzz.py fuzzes (default: %(default)s)",
+    )
 
 
 @pytest.fixture
@@ -28,6 +34,11 @@ def fuzz_messages(request) -> int:
 @pytest.fixture
 def fuzz_seed(request) -> int:
     return request.config.getoption("--fuzz-seed")
+
+
+@pytest.fixture
+def fuzz_mode(request) -> str:
+    return request.config.getoption("--fuzz-mode")
 
 
 @pytest.fixture

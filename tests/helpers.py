@@ -19,7 +19,9 @@ from pathlib import Path
 
 import psutil
 
-from swarm.protocol import Keys, Tick, decode
+from swarm.codec import decode
+from swarm.keys import Keys
+from swarm.protocol import Tick
 from swarm.transport import ZenohArgs, free_endpoint, open_session
 
 __all__ = [

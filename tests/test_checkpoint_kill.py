@@ -20,7 +20,8 @@ import pytest
 from qserver import store
 from qserver.merge import QService
 from swarm.config import load_scenario, scenario_from_dict
-from swarm.protocol import SHARED_TABLE, Keys, Update
+from swarm.keys import Keys
+from swarm.protocol import SHARED_TABLE, Update
 from swarm.transport import ZenohArgs, open_session
 from tests.helpers import ROOT, SCENARIOS, free_endpoint, wait_for_router
 

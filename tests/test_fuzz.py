@@ -56,8 +56,10 @@ import zenoh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from swarm.codec import decode, encode
 from swarm.config import Scenario, scenario_from_dict
 from swarm.encoders import make_encoder
+from swarm.keys import Keys
 from swarm.protocol import (
     INT_MAX,
     MAX_ARRAY,
@@ -70,7 +72,6 @@ from swarm.protocol import (
     Delta,
     Episode,
     Fault,
-    Keys,
     Kind,
     Motion,
     Obs,
@@ -79,8 +80,6 @@ from swarm.protocol import (
     Status,
     Tick,
     Update,
-    decode,
-    encode,
 )
 from swarm.qlearning import N_ACTIONS
 from tests.helpers import SCENARIOS, free_endpoint, observer, processes_of, read_json
@@ -118,6 +117,8 @@ class Expected:
     robots: Counter[int] = field(default_factory=Counter)
     duplicates: Counter[int] = field(default_factory=Counter)
     """Forged-sequence transitions, by robot."""
+    out_of_order: Counter[int] = field(default_factory=Counter)
+    """Observations of an episode or tick that cannot follow the robot's last, by robot."""
     stale_commands: int = 0
     sent: Counter[str] = field(default_factory=Counter)
     """Messages by family."""
@@ -250,6 +251,7 @@ class Fuzzer:
         self.n_sensors = len(scenario.robot.sensor_angles_deg)
         self.n_states = make_encoder(scenario).n_states
         self.bounds = scenario.learning.reward_bounds
+        self.rewards = sorted(scenario.learning.rewards)
         self.view = view
         self.expected = expected
         Family = tuple[str, float, Callable[[Target], bytes | None]]
@@ -268,6 +270,7 @@ class Fuzzer:
         valid: list[Family] = [
             ("out of range", 14, self.out_of_range),
             ("forged sequence number", 6, self.forged_seq),
+            ("out-of-order observation", 4, self.out_of_order_obs),
             ("stale command", 4, self.stale_command),
         ]
         self.families = garbage + valid
@@ -412,7 +415,19 @@ class Fuzzer:
         transitions = self.transitions()
         if t.robot is None or self.rng.random() < 0.25:
             return Update.of(self.other_robot(t.robot), 1, self.tick(), 0, transitions)
-        case = self.pick(["state", "next", "action", "reward", "seq0", "empty", "deltas"])
+        case = self.pick(
+            [
+                "state",
+                "next",
+                "action",
+                "reward",
+                "reward kind",
+                "seq0",
+                "far seq",
+                "empty",
+                "deltas",
+            ]
+        )
         s, a, r, s2, done = transitions[0]
         seq = int(self.rng.integers(1, 2**40))
         big = int(self.rng.integers(self.n_states, 2**40))
@@ -428,8 +443,15 @@ class Fuzzer:
                 done,
             ),
         }
+        if case == "reward kind":  # within the bounds, but a reward no transition carries
+            r, done = self.pick([(r / 2 or 0.5, done), (-5.0, False), (-0.1, True), (0.0, True)])
+            bad[case] = (s, a, r, s2, done)
         if case in bad:
             transitions = (*transitions[1:], bad[case])
+        elif case == "far seq":  # valid transitions, numbered where no honest robot gets to
+            return Update.of(
+                t.robot, int(self.rng.integers(10**9, 2**40)), self.tick(), 0, transitions
+            )
         elif case == "seq0":
             seq = 0
         elif case == "empty":
@@ -479,6 +501,23 @@ class Fuzzer:
         self.expected.duplicates[t.robot] += len(transitions)
         return encode(upd)
 
+    def out_of_order_obs(self, t: Target) -> bytes | None:
+        """A valid observation of robot r that cannot follow the last one r acted on: an
+        episode far ahead of the tick (more episodes than ticks), or a tick more than an
+        episode ahead. Random enough that no three follow each other (robots/order.py)."""
+        if t.cls is not Obs:
+            return None
+        merged = max(0, self.view.merged_tick)
+        if self.pick([True, False]):
+            episode, tick = int(self.rng.integers(10**9, 2**40)), merged + 1
+        else:
+            episode, tick = self.view.episodes, merged + int(self.rng.integers(10**6, 2**40))
+        obs = Obs(tick, episode, int(Status.RUNNING), 1.0, 1.0, 0.0, 0.0, 2.0, 2.0,
+                  (0,) * self.n_sensors, (0.5,) * self.n_sensors, ())  # fmt: skip
+        self.expected.refused(t)
+        self.expected.out_of_order[t.robot] += 1
+        return encode(obs)
+
     def stale_command(self, t: Target) -> bytes | None:
         """A valid command of robot r for a tick the world has passed (it has announced every
         tick the Q service merged): stale; or for one it has not reached: refused."""
@@ -517,17 +556,13 @@ class Fuzzer:
         return self.pick(choices)
 
     def transitions(self) -> tuple:
-        lo, hi = self.bounds
-        return tuple(
-            (
-                int(self.rng.integers(self.n_states)),
-                int(self.rng.integers(N_ACTIONS)),
-                float(self.rng.uniform(lo, hi)),
-                int(self.rng.integers(self.n_states)),
-                bool(self.rng.integers(2)),
-            )
-            for _ in range(int(self.rng.integers(1, 5)))
-        )
+        """Transitions a robot of this scenario could send: a (reward, terminal) it gives."""
+        out = []
+        for _ in range(int(self.rng.integers(1, 5))):
+            reward, terminal = self.rewards[int(self.rng.integers(len(self.rewards)))]
+            s, s2 = (int(x) for x in self.rng.integers(self.n_states, size=2))
+            out.append((s, int(self.rng.integers(N_ACTIONS)), reward, s2, terminal))
+        return tuple(out)
 
     def junk(self, depth: int) -> Any:
         """A random MessagePack value (nested up to depth 3)."""
@@ -660,10 +695,13 @@ DROPPED = re.compile(r"dropped a message from (\S+) \((\d+) so far\)")
 
 
 @pytest.mark.integration
-def test_fuzz_every_key_while_the_swarm_learns(procs, tmp_path, fuzz_messages, fuzz_seed):
+def test_fuzz_every_key_while_the_swarm_learns(
+    procs, tmp_path, fuzz_messages, fuzz_seed, fuzz_mode
+):
     endpoint = free_endpoint()
     launcher = procs.start(
         "up", str(SCENARIOS / "crossing3.toml"), "--ticks", "0", "--set", 'learning.encoder="motion"',
+        "--mode", fuzz_mode,
         "--swarm", procs.swarm, "--listen", endpoint, "--run-dir", str(tmp_path), "--quiet",
         log=tmp_path / "up.out",
     )  # fmt: skip
@@ -743,6 +781,9 @@ def check_run(run_dir: Path, scenario: Scenario, expected: Expected) -> None:
     assert q["rejected"] == expected.qserver.total()
     assert {int(r): robots[r]["rejected"] for r in robots} == {
         r: expected.robots[r] for r in range(scenario.n_robots)
+    }
+    assert {int(r): robots[r]["obs_out_of_order"] for r in robots} == {
+        r: expected.out_of_order[r] for r in range(scenario.n_robots)
     }
     sent = sum(r["updates_sent"] for r in robots.values())
     assert q["updates_applied"] == sent  # every real batch once, no forged one

@@ -12,7 +12,7 @@ import pytest
 from launch.injector import load_schedule
 from swarm.config import ConfigError
 from swarm.faults import Delayer, FaultError, LinkFaults, check_fault, make_fault
-from swarm.protocol import Keys
+from swarm.keys import Keys
 from tests.helpers import (
     CROSSING,
     SCENARIOS,

@@ -8,7 +8,9 @@ import queue
 import psutil
 import pytest
 
-from swarm.protocol import Keys, Tick, decode
+from swarm.codec import decode
+from swarm.keys import Keys
+from swarm.protocol import Tick
 from swarm.transport import ZenohArgs, open_session
 from tests.helpers import SCENARIOS, processes_of
 

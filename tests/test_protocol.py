@@ -9,6 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from swarm.codec import decode, encode
+from swarm.keys import Keys
 from swarm.protocol import (
     MESSAGES,
     SCHEMA_VERSION,
@@ -18,7 +20,6 @@ from swarm.protocol import (
     Delta,
     Episode,
     Fault,
-    Keys,
     Kind,
     Merged,
     Motion,
@@ -29,8 +30,6 @@ from swarm.protocol import (
     Table,
     Tick,
     Update,
-    decode,
-    encode,
 )
 
 SAMPLES = [
@@ -210,17 +209,17 @@ WIRE_VALUES = (
 def test_fast_checks_accept_exactly_what_the_detailed_checks_accept(data):
     """decode checks every field with a fast path and names faults with the detailed one: they
     must agree on every value, and convert it the same way."""
-    from swarm import protocol
+    from swarm import codec
 
     cls = data.draw(st.sampled_from(sorted(MESSAGES.values(), key=lambda c: c.KIND)))
-    i = data.draw(st.integers(0, len(protocol._FIELDS[cls]) - 1))
+    i = data.draw(st.integers(0, len(codec._FIELDS[cls]) - 1))
     value = data.draw(WIRE_VALUES)
     try:
-        fast = protocol._FAST[cls][i](value)
-    except protocol._Refused:
+        fast = codec._FAST[cls][i](value)
+    except codec._Refused:
         fast = None
     try:
-        slow = protocol._CHECKS[cls][i](value, "x")
+        slow = codec._CHECKS[cls][i](value, "x")
     except ProtocolError:
         slow = None
     assert fast == slow and repr(fast) == repr(slow)

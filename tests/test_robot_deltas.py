@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 
 from robots.node import DELTA_BACKLOG, RobotNode
+from swarm.codec import encode
 from swarm.config import scenario_from_dict
-from swarm.protocol import SHARED_TABLE, Delta, Keys, Table, encode
+from swarm.keys import Keys
+from swarm.protocol import SHARED_TABLE, Delta, Table
 from swarm.transport import ZenohArgs, open_session
 from tests.helpers import free_endpoint
 

@@ -7,7 +7,7 @@ import signal
 
 import pytest
 
-from swarm.protocol import Keys
+from swarm.keys import Keys
 from tests.helpers import (
     CROSSING,
     free_endpoint,

@@ -23,20 +23,20 @@ import rerun as rr
 import zenoh
 
 from swarm.args import VizSink, grpc_url, serve_ports, web_viewer_url
+from swarm.codec import decode
 from swarm.faults import LINK_ACTIONS, FaultError, check_fault
+from swarm.keys import Keys
 from swarm.protocol import (
     SHARED_TABLE,
     Delta,
     Episode,
     Fault,
-    Keys,
     Merged,
     ProtocolError,
     QStats,
     State,
     Table,
     Tick,
-    decode,
 )
 from swarm.runtime import STOP, Node, fetch_scenario, liveliness_put, write_json
 from swarm.transport import ZenohArgs, open_session

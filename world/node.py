@@ -14,18 +14,17 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from swarm.codec import decode, encode
 from swarm.config import Scenario
+from swarm.keys import Keys
 from swarm.protocol import (
     NO_ACTION,
     Action,
     Cmd,
     Config,
-    Keys,
     ProtocolError,
     Table,
     Tick,
-    decode,
-    encode,
     followed_table,
 )
 from swarm.runtime import Node, liveliness_put, write_json
