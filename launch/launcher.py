@@ -45,7 +45,7 @@ from swarm.keys import Keys
 from swarm.log import elapsed_and_eta, last_words
 from swarm.protocol import Episode, Fault, ProtocolError, QStats, Tick
 from swarm.runtime import liveliness_put, write_json
-from swarm.transport import DEFAULT_ENDPOINT, TransportError, ZenohArgs, open_session
+from swarm.transport import DEFAULT_ENDPOINT, TransportError, ZenohArgs, make_config, open_session
 
 ROUTER_START_S = 20.0
 """How long the launcher waits for the router it started to accept connections."""
@@ -233,6 +233,8 @@ def up(ns: argparse.Namespace, qserver_args: tuple[str, ...] = (), kind: str = "
     ticks, episodes = stop_condition(ns, scenario)
     endpoint = ns.listen or DEFAULT_ENDPOINT
     check_port_free(endpoint)
+    if ns.zenoh_config is not None:  # every process would fail on it: say so once, before any
+        make_config(ZenohArgs(ns.zenoh_mode, (endpoint,), (), config_file=str(ns.zenoh_config)))
     schedule = load_schedule(ns.faults, scenario.n_robots) if ns.faults else []
     run_dir = ns.run_dir or default_run_dir(scenario, kind)
     run_dir.mkdir(parents=True, exist_ok=True)
