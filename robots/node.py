@@ -309,9 +309,12 @@ class RobotNode(Node):
     def read_deltas(self) -> None:
         if self.deltas_skipped != self._skipped_read:
             # It sat out longer than its backlog: the oldest deltas are gone, so the rest are
-            # of no use before a pull, which brings every entry and acknowledgement.
+            # of no use before a pull, which brings every entry and acknowledgement. They are
+            # dropped unread too, and counted with those pushed out.
+            while self.deltas:
+                self.deltas.popleft()
+                self.deltas_skipped += 1
             self._skipped_read = self.deltas_skipped
-            self.deltas.clear()
             self.pull_table()
         while self.deltas:
             self._on_delta(self.deltas.popleft())

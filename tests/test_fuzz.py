@@ -16,8 +16,8 @@ Each message is decidably refused, so the test knows which counter of which rece
   tick or of one too far ahead; observations no world sends (IR arrays, kinds, statuses).
 - A valid batch of robot r with a forged sequence number already acknowledged to r: the Q
   service's `duplicates` of r, never applied.
-- A valid command for a tick the world has passed: `stale_commands`; for one it has not reached
-  yet: `rejected`.
+- A valid command for a tick the world has passed: `stale_commands` (lockstep); for one it has
+  not reached yet: `rejected`.
 - Anything on the launcher's keys (episode, Q stats): it only displays, counts nothing, and
   must survive.
 
@@ -31,6 +31,24 @@ Before the random messages go a few picked by hand (`hand_picked`), among them a
 commands on one key, which the world's log reports once (it rate-limits by sender). The decoder
 itself meets random bytes here too, without a swarm (`test_random_bytes_...`, hypothesis), and
 the array bombs that must be refused before they are allocated.
+
+`--fuzz-mode realtime` fuzzes a swarm on the wall clock, where the receivers differ:
+
+- The ticks the messages are made relative to (passed, coming, far ahead) are the world's, from
+  its State messages (which nothing here forges): the Q service's deltas carry no tick there.
+- Nobody counts what comes on the Tick key (the Q service does not merge per tick, so it does
+  not listen; the launcher keeps the latest and decodes it only to log a fault): it must survive.
+- A command for a tick the world has passed is the robot's latest command (a late one, as a real
+  robot's can be): not told from a real one, so not sent; one for a tick not reached is refused.
+- A robot listens to the IR cells next to its own only, so an IR message goes to a cell picked
+  where it is sent, one that each robot has been decidedly in or out of for the last ticks and
+  stays so a while (its start, where an episode's reset puts it, too); the States around each
+  send say afterwards which robots might have been on the edge after all (`settle_ir`).
+- A robot reads the deltas it was sent only when it acts, keeping the latest `DELTA_BACKLOG`:
+  one pushed out before it is read, or still kept when it then pulls the table instead, is
+  counted in `deltas_skipped`, whoever sent it
+  (`test_a_realtime_robot_counts_every_delta_it_drops`). So in realtime what the robots count
+  in `rejected` is bounded, not exact (`check_run`).
 """
 
 from __future__ import annotations
@@ -38,6 +56,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
+import operator
 import re
 import signal
 import threading
@@ -56,6 +75,7 @@ import zenoh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from robots.node import DELTA_BACKLOG, RobotNode
 from swarm.codec import decode, encode
 from swarm.config import Scenario, scenario_from_dict
 from swarm.encoders import make_encoder
@@ -77,16 +97,26 @@ from swarm.protocol import (
     Obs,
     ProtocolError,
     QStats,
+    State,
     Status,
     Tick,
     Update,
 )
 from swarm.qlearning import N_ACTIONS
-from tests.helpers import SCENARIOS, free_endpoint, observer, processes_of, read_json
+from swarm.transport import ZenohArgs, open_session
+from tests.helpers import (
+    SCENARIOS,
+    free_endpoint,
+    observer,
+    processes_of,
+    read_json,
+    swarm_name,
+)
 
 ROUND = 250
-"""Messages sent between two waits for the swarm to merge one more tick: the fuzz runs while
-the swarm learns, and no receiver is buried under a backlog."""
+"""Messages sent between two waits for the swarm to merge one more tick (realtime: for the world
+to tick and the Q service to apply a batch): the fuzz runs while the swarm learns, and no
+receiver is buried under a backlog."""
 WAIT_S = 60.0
 ODD_IDS = ("99", "x", "01", "١", "²")
 """Key chunks where `*` subscriptions take a robot id: out of range, not a number, robot 1
@@ -122,6 +152,13 @@ class Expected:
     stale_commands: int = 0
     sent: Counter[str] = field(default_factory=Counter)
     """Messages by family."""
+    on_key: Counter[str] = field(default_factory=Counter)
+    """Messages by key (the hand-picked ones too)."""
+    ir_unsure: Counter[int] = field(default_factory=Counter)
+    """Realtime: IR messages counted in `robots` that a robot near the edge of the cells it
+    listens to may have missed, by robot (`settle_ir`)."""
+    ir_maybe: Counter[int] = field(default_factory=Counter)
+    """Realtime: IR messages not counted in `robots` that such a robot may have heard."""
 
     def refused(self, t: Target) -> None:
         if t.world:
@@ -133,17 +170,20 @@ class Expected:
 
 
 def targets(keys: Keys, scenario: Scenario) -> list[Target]:
-    """Every key some process of this swarm subscribes to, with a concrete key matching each `*`."""
+    """Every key some process of this swarm subscribes to, with a concrete key matching each `*`
+    (realtime: IR keys with a `*` cell, which `Fuzzer.place` picks for each message)."""
     n = scenario.n_robots
     ids = [(str(i), i) for i in range(n)] + [(c, None) for c in ODD_IDS]
     everyone = tuple(range(n))
+    lockstep = scenario.clock.mode == "lockstep"
+    cell = ir_cell(scenario) if lockstep else None
     return [
         *(Target(keys.cmd(c), Cmd, r, world=True) for c, r in ids),
         *(Target(keys.update(c), Update, r, qserver=True) for c, r in ids),
-        Target(keys.tick, Tick, qserver=True),
+        Target(keys.tick, Tick, qserver=lockstep),  # realtime: the Q service does not listen
         *(Target(keys.obs(i), Obs, i, robots=(i,)) for i in range(n)),
         Target(keys.delta(SHARED_TABLE), Delta, robots=everyone),
-        *(Target(keys.motion(ir_cell(scenario), c), Motion, r, robots=everyone) for c, r in ids),
+        *(Target(keys.motion(cell, c), Motion, r, robots=everyone) for c, r in ids),
         Target(keys.episode, Episode),
         Target(keys.qstats, QStats),
     ]
@@ -160,17 +200,105 @@ def ir_cell(scenario: Scenario) -> tuple[int, int]:
     return cx, cy
 
 
-class View:
-    """What the test sees of the swarm: the Q service's deltas and stats, the world's episodes,
-    and (until `fuzz_begins`) real messages of every kind, to mutate. Every wait ends as soon as
-    `swarm up` exits (a process crashed), saying which one."""
+IR_PAST = 10
+"""Realtime: the world's ticks before an IR message's in which each robot must have been surely
+in, or surely out of, the cells that hear it: a robot listens around the last observation it
+acted on, which may be a few ticks old, and a cell it began to listen to must have had time to
+be known where the message is sent from."""
+IR_AFTER = 4
+"""Realtime: the world's ticks after an IR message's in which `settle_ir` looks for robots that
+crossed into or out of the cells that hear it while it was on its way."""
+IR_MARGIN = 0.1
+"""Realtime, metres: how far inside or outside those cells a robot must be, so that it stays
+there while the message is on its way (0.2 s at the crossing's top speed of 0.5 m/s)."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, launcher: Popen, run_dir: Path) -> None:
+
+class IRCells:
+    """Realtime: which robots surely hear an IR message on a cell. A robot listens to the cells
+    next to its own (`IRLinks` of robots/node.py, margin 1 where it does not wait for its
+    neighbours), so to the cells of a box three cells wide around the cell."""
+
+    FAR = (-99, -99)
+    """A cell so far off the arena that no robot ever listens to it."""
+
+    def __init__(self, scenario: Scenario) -> None:
+        self.size = size = scenario.robot.link_range
+        self.n_robots = scenario.n_robots
+        w, h = scenario.arena.width, scenario.arena.height
+        self.cells = [
+            (cx, cy)
+            for cx in range(-1, math.floor(w / size) + 2)
+            for cy in range(-1, math.floor(h / size) + 2)
+        ]
+        j = scenario.episode.start_jitter + IR_MARGIN
+        self.starts = [(r.start[0] - j, r.start[1] - j, r.start[0] + j, r.start[1] + j)
+                       for r in scenario.robots]  # fmt: skip
+        """Where a reset may put each robot (its start, jittered), and the margin."""
+        self.arena = (0.0, 0.0, w, h)
+
+    def heard_from(self, cell: tuple[int, int]) -> tuple[float, float, float, float]:
+        """The box of the positions from which a robot listens to `cell` (right and top open)."""
+        cx, cy = cell
+        return (
+            (cx - 1) * self.size,
+            (cy - 1) * self.size,
+            (cx + 2) * self.size,
+            (cy + 2) * self.size,
+        )
+
+    def sure(
+        self, cell: tuple[int, int], seen: list[dict[int, tuple[float, float]]]
+    ) -> tuple[int, ...] | None:
+        """The robots that surely listen to `cell`, if every other one surely does not (by the
+        positions `seen`, give or take IR_MARGIN, and by its start); else None."""
+        x0, y0, x1, y1 = self.heard_from(cell)
+        heard = []
+        for r in range(self.n_robots):
+            been = [p[r] for p in seen if r in p]
+            if been:
+                xs, ys = zip(*been, strict=True)
+                m = IR_MARGIN
+                box = (min(xs) - m, min(ys) - m, max(xs) + m, max(ys) + m)
+            else:
+                box = self.arena
+            inside = [b[0] >= x0 and b[1] >= y0 and b[2] < x1 and b[3] < y1
+                      for b in (box, self.starts[r])]  # fmt: skip
+            outside = [b[2] < x0 or b[3] < y0 or b[0] >= x1 or b[1] >= y1
+                       for b in (box, self.starts[r])]  # fmt: skip
+            if all(inside):
+                heard.append(r)
+            elif not all(outside):
+                return None
+        return tuple(heard) or None
+
+    def listens(self, cell: tuple[int, int], at: tuple[float, float]) -> bool:
+        """Whether a robot that acted at `at` listens to `cell`, as robots/node.py reckons it."""
+        mine = (math.floor(at[0] / self.size), math.floor(at[1] / self.size))
+        return max(abs(mine[0] - cell[0]), abs(mine[1] - cell[1])) <= 1
+
+
+class View:
+    """What the test sees of the swarm: the Q service's deltas and stats, the world's episodes
+    and States, and (until `fuzz_begins`) real messages of every kind, to mutate. Every wait ends
+    as soon as `swarm up` exits (a process crashed), saying which one."""
+
+    def __init__(
+        self, session: zenoh.Session, keys: Keys, launcher: Popen, run_dir: Path, lockstep: bool
+    ) -> None:
         self.cond = threading.Condition()
         self.run_dir = run_dir
+        self.lockstep = lockstep
         self.launcher_exited = False
         threading.Thread(target=self._watch, args=(launcher,), daemon=True).start()
         self.merged_tick = -1
+        """Lockstep: the last tick the Q service merged (realtime deltas carry LOCKSTEP_NONE)."""
+        self.world_tick = -1
+        """The world's last tick, from its States (nothing sends any on their key but the world)."""
+        self.version = 0
+        """The shared table's version: how many batches the Q service has applied."""
+        self.positions: dict[int, dict[int, tuple[float, float]]] = {}
+        """Per world tick, where each robot was last seen (one that left the arena: where it left)."""
+        self._last_seen: dict[int, tuple[float, float]] = {}
         self.acks: dict[int, int] = {}
         self.stats: QStats | None = None
         self.episodes = 0
@@ -180,6 +308,7 @@ class View:
             session.declare_subscriber(keys.delta(SHARED_TABLE), self._handler(Delta)),
             session.declare_subscriber(keys.qstats, self._handler(QStats)),
             session.declare_subscriber(keys.episode, self._handler(Episode)),
+            session.declare_subscriber(keys.state, self._handler(State)),
         ]
         self._capture = [
             session.declare_subscriber(key, self._handler(cls))
@@ -204,7 +333,14 @@ class View:
                     self.real[cls].append(data)
                 if cls is Delta:
                     self.merged_tick = max(self.merged_tick, msg.tick)
+                    self.version = max(self.version, msg.version)
                     self.acks.update(msg.acks)
+                elif cls is State:
+                    self.world_tick = max(self.world_tick, msg.tick)
+                    self._last_seen.update(
+                        zip(msg.ids, zip(msg.x, msg.y, strict=True), strict=True)
+                    )
+                    self.positions[msg.tick] = dict(self._last_seen)
                 elif cls is QStats:
                     self.stats = msg
                 elif cls is Episode:
@@ -212,6 +348,23 @@ class View:
                 self.cond.notify_all()
 
         return on_sample
+
+    @property
+    def tick(self) -> int:
+        """The tick the fuzz makes its messages relative to: the last tick the Q service merged
+        (lockstep: the world has announced it, and every tick before it has passed), or the
+        world's last (realtime)."""
+        return self.merged_tick if self.lockstep else self.world_tick
+
+    def progress(self) -> tuple[int, ...]:
+        """What grows while the swarm learns: the merged tick (lockstep), or the world's tick
+        and the table's version (realtime: the world ticks and robots' batches are applied)."""
+        return (self.merged_tick,) if self.lockstep else (self.world_tick, self.version)
+
+    def where(self, first: int, last: int) -> list[dict[int, tuple[float, float]]]:
+        """The robots' positions at the world's ticks `first`..`last` (those seen)."""
+        with self.cond:
+            return [p for t in range(first, last + 1) if (p := self.positions.get(t)) is not None]
 
     def fuzz_begins(self) -> None:
         """Stop capturing: from now on our own messages would be captured too."""
@@ -244,9 +397,16 @@ class Fuzzer:
     """Makes the messages: each comes with the verdict its receivers must reach."""
 
     def __init__(
-        self, rng: np.random.Generator, scenario: Scenario, view: View, expected: Expected
+        self,
+        rng: np.random.Generator,
+        scenario: Scenario,
+        keys: Keys,
+        view: View,
+        expected: Expected,
     ) -> None:
         self.rng = rng
+        self.keys = keys
+        self.lockstep = scenario.clock.mode == "lockstep"
         self.n_robots = scenario.n_robots
         self.n_sensors = len(scenario.robot.sensor_angles_deg)
         self.n_states = make_encoder(scenario).n_states
@@ -254,6 +414,9 @@ class Fuzzer:
         self.rewards = sorted(scenario.learning.rewards)
         self.view = view
         self.expected = expected
+        self.ir = IRCells(scenario)
+        self.ir_sent: list[tuple[tuple[int, int], tuple[int, ...], int]] = []
+        """Realtime: each IR message's cell, the robots expected to hear it, the world's tick."""
         Family = tuple[str, float, Callable[[Target], bytes | None]]
         garbage: list[Family] = [
             ("random bytes", 12, self.random_bytes),
@@ -280,9 +443,24 @@ class Fuzzer:
 
     def send(self, session: zenoh.Session, target: Target) -> None:
         """One message to `target`, of a family that applies to it, and what it must count as."""
+        if target.cls is Motion and not self.lockstep:
+            target = self.place(target)
         name, payload = self.make(target, len(self.families))
         session.put(target.key, payload, **BLOCK)
         self.expected.sent[name] += 1
+        self.expected.on_key[target.key] += 1
+
+    def place(self, t: Target) -> Target:
+        """Realtime: the IR target `t` on a cell that each robot surely listens to, or surely
+        not, by where it has been in the last `IR_PAST` ticks and where a reset would put it,
+        with the robots that listen; on none (a cell far off the arena) if no cell is sure."""
+        tick = self.view.world_tick
+        seen = self.view.where(tick - IR_PAST, tick)
+        choices = [(c, heard) for c in self.ir.cells if (heard := self.ir.sure(c, seen))]
+        cell, heard = self.pick(choices) if choices else (IRCells.FAR, ())
+        self.ir_sent.append((cell, heard, tick))
+        chunk = t.key.rsplit("/", 1)[-1]
+        return dataclasses.replace(t, key=self.keys.motion(cell, chunk), robots=heard)
 
     def make(self, target: Target, families: int) -> tuple[str, bytes]:
         """A message of one of the first `families` families that applies to `target`."""
@@ -462,7 +640,7 @@ class Fuzzer:
     def bad_tick(self, t: Target) -> Tick:
         robots = list(self.rng.choice(self.n_robots, size=int(self.rng.integers(1, 4))))
         case = self.pick(["robots", "merged", "ahead"])
-        merged = self.view.merged_tick
+        merged = self.view.tick
         if case == "robots":
             robots.append(int(self.rng.integers(self.n_robots, 2**40)))
         tick = {
@@ -507,7 +685,7 @@ class Fuzzer:
         episode ahead. Random enough that no three follow each other (robots/order.py)."""
         if t.cls is not Obs:
             return None
-        merged = max(0, self.view.merged_tick)
+        merged = max(0, self.view.tick)
         if self.pick([True, False]):
             episode, tick = int(self.rng.integers(10**9, 2**40)), merged + 1
         else:
@@ -520,14 +698,16 @@ class Fuzzer:
 
     def stale_command(self, t: Target) -> bytes | None:
         """A valid command of robot r for a tick the world has passed (it has announced every
-        tick the Q service merged): stale; or for one it has not reached: refused."""
-        if t.cls is not Cmd or t.robot is None or self.view.merged_tick < 1:
+        tick the Q service merged): stale; or for one it has not reached: refused. Realtime
+        takes one for a passed tick as the robot's latest command, as it takes a late real one:
+        only the refused kind is sent there."""
+        if t.cls is not Cmd or t.robot is None or self.view.tick < 1:
             return None
-        if self.pick([True, False]):
-            tick = int(self.rng.integers(0, self.view.merged_tick))
+        if self.pick([True, False]) and self.lockstep:
+            tick = int(self.rng.integers(0, self.view.tick))
             self.expected.stale_commands += 1
         else:
-            tick = self.view.merged_tick + int(self.rng.integers(10**6, 2**40))
+            tick = self.view.tick + int(self.rng.integers(10**6, 2**40))
             self.expected.refused(t)
         return encode(Cmd(t.robot, tick, self.action(), 0.1, 0.0))
 
@@ -538,7 +718,7 @@ class Fuzzer:
 
     def tick(self) -> int:
         """A tick already merged, coming soon, or too far ahead to be announced."""
-        merged = max(0, self.view.merged_tick)
+        merged = max(0, self.view.tick)
         return self.pick(
             [
                 int(self.rng.integers(0, merged + 1)),
@@ -708,34 +888,41 @@ def test_fuzz_every_key_while_the_swarm_learns(
     keys = Keys(procs.swarm)
     expected = Expected()
     with observer(endpoint) as session:
-        view = View(session, keys, launcher, tmp_path)
+        view = View(session, keys, launcher, tmp_path, lockstep=fuzz_mode == "lockstep")
         view.wait("the Q service", lambda: view.stats is not None)  # so scenario.json is written
         scenario = scenario_from_dict(read_json(tmp_path / "scenario.json"), source="scenario.json")
         view.wait("a batch of every robot", lambda: len(view.acks) == scenario.n_robots)
         view.fuzz_begins()
-        fuzzer = Fuzzer(np.random.default_rng(fuzz_seed), scenario, view, expected)
+        fuzzer = Fuzzer(np.random.default_rng(fuzz_seed), scenario, keys, view, expected)
         every = targets(keys, scenario)
         for target, data in hand_picked(keys, every):
             session.put(target.key, data, **BLOCK)
             expected.refused(target)
+            expected.on_key[target.key] += 1
+        progress = "the swarm to merge a tick" if view.lockstep else "ticks and an applied batch"
         for start in range(0, fuzz_messages, ROUND):
-            tick = view.merged_tick
+            mark = view.progress()
             for i in range(start, min(start + ROUND, fuzz_messages)):
                 fuzzer.send(session, every[i % len(every)])
-            view.wait("the swarm to merge a tick", lambda t=tick: view.merged_tick > t)
+            view.wait(progress, lambda m=mark: all(map(operator.gt, view.progress(), m)))
         forge_ids_and_ask(session, keys, fuzzer, scenario.n_robots)
         (reply,) = session.get(keys.config, timeout=10, **BLOCK)
         assert reply.ok is not None  # answered on our link: all we sent is in the world's inbox
-        applied, episodes, tick = view.stats.updates_applied, view.episodes, view.merged_tick
+        applied, episodes, tick = view.stats.updates_applied, view.episodes, view.tick
+        acks = dict(view.acks)
         want = expected.qserver.total()
         view.wait(f"{want} rejections by the Q service", lambda: view.stats.rejected >= want)
+        # Realtime: as many ticks as settle_ir looks at after the last IR message.
+        later = tick + (3 if view.lockstep else IR_AFTER)
         view.wait(
             "learning after the fuzz: ticks (robots act on later observations than our "
-            "messages, so their inboxes are read), an episode, applied updates",
+            "messages, so their inboxes are read), an episode, applied updates, and a batch "
+            "of every robot acknowledged",
             lambda: (
-                view.merged_tick >= tick + 3
+                view.tick >= later
                 and view.episodes > episodes
                 and view.stats.updates_applied > applied
+                and all(view.acks[r] > acks[r] for r in acks)
             ),
         )
         view.close()
@@ -745,7 +932,14 @@ def test_fuzz_every_key_while_the_swarm_learns(
         assert code == 0, (tmp_path / "up.out").read_text() + crashes(tmp_path)
     print(f"fuzz: {expected.sent.total()} messages, seed {fuzz_seed}: {dict(expected.sent)}")
     assert expected.sent.total() == fuzz_messages
-    check_run(tmp_path, scenario, expected)
+    if not view.lockstep:
+        settle_ir(view, fuzzer, expected)
+        heard = Counter(r for _, robots, _ in fuzzer.ir_sent for r in robots)
+        on_delta = expected.on_key[keys.delta(SHARED_TABLE)]
+        print(f"robots: {dict(expected.robots)} to refuse, of them {on_delta} deltas each and of "
+              f"{len(fuzzer.ir_sent)} IR messages {dict(heard)}; IR messages robots near an edge "
+              f"may have heard {dict(expected.ir_maybe)} or not {dict(expected.ir_unsure)}")  # fmt: skip
+    check_run(tmp_path, scenario, expected, keys)
     check_world_log(tmp_path, keys, expected)
 
 
@@ -766,24 +960,56 @@ def forge_ids_and_ask(session: zenoh.Session, keys: Keys, fuzzer: Fuzzer, n_robo
         t.undeclare()
 
 
-def check_run(run_dir: Path, scenario: Scenario, expected: Expected) -> None:
+def settle_ir(view: View, fuzzer: Fuzzer, expected: Expected) -> None:
+    """Realtime: the robots that, by the States from `IR_PAST` ticks before an IR message to
+    `IR_AFTER` after it, crossed into or out of the cells that hear it, and so may or may not
+    have heard it after all, counted in `ir_unsure` (expected to hear it) and `ir_maybe`."""
+    for cell, heard, tick in fuzzer.ir_sent:
+        seen = view.where(tick - IR_PAST, tick + IR_AFTER)
+        for r in range(fuzzer.n_robots):
+            if {fuzzer.ir.listens(cell, p[r]) for p in seen if r in p} != {r in heard}:
+                (expected.ir_unsure if r in heard else expected.ir_maybe)[r] += 1
+
+
+def check_run(run_dir: Path, scenario: Scenario, expected: Expected, keys: Keys) -> None:
     """Nothing crashed, every message is counted where it belongs, the table is sound."""
     s = read_json(run_dir / "summary.json")
     w, q, robots = s["world"], s["qserver"], s["robots"]
+    n = scenario.n_robots
+    lockstep = scenario.clock.mode == "lockstep"
     assert [w["exit_code"], q["exit_code"], s["router"]["exit_code"]] == [0, 0, 0]
     assert all(r["exit_code"] == 0 for r in robots.values())
     assert w["rejected_by_sender"] == dict(expected.world)
     assert w["rejected"] == expected.world.total()
     stale = expected.stale_commands
-    assert stale <= w["stale_commands"] <= stale + w["late_commands"]  # late: real, then stale
-    assert w["joins"] == scenario.n_robots and w["failures"] == 0  # no forged id passed for one
+    if lockstep:
+        assert stale <= w["stale_commands"] <= stale + w["late_commands"]  # late: real, then stale
+    else:  # realtime takes a command for a passed tick as the robot's latest; none was sent
+        assert stale == w["stale_commands"] == 0
+    assert w["joins"] == n and w["failures"] == 0  # no forged id passed for one
     assert q["rejected_by_sender"] == dict(expected.qserver)
     assert q["rejected"] == expected.qserver.total()
-    assert {int(r): robots[r]["rejected"] for r in robots} == {
-        r: expected.robots[r] for r in range(scenario.n_robots)
-    }
+    rejected = {int(r): robots[r]["rejected"] for r in robots}
+    if lockstep:
+        assert rejected == {r: expected.robots[r] for r in range(n)}
+        assert all(r["deltas_skipped"] == 0 for r in robots.values())  # lockstep reads them all
+    else:
+        # Realtime, timing-dependent: a robot near the edge of the IR cells it listens to may
+        # have heard a message or not (`settle_ir`), and a delta pushed out of a robot's backlog
+        # before it acts, or dropped unread with the rest of its backlog when it then pulls the
+        # table, is counted in `deltas_skipped`, not `rejected`, with the real ones it drops
+        # (test_a_realtime_robot_counts_every_delta_it_drops). Our deltas it did not read: at
+        # most those, and at most all we sent.
+        on_delta = expected.on_key[keys.delta(SHARED_TABLE)]
+        assert set(rejected) == set(range(n))
+        for r in range(n):
+            c = robots[str(r)]
+            unread = min(on_delta, c["deltas_skipped"])
+            least = expected.robots[r] - expected.ir_unsure[r] - unread
+            most = expected.robots[r] + expected.ir_maybe[r]
+            assert least <= rejected[r] <= most, (r, least, rejected[r], most)
     assert {int(r): robots[r]["obs_out_of_order"] for r in robots} == {
-        r: expected.out_of_order[r] for r in range(scenario.n_robots)
+        r: expected.out_of_order[r] for r in range(n)
     }
     sent = sum(r["updates_sent"] for r in robots.values())
     assert q["updates_applied"] == sent  # every real batch once, no forged one
@@ -812,6 +1038,58 @@ def check_world_log(run_dir: Path, keys: Keys, expected: Expected) -> None:
     assert all(counts[0] == 1 for counts in logged.values()), logged
     assert all(n > BURST for n in logged[keys.cmd(0)][1:]), logged[keys.cmd(0)]
     assert sum(map(len, logged.values())) < expected.world.total()
+
+
+# --- a realtime robot alone -----------------------------------------------------------------------
+
+
+@pytest.mark.integration
+def test_a_realtime_robot_counts_every_delta_it_drops():
+    """Every message on its delta key that a realtime robot takes in is counted: in `rejected`
+    when it reads it at its next step, or in `deltas_skipped` when it drops it unread."""
+    scenario = scenario_from_dict(
+        {
+            "name": "deltas",
+            "clock": {"mode": "realtime"},
+            "robots": [{"start": [1, 1], "goal": [3, 1]}],
+        },
+        source="test",
+    )
+    keys = Keys(swarm_name())
+    endpoint = free_endpoint()
+    with (
+        open_session(ZenohArgs("peer", (), (endpoint,))) as robot_session,
+        open_session(
+            ZenohArgs("peer", (endpoint,), ("tcp/127.0.0.1:0",), connect_timeout_s=30)
+        ) as other,
+    ):
+        pub = other.declare_publisher(keys.delta(SHARED_TABLE))
+        matched = threading.Event()
+        listener = pub.declare_matching_listener(lambda st: st.matching and matched.set())
+        node = RobotNode(scenario, 0, robot_session, keys)
+        try:
+            assert matched.wait(10.0), "the robot's delta subscriber did not reach our session"
+            node.wake_on_delta = True  # only so that the test can wait for them to arrive
+            sent = DELTA_BACKLOG + 2  # between two of its steps
+            for _ in range(sent):
+                pub.put(b"\xc1 not a delta")
+            arrived = 0
+            while arrived < sent:
+                item = node.inbox.get(10.0)
+                assert item is not None, "no delta within 10 s"
+                if item[0] == "delta":
+                    arrived += 1
+                else:
+                    node.handle(item)
+            node.read_deltas()  # its next step
+            rejected, skipped = node.learner.stats.rejected, node.deltas_skipped
+            assert rejected + skipped == sent, (
+                f"{sent} sent: {rejected} rejected, {skipped} skipped"
+            )
+        finally:
+            node.close()
+            listener.undeclare()
+            pub.undeclare()
 
 
 # --- the decoder alone ---------------------------------------------------------------------------

@@ -108,7 +108,7 @@ def test_a_robot_that_sat_out_keeps_the_newest_deltas_and_pulls_the_table(sessio
         assert node.learner.sync(None)  # what its step does next (realtime: whatever the tick)
         assert len(pulls) == 2 and node.learner.version == 6
         assert node.learner.replica[5, 1] == 0.5 and node.learner.replica[6, 1] == 0.6
-        assert node.summary()["deltas_skipped"] == 2
+        assert node.summary()["deltas_skipped"] == 2 + DELTA_BACKLOG  # pushed out, dropped unread
     finally:
         node.close()
         for entity in (listener, pub, watch, token, queryable):
