@@ -4,6 +4,7 @@ tools. Each package declares its own command; this only gathers them."""
 from __future__ import annotations
 
 from lab.command import STUDY
+from lab.scene import SCENE
 from launch.commands import EVAL, INJECT, ROUTER, UP
 from qserver.command import COMMAND as QSERVER
 from robots.command import COMMAND as ROBOT
@@ -11,7 +12,7 @@ from swarm import args
 from viz.command import COMMAND as VIZ
 from world.command import COMMAND as WORLD
 
-COMMANDS = (ROUTER, WORLD, QSERVER, ROBOT, INJECT, UP, VIZ, STUDY, EVAL)
+COMMANDS = (ROUTER, WORLD, QSERVER, ROBOT, INJECT, UP, VIZ, STUDY, EVAL, SCENE)
 
 
 def main(argv: list[str] | None = None) -> int:

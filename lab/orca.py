@@ -43,9 +43,9 @@ except ModuleNotFoundError:  # an optional dependency: say which install brings 
 from lab import loop
 from swarm import seeding
 from swarm.args import add_scenario_args, non_negative, scenario_from_args
-from swarm.config import BoxObstacle, CircleObstacle, ConfigError, Scenario
+from swarm.config import BoxObstacle, CircleObstacle, ConfigError, Obstacle, Scenario
 from swarm.evaluation import outcome_rates
-from swarm.geometry import box_corners, wrap_angle
+from swarm.geometry import outline, turns, wrap_angle
 from swarm.metrics import spread
 from swarm.protocol import Cmd, Obs, State
 from world.core import Commands, EpisodeRecord, Mover, Observations, StepResult, World
@@ -74,14 +74,45 @@ PARKED = 1.0e3
 """Where agents wait that have no body in the arena (robots that left it, or never entered)."""
 
 
-def polygon(obstacle: CircleObstacle | BoxObstacle) -> list[tuple[float, float]]:
-    """The obstacle as a counter-clockwise polygon that contains it, in metres."""
-    cx, cy = obstacle.center
+def polygon(obstacle: Obstacle) -> list[tuple[float, float]]:
+    """The obstacle as a counter-clockwise polygon that contains it, in metres (RVO2 takes
+    non-convex ones too)."""
     if isinstance(obstacle, CircleObstacle):
+        cx, cy = obstacle.center
         r = obstacle.radius / math.cos(math.pi / CIRCLE_SIDES)
         angles = [2 * math.pi * k / CIRCLE_SIDES for k in range(CIRCLE_SIDES)]
         return [(cx + r * math.cos(a), cy + r * math.sin(a)) for a in angles]
-    return [(float(x), float(y)) for x, y in box_corners(obstacle)]
+    return [(float(x), float(y)) for x, y in outline(obstacle)]
+
+
+def corner_nodes(obstacle: Obstacle, clearance: float) -> list[tuple[float, float]]:
+    """Where the roadmap passes the obstacle's corners, `clearance` out from them.
+
+    A circle's and a box's corners go out from its centre (a circle's every other one, at most
+    ROADMAP_CORNERS). A segment's and a polygon's convex corners go out along the corner's
+    bisector, which leaves each node `clearance` from the body whatever the corner's angle; out
+    from a centroid need not (a non-convex polygon's may even lie outside it). Reflex corners
+    are never on a shortest way round.
+    """
+    poly = polygon(obstacle)
+    if isinstance(obstacle, (CircleObstacle, BoxObstacle)):
+        cx = sum(x for x, _ in poly) / len(poly)
+        cy = sum(y for _, y in poly) / len(poly)
+        nodes = []
+        for x, y in poly[:: max(1, len(poly) // ROADMAP_CORNERS)]:
+            d = math.hypot(x - cx, y - cy)
+            nodes.append((x + (x - cx) / d * clearance, y + (y - cy) / d * clearance))
+        return nodes
+    corners = np.asarray(poly)
+
+    def outward(e: np.ndarray) -> np.ndarray:
+        """Unit outward normals of a counter-clockwise outline's edges: each turned right."""
+        return np.column_stack([e[:, 1], -e[:, 0]]) / np.hypot(e[:, 0], e[:, 1])[:, None]
+
+    bisector = outward(corners - np.roll(corners, 1, axis=0))
+    bisector += outward(np.roll(corners, -1, axis=0) - corners)
+    nodes = corners + clearance * bisector / np.hypot(bisector[:, 0], bisector[:, 1])[:, None]
+    return [(float(x), float(y)) for x, y in nodes[turns(corners) > 0]]
 
 
 def walls(width: float, height: float, thickness: float = 1.0) -> list[list[tuple[float, float]]]:
@@ -94,35 +125,28 @@ def walls(width: float, height: float, thickness: float = 1.0) -> list[list[tupl
 
 class Roadmap:
     """Shortest paths round the static obstacles, as in RVO2's roadmap example: nodes just
-    outside each obstacle's corners, edges where a robot passes between them, and per goal each
-    node's distance to it (Dijkstra). ORCA alone stops in front of an obstacle between a robot
-    and its goal; the roadmap gives it the way round."""
+    outside each obstacle's corners (`corner_nodes`), edges where a robot passes between them,
+    and per goal each node's distance to it (Dijkstra). ORCA alone stops in front of an obstacle
+    between a robot and its goal; the roadmap gives it the way round."""
 
     def __init__(
         self,
         sim: pyrvo.RVOSimulator,
-        polygons: list[list[tuple[float, float]]],
+        obstacles: tuple[Obstacle, ...],
         radius: float,
         clearance: float,
         bounds: tuple[float, float],
     ) -> None:
         self.sim, self.radius = sim, radius
-        nodes = []
-        for poly in polygons:
-            cx = sum(x for x, _ in poly) / len(poly)
-            cy = sum(y for _, y in poly) / len(poly)
-            for x, y in poly[:: max(1, len(poly) // ROADMAP_CORNERS)]:
-                d = math.hypot(x - cx, y - cy)
-                node = (x + (x - cx) / d * clearance, y + (y - cy) / d * clearance)
-                if (
-                    radius <= node[0] <= bounds[0] - radius
-                    and radius <= node[1] <= bounds[1] - radius
-                ):
-                    nodes.append(node)
-        self.nodes = nodes
+        self.nodes = [
+            node
+            for obstacle in obstacles
+            for node in corner_nodes(obstacle, clearance)
+            if radius <= node[0] <= bounds[0] - radius and radius <= node[1] <= bounds[1] - radius
+        ]
         self.edges = [
-            [(j, math.dist(a, b)) for j, b in enumerate(nodes) if j != i and self.sees(a, b)]
-            for i, a in enumerate(nodes)
+            [(j, math.dist(a, b)) for j, b in enumerate(self.nodes) if j != i and self.sees(a, b)]
+            for i, a in enumerate(self.nodes)
         ]
 
     def sees(self, a: tuple[float, float], b: tuple[float, float]) -> bool:
@@ -200,7 +224,9 @@ class OrcaDriver:
         self.sim.process_obstacles()
         body = rc.radius + margin
         self.roadmap = (
-            Roadmap(self.sim, polygons, body, 2 * body, (width, height)) if roadmap else None
+            Roadmap(self.sim, scenario.obstacles, body, 2 * body, (width, height))
+            if roadmap
+            else None
         )
         self._to_goal: dict[tuple[float, float], list[float]] = {}
         for i in range(self.n_robots):

@@ -104,16 +104,13 @@ def tick_list(text: str) -> frozenset[int]:
 # --- the scenario -------------------------------------------------------------------------------
 
 
-def add_scenario_args(p: argparse.ArgumentParser, clock_flags: tuple[str, ...]) -> None:
+def add_scenario_args(p: argparse.ArgumentParser, clock_flags: tuple[str, ...] | None) -> None:
+    """The scenario file and what may change it (`--robots`, `--set`); with `clock_flags`, what
+    a run of it takes too (the clock, the seed, stop limits). Without, a command that only
+    reads the scenario (`swarm scene`) still gives `scenario_from_args` what it reads."""
     p.add_argument("scenario", type=Path, help="scenario TOML file (deploy/scenarios/*.toml)")
     p.add_argument(
         "--robots", type=positive, metavar="N", help="number of robots (first N, or N random ones)"
-    )
-    p.add_argument(
-        *clock_flags,
-        dest="clock",
-        choices=("lockstep", "realtime"),
-        help="clock mode (default: the scenario's)",
     )
     p.add_argument(
         "--set",
@@ -123,6 +120,15 @@ def add_scenario_args(p: argparse.ArgumentParser, clock_flags: tuple[str, ...]) 
         type=override,
         metavar="SECTION.FIELD=VALUE",
         help="change one scenario field, VALUE in TOML syntax (e.g. learning.epsilon=0.05)",
+    )
+    if clock_flags is None:
+        p.set_defaults(clock=None, seed=None)
+        return
+    p.add_argument(
+        *clock_flags,
+        dest="clock",
+        choices=("lockstep", "realtime"),
+        help="clock mode (default: the scenario's)",
     )
     p.add_argument(
         "--seed", type=non_negative, help="seed of every random stream (default: the scenario's)"

@@ -12,13 +12,14 @@ import math
 import tomllib
 import types
 import typing
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 
-from swarm import seeding
+from swarm import formations, seeding
 
 Vec2 = tuple[float, float]
 
@@ -244,6 +245,61 @@ class BoxObstacle:
 
 
 @dataclass(frozen=True)
+class SegmentObstacle:
+    """A straight wall: the rectangle `thickness` wide whose midline runs from `start` to `end`,
+    its ends cut square at those two points (two walls that share an end leave a notch outside
+    their corner: run one on by half a thickness, or make the corner one polygon)."""
+
+    start: Vec2
+    """One end of the wall's midline (x, y) in metres."""
+    end: Vec2
+    """The other end of the midline (x, y) in metres."""
+    thickness: float
+    """Width of the wall in metres, half of it either side of the midline."""
+
+    @property
+    def corners(self) -> tuple[Vec2, Vec2, Vec2, Vec2]:
+        """The wall's rectangle, counter-clockwise from the right of `start` (facing `end`).
+
+        Here and not in swarm.geometry (which imports this module), for the arena check."""
+        (x0, y0), (x1, y1) = self.start, self.end
+        length = math.hypot(x1 - x0, y1 - y0)
+        nx, ny = (y0 - y1) / length * self.thickness / 2, (x1 - x0) / length * self.thickness / 2
+        return (x0 - nx, y0 - ny), (x1 - nx, y1 - ny), (x1 + nx, y1 + ny), (x0 + nx, y0 + ny)
+
+
+@dataclass(frozen=True)
+class PolygonObstacle:
+    """A static simple polygon, convex or not: no two edges meet but neighbours, at their shared
+    point (the world splits a non-convex one into triangles; sensing and ORCA take its outline)."""
+
+    points: tuple[Vec2, ...]
+    """Its vertices (x, y) in metres, in order round it, either way round; at least 3."""
+
+    @property
+    def area(self) -> float:
+        """Its signed area in square metres: positive if `points` go counter-clockwise."""
+        p = np.asarray(self.points, dtype=float).reshape(-1, 2)
+        q = np.roll(p, -1, axis=0)
+        return float(np.sum(p[:, 0] * q[:, 1] - q[:, 0] * p[:, 1]) / 2)
+
+
+Obstacle = CircleObstacle | BoxObstacle | SegmentObstacle | PolygonObstacle
+"""A static obstacle of a scenario (its `[[obstacles]]`)."""
+
+OBSTACLE_KINDS: dict[str, type[Obstacle]] = {
+    "circle": CircleObstacle,
+    "box": BoxObstacle,
+    "segment": SegmentObstacle,
+    "polygon": PolygonObstacle,
+}
+"""Each `kind` an `[[obstacles]]` table may name, and what it makes."""
+
+MIN_POLYGON_AREA = 1e-6
+"""A polygon must enclose at least this many square metres (1 mm²): less is a line or a point."""
+
+
+@dataclass(frozen=True)
 class MovingObstacle:
     """A disc that moves back and forth along its waypoints at constant speed (kinematic)."""
 
@@ -290,10 +346,11 @@ class Scenario:
     run: RunConfig = field(default_factory=RunConfig)
     """Default stop condition."""
     robots: tuple[RobotSpec, ...] = ()
-    """The robots, indexed from 0 in this order."""
+    """The robots, indexed from 0 in this order: the file's `[[robots]]`, then the robots of its
+    `[[formations]]` (swarm/formations.py), which loading expands and does not keep."""
     random: RandomRobots | None = None
     """If set, robots are generated at random instead (and `robots` must be empty)."""
-    obstacles: tuple[CircleObstacle | BoxObstacle, ...] = ()
+    obstacles: tuple[Obstacle, ...] = ()
     """Static obstacles."""
     moving_obstacles: tuple[MovingObstacle, ...] = ()
     """Moving obstacles (the paper's dynamic environment)."""
@@ -311,7 +368,7 @@ class Scenario:
         d = _strip_none(dataclasses.asdict(self))
         d["obstacles"] = [
             {
-                "kind": "circle" if isinstance(o, CircleObstacle) else "box",
+                "kind": next(k for k, cls in OBSTACLE_KINDS.items() if isinstance(o, cls)),
                 **_strip_none(dataclasses.asdict(o)),
             }
             for o in self.obstacles
@@ -359,6 +416,9 @@ def load_scenario(path: str | Path, robots: int | None = None) -> Scenario:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
     raw.setdefault("name", path.stem)
+    if robots is not None and "formations" in raw:
+        # A formation's robots exist once it is expanded: the first N of the loaded scenario.
+        return scenario_from_dict(raw, source=str(path)).with_robots(robots)
     if robots is not None:
         raw = _with_robot_count(raw, robots, str(path))
     return scenario_from_dict(raw, source=str(path))
@@ -394,12 +454,15 @@ def scenario_from_dict(raw: dict[str, Any], source: str, drawn: bool = False) ->
         )
     raw = dict(raw)
     obstacles = raw.pop("obstacles", [])
+    laid_out = raw.pop("formations", [])
     scenario = build_dataclass(Scenario, {**raw, "obstacles": []}, source, "")
     parsed = tuple(
         _obstacle(o, source, f"obstacles[{i}]")
         for i, o in enumerate(_list(obstacles, source, "obstacles"))
     )
     scenario = dataclasses.replace(scenario, obstacles=parsed)
+    if laid_out:
+        scenario = _with_formations(scenario, laid_out, source)
     if scenario.random is not None:
         if drawn:
             if len(scenario.robots) != scenario.random.count:
@@ -425,16 +488,49 @@ def _list(value: Any, source: str, where: str) -> list[Any]:
     return list(value)
 
 
-def _obstacle(raw: Any, source: str, where: str) -> CircleObstacle | BoxObstacle:
+def _with_formations(scenario: Scenario, raw: Any, source: str) -> Scenario:
+    """The scenario with the robots of its `[[formations]]` after its own, checked on its arena."""
+    if scenario.random is not None:
+        raise ConfigError(f"{source}: give either [[formations]] or [random], not both")
+    parsed = []
+    for i, f in enumerate(_list(raw, source, "formations")):
+        where = f"formations[{i}]"
+        if not isinstance(f, dict):
+            raise ConfigError(f"{source}: {where}: expected a table, got {_show(f)}")
+        f = dict(f)
+        kind = f.pop("kind", None)
+        if not isinstance(kind, str) or kind not in formations.KINDS:
+            raise ConfigError(
+                f"{source}: {where}.kind: expected one of "
+                f"{', '.join(repr(k) for k in formations.KINDS)}, got {_show(kind)}"
+            )
+        parsed.append(build_dataclass(formations.KINDS[kind], f, source, where))
+    try:
+        placed = formations.expand(
+            parsed,
+            width=scenario.arena.width,
+            height=scenario.arena.height,
+            radius=scenario.robot.radius,
+            seed=scenario.seed,
+            given=[(r.start, r.goal) for r in scenario.robots],
+        )
+    except formations.FormationError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+    robots = tuple(RobotSpec(start=start, goal=goal) for start, goal in placed)
+    return dataclasses.replace(scenario, robots=scenario.robots + robots)
+
+
+def _obstacle(raw: Any, source: str, where: str) -> Obstacle:
     if not isinstance(raw, dict):
         raise ConfigError(f"{source}: {where}: expected a table, got {_show(raw)}")
     raw = dict(raw)
     kind = raw.pop("kind", None)
-    if kind == "circle":
-        return build_dataclass(CircleObstacle, raw, source, where)
-    if kind == "box":
-        return build_dataclass(BoxObstacle, raw, source, where)
-    raise ConfigError(f"{source}: {where}.kind: expected 'circle' or 'box', got {_show(kind)}")
+    if not isinstance(kind, str) or kind not in OBSTACLE_KINDS:
+        raise ConfigError(
+            f"{source}: {where}.kind: expected one of "
+            f"{', '.join(repr(k) for k in OBSTACLE_KINDS)}, got {_show(kind)}"
+        )
+    return build_dataclass(OBSTACLE_KINDS[kind], raw, source, where)
 
 
 def _show(value: Any) -> str:
@@ -642,15 +738,24 @@ def _validate(s: Scenario, source: str) -> None:
             spec.goal,
         )
     for i, o in enumerate(s.obstacles):
+        where = f"obstacles[{i}]"
         if isinstance(o, CircleObstacle):
-            check(o.radius > 0, f"obstacles[{i}].radius", "a positive number", o.radius)
+            check(o.radius > 0, f"{where}.radius", "a positive number", o.radius)
+        elif isinstance(o, BoxObstacle):
+            check(o.size[0] > 0 and o.size[1] > 0, f"{where}.size", "two positive numbers", o.size)
+        elif isinstance(o, SegmentObstacle):
+            check(o.thickness > 0, f"{where}.thickness", "a positive number", o.thickness)
+            check(o.end != o.start, f"{where}.end", "a point other than start", o.end)
+            for end, corner in zip(("start", "end", "end", "start"), o.corners, strict=True):
+                check(
+                    inside(corner, 0.0),
+                    f"{where}.{end}",
+                    f"an end whose wall (half the thickness either side) lies inside the {w} x {h} "
+                    "arena",
+                    getattr(o, end),
+                )
         else:
-            check(
-                o.size[0] > 0 and o.size[1] > 0,
-                f"obstacles[{i}].size",
-                "two positive numbers",
-                o.size,
-            )
+            _check_polygon(o, source, where, lambda p: inside(p, 0.0), f"the {w} x {h} arena")
     for i, m in enumerate(s.moving_obstacles):
         check(m.radius > 0, f"moving_obstacles[{i}].radius", "a positive number", m.radius)
         check(m.speed >= 0, f"moving_obstacles[{i}].speed", "a non-negative number", m.speed)
@@ -667,6 +772,76 @@ def _validate(s: Scenario, source: str) -> None:
                 "a point inside the arena",
                 p,
             )
+
+
+def _check_polygon(
+    o: PolygonObstacle, source: str, where: str, inside: Callable[[Vec2], bool], arena: str
+) -> None:
+    """A polygon's checks: enough points, inside the arena, no repeated point, simple, an area."""
+
+    def fail(path: str, what: str) -> typing.NoReturn:
+        raise ConfigError(f"{source}: {where}.{path}: {what}")
+
+    n = len(o.points)
+    if n < 3:
+        fail("points", f"expected at least 3 points, got {_show(o.points)}")
+    for j, p in enumerate(o.points):
+        if not inside(p):
+            fail(f"points[{j}]", f"expected a point inside {arena}, got {_show(p)}")
+        if j and p == o.points[j - 1]:
+            fail(f"points[{j}]", f"expected a point other than points[{j - 1}], got {_show(p)}")
+    if o.points[-1] == o.points[0]:
+        fail(
+            f"points[{n - 1}]",
+            f"expected a point other than points[0] (the last point joins the first by itself), "
+            f"got {_show(o.points[-1])}",
+        )
+    crossing = _edges_meeting(o.points)
+    if crossing is not None:
+        i, j = crossing
+        fail(
+            "points",
+            f"expected a simple polygon, but its edge points[{i}]-points[{(i + 1) % n}] meets "
+            f"its edge points[{j}]-points[{(j + 1) % n}]",
+        )
+    if abs(o.area) < MIN_POLYGON_AREA:
+        fail(
+            "points",
+            f"expected a polygon enclosing at least {MIN_POLYGON_AREA} m², got {abs(o.area):g} m²",
+        )
+
+
+def _edges_meeting(points: tuple[Vec2, ...]) -> tuple[int, int] | None:
+    """The first two edges (i < j; edge k runs from point k to the next) of the closed polygon
+    that meet other than at the point two neighbours share, or None if it is simple.
+
+    Exact orientation tests on every pair at once: edges that are not neighbours must not touch
+    at all, neighbours must not fold back over each other (collinear and pointing apart).
+    """
+    a = np.asarray(points, dtype=float)
+    b = np.roll(a, -1, axis=0)
+    e, n = b - a, len(a)
+    lo, hi = np.minimum(a, b)[:, None, :], np.maximum(a, b)[:, None, :]
+
+    def side(q: np.ndarray) -> np.ndarray:
+        """[i, j]: cross(e_i, q_j - a_i), the side of edge i's line that point q_j is on."""
+        d = q[None, :, :] - a[:, None, :]
+        return e[:, None, 0] * d[..., 1] - e[:, None, 1] * d[..., 0]
+
+    def on_edge(q: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """[i, j]: point q_j lies on edge i (on its line, within its bounding box)."""
+        return (s == 0) & np.all((lo <= q[None]) & (q[None] <= hi), axis=-1)
+
+    s_a, s_b = side(a), side(b)
+    meet = (s_a * s_b < 0) & (s_a.T * s_b.T < 0)  # proper crossings
+    touch = on_edge(a, s_a) | on_edge(b, s_b)
+    meet |= touch | touch.T
+    gap = (np.arange(n)[None, :] - np.arange(n)[:, None]) % n
+    pairs = [tuple(ij) for ij in np.argwhere(meet & (gap > 1) & (gap < n - 1)) if ij[0] < ij[1]]
+    e_next = np.roll(e, -1, axis=0)
+    folds = (e[:, 0] * e_next[:, 1] == e[:, 1] * e_next[:, 0]) & (np.sum(e * e_next, axis=1) < 0)
+    pairs += [tuple(sorted((i, (i + 1) % n))) for i in np.flatnonzero(folds)]
+    return tuple(int(k) for k in min(pairs)) if pairs else None
 
 
 DRAW_BLOCK = 256

@@ -24,6 +24,9 @@ ORCA = 7
 """The ORCA baseline's perturbations."""
 RANDOM_ROBOTS = 0x5EED
 """The starts and goals of a `[random]` scenario's robots."""
+FORMATION = 0xF0
+"""The `shuffled` goal assignment of a scenario's `[[formations]]`; one stream per formation, so
+adding a formation does not reshuffle another."""
 
 
 def world(seed: int) -> np.random.Generator:
@@ -48,6 +51,10 @@ def orca(seed: int) -> np.random.Generator:
 
 def random_robots(seed: int) -> np.random.Generator:
     return np.random.default_rng([seed, RANDOM_ROBOTS])
+
+
+def formation(seed: int, index: int) -> np.random.Generator:
+    return np.random.default_rng([seed, FORMATION, index])
 
 
 def link_fate(seed: int, link: int, key: str, number: int) -> np.random.Generator:

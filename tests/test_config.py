@@ -99,7 +99,7 @@ def test_random_scenario_takes_any_n_deterministically():
         (MINIMAL + "[arena]\nwidht = 3.0\n", "arena.widht: unknown field"),
         (
             MINIMAL + "[[obstacles]]\nkind = 'blob'\n",
-            "obstacles[0].kind: expected 'circle' or 'box'",
+            "obstacles[0].kind: expected one of 'circle', 'box', 'segment', 'polygon'",
         ),
         (
             MINIMAL + "[[obstacles]]\nkind = 'circle'\ncenter = [1.0]\nradius = 1\n",

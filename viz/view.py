@@ -20,10 +20,10 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from swarm.config import BoxObstacle, CircleObstacle, Scenario
+from swarm.config import BoxObstacle, CircleObstacle, PolygonObstacle, Scenario, SegmentObstacle
 from swarm.encoders import make_encoder
 from swarm.faults import LinkFault, LinkFaults
-from swarm.geometry import box_corners
+from swarm.geometry import Outlined, outline
 from swarm.protocol import (
     EVENT_COLLISION,
     EVENT_REACHED,
@@ -297,15 +297,20 @@ class SwarmView:
                 ),
                 static=True,
             )
-        boxes = [o for o in s.obstacles if isinstance(o, BoxObstacle)]
-        if boxes:
-            rec.log(
-                "swarm/obstacles/boxes",
-                rr.LineStrips2D(
-                    [_box_outline(b) for b in boxes], colors=[(110, 110, 120)], radii=0.01
-                ),
-                static=True,
-            )
+        for name, kind in (
+            ("boxes", BoxObstacle),
+            ("segments", SegmentObstacle),
+            ("polygons", PolygonObstacle),
+        ):
+            outlined = [o for o in s.obstacles if isinstance(o, kind)]
+            if outlined:
+                rec.log(
+                    f"swarm/obstacles/{name}",
+                    rr.LineStrips2D(
+                        [_closed_outline(o) for o in outlined], colors=[(110, 110, 120)], radii=0.01
+                    ),
+                    static=True,
+                )
         rec.log(
             "swarm",
             rr.AnnotationContext(
@@ -953,7 +958,7 @@ def _order(item: tuple[str, Liveness]) -> tuple[int, int]:
     return ({"world": 0, "qserver": 1, "viz": 3}.get(name, 4), 0)
 
 
-def _box_outline(box: BoxObstacle) -> list[tuple[float, float]]:
-    """The box's corners as a closed line strip."""
-    corners = box_corners(box).tolist()
+def _closed_outline(obstacle: Outlined) -> list[tuple[float, float]]:
+    """The obstacle's outline as a closed line strip."""
+    corners = outline(obstacle).tolist()
     return [tuple(c) for c in [*corners, corners[0]]]

@@ -18,8 +18,8 @@ import pymunk
 import pymunk.batch as batch
 
 from swarm import seeding
-from swarm.config import BoxObstacle, CircleObstacle, MovingObstacle, RobotSpec, Scenario
-from swarm.geometry import box_corners, wrap_angle
+from swarm.config import CircleObstacle, MovingObstacle, RobotSpec, Scenario
+from swarm.geometry import convex_pieces, outline, outline_edges, wrap_angle
 from swarm.protocol import (
     EVENT_COLLISION,
     EVENT_REACHED,
@@ -79,6 +79,10 @@ class EpisodeRecord:
     """What a collision was with (a `Hit`: a robot, a static or moving obstacle, a wall); ''
     for other outcomes. The protocol's events say only obstacle or wall; this tells what
     robots run into, the first thing to know when they collide."""
+    min_separation: float = 0.0
+    """The smallest surface-to-surface distance from the robot to any other body (robot,
+    static or moving obstacle, wall) at the ticks it ran, its start included, m; 0 if it
+    collided. Exact: how near it came, however far that is (`_separation`)."""
 
 
 @dataclass(frozen=True)
@@ -263,6 +267,8 @@ class World:
         self._goal = np.zeros((n, 2))
         self._ticks = np.zeros(n, dtype=np.int64)
         self._path = np.zeros(n)
+        self._min_sep = np.full(n, np.inf)
+        """`EpisodeRecord.min_separation` of each robot's episode so far."""
         self._in_arena = np.zeros(n, dtype=bool)
         self._leaving: list[int] = []
         """Robots that finished at this tick; parked or removed when the next step begins."""
@@ -271,13 +277,19 @@ class World:
             [(*o.center, o.radius) for o in scenario.obstacles if isinstance(o, CircleObstacle)],
             dtype=float,
         ).reshape(-1, 3)
-        self._boxes = [box_corners(o) for o in scenario.obstacles if isinstance(o, BoxObstacle)]
+        outlines = [outline(o) for o in scenario.obstacles if not isinstance(o, CircleObstacle)]
+        self._pieces = [piece for c in outlines for piece in convex_pieces(c)]
+        """The convex polygons the boxes, segments and polygons are made of (pymunk's Poly is
+        convex)."""
         w, h = scenario.arena.width, scenario.arena.height
         self._walls = [((0, 0), (w, 0)), ((w, 0), (w, h)), ((w, h), (0, h)), ((0, h), (0, 0))]
-        box_edges = [(*c[i], *c[(i + 1) % 4]) for c in self._boxes for i in range(4)]
-        self._segments = np.array(
-            [(*a, *b) for a, b in self._walls] + box_edges, dtype=float
-        ).reshape(-1, 4)
+        # What the IR senses of them: the outlines' edges (a piece's inner edges are not there).
+        self._segments = np.concatenate(
+            [np.array([(*a, *b) for a, b in self._walls], dtype=float)]
+            + [outline_edges(c) for c in outlines]
+        )
+        self._edges = _off_walls(self._segments, w, h)
+        """The segments not along the arena's walls (`_separation` measures those as a box)."""
         r = scenario.robot
         self._sensor_angles = np.radians(np.asarray(r.sensor_angles_deg, dtype=float))
         self._half_width = math.radians(r.sensor_half_width_deg)
@@ -346,6 +358,7 @@ class World:
         frozen = (self._status == Status.FAILED) & self._in_arena
         self._build_space()
         self._leaving = []
+        self._min_sep[:] = np.inf
         for i, (r, (sx, sy, gx, gy, dh)) in enumerate(zip(self._robots, jitter, strict=True)):
             start = (
                 float(np.clip(r.spec.start[0] + sx, radius, w - radius)),
@@ -464,6 +477,9 @@ class World:
                         path_length=float(self._path[i]),
                         straight_distance=math.dist(r.start, tuple(self._goal[i].tolist())),
                         hit=r.hit if r.outcome == Status.COLLISION else "",
+                        min_separation=(
+                            0.0 if r.outcome == Status.COLLISION else float(self._min_sep[i])
+                        ),
                     )
                 )
 
@@ -476,7 +492,7 @@ class World:
         shapes: list[pymunk.Shape] = []
         for a, b in self._walls:
             shapes.append(_typed(pymunk.Segment(static, a, b, 0.0), _WALL))
-        for corners in self._boxes:
+        for corners in self._pieces:
             shapes.append(_typed(pymunk.Poly(static, [tuple(c) for c in corners]), _OBSTACLE))
         for x, y, r in self._discs:
             shapes.append(_typed(pymunk.Circle(static, float(r), (float(x), float(y))), _OBSTACLE))
@@ -618,6 +634,17 @@ class World:
         # One grid search serves both the IR sectors and the IR links.
         cutoff = max(rc.radius + rc.ir_range + circles[:, 2].max(initial=0.0), rc.link_range)
         near = near_pairs(poses[:, :2], circles[:, :2], cutoff)
+        arena = self.scenario.arena
+        self._min_sep[ids] = _separation(
+            poses[:, :2],
+            rc.radius,
+            circles,
+            owner,
+            near,
+            cutoff,
+            (arena.width, arena.height, self._edges),
+            self._min_sep[ids],
+        )
         kinds, dists = sense(
             poses,
             rc.radius,
@@ -642,6 +669,103 @@ class World:
             dists,
             _links(owner, near, ids, rc.link_range),
         )
+
+
+def _separation(
+    points: np.ndarray,
+    radius: float,
+    circles: np.ndarray,
+    owner: np.ndarray,
+    near: tuple[np.ndarray, np.ndarray, np.ndarray],
+    cutoff: float,
+    statics: tuple[float, float, np.ndarray],
+    bound: np.ndarray,
+) -> np.ndarray:
+    """The least of `bound` and each robot's surface-to-surface distance to the nearest other
+    body, exactly: the discs `circles` but its own, and `statics`, the arena's width, height
+    and the segments not along its walls.
+
+    The walls are measured as the arena's box, the other segments (few) one by one, and in a
+    small scene every disc. In a large one the sensing's pair search (`near`, centres within
+    `cutoff`) holds every disc nearer than `cutoff - radius - the largest disc radius`; only
+    robots with nothing that near, and no bound nearer, look farther (`_far_discs`).
+    """
+    x, y = points[:, 0], points[:, 1]
+    w, h, edges = statics
+    best = np.minimum(bound, np.minimum(np.minimum(x, w - x), np.minimum(y, h - y)) - radius)
+    if len(edges):
+        best = np.minimum(best, _segment_gaps(points, edges) - radius)
+    if len(points) * len(circles) <= _ALL_PAIRS:
+        rows = np.arange(len(points))
+        return np.minimum(best, _disc_gaps(points, rows, circles, owner) - radius)
+    a, disc, gap = near
+    surface = gap - circles[disc, 2] - radius
+    surface[owner[disc] == a] = np.inf
+    np.minimum.at(best, a, surface)
+    left = np.flatnonzero(best > cutoff - radius - circles[:, 2].max())
+    if len(left):
+        best[left] = _far_discs(points[left], left, radius, circles, owner, cutoff, best[left])
+    return best
+
+
+_ALL_PAIRS = 1024
+"""Up to this many (robot, disc) pairs `_separation` measures them all, at once."""
+
+
+def _segment_gaps(points: np.ndarray, segments: np.ndarray) -> np.ndarray:
+    """The distance from each point to the nearest of `segments` (x1, y1, x2, y2)."""
+    ax, ay, bx, by = segments.T
+    ex, ey = bx - ax, by - ay
+    dx, dy = points[:, :1] - ax, points[:, 1:] - ay
+    t = np.clip((dx * ex + dy * ey) / np.maximum(ex * ex + ey * ey, 1e-12), 0.0, 1.0)
+    return np.hypot(dx - t * ex, dy - t * ey).min(axis=1)
+
+
+def _disc_gaps(
+    points: np.ndarray, rows: np.ndarray, circles: np.ndarray, owner: np.ndarray
+) -> np.ndarray:
+    """The distance from each point to the nearest disc's edge, but the disc of its robot
+    (`rows`: each point's index in `owner`'s terms)."""
+    gaps = np.hypot(points[:, :1] - circles[:, 0], points[:, 1:] - circles[:, 1]) - circles[:, 2]
+    gaps[owner == rows[:, None]] = np.inf
+    return gaps.min(axis=1, initial=np.inf)
+
+
+def _far_discs(
+    points: np.ndarray,
+    rows: np.ndarray,
+    radius: float,
+    circles: np.ndarray,
+    owner: np.ndarray,
+    cutoff: float,
+    bound: np.ndarray,
+) -> np.ndarray:
+    """`_separation` of the robots `rows` (at `points`) that have no disc within `cutoff`:
+    pair searches with a doubling cutoff until each robot's nearest disc, or a bound nearer,
+    is found (at `span` every disc is paired)."""
+    if len(points) * len(circles) <= _ALL_PAIRS:
+        return np.minimum(bound, _disc_gaps(points, rows, circles, owner) - radius)
+    best = bound.copy()
+    largest = circles[:, 2].max()
+    span = float(np.hypot(*np.ptp(np.concatenate([points, circles[:, :2]]), axis=0)))
+    left = np.arange(len(points))
+    while len(left) and cutoff < span:
+        cutoff = min(2 * cutoff, span)
+        i, j, gap = near_pairs(points[left], circles[:, :2], cutoff)
+        surface = gap - circles[j, 2] - radius
+        surface[owner[j] == rows[left[i]]] = np.inf
+        np.minimum.at(best, left[i], surface)
+        left = left[best[left] > cutoff - radius - largest]
+    return best
+
+
+def _off_walls(segments: np.ndarray, width: float, height: float) -> np.ndarray:
+    """The segments that do not lie along a wall of the arena: a point in the arena is never
+    nearer to one that does than to the wall itself."""
+    x1, y1, x2, y2 = segments.T
+    along_x = (x1 == x2) & ((x1 == 0) | (x1 == width))
+    along_y = (y1 == y2) & ((y1 == 0) | (y1 == height))
+    return segments[~(along_x | along_y)]
 
 
 def _links(

@@ -8,8 +8,10 @@ Geometry is exact (no ray sampling), so the readings do not depend on how many r
 Work is done on the (robot, object) pairs that can possibly touch, then on (pair, sector)
 arrays: no Python loop over robots or rays. Discs are paired through a uniform grid
 (`grid_pairs`), so a tick costs O(robots x neighbours) rather than O(robots x discs); segments
-(walls, box edges) are few, each tested against the robots near its bounding box. Half widths up
-to 90 degrees keep every sector convex, which the nearest-point rules below rely on.
+(the arena's walls, and the edges of every box's, wall's and polygon's outline: seen from
+outside, a solid's nearest point in a sector is on its outline) are few, each tested against
+the robots near its bounding box. Half widths up to 90 degrees keep every sector convex, which
+the nearest-point rules below rely on.
 """
 
 from __future__ import annotations
@@ -47,9 +49,10 @@ def sense(
 
     `circles` are discs (x, y, r) of kind OBSTACLE or ROBOT; `circle_owner[j]` is the index in
     `poses` of the robot that is disc j (never sensed by itself), or -1. `segments` (x1, y1,
-    x2, y2) are obstacles. A free sector reads (FREE, ir_range). `near` is what `near_pairs`
-    returns for poses and circles with a cutoff of at least radius + ir_range + the largest
-    circle radius, for a caller that needs those pairs too; by default it is found here.
+    x2, y2) are obstacles (walls, the edges of outlines). A free sector reads (FREE, ir_range).
+    `near` is what `near_pairs` returns for poses and circles with a cutoff of at least radius +
+    ir_range + the largest circle radius, for a caller that needs those pairs too; by default it
+    is found here.
     """
     poses = np.asarray(poses, dtype=float).reshape(-1, 3)
     angles = np.asarray(sensor_angles, dtype=float).reshape(-1)
