@@ -1,8 +1,13 @@
-"""What a study leaves: results.csv, curves.csv, the plots and report.md."""
+"""What a study leaves: results.csv and curves.csv, a run appended as it finishes (so a study
+killed at any point keeps every run it finished, and `--resume` reads them back), then the
+plots and report.md."""
 
 from __future__ import annotations
 
 import csv
+import io
+import os
+import re
 import statistics
 from collections.abc import Iterable
 from pathlib import Path
@@ -11,35 +16,107 @@ from lab.study import Axis, Study
 from swarm import metrics
 from swarm.protocol import Hit
 
+CURVE_FIELDS = ["label", "seed", "episode", "success", "collision", "timeout", "success_window"]
+_INT = re.compile(r"-?\d+")
+
+
+def append_run(run_dir: Path, row: dict, window: int) -> None:
+    """A finished run's curve, then its row of results.csv, appended and flushed at once: a
+    run whose row is there is whole (`read_runs`)."""
+    _append(run_dir / "curves.csv", CURVE_FIELDS, _curve(row, window))
+    fields = _fields(row)
+    _append(run_dir / "results.csv", fields, [[row[k] for k in fields]])
+
+
+def read_runs(run_dir: Path) -> list[dict]:
+    """The runs of results.csv, typed as `run_cell` made them (an empty cell is None), each with
+    its curve from curves.csv; a line that a kill cut short is left out."""
+    curves: dict[tuple[str, int], dict[int, dict[str, float]]] = {}
+    for line in _read(run_dir / "curves.csv"):
+        episodes = curves.setdefault((line["label"], int(line["seed"])), {})
+        episodes[int(line["episode"])] = {
+            "reached": float(line["success"]),
+            "collision": float(line["collision"]),
+            "timeout": float(line["timeout"]),
+        }
+    rows = []
+    for line in _read(run_dir / "results.csv"):
+        row = {k: v if k == "label" else _value(v) for k, v in line.items()}
+        row["curve"] = [e for _, e in sorted(curves[(row["label"], row["seed"])].items())]
+        rows.append(row)
+    return rows
+
+
+def write_runs(run_dir: Path, rows: list[dict], window: int) -> None:
+    """results.csv and curves.csv of exactly `rows`, in their order (none: no files), each
+    replaced whole, the curves first (as `append_run` writes them)."""
+    if not rows:
+        for name in ("curves.csv", "results.csv"):
+            (run_dir / name).unlink(missing_ok=True)
+        return
+    fields = _fields(rows[0])
+    _replace(run_dir / "curves.csv", CURVE_FIELDS, [x for r in rows for x in _curve(r, window)])
+    _replace(run_dir / "results.csv", fields, [[r[k] for k in fields] for r in rows])
+
+
+def _fields(row: dict) -> list[str]:
+    return [k for k in row if k != "curve"]
+
+
+def _curve(row: dict, window: int) -> list[list]:
+    """curves.csv lines of a run: per training episode its rates and the moving success rate."""
+    moving = metrics.moving_mean([e["reached"] for e in row["curve"]], window)
+    return [
+        [row["label"], row["seed"], i, e["reached"], e["collision"], e["timeout"], round(m, 4)]
+        for i, (e, m) in enumerate(zip(row["curve"], moving, strict=True))
+    ]
+
+
+def _append(path: Path, header: list[str], lines: list[list]) -> None:
+    """`lines` (after `header` if the file is new) in one write, flushed."""
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    if not path.exists() or path.stat().st_size == 0:
+        w.writerow(header)
+    w.writerows(lines)
+    with path.open("a", newline="", encoding="utf-8") as f:
+        f.write(buf.getvalue())
+
+
+def _replace(path: Path, header: list[str], lines: list[list]) -> None:
+    tmp = path.with_name(f"{path.name}.tmp")
+    with tmp.open("w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        w.writerows(lines)
+    os.replace(tmp, path)
+
+
+def _read(path: Path) -> list[dict[str, str]]:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        return []
+    return list(csv.DictReader(io.StringIO(text[: text.rfind("\n") + 1])))
+
+
+def _value(text: str) -> int | float | str | None:
+    """A results.csv cell as the value it was written from."""
+    if text == "":
+        return None
+    if _INT.fullmatch(text):
+        return int(text)
+    try:
+        return float(text)
+    except ValueError:
+        return text
+
 
 def write_outputs(
     study: Study, axes: tuple[Axis, ...], rows: list[dict], run_dir: Path, study_path: Path
 ) -> None:
-    fields = [k for k in dict.fromkeys(k for r in rows for k in r) if k != "curve"]
-    with (run_dir / "results.csv").open("w", newline="", encoding="utf-8") as f:
-        w = csv.DictWriter(f, fieldnames=fields)
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: r.get(k, "") for k in fields})
-    with (run_dir / "curves.csv").open("w", newline="", encoding="utf-8") as f:
-        w = csv.writer(f)
-        w.writerow(
-            ["label", "seed", "episode", "success", "collision", "timeout", "success_window"]
-        )
-        for r in rows:
-            window = metrics.moving_mean([e["reached"] for e in r["curve"]], study.window)
-            for i, (e, m) in enumerate(zip(r["curve"], window, strict=True)):
-                w.writerow(
-                    [
-                        r["label"],
-                        r["seed"],
-                        i,
-                        e["reached"],
-                        e["collision"],
-                        e["timeout"],
-                        round(m, 4),
-                    ]
-                )
+    """results.csv and curves.csv in the order of `rows`, the plots and report.md."""
+    write_runs(run_dir, rows, study.window)
     plot_curves(rows, study.window, run_dir / "curves.png")
     plot_final(rows, run_dir / "greedy.png")
     (run_dir / "report.md").write_text(report(study, axes, rows, study_path), encoding="utf-8")
@@ -107,11 +184,10 @@ def plot_final(rows: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
-def _fmt(s: dict, pct: bool = True) -> str:
+def _fmt(s: dict, spec: str = ".0%") -> str:
     if s["median"] is None:
         return "–"
-    f = (lambda v: f"{v:.0%}") if pct else (lambda v: f"{v:g}")
-    return f"{f(s['median'])} [{f(s['min'])}–{f(s['max'])}]"
+    return f"{s['median']:{spec}} [{s['min']:{spec}}–{s['max']:{spec}}]"
 
 
 def _median(values: Iterable[float | None]) -> str:
@@ -142,15 +218,53 @@ def report(study: Study, axes: tuple[Axis, ...], rows: list[dict], study_path: P
         stale = f"{metrics.spread(r['staleness_p50'] for r in g)['median']}/{metrics.spread(r['staleness_p95'] for r in g)['median']}"
         out.append(
             f"| {label} | {g[0]['runner']} | {_fmt(metrics.spread(r['greedy_success'] for r in g))} | "
-            f"{_fmt(metrics.spread(r['greedy_collision'] for r in g))} | {_fmt(ep, pct=False)} ({ep['n']}/{len(g)}) | "
+            f"{_fmt(metrics.spread(r['greedy_collision'] for r in g))} | {_fmt(ep, 'g')} ({ep['n']}/{len(g)}) | "
             f"{_median(r['sim_s_to_target'] for r in g)} / {_median(r['wall_s_to_target'] for r in g)} | "
             f"{metrics.spread(r['wall_s'] for r in g)['median']:.1f} | {stale} | {sum(r['updates_dropped'] for r in g)} / {sum(r['updates_lost'] for r in g)} |"
         )
+    out += figures(rows)
     out += partners(rows)
     out += speedups(axes, rows)
     out += generalisation(study, rows)
     out += ["", "![learning curves](curves.png)", "", "![greedy evaluation](greedy.png)", ""]
     return "\n".join(out)
+
+
+FIGURES = (
+    ("greedy_mean_time_to_goal", "time to goal, s", ".2f"),
+    ("greedy_mean_extra_time", "extra time, s", ".2f"),
+    ("greedy_mean_time_to_goal_all", "time to goal of all, s", ".2f"),
+    ("greedy_mean_path_ratio", "path ratio", ".2f"),
+    ("greedy_contact_free", "contact-free", ".0%"),
+    ("greedy_min_separation", "min separation, m", ".3f"),
+    ("greedy_mean_min_separation", "mean min separation, m", ".3f"),
+)
+"""The columns of the report's table of greedy figures: results.csv column, title, format."""
+
+
+def figures(rows: list[dict]) -> list[str]:
+    """The greedy evaluation's times, path ratio and separations, per cell."""
+    lines = [
+        "",
+        "## Greedy evaluation: time, path and separation",
+        "",
+        "Per run over its greedy robot-episodes, as `swarm eval` reports them (README.md), then "
+        "medians over seeds with [min–max]. Time to goal: of the robots that arrived. Extra "
+        "time: theirs over the least time to come within the goal tolerance straight on at full "
+        "speed. Time to goal of all: every robot, one that did not arrive counting as the "
+        "episode's longest, `episode.max_ticks` ticks. Path ratio: path length over "
+        "straight-line distance, of the arrivals. Contact-free: the share of robots whose "
+        "episode ended without touching anything. Min separation: the smallest "
+        "surface-to-surface distance between a robot and any other body (robot, obstacle, "
+        "wall) in the run; mean: of each robot-episode's smallest.",
+        "",
+        f"| cell | {' | '.join(title for _, title, _ in FIGURES)} |",
+        f"|---|{'---|' * len(FIGURES)}",
+    ]
+    for label, g in by_label(rows).items():
+        got = [_fmt(metrics.spread(r[k] for r in g), spec) for k, _, spec in FIGURES]
+        lines.append(f"| {label} | {' | '.join(got)} |")
+    return lines
 
 
 def partners(rows: list[dict]) -> list[str]:

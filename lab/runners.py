@@ -11,7 +11,7 @@ import sys
 import tempfile
 import time
 import uuid
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -22,7 +22,7 @@ from swarm.config import (
     load_scenario,
     scenario_from_dict,
 )
-from swarm.evaluation import greedy_scenario
+from swarm.evaluation import FIGURES, greedy_scenario, outcome_rates
 from swarm.protocol import Hit, Outcome
 from swarm.runtime import die_with_parent
 from swarm.transport import free_endpoint
@@ -34,9 +34,14 @@ if TYPE_CHECKING:
 from lab.study import Cell, flat_settings
 
 
-def eval_scenario(scenario: Scenario, jitter: float) -> Scenario:
+def eval_scenario(cell: Cell, scenario: Scenario) -> Scenario:
     """A cell's greedy evaluation: jittered at least as much as the scenario's own episodes."""
-    return greedy_scenario(scenario, max(scenario.episode.start_jitter, jitter))
+    ep = scenario.episode
+    return greedy_scenario(
+        scenario,
+        max(ep.start_jitter, cell.jitter),
+        max(ep.heading_jitter_deg, cell.heading_jitter),
+    )
 
 
 def cross_scenario(trained: Scenario, path: str) -> Scenario:
@@ -52,19 +57,37 @@ def cross_scenario(trained: Scenario, path: str) -> Scenario:
 class Episodes:
     """What a run's episodes came to, as either runner reports it."""
 
-    outcomes: list[tuple[int, str]]
-    """(episode, outcome) per robot-episode."""
-    hits: list[tuple[int, str]]
-    """(episode, what the robot collided with) per robot-episode ('' if it did not)."""
+    rows: list[dict]
+    """Per robot-episode, its `EpisodeRecord` fields (episodes.csv rows: strings)."""
     ends: list[tuple[int, float]]
     """Per episode in order: the world tick it ended at, wall seconds from the run's start."""
 
+    @property
+    def outcomes(self) -> list[tuple[int, str]]:
+        """(episode, outcome) per robot-episode."""
+        return [(int(r["episode"]), r["outcome"]) for r in self.rows]
 
-def greedy_rates(episodes: Episodes, prefix: str) -> dict[str, float]:
-    """`PREFIX_success`, `_collision`, `_timeout`: the mean over episodes of each outcome's share."""
-    rates = metrics.mean_rates(episodes.outcomes)
-    names = {"success": Outcome.REACHED, "collision": Outcome.COLLISION, "timeout": Outcome.TIMEOUT}
-    return {f"{prefix}_{name}": rates[outcome] for name, outcome in names.items()}
+    @property
+    def hits(self) -> list[tuple[int, str]]:
+        """(episode, what the robot collided with) per robot-episode ('' if it did not)."""
+        return [(int(r["episode"]), r["hit"]) for r in self.rows]
+
+
+_RATES = {"success": Outcome.REACHED, "collision": Outcome.COLLISION, "timeout": Outcome.TIMEOUT}
+
+
+def greedy_rates(episodes: Episodes | None, prefix: str) -> dict[str, float | None]:
+    """`PREFIX_success`, `_collision`, `_timeout`: the mean over episodes of each outcome's
+    share (None for a run not evaluated there, so every row has the same columns)."""
+    rates = metrics.mean_rates(episodes.outcomes) if episodes is not None else {}
+    return {f"{prefix}_{name}": rates.get(outcome) for name, outcome in _RATES.items()}
+
+
+def greedy_figures(episodes: Episodes, scenario: Scenario) -> dict[str, float | None]:
+    """`greedy_<figure>` (less `_rate`) of every figure of `evaluation.FIGURES`, as `swarm
+    eval` reports them of its episodes.csv."""
+    rates = outcome_rates(episodes.rows, scenario)
+    return {f"greedy_{k.removesuffix('_rate')}": rates[k] for k in FIGURES}
 
 
 def collision_partners(episodes: Episodes, prefix: str) -> dict[str, float]:
@@ -87,8 +110,8 @@ def run_cell(cell: Cell) -> dict:
             outcomes = evaluation
         elif scenario.learning.sharing == "shared":
             outcomes = runner.cross_eval(cell, scenario, path)
-        else:
-            continue  # independent tables belong to robots that the other scenario may not have
+        else:  # independent tables belong to robots that the other scenario may not have
+            outcomes = None
         cross |= greedy_rates(outcomes, f"cross_{Path(path).stem}")
     curve = metrics.episode_rates(train.outcomes)
     success = [e["reached"] for e in curve]
@@ -107,6 +130,7 @@ def run_cell(cell: Cell) -> dict:
         "wall_s": round(time.perf_counter() - started, 2),
         **greedy_rates(evaluation, "greedy"),
         **collision_partners(evaluation, "greedy"),
+        **greedy_figures(evaluation, eval_scenario(cell, scenario)),
         **cross,
         **counters,
         "curve": curve,
@@ -136,7 +160,7 @@ class _InProcessRunner:
         from lab.inprocess import run_lockstep
         from qserver.merge import QService
 
-        ev = eval_scenario(scenario, cell.jitter)
+        ev = eval_scenario(cell, scenario)
         service = QService(ev)
         store.load(service, Path(cell.table), resume=False)
         tables = {t: v.copy() for t, v in service.tables.items()}
@@ -144,11 +168,7 @@ class _InProcessRunner:
 
 
 def _episodes(run: InProcessRun) -> Episodes:
-    return Episodes(
-        [(r.episode, r.outcome) for r in run.records],
-        [(r.episode, r.hit) for r in run.records],
-        run.episode_ends,
-    )
+    return Episodes([asdict(r) for r in run.records], run.episode_ends)
 
 
 class _SwarmRunner:
@@ -198,7 +218,7 @@ class _SwarmRunner:
 
 def _eval_args(cell: Cell, scenario: Scenario) -> list[str]:
     """`swarm eval` flags for the greedy episodes of the cell's table, jittered as in process."""
-    ev = eval_scenario(scenario, cell.jitter)
+    ev = eval_scenario(cell, scenario)
     return [
         "--episodes", str(cell.eval_episodes), "--table", cell.table,
         "--jitter", repr(ev.episode.start_jitter),
@@ -229,11 +249,7 @@ def _swarm(cell: Cell, kind: str, base: str, args: list[str], run_dir: Path) -> 
         records = list(csv.DictReader(f))
     with (run_dir / "episode-times.csv").open(encoding="utf-8") as f:
         ends = [(int(r["tick"]), float(r["wall_s"])) for r in csv.DictReader(f)]
-    return Episodes(
-        [(int(r["episode"]), r["outcome"]) for r in records],
-        [(int(r["episode"]), r["hit"]) for r in records],
-        ends,
-    )
+    return Episodes(records, ends)
 
 
 def _counters(sent: int, applied: int, dropped: int, staleness: dict[int, int]) -> dict:

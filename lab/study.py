@@ -24,6 +24,7 @@ from swarm.config import (
     build_dataclass,
     load_scenario,
 )
+from swarm.evaluation import HEADING_JITTER_DEG
 
 
 @dataclass(frozen=True)
@@ -51,6 +52,16 @@ class Axis:
         if self.field == "scenario":
             return Path(self.values[i]).stem
         return f"{self.field.rpartition('.')[2]}={self.values[i]}"
+
+
+@dataclass(frozen=True)
+class Sizes:
+    """How many runs a study makes and how long each is: the file's, its [quick] ones, or
+    what `swarm study` flags say (they win over both)."""
+
+    seeds: tuple[int, ...]
+    episodes: int
+    eval_episodes: int
 
 
 @dataclass(frozen=True)
@@ -84,7 +95,9 @@ class Study:
     target: float = 0.9
     """Success rate whose first crossing (moving window) counts as learnt."""
     jitter: float = 0.1
-    """Start and goal jitter of the evaluation, metres."""
+    """Start and goal jitter of the evaluation, metres (at least the scenario's own)."""
+    heading_jitter: float = HEADING_JITTER_DEG
+    """Start heading jitter of the evaluation, degrees (at least the scenario's own)."""
     runner: Literal["inprocess", "swarm"] = "inprocess"
     """In one process (fast, identical), or as real process trees."""
     description: str = ""
@@ -95,6 +108,21 @@ class Study:
     was learnt carries over to other environments."""
     quick: Quick = field(default_factory=Quick)
     """The --quick sizes."""
+
+    def sizes(
+        self,
+        quick: bool,
+        seeds: tuple[int, ...] | None = None,
+        episodes: int | None = None,
+        eval_episodes: int | None = None,
+    ) -> Sizes:
+        """The file's sizes, or its [quick] ones, each replaced by the flag that gives one."""
+        own = self.quick if quick else self
+        return Sizes(
+            own.seeds if seeds is None else seeds,
+            own.episodes if episodes is None else episodes,
+            own.eval_episodes if eval_episodes is None else eval_episodes,
+        )
 
 
 @dataclass(frozen=True)
@@ -113,6 +141,7 @@ class Cell:
     window: int
     target: float
     jitter: float
+    heading_jitter: float
     runner: str
     table: str
     """Where the trained table is saved (a qtable.npz, for `swarm eval` elsewhere)."""
@@ -196,11 +225,8 @@ def scenario_for(
 
 
 def cells(
-    study: Study, axes: tuple[Axis, ...], base: Path, quick: bool, source: str, tables: Path
+    study: Study, axes: tuple[Axis, ...], base: Path, sizes: Sizes, source: str, tables: Path
 ) -> list[Cell]:
-    seeds = study.quick.seeds if quick else study.seeds
-    episodes = study.quick.episodes if quick else study.episodes
-    eval_episodes = study.quick.eval_episodes if quick else study.eval_episodes
     out = []
     for combo in itertools.product(*(range(len(a.values)) for a in axes)):
         settings = tuple((a.field, a.values[i]) for a, i in zip(axes, combo, strict=True))
@@ -210,7 +236,7 @@ def cells(
         for name, value in settings:
             if name == "scenario":
                 cell_base = (Path(source).parent / value).resolve()
-        for seed in seeds:
+        for seed in sizes.seeds:
             scenario = scenario_for(cell_base, settings, seed, source)
             out.append(
                 Cell(
@@ -220,11 +246,12 @@ def cells(
                     columns,
                     seed,
                     scenario.to_dict(),
-                    episodes,
-                    eval_episodes,
+                    sizes.episodes,
+                    sizes.eval_episodes,
                     study.window,
                     study.target,
                     study.jitter,
+                    study.heading_jitter,
                     study.runner,
                     str(
                         tables

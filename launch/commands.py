@@ -8,6 +8,7 @@ import logging
 import sys
 from pathlib import Path
 
+from swarm import evaluation
 from swarm.args import (
     Command,
     add_scenario_args,
@@ -86,7 +87,7 @@ def add_eval_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--heading-jitter",
         type=float,
-        default=10.0,
+        default=evaluation.HEADING_JITTER_DEG,
         metavar="DEG",
         help="start heading jitter (default: %(default)s)",
     )

@@ -63,3 +63,33 @@ def test_in_process_run_equals_the_multi_process_swarm(procs, tmp_path, extra):
         ):
             assert mine[key] == getattr(learner.stats, key), key
     assert summary["qserver"]["updates_applied"] == run.service.totals()["updates_applied"]
+
+
+@pytest.mark.integration
+def test_swarm_eval_reports_what_the_in_process_evaluation_gives(procs, tmp_path):
+    """Every figure of `swarm eval`'s summary, min separation included, is the in-process
+    greedy evaluation's for the same seed, table and jitter (what a study row reports)."""
+    from qserver import store
+    from qserver.merge import QService
+    from swarm.evaluation import greedy_scenario, outcome_rates
+
+    path = SCENARIOS / "dynamic8.toml"
+    scenario = load_scenario(path).replace(seed=4)
+    table = tmp_path / "qtable.npz"
+    store.save(run_lockstep(scenario, episodes=15).service, table)
+    result = procs.run(
+        "eval", str(path), "--table", str(table), "--episodes", "3", "--seed", "4",
+        "--jitter", "0.15", "--heading-jitter", "12", "--swarm", procs.swarm,
+        "--listen", free_endpoint(), "--run-dir", str(tmp_path / "eval"), "--quiet",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    greedy = greedy_scenario(scenario, 0.15, 12.0)
+    service = QService(greedy)
+    store.load(service, table, resume=False)  # as the Q service of `swarm eval` loads it
+    run = run_lockstep(greedy, episodes=3, tables=service.tables)
+    with (tmp_path / "eval" / "episodes.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert rows == [{k: str(v) for k, v in dataclasses.asdict(r).items()} for r in run.records]
+    expected = outcome_rates([dataclasses.asdict(r) for r in run.records], greedy)
+    assert read_json(tmp_path / "eval" / "summary.json")["eval"] == expected
+    assert expected["min_separation"] is not None and expected["robot_episodes"] == 24

@@ -131,6 +131,13 @@ def test_a_tiny_study_runs_end_to_end_and_both_runners_agree(procs, tmp_path):
         "cross_narrow_passage_success",
         "cross_narrow_passage_collision",
         "cross_narrow_passage_timeout",
+        "greedy_mean_time_to_goal",
+        "greedy_mean_extra_time",
+        "greedy_mean_time_to_goal_all",
+        "greedy_mean_path_ratio",
+        "greedy_contact_free",
+        "greedy_min_separation",
+        "greedy_mean_min_separation",
     )
     for a, b in zip(rows, swarm_rows, strict=True):
         assert b["runner"] == "swarm"
@@ -144,7 +151,8 @@ def test_shipped_studies_load_and_expand_into_valid_cells(path, tmp_path):
     from lab.study import cells, load_study
 
     study, axes = load_study(path)
-    todo = cells(study, axes, (path.parent / study.scenario).resolve(), True, str(path), tmp_path)
+    base = (path.parent / study.scenario).resolve()
+    todo = cells(study, axes, base, study.sizes(quick=True), str(path), tmp_path)
     n_cells = 1
     for a in axes:
         n_cells *= len(a.values)
@@ -182,7 +190,7 @@ def test_scenario_and_preset_axes_expand_into_labelled_cells(tmp_path):
         'values = [{learning = {encoder = "paper", action_ticks = 1}}, {learning = {action_ticks = 4}, episode = {max_ticks = 50}}]\n'
     )
     s, axes = load_study(study)
-    todo = cells(s, axes, SCENARIOS / "crossing3.toml", True, str(study), tmp_path)
+    todo = cells(s, axes, SCENARIOS / "crossing3.toml", s.sizes(quick=True), str(study), tmp_path)
     assert [c.label for c in todo[:: len(s.quick.seeds)]] == [
         "crossing3, paper",
         "crossing3, held",
@@ -274,3 +282,150 @@ def test_episode_staleness_puts_each_batch_in_the_episode_that_holds_its_tick():
         {"robot": 0, "episode": 2, "transitions": 5, "staleness_mean": 1.0, "staleness_max": 1},
         {"robot": 1, "episode": 1, "transitions": 4, "staleness_mean": 1.0, "staleness_max": 1},
     ]
+
+
+@pytest.mark.parametrize(
+    ("text", "seeds"),
+    [("0-7", tuple(range(8))), ("0,2,5", (0, 2, 5)), ("0-3,9", (0, 1, 2, 3, 9)), ("4", (4,))],
+)
+def test_seeds_are_a_range_a_list_or_both(text, seeds):
+    from lab.command import seeds as parse
+
+    assert parse(text) == seeds
+
+
+@pytest.mark.parametrize(
+    ("text", "reason"),
+    [
+        ("", "expected seeds as a range 0-7"),
+        ("0-", "expected seeds as a range 0-7"),
+        ("a,b", "expected seeds as a range 0-7"),
+        ("-1", "expected seeds as a range 0-7"),
+        ("7-0", "a range goes up"),
+        ("0-3,2", "seed 2 given twice"),
+    ],
+)
+def test_bad_seeds_are_refused_clearly(text, reason):
+    import argparse
+
+    from lab.command import seeds as parse
+
+    with pytest.raises(argparse.ArgumentTypeError, match=reason):
+        parse(text)
+
+
+def test_flags_win_over_the_file_and_quick(tmp_path):
+    from lab.study import Sizes, load_study
+
+    path = tmp_path / "s.toml"
+    path.write_text(
+        'name = "x"\nscenario = "s.toml"\nseeds = [0, 1, 2]\nepisodes = 300\neval_episodes = 50\n'
+        "[quick]\nseeds = [9]\nepisodes = 7\n"
+    )
+    study, _ = load_study(path)
+    assert study.sizes(quick=False) == Sizes((0, 1, 2), 300, 50)
+    assert study.sizes(quick=True) == Sizes((9,), 7, 5)  # [quick]'s own default eval_episodes
+    assert study.sizes(True, seeds=(3, 4), eval_episodes=2) == Sizes((3, 4), 7, 2)
+    assert study.sizes(False, episodes=10) == Sizes((0, 1, 2), 10, 50)
+
+
+def test_evaluation_figures_from_a_hand_made_log():
+    """The figures of `outcome_rates` by hand: crossing3 has 50 ms ticks, 0.5 m/s, a goal
+    tolerance of 0.1 m and 400-tick episodes."""
+    from swarm.config import load_scenario
+    from swarm.evaluation import outcome_rates
+
+    scenario = load_scenario(SCENARIOS / "crossing3.toml")
+    log = [  # episode, outcome, ticks, path length, straight distance, hit, min separation
+        (0, "reached", 50, 1.2, 1.1, "", 0.3),
+        (0, "collision", 20, 0.5, 1.1, "robot", 0.0),
+        (1, "timeout", 400, 3.0, 1.1, "", 0.5),
+        (1, "reached", 60, 2.2, 1.1, "", 0.2),
+    ]
+    keys = ("episode", "outcome", "ticks", "path_length", "straight_distance", "hit")
+    rows = [dict(zip((*keys, "min_separation"), r, strict=True)) for r in log]
+    rates = outcome_rates(rows, scenario)
+    assert rates["mean_time_to_goal"] == pytest.approx((2.5 + 3.0) / 2)
+    # Straight on at 0.5 m/s, 1.1 m less the 0.1 m tolerance take 2 s.
+    assert rates["mean_extra_time"] == pytest.approx((0.5 + 1.0) / 2)
+    assert rates["mean_time_to_goal_all"] == pytest.approx((2.5 + 20 + 20 + 3.0) / 4)
+    assert rates["mean_path_ratio"] == pytest.approx((1.2 / 1.1 + 2.2 / 1.1) / 2)
+    assert rates["contact_free_rate"] == 0.75
+    assert rates["min_separation"] == 0.0
+    assert rates["mean_min_separation"] == pytest.approx(0.25)
+    as_csv = [{k: str(v) for k, v in r.items()} for r in rows]  # episodes.csv rows
+    assert outcome_rates(as_csv, scenario) == rates
+    empty = outcome_rates([], scenario)
+    assert empty["min_separation"] is None and empty["contact_free_rate"] is None
+
+
+@pytest.mark.parametrize(
+    ("name", "robots"),
+    [("crossing3", None), ("dynamic8", None), ("narrow_passage", None), ("random", 4)],
+)
+def test_min_separation_is_what_pymunk_measures_at_every_tick(name, robots):
+    """Each record's min_separation is the least, over the ticks the robot ran, of pymunk's own
+    distance from the robot's disc to the nearest other shape (walls, boxes, discs, movers,
+    robots), beyond IR range too; 0 if it collided."""
+    import math
+
+    import numpy as np
+    import pymunk
+
+    from swarm.config import load_scenario
+    from swarm.protocol import IR_FREE, Outcome
+    from world.core import Commands, World
+
+    scenario = load_scenario(SCENARIOS / f"{name}.toml", robots=robots).replace(seed=3)
+    world = World.for_scenario(scenario)
+    for i in range(scenario.n_robots):
+        world.join(i)
+    rng = np.random.default_rng(0)
+    rc, reach = scenario.robot, math.hypot(scenario.arena.width, scenario.arena.height)
+
+    def measure(robots: list[int], least: dict[int, float]) -> None:
+        for i in robots:
+            body = world._robots[i].body
+            hits = world._space.point_query(body.position, reach, pymunk.ShapeFilter())
+            gap = min(q.distance for q in hits if q.shape.body is not body) - rc.radius
+            least[i] = min(least.get(i, math.inf), gap)
+
+    far = 0
+    for _ in range(3):
+        result, least = world.reset(), {}
+        while True:
+            obs = result.obs
+            measure(obs.robots.tolist(), least)
+            if result.episode_over:
+                break
+            to_goal = obs.goal - obs.pose[:, :2]
+            error = np.arctan2(to_goal[:, 1], to_goal[:, 0]) - obs.pose[:, 2]
+            turn = np.arctan2(np.sin(error), np.cos(error)) / scenario.clock.tick_s
+            blocked = ((obs.ir_kind[:, 1:4] != IR_FREE) & (obs.ir_dist[:, 1:4] < 0.25)).any(1)
+            turn = np.where(blocked, math.radians(rc.turn_rate_deg_s), turn)
+            turn += rng.normal(0.0, 0.5, len(obs))
+            result = world.step(Commands(obs.robots, np.full(len(obs), rc.max_speed / 2), turn))
+        for r in world.records[-len(least) :]:
+            collided = r.outcome == Outcome.COLLISION
+            assert r.min_separation == pytest.approx(0.0 if collided else least[r.robot], abs=1e-12)
+            assert collided or r.min_separation > 0
+            far += r.min_separation > rc.ir_range
+    if name == "random":  # 4 robots in 6 x 6 m: some never come within IR range of anything
+        assert far
+
+
+def test_runs_read_back_as_they_were_written_less_a_line_cut_short(tmp_path):
+    from lab.report import append_run, read_runs
+
+    curve = [{"reached": 1 / 3, "collision": 2 / 3, "timeout": 0.0}] * 3
+    rows = [
+        {"label": "a, b=1", "seed": s, "rate": 0.1 * s, "none": None, "runner": "inprocess"}
+        | {"curve": curve}
+        for s in range(3)
+    ]
+    for r in rows:
+        append_run(tmp_path, r, window=2)
+    assert read_runs(tmp_path) == rows
+    results = tmp_path / "results.csv"
+    results.write_text(results.read_text()[:-5])  # killed while writing the last row
+    assert read_runs(tmp_path) == rows[:2]
