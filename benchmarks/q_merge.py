@@ -70,7 +70,7 @@ def merge_rate(size: int, total: int, delta_every: int) -> dict:
     rows = np.zeros_like(service.tables[-1]).tolist()
     transitions = [t for p in payloads for t in decode(p, Update).transitions]
     bare = time.process_time()
-    q_update_rows(rows, tuple(transitions), service.alpha, service.gamma)
+    q_update_rows(rows, tuple(transitions), service.step, service.gamma)
     bare = time.process_time() - bare
     return {
         "batch": size,

@@ -52,6 +52,12 @@ def add_args(p: argparse.ArgumentParser) -> None:
         help="greedy evaluation episodes per run, instead of the file's (or --quick's)",
     )
     p.add_argument(
+        "--eval-every",
+        type=positive,
+        metavar="K",
+        help="greedy checkpoints every K training episodes, instead of the file's",
+    )
+    p.add_argument(
         "--jobs", type=positive, default=2, help="runs in parallel (default: %(default)s)"
     )
     where = p.add_mutually_exclusive_group()

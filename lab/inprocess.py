@@ -35,9 +35,30 @@ class InProcessRun:
     """Per episode in order, the world tick it ended at and wall-clock seconds from the start of
     the run to then (what the world process writes to episode-times.csv)."""
 
+    snapshots: list[Snapshot]
+    """The tables at every `snapshot_every`-th episode boundary, the first (untrained) and
+    the last included."""
+
     @property
     def records(self) -> list[EpisodeRecord]:
         return self.world.records
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """The Q service's tables between two episodes: every update of the episodes before merged,
+    none of the next (lockstep), as a greedy evaluation loads them."""
+
+    episode: int
+    """Training episodes finished."""
+    transitions: int
+    """Transitions merged into the tables by then (`updates_applied`, all robots)."""
+    tables: dict[int, np.ndarray]
+
+
+def snapshot(service: QService, episode: int) -> Snapshot:
+    tables = {t: v.copy() for t, v in service.tables.items()}
+    return Snapshot(episode, service.totals()["updates_applied"], tables)
 
 
 def pull_table(learner: Learner, service: QService) -> None:
@@ -50,9 +71,12 @@ def run_lockstep(
     ticks: int = 0,
     episodes: int = 0,
     tables: dict[int, np.ndarray] | None = None,
+    snapshot_every: int = 0,
 ) -> InProcessRun:
     """Run until `ticks` ticks or `episodes` episodes (at least one of them non-zero), starting
-    from `tables` (table id -> values, as a Q service loads them) if given."""
+    from `tables` (table id -> values, as a Q service loads them) if given; with
+    `snapshot_every`, the tables are copied before the first episode, after every
+    `snapshot_every` episodes and after the last."""
     world = World.for_scenario(scenario)
     # Its robots are lockstep ones whatever the scenario's clock: one batch a tick, deltas due.
     robots = scenario.replace(clock={"mode": "lockstep"})
@@ -86,5 +110,18 @@ def run_lockstep(
                         learner.receive(delta)
         return commands
 
-    ran = loop.run(world, drive, ticks, episodes)
-    return InProcessRun(world, learners, service, ran.ticks, ran.episodes, ran.episode_ends)
+    snapshots: list[Snapshot] = []
+    begun = 0
+
+    def on_episode() -> None:
+        nonlocal begun
+        if snapshot_every and begun % snapshot_every == 0:
+            snapshots.append(snapshot(service, begun))
+        begun += 1
+
+    ran = loop.run(world, drive, ticks, episodes, on_episode)
+    if snapshot_every and (not snapshots or snapshots[-1].episode != ran.episodes):
+        snapshots.append(snapshot(service, ran.episodes))
+    return InProcessRun(
+        world, learners, service, ran.ticks, ran.episodes, ran.episode_ends, snapshots
+    )

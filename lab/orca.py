@@ -44,7 +44,7 @@ from lab import loop
 from swarm import seeding
 from swarm.args import add_scenario_args, non_negative, scenario_from_args
 from swarm.config import BoxObstacle, CircleObstacle, ConfigError, Obstacle, Scenario
-from swarm.evaluation import outcome_rates
+from swarm.evaluation import FIGURES, outcome_rates
 from swarm.geometry import outline, turns, wrap_angle
 from swarm.metrics import spread
 from swarm.protocol import Cmd, Obs, State
@@ -60,14 +60,9 @@ MARGIN = 0.08
 """Metres added to every body's radius for ORCA, by default."""
 PERTURBATION = 0.01
 """Standard deviation of the noise on each preferred velocity, as a fraction of max_speed."""
-SPREAD = (
-    "success_rate",
-    "collision_rate",
-    "timeout_rate",
-    "mean_time_to_goal",
-    "mean_path_ratio",
-)
-"""What --seeds summarises over the seeds."""
+SPREAD = ("success_rate", "collision_rate", "timeout_rate", *FIGURES)
+"""What --seeds summarises over the seeds: every figure `swarm eval` reports (a study row's
+`greedy_*` columns), so a learned policy and ORCA sit side by side."""
 ROADMAP_CORNERS = 8
 """At most this many roadmap nodes per obstacle (every other corner of a circle's polygon)."""
 PARKED = 1.0e3

@@ -12,10 +12,15 @@ import statistics
 from collections.abc import Iterable
 from pathlib import Path
 
+import numpy as np
+
+from lab import checkpoints, stats
 from lab.study import Axis, Study
 from swarm import metrics
 from swarm.protocol import Hit
 
+GREEDY_CURVES = "greedy_curves.csv"
+"""Per greedy checkpoint of every run: the cell's columns, seed, then `Checkpoint.row()`."""
 CURVE_FIELDS = ["label", "seed", "episode", "success", "collision", "timeout", "success_window"]
 _INT = re.compile(r"-?\d+")
 
@@ -24,6 +29,9 @@ def append_run(run_dir: Path, row: dict, window: int) -> None:
     """A finished run's curve, then its row of results.csv, appended and flushed at once: a
     run whose row is there is whole (`read_runs`)."""
     _append(run_dir / "curves.csv", CURVE_FIELDS, _curve(row, window))
+    if row["greedy_curve"]:
+        greedy = list(row["greedy_curve"][0])
+        _append(run_dir / GREEDY_CURVES, greedy, [list(p.values()) for p in row["greedy_curve"]])
     fields = _fields(row)
     _append(run_dir / "results.csv", fields, [[row[k] for k in fields]])
 
@@ -39,28 +47,42 @@ def read_runs(run_dir: Path) -> list[dict]:
             "collision": float(line["collision"]),
             "timeout": float(line["timeout"]),
         }
+    greedy: dict[tuple[str, int], list[dict]] = {}
+    for line in _read(run_dir / GREEDY_CURVES):
+        point = _typed(line)
+        greedy.setdefault((point["label"], point["seed"]), []).append(point)
     rows = []
     for line in _read(run_dir / "results.csv"):
-        row = {k: v if k == "label" else _value(v) for k, v in line.items()}
-        row["curve"] = [e for _, e in sorted(curves[(row["label"], row["seed"])].items())]
+        row = _typed(line)
+        key = (row["label"], row["seed"])
+        row["curve"] = [e for _, e in sorted(curves[key].items())]
+        row["greedy_curve"] = greedy.get(key, [])
         rows.append(row)
     return rows
+
+
+def _typed(line: dict[str, str]) -> dict:
+    """A CSV line's values as they were written (the label stays a string)."""
+    return {k: v if k == "label" else _value(v) for k, v in line.items()}
 
 
 def write_runs(run_dir: Path, rows: list[dict], window: int) -> None:
     """results.csv and curves.csv of exactly `rows`, in their order (none: no files), each
     replaced whole, the curves first (as `append_run` writes them)."""
     if not rows:
-        for name in ("curves.csv", "results.csv"):
+        for name in ("curves.csv", GREEDY_CURVES, "results.csv"):
             (run_dir / name).unlink(missing_ok=True)
         return
     fields = _fields(rows[0])
     _replace(run_dir / "curves.csv", CURVE_FIELDS, [x for r in rows for x in _curve(r, window)])
+    points = [p for r in rows for p in r["greedy_curve"]]
+    if points:
+        _replace(run_dir / GREEDY_CURVES, list(points[0]), [list(p.values()) for p in points])
     _replace(run_dir / "results.csv", fields, [[r[k] for k in fields] for r in rows])
 
 
 def _fields(row: dict) -> list[str]:
-    return [k for k in row if k != "curve"]
+    return [k for k in row if k not in ("curve", "greedy_curve")]
 
 
 def _curve(row: dict, window: int) -> list[list]:
@@ -119,6 +141,8 @@ def write_outputs(
     write_runs(run_dir, rows, study.window)
     plot_curves(rows, study.window, run_dir / "curves.png")
     plot_final(rows, run_dir / "greedy.png")
+    if any(r["greedy_curve"] for r in rows):
+        plot_greedy(rows, run_dir / "greedy_curves.png")
     (run_dir / "report.md").write_text(report(study, axes, rows, study_path), encoding="utf-8")
 
 
@@ -224,9 +248,13 @@ def report(study: Study, axes: tuple[Axis, ...], rows: list[dict], study_path: P
         )
     out += figures(rows)
     out += partners(rows)
+    out += greedy_learning(study, rows)
+    out += greedy_speedups(study, axes, rows)
     out += speedups(axes, rows)
     out += generalisation(study, rows)
     out += ["", "![learning curves](curves.png)", "", "![greedy evaluation](greedy.png)", ""]
+    if any(r["greedy_curve"] for r in rows):
+        out += ["![greedy learning curves](greedy_curves.png)", ""]
     return "\n".join(out)
 
 
@@ -264,6 +292,144 @@ def figures(rows: list[dict]) -> list[str]:
     for label, g in by_label(rows).items():
         got = [_fmt(metrics.spread(r[k] for r in g), spec) for k, _, spec in FIGURES]
         lines.append(f"| {label} | {' | '.join(got)} |")
+    return lines
+
+
+def greedy_points(rows: list[dict]) -> tuple[list[int], np.ndarray]:
+    """The checkpoints' training episodes and greedy success (seeds x checkpoints) of a cell's
+    runs, over the checkpoints they all have."""
+    n = min(len(r["greedy_curve"]) for r in rows)
+    episodes = [p["episode"] for p in rows[0]["greedy_curve"][:n]]
+    return episodes, np.array([[p["greedy_success"] for p in r["greedy_curve"][:n]] for r in rows])
+
+
+def plot_greedy(rows: list[dict], path: Path) -> None:
+    """Greedy success against training episodes: per cell the mean over seeds and its
+    bootstrap 95 % interval."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for label, group in by_label(rows).items():
+        if not all(r["greedy_curve"] for r in group):
+            continue
+        episodes, success = greedy_points(group)
+        means = [stats.mean(success[:, i]) for i in range(len(episodes))]
+        (line,) = ax.plot(
+            episodes, [m.value for m in means], marker=".", label=f"{label} ({len(group)} seeds)"
+        )
+        lo = [m.value if m.lo is None else m.lo for m in means]
+        hi = [m.value if m.hi is None else m.hi for m in means]
+        ax.fill_between(episodes, lo, hi, color=line.get_color(), alpha=0.15)
+    ax.set_xlabel("training episodes")
+    ax.set_ylabel("greedy success (mean over seeds, 95 % CI)")
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def greedy_learning(study: Study, rows: list[dict]) -> list[str]:
+    """Per cell, what its greedy checkpoints say: episodes to the target held, the area under
+    the curve, and whether the median curve stays up once there."""
+    if not any(r["greedy_curve"] for r in rows):
+        return []
+    hold = checkpoints.HOLD
+    lines = [
+        "",
+        "## Greedy learning curves",
+        "",
+        f"Each run's tables were copied every `eval_every` training episodes (and before the "
+        f"first, and after the last), and each copy was evaluated greedily (frozen, the "
+        f"evaluation's jitter, the same seed at every checkpoint); `greedy_curves.csv` has "
+        f"every checkpoint. Episodes to target: the first checkpoint from which greedy success "
+        f"is at least {study.target:.0%} there and at the {hold} checkpoints after it; median "
+        f"over the seeds that did, with its bootstrap 95 % interval, and how many did. Area: "
+        f"the area under the greedy success curve over training episodes, as a fraction "
+        f"(mean over seeds [95 % CI]). Median curve: the median over seeds at each checkpoint; "
+        f"where it first reaches {study.target:.0%}, and the lowest it falls to after that.",
+        "",
+        "| cell | greedy success at the last checkpoint | episodes to target (n) | area | median "
+        "curve first at target | lowest after |",
+        "|---|---|---|---|---|---|",
+    ]
+    for label, g in by_label(rows).items():
+        if not all(r["greedy_curve"] for r in g):
+            continue
+        reached = [r["greedy_episodes_to_target"] for r in g]
+        got = [e for e in reached if e is not None]
+        to = stats.median(got).fmt(".0f") if got else "never"
+        episodes, success = greedy_points(g)
+        med = np.median(success, axis=0)
+        first = next((i for i, v in enumerate(med) if v >= study.target), None)
+        after = "–" if first is None or first + 1 >= len(med) else f"{med[first + 1 :].min():.0%}"
+        lines.append(
+            f"| {label} | {stats.mean(success[:, -1]).fmt('.0%')} | {to} ({len(got)}/{len(g)}) | "
+            f"{stats.mean([r['greedy_auc'] for r in g]).fmt('.2f')} | "
+            f"{'never' if first is None else episodes[first]} | {after} |"
+        )
+    return lines
+
+
+def greedy_speedups(study: Study, axes: tuple[Axis, ...], rows: list[dict]) -> list[str]:
+    """Shared against independent tables on the greedy curves, per setting of the other axes:
+    the ratio of median episodes to target and the difference of areas, paired by seed."""
+    if not any(a.field == "learning.sharing" for a in axes) or not any(
+        r["greedy_curve"] for r in rows
+    ):
+        return []
+    lines = [
+        "",
+        "## Speed-up of sharing, on the greedy curves",
+        "",
+        f"Speed-up: median episodes to greedy target ({study.target:.0%}, held) of independent "
+        "tables over that of the shared table, with a bootstrap 95 % interval, resampled by "
+        "seed (paired where both sides ran the same seeds). A run that never held the target "
+        "counts as its training episodes plus one checkpoint interval (the next checkpoint it "
+        "could have had): a lower bound of its true episodes, so the speed-up is a lower bound "
+        "where only independent runs miss, an upper bound where only shared ones do. Area "
+        "difference: the mean over seeds of shared minus independent area under the greedy "
+        "curve (paired likewise). Resolved: the interval excludes 1 (speed-up) or 0 (area).",
+        "",
+        "| setting | speed-up | shared reached (n) | independent reached (n) | verdict | area "
+        "difference | verdict |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    others = [a.field for a in axes if a.field != "learning.sharing"]
+    keyed: dict[tuple, dict[str, list[dict]]] = {}
+    for r in rows:
+        key = tuple((f, r.get(f)) for f in others)
+        keyed.setdefault(key, {}).setdefault(r["learning.sharing"], []).append(r)
+    for key, sides in keyed.items():
+        shared, indep = sides.get("shared", []), sides.get("independent", [])
+        if not shared or not indep:
+            continue
+        paired = [r["seed"] for r in shared] == [r["seed"] for r in indep]
+
+        def censored(g: list[dict]) -> list[float]:
+            return [
+                r["greedy_episodes_to_target"]
+                if r["greedy_episodes_to_target"] is not None
+                else r["train_episodes"]
+                + r["greedy_curve"][min(1, len(r["greedy_curve"]) - 1)]["episode"]
+                for r in g
+            ]
+
+        speed = stats.ratio_of_medians(censored(indep), censored(shared), paired)
+        area = stats.mean_difference(
+            [r["greedy_auc"] for r in shared], [r["greedy_auc"] for r in indep], paired
+        )
+        n_ok = lambda g: sum(r["greedy_episodes_to_target"] is not None for r in g)  # noqa: E731
+        lines.append(
+            f"| {', '.join(f'{k}={v}' for k, v in key) or 'all'} | {speed.fmt()} | "
+            f"{n_ok(shared)}/{len(shared)} | {n_ok(indep)}/{len(indep)} | "
+            f"{stats.verdict(speed, 1.0, 'speed-up')} | {area.fmt('+.2f')} | "
+            f"{stats.verdict(area, 0.0, 'area')} |"
+        )
     return lines
 
 

@@ -13,9 +13,11 @@ import time
 import uuid
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
-from qserver import store
+from lab import checkpoints
+from lab.inprocess import InProcessRun, Snapshot
+from lab.study import Cell, flat_settings
+from qserver import snapshots, store
 from swarm import metrics
 from swarm.config import (
     Scenario,
@@ -26,12 +28,6 @@ from swarm.evaluation import FIGURES, greedy_scenario, outcome_rates
 from swarm.protocol import Hit, Outcome
 from swarm.runtime import die_with_parent
 from swarm.transport import free_endpoint
-
-if TYPE_CHECKING:
-    from lab.inprocess import InProcessRun
-
-
-from lab.study import Cell, flat_settings
 
 
 def eval_scenario(cell: Cell, scenario: Scenario) -> Scenario:
@@ -103,7 +99,8 @@ def run_cell(cell: Cell) -> dict:
     scenario = scenario_from_dict(cell.scenario, source=cell.label)
     started = time.perf_counter()
     runner = _SwarmRunner() if cell.runner == "swarm" else _InProcessRunner()
-    train, evaluation, counters = runner.train_and_eval(cell, scenario)
+    train, evaluation, counters, snapshots = runner.train_and_eval(cell, scenario)
+    points = checkpoints.curve(eval_scenario(cell, scenario), snapshots, cell.checkpoint_episodes)
     cross: dict[str, float] = {}
     for path in cell.cross_eval:
         if path == cell.base:
@@ -133,15 +130,35 @@ def run_cell(cell: Cell) -> dict:
         **greedy_figures(evaluation, eval_scenario(cell, scenario)),
         **cross,
         **counters,
+        **greedy_progress(points, cell.target),
         "curve": curve,
+        "greedy_curve": [
+            {"label": cell.label, "seed": cell.seed, "robots": scenario.n_robots}
+            | dict(cell.columns)
+            | p.row()
+            for p in points
+        ],
+    }
+
+
+def greedy_progress(points: list[checkpoints.Checkpoint], target: float) -> dict:
+    """What a run's greedy checkpoints say of its learning (None without checkpoints): the
+    training episodes to greedy success `target` held for `checkpoints.HOLD` more checkpoints,
+    the area under the greedy curve, and the lowest greedy success after first reaching it."""
+    return {
+        "greedy_episodes_to_target": checkpoints.episodes_to(points, target),
+        "greedy_auc": None if not points else checkpoints.area(points),
+        "greedy_lowest_after_target": checkpoints.lowest_after(points, target),
     }
 
 
 class _InProcessRunner:
-    def train_and_eval(self, cell: Cell, scenario: Scenario) -> tuple[Episodes, Episodes, dict]:
+    def train_and_eval(
+        self, cell: Cell, scenario: Scenario
+    ) -> tuple[Episodes, Episodes, dict, list[Snapshot]]:
         from lab.inprocess import run_lockstep
 
-        run = run_lockstep(scenario, episodes=cell.episodes)
+        run = run_lockstep(scenario, episodes=cell.episodes, snapshot_every=cell.eval_every)
         store.save(run.service, Path(cell.table))
         staleness: dict[int, int] = {}
         for c in run.service.robots.values():
@@ -150,7 +167,7 @@ class _InProcessRunner:
         sent = sum(learner.stats.updates_sent for learner in run.learners)
         dropped = sum(learner.stats.updates_dropped for learner in run.learners)
         counters = _counters(sent, run.service.totals()["updates_applied"], dropped, staleness)
-        return _episodes(run), self.evaluate(cell, scenario), counters
+        return _episodes(run), self.evaluate(cell, scenario), counters, run.snapshots
 
     def cross_eval(self, cell: Cell, trained: Scenario, path: str) -> Episodes:
         return self.evaluate(cell, cross_scenario(trained, path))
@@ -184,9 +201,16 @@ class _SwarmRunner:
             )
         with tempfile.TemporaryDirectory(prefix="study-") as tmp:
             up = Path(tmp) / "up"
-            train = _swarm(cell, "up", cell.base, [*settings, "--episodes", str(cell.episodes)], up)
+            every = ["--eval-every", str(cell.eval_every)] if cell.eval_every else []
+            up_args = [*settings, "--episodes", str(cell.episodes), *every]
+            train = _swarm(cell, "up", cell.base, up_args, up)
             summary = json.loads((up / "summary.json").read_text())
             shutil.copyfile(up / "qtable.npz", cell.table)
+            snaps = (
+                _snapshots(up, eval_scenario(cell, scenario), cell.episodes)
+                if cell.eval_every
+                else []
+            )
             evaluation = _swarm(
                 cell,
                 "eval",
@@ -201,7 +225,7 @@ class _SwarmRunner:
             for k, v in r["staleness"].items():
                 staleness[int(k)] = staleness.get(int(k), 0) + v
         counters = _counters(sent, summary["qserver"]["updates_applied"], dropped, staleness)
-        return train, evaluation, counters
+        return train, evaluation, counters, snaps
 
     def cross_eval(self, cell: Cell, trained: Scenario, path: str) -> Episodes:
         """`swarm eval` in the scenario at `path` with every robot and learning field of the
@@ -214,6 +238,24 @@ class _SwarmRunner:
         args = [*settings, *_eval_args(cell, cross_scenario(trained, path))]
         with tempfile.TemporaryDirectory(prefix="study-") as tmp:
             return _swarm(cell, "eval", path, args, Path(tmp) / "eval")
+
+
+def _snapshots(run_dir: Path, greedy: Scenario, episodes: int) -> list[Snapshot]:
+    """The Q service's snapshots of a `swarm up --eval-every` run of `episodes` episodes, in
+    episode order, loaded as the greedy evaluation's Q service loads a table; its final table
+    stands for the last one if the Q service missed it (launch/curve.py says when). The cell
+    evaluates them itself, with its own jitter."""
+    found = {
+        episode: path
+        for path in (run_dir / snapshots.DIRECTORY).glob("episode-*.npz")
+        if (episode := snapshots.episode_of(path.name)) is not None
+    }
+    found.setdefault(episodes, run_dir / "qtable.npz")
+    out = []
+    for episode, path in sorted(found.items()):
+        tables, transitions = store.tables_of(greedy, path)
+        out.append(Snapshot(episode, transitions, tables))
+    return out
 
 
 def _eval_args(cell: Cell, scenario: Scenario) -> list[str]:

@@ -62,6 +62,8 @@ class Sizes:
     seeds: tuple[int, ...]
     episodes: int
     eval_episodes: int
+    eval_every: int = 0
+    checkpoint_episodes: int = 0
 
 
 @dataclass(frozen=True)
@@ -74,6 +76,10 @@ class Quick:
     """Training episodes."""
     eval_episodes: int = 5
     """Greedy evaluation episodes."""
+    eval_every: int = 5
+    """Training episodes between greedy checkpoints (if the study has them)."""
+    checkpoint_episodes: int = 2
+    """Greedy episodes per checkpoint."""
 
 
 @dataclass(frozen=True)
@@ -93,7 +99,14 @@ class Study:
     window: int = 50
     """Episodes in the moving window of the learning curves."""
     target: float = 0.9
-    """Success rate whose first crossing (moving window) counts as learnt."""
+    """Success rate whose first crossing (moving window) counts as learnt; also the greedy
+    threshold of the checkpoints' episodes to target."""
+    eval_every: int = 0
+    """Training episodes between greedy checkpoints: the tables are copied before training,
+    every this many episodes and at the end, and each copy is evaluated greedily for
+    `checkpoint_episodes` episodes (lab/checkpoints.py); 0: no checkpoints."""
+    checkpoint_episodes: int = 20
+    """Greedy episodes per checkpoint (the evaluation's jitter, the same seed at each)."""
     jitter: float = 0.1
     """Start and goal jitter of the evaluation, metres (at least the scenario's own)."""
     heading_jitter: float = HEADING_JITTER_DEG
@@ -115,13 +128,18 @@ class Study:
         seeds: tuple[int, ...] | None = None,
         episodes: int | None = None,
         eval_episodes: int | None = None,
+        eval_every: int | None = None,
     ) -> Sizes:
-        """The file's sizes, or its [quick] ones, each replaced by the flag that gives one."""
+        """The file's sizes, or its [quick] ones, each replaced by the flag that gives one
+        (checkpoints only where the study, or the flag, asks for them)."""
         own = self.quick if quick else self
+        every = (own.eval_every if self.eval_every else 0) if eval_every is None else eval_every
         return Sizes(
             own.seeds if seeds is None else seeds,
             own.episodes if episodes is None else episodes,
             own.eval_episodes if eval_episodes is None else eval_episodes,
+            every,
+            own.checkpoint_episodes if every else 0,
         )
 
 
@@ -145,6 +163,10 @@ class Cell:
     runner: str
     table: str
     """Where the trained table is saved (a qtable.npz, for `swarm eval` elsewhere)."""
+    eval_every: int = 0
+    """Training episodes between greedy checkpoints (0: none)."""
+    checkpoint_episodes: int = 0
+    """Greedy episodes per checkpoint."""
     cross_eval: tuple[str, ...] = ()
     """Absolute paths of the scenarios to evaluate the table in as well."""
 
@@ -159,6 +181,13 @@ def load_study(path: Path) -> tuple[Study, tuple[Axis, ...]]:
     raw.setdefault("name", path.stem)
     axes_raw = raw.pop("axes", [])
     study = build_dataclass(Study, raw, str(path), "")
+    for where, sizes in (("", study), ("quick.", study.quick)):
+        for name, least in (("eval_every", 0), ("checkpoint_episodes", 1)):
+            if getattr(sizes, name) < least:
+                raise ConfigError(
+                    f"{path}: {where}{name}: expected an integer >= {least}, got "
+                    f"{getattr(sizes, name)}"
+                )
     for j, other in enumerate(study.cross_eval):
         if not (path.parent / other).is_file():
             raise ConfigError(f"{path}: cross_eval[{j}]: no scenario file {other!r}")
@@ -257,6 +286,8 @@ def cells(
                         tables
                         / f"{re.sub(r'[^A-Za-z0-9._-]+', '-', label.replace(', ', '_'))}-seed{seed}.npz"
                     ),
+                    sizes.eval_every,
+                    sizes.checkpoint_episodes,
                     tuple(str((Path(source).parent / p).resolve()) for p in study.cross_eval),
                 )
             )

@@ -29,6 +29,7 @@ def flags(ns: argparse.Namespace) -> dict:
         "seeds": None if ns.seeds is None else list(ns.seeds),
         "episodes": ns.episodes,
         "eval_episodes": ns.eval_episodes,
+        "eval_every": ns.eval_every,
     }
 
 
@@ -39,7 +40,7 @@ def _spelt(given: dict) -> str:
         out.append(f"--seeds {','.join(str(s) for s in given['seeds'])}")
     out += [
         f"--{k.replace('_', '-')} {given[k]}"
-        for k in ("episodes", "eval_episodes")
+        for k in ("episodes", "eval_episodes", "eval_every")
         if given[k] is not None
     ]
     return " ".join(out) or "no flags"
@@ -84,7 +85,7 @@ def _check_resume(run_dir: Path, started: dict, todo: list[Cell]) -> None:
 def main(ns: argparse.Namespace) -> int:
     study_path: Path = ns.study
     study, axes = load_study(study_path)
-    sizes = study.sizes(ns.quick, ns.seeds, ns.episodes, ns.eval_episodes)
+    sizes = study.sizes(ns.quick, ns.seeds, ns.episodes, ns.eval_episodes, ns.eval_every)
     base = (study_path.parent / study.scenario).resolve()
     stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
     run_dir = (

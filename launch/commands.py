@@ -14,6 +14,7 @@ from swarm.args import (
     add_scenario_args,
     add_viz_arg,
     check_viz_sinks,
+    positive,
 )
 from swarm.config import ConfigError
 from swarm.faults import (
@@ -72,6 +73,32 @@ def add_launch_args(p: argparse.ArgumentParser) -> None:
     add_viz_arg(p, "save without FILE: swarm.rrd in the run directory")
 
 
+def add_up_args(p: argparse.ArgumentParser) -> None:
+    add_launch_args(p)
+    p.add_argument(
+        "--eval-every",
+        type=positive,
+        metavar="K",
+        help="greedy learning curve: the Q service copies its tables every K episodes (and after "
+        "the last), each copy evaluated greedily after the run: greedy_curve.csv",
+    )
+    p.add_argument(
+        "--eval-episodes",
+        type=positive,
+        metavar="M",
+        help="greedy episodes per checkpoint of --eval-every "
+        f"(default: {evaluation.CURVE_EPISODES})",
+    )
+
+
+def check_up_args(ns: argparse.Namespace) -> None:
+    """What argparse cannot check of `swarm up`'s flags, before anything starts."""
+    if ns.eval_episodes is not None and ns.eval_every is None:
+        raise ConfigError(
+            "--eval-episodes needs --eval-every: it sets the greedy episodes of each checkpoint"
+        )
+
+
 def add_eval_args(p: argparse.ArgumentParser) -> None:
     add_launch_args(p)
     p.add_argument(
@@ -80,7 +107,7 @@ def add_eval_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--jitter",
         type=float,
-        default=0.1,
+        default=evaluation.START_JITTER,
         metavar="M",
         help="start/goal jitter in metres (default: %(default)s)",
     )
@@ -97,6 +124,7 @@ def run_up(ns: argparse.Namespace) -> int:
     from launch.launcher import up
 
     check_viz_sinks(ns.viz)
+    check_up_args(ns)
     return up(ns)
 
 
@@ -187,7 +215,7 @@ INJECT = Command(
     log_name=lambda ns: "inject",
 )
 UP = Command(
-    "up", "start a whole swarm: router, world, Q service and every robot", add_launch_args, run_up
+    "up", "start a whole swarm: router, world, Q service and every robot", add_up_args, run_up
 )
 EVAL = Command(
     "eval",

@@ -236,6 +236,9 @@ def up(ns: argparse.Namespace, qserver_args: tuple[str, ...] = (), kind: str = "
     if ns.zenoh_config is not None:  # every process would fail on it: say so once, before any
         make_config(ZenohArgs(ns.zenoh_mode, (endpoint,), (), config_file=str(ns.zenoh_config)))
     schedule = load_schedule(ns.faults, scenario.n_robots) if ns.faults else []
+    eval_every = getattr(ns, "eval_every", None)  # `swarm up` only
+    if eval_every:
+        qserver_args = (*qserver_args, "--snapshot-every", str(eval_every))
     run_dir = ns.run_dir or default_run_dir(scenario, kind)
     run_dir.mkdir(parents=True, exist_ok=True)
     write_json(run_dir / "scenario.json", scenario.to_dict())
@@ -294,13 +297,37 @@ def up(ns: argparse.Namespace, qserver_args: tuple[str, ...] = (), kind: str = "
             code not in (0, None) and not (injected or stopped) and c.name not in failed
         ):
             failed.append(c.name)
+    points = None
+    if eval_every and not interrupted:
+        points = greedy_points(run_dir, scenario, ns, launcher.child("qserver"))
     summary = write_summary(
-        run_dir, scenario, children, eval_block(run_dir, scenario) if kind == "eval" else None
+        run_dir,
+        scenario,
+        children,
+        eval_block(run_dir, scenario) if kind == "eval" else None,
+        points,
     )
     report(summary, failed, run_dir)
     if interrupted:
         return 130
     return 1 if failed else 0
+
+
+def greedy_points(run_dir: Path, scenario: Scenario, ns: argparse.Namespace, q: Child) -> list:
+    """`--eval-every`: the greedy curve of the run's snapshots, as summary.json rows. The Q
+    service's final checkpoint stands for the tables after the last episode when it wrote no
+    snapshot of them, if it exited cleanly (it saved them after its last merge)."""
+    from launch import curve  # the in-process cores, only for a run that evaluates
+
+    world = run_dir / "world.json"
+    try:
+        finished = json.loads(world.read_text(encoding="utf-8"))["episodes"]
+    except (OSError, ValueError, KeyError, TypeError):
+        finished = None
+    clean = q.proc is not None and q.proc.returncode == 0 and not q.killed
+    final = run_dir / "qtable.npz" if clean else None
+    episodes = ns.eval_episodes or evaluation.CURVE_EPISODES
+    return [p.row() for p in curve.greedy_curve(run_dir, scenario, episodes, finished, final)]
 
 
 @dataclass

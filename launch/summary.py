@@ -44,7 +44,11 @@ def _journal_totals(path: Path) -> dict:
 
 
 def write_summary(
-    run_dir: Path, scenario: Scenario, children: list[Child], rates: dict | None
+    run_dir: Path,
+    scenario: Scenario,
+    children: list[Child],
+    rates: dict | None,
+    greedy_curve: list[dict] | None = None,
 ) -> dict:
     world, q = _read(run_dir / "world.json"), _read(run_dir / "qserver.json")
     pids = {c.name: c.proc.pid if c.proc else None for c in children}
@@ -85,6 +89,8 @@ def write_summary(
         }
     if rates is not None:
         summary["eval"] = rates
+    if greedy_curve is not None:  # `swarm up --eval-every`: greedy_curve.csv's rows
+        summary["greedy_curve"] = greedy_curve
     write_json(run_dir / "summary.json", summary)
     _write_episode_staleness(run_dir)
     return summary

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections import defaultdict
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -17,7 +17,13 @@ import numpy as np
 from swarm.config import Scenario
 from swarm.encoders import make_encoder
 from swarm.protocol import LOCKSTEP_NONE, SHARED_TABLE, Delta, Table, Update, published_tables
-from swarm.qlearning import N_ACTIONS, check_transitions, delta_columns, q_update_rows
+from swarm.qlearning import (
+    N_ACTIONS,
+    StepSize,
+    check_transitions,
+    delta_columns,
+    q_update_rows,
+)
 
 
 class SeqTracker:
@@ -83,6 +89,7 @@ class QService:
         lrn = scenario.learning
         self.merge = lrn.merge
         self.alpha, self.gamma = lrn.alpha, lrn.gamma
+        self.step = StepSize.of(lrn)
         self.reward_bounds = lrn.reward_bounds
         self.rewards = lrn.rewards
         self.window = lrn.max_unacked
@@ -94,6 +101,9 @@ class QService:
         ids = self.published + (robots if self.merge == "average" else [])
         self.tables = {t: np.zeros((self.n_states, N_ACTIONS)) for t in ids}
         self.versions = dict.fromkeys(ids, 0)
+        self.visits = {t: np.zeros((self.n_states, N_ACTIONS), dtype=np.int64) for t in ids}
+        """Per table, the updates each (state, action) had, which set the step size of the next
+        one (counted under `learning.alpha_schedule = "visits"` only)."""
         self.seqs: dict[int, SeqTracker] = {}
         self.robots: dict[int, RobotCounters] = defaultdict(RobotCounters)
         self.rejected_messages = 0
@@ -216,7 +226,9 @@ class QService:
             for s, a, d in zip(upd.states, upd.actions, upd.deltas, strict=True):
                 rows[s][a] += d
         else:
-            q_update_rows(rows, zip(*upd.columns, strict=True), self.alpha, self.gamma)
+            q_update_rows(
+                rows, zip(*upd.columns, strict=True), self.step, self.gamma, self.visits[tid]
+            )
         if whole:
             table[:] = rows
         else:
@@ -336,6 +348,11 @@ class LockstepMerger:
         self.early_batches = 0
         """Batches of a tick no announcement reached: too far ahead, or still held at exit."""
         self.incomplete_ticks = 0
+        self.episodes: dict[int, int] = {}
+        """The episode of each announced tick not merged yet, where the announcement gave one."""
+        self.before_merge: Callable[[int, int], None] | None = None
+        """Called with (tick, episode) just before a tick of a known episode is merged, after
+        every earlier tick: where the Q service copies its tables at episode boundaries."""
 
     def check_tick(self, tick: int, robots: Iterable[int], n_robots: int) -> str | None:
         """Why a Tick announcement cannot be true (so a forged one cannot stall or flood the merge)."""
@@ -345,7 +362,9 @@ class LockstepMerger:
             return f"tick {tick} is not within {MAX_TICK_GAP} ticks after {self.next_tick}"
         return None
 
-    def on_tick(self, tick: int, robots: Iterable[int], now: float) -> None:
+    def on_tick(
+        self, tick: int, robots: Iterable[int], now: float, episode: int | None = None
+    ) -> None:
         if self.next_tick is None:
             # The first announcement heard: batches held for ticks just before it (whose Tick
             # went by before this service's subscription reached the world) are merged first.
@@ -363,6 +382,8 @@ class LockstepMerger:
         if tick >= self.next_tick:
             self.expected[tick] = set(robots)
             self.deadline[tick] = now + self.timeout_s
+            if episode is not None:
+                self.episodes[tick] = episode
 
     def on_update(self, upd: Update) -> str | None:
         """Hold a batch for its tick's merge (also before any announcement: the first Tick may
@@ -398,6 +419,9 @@ class LockstepMerger:
         if not complete and now < self.deadline[t]:
             return None
         self.incomplete_ticks += not complete
+        episode = self.episodes.pop(t, None)
+        if self.before_merge is not None and episode is not None:
+            self.before_merge(t, episode)
         for robot in sorted(batches):
             for upd in batches[robot]:
                 self.service.apply(upd)

@@ -6,24 +6,63 @@ import csv
 import logging
 import math
 import os
+import queue
 import threading
 import time
 from pathlib import Path
 from typing import TextIO
 
+import numpy as np
 import zenoh
 
-from qserver import store
+from qserver import snapshots, store
 from qserver.merge import LockstepMerger, QService
 from swarm.codec import encode
 from swarm.config import Scenario
 from swarm.keys import Keys
-from swarm.protocol import Merged, QStats, Tick, Update
+from swarm.protocol import Episode, Merged, QStats, Tick, Update
 from swarm.runtime import Node, fetch_scenario, liveliness_put, write_json
 from swarm.transport import ZenohArgs, open_session
 
 log = logging.getLogger("qserver")
 STATS_PERIOD_S = 1.0
+
+
+class SnapshotWriter:
+    """Writes the snapshot files of a run directory on a thread of its own, in order, each
+    atomically (`store.write`), so a slow disk never holds up the merge; `close` waits for the
+    last one to be on disk."""
+
+    def __init__(self, directory: Path) -> None:
+        self.directory = directory
+        self.written: list[int] = []
+        """The boundaries whose files are on disk."""
+        self.failed = 0
+        self._queue: queue.SimpleQueue[tuple[int, dict[str, np.ndarray]] | None] = (
+            queue.SimpleQueue()
+        )
+        self._thread = threading.Thread(target=self._run, name="snapshots", daemon=True)
+        self._thread.start()
+
+    def put(self, episode: int, arrays: dict[str, np.ndarray]) -> None:
+        self._queue.put((episode, arrays))
+
+    def _run(self) -> None:
+        while (item := self._queue.get()) is not None:
+            episode, arrays = item
+            try:
+                store.write(arrays, self.directory / snapshots.file_name(episode))
+            except OSError as exc:
+                self.failed += 1
+                log.error("snapshot of episode %d not written: %s", episode, exc)
+            else:
+                self.written.append(episode)
+
+    def close(self) -> None:
+        """Wait until every snapshot put is written (or failed)."""
+        if self._thread.is_alive():
+            self._queue.put(None)
+            self._thread.join()
 
 
 class QNode(Node):
@@ -36,6 +75,8 @@ class QNode(Node):
         keys: Keys,
         checkpoint: Path | None,
         batches: TextIO | None = None,
+        snapshot_every: int = 0,
+        snapshot_dir: Path | None = None,
     ) -> None:
         super().__init__(session, log)
         self.batches = batches
@@ -61,7 +102,20 @@ class QNode(Node):
         self.subscribe(keys.update("*"), "update", self._on_update)
         self.serve(f"{keys.root}/q/table/*", self._answer)
         self.watch(keys.alive("robot", "*"), "robot", self._on_robot)
-        if self.merger is not None:
+        self.boundaries: snapshots.Boundaries | None = None
+        """With `snapshot_every`: the episode boundaries the tables are copied at."""
+        self.snapshots: SnapshotWriter | None = None
+        if snapshot_every:
+            if snapshot_dir is None:
+                raise ValueError("snapshots need a directory")
+            self.boundaries = snapshots.Boundaries(
+                snapshot_every, scenario.n_robots, scenario.episode.max_ticks
+            )
+            self.snapshots = SnapshotWriter(snapshot_dir)
+            self.subscribe(keys.episode, "episode", self._on_episode)
+            if self.merger is not None:
+                self.merger.before_merge = lambda _tick, episode: self._cross(episode)
+        if self.merger is not None or self.boundaries is not None:
             self.subscribe(keys.tick, "tick", self._on_tick)
 
     def start(self) -> None:
@@ -76,11 +130,45 @@ class QNode(Node):
         tick = self.receive(sample, Tick)
         if tick is None:
             return
-        why = self.merger.check_tick(tick.tick, tick.robots, self.scenario.n_robots)
+        if self.merger is not None:
+            why = self.merger.check_tick(tick.tick, tick.robots, self.scenario.n_robots)
+            if why:
+                self.reject(str(sample.key_expr), why)
+                return
+        episode = None
+        if self.boundaries is not None:
+            heard = self.boundaries.heard(tick.tick, tick.episode)
+            if heard.refuted:
+                self.reject(self.keys.episode, heard.refuted)
+            episode = heard.episode
+        if self.merger is not None:
+            self.merger.on_tick(tick.tick, tick.robots, time.monotonic(), episode)
+        elif episode is not None:
+            self._cross(episode)  # realtime: the boundary is known now, with what has arrived
+
+    def _on_episode(self, sample: zenoh.Sample) -> None:
+        msg = self.receive(sample, Episode)
+        if msg is None:
+            return
+        why = self.boundaries.on_episode(msg)
         if why:
             self.reject(str(sample.key_expr), why)
-        else:
-            self.merger.on_tick(tick.tick, tick.robots, time.monotonic())
+
+    def _cross(self, episode: int) -> None:
+        """A tick of `episode` merges next (lockstep) or was announced (realtime)."""
+        boundary = self.boundaries.cross(episode)
+        if boundary is not None:
+            self.snapshot(boundary)
+
+    def snapshot(self, boundary: int) -> None:
+        """Copy the tables now as boundary `boundary`'s snapshot; written on the writer's thread."""
+        arrays = store.snapshot(self.service)
+        arrays["episode"] = np.array(boundary, dtype=np.int64)
+        self.snapshots.put(boundary, arrays)
+        log.info("snapshot at episode %d (%d transitions)", boundary, self._applied())
+
+    def _applied(self) -> int:
+        return sum(c.updates_applied for c in self.service.robots.values())
 
     def _on_robot(self, sample: zenoh.Sample) -> None:
         robot = self.keys.robot_of(str(sample.key_expr))
@@ -208,8 +296,16 @@ class QNode(Node):
             while self.merger.merge_next(math.inf) is not None:
                 self.publish_deltas()
             self.merger.apply_held()
+        if self.boundaries is not None and (boundary := self.boundaries.final()) is not None:
+            self.snapshot(boundary)  # after the last episode
+        self.close_snapshots()
         self.save(wait=True)  # publishes the last deltas, with every batch acknowledged
         self.publish_stats()
+
+    def close_snapshots(self) -> None:
+        """Wait until every snapshot is on disk."""
+        if self.snapshots is not None:
+            self.snapshots.close()
 
     def summary(self) -> dict:
         t = self.service.totals()
@@ -230,6 +326,13 @@ class QNode(Node):
                 "early_batches": self.merger.early_batches,
                 "incomplete_ticks": self.merger.incomplete_ticks,
             }
+        if self.boundaries is not None and self.snapshots is not None:
+            extra["snapshots"] = {
+                "every": self.boundaries.every,
+                "written": sorted(self.snapshots.written),
+                "failed": self.snapshots.failed,
+                "ignored_ticks": self.boundaries.ignored_ticks,
+            }
         return {
             "pid": os.getpid(),
             "cpu_s": round(time.process_time(), 3),
@@ -247,16 +350,22 @@ def main(
     table: Path | None,
     scenario: Scenario | None,
     wait_s: float,
+    snapshot_every: int = 0,
 ) -> int:
     keys = Keys(swarm)
     with open_session(z) as session:
         if scenario is None:
             scenario = fetch_scenario(session, keys, wait_s, log)
-        return _serve(scenario, session, keys, run_dir, table)
+        return _serve(scenario, session, keys, run_dir, table, snapshot_every)
 
 
 def _serve(
-    scenario: Scenario, session: zenoh.Session, keys: Keys, run_dir: Path | None, table: Path | None
+    scenario: Scenario,
+    session: zenoh.Session,
+    keys: Keys,
+    run_dir: Path | None,
+    table: Path | None,
+    snapshot_every: int = 0,
 ) -> int:
     checkpoint = run_dir / "qtable.npz" if run_dir is not None else None
     batches = None
@@ -264,7 +373,8 @@ def _serve(
         batches = (run_dir / "qserver-batches.csv").open("a", newline="", encoding="utf-8")
         if batches.tell() == 0:
             batches.write("robot,seq,tick,transitions,staleness\n")
-    node = QNode(scenario, session, keys, checkpoint, batches)
+    snapshot_dir = run_dir / snapshots.DIRECTORY if run_dir is not None else None
+    node = QNode(scenario, session, keys, checkpoint, batches, snapshot_every, snapshot_dir)
     node.inbox.stop_on_signals()
     try:
         if checkpoint is not None and checkpoint.exists():
@@ -282,6 +392,7 @@ def _serve(
         node.run()
         node.finish()
     finally:
+        node.close_snapshots()
         node.close()
         if batches is not None:
             batches.close()

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from qserver.merge import QService
-from swarm.config import ConfigError
+from swarm.config import ConfigError, Scenario
 
 
 class CheckpointError(ConfigError):
@@ -31,6 +31,7 @@ def snapshot(service: QService) -> dict[str, np.ndarray]:
     return {
         "ids": np.array(ids, dtype=np.int64),
         "values": np.stack([service.tables[t] for t in ids]),
+        "visits": np.stack([service.visits[t] for t in ids]),
         "versions": np.array([service.versions[t] for t in ids], dtype=np.int64),
         "seq_robots": np.array(robots, dtype=np.int64),
         "seq_marks": np.array([service.seqs[r].watermark for r in robots], dtype=np.int64),
@@ -103,6 +104,7 @@ def load(service: QService, path: Path, resume: bool) -> None:
             ids, values, versions = z["ids"], z["values"], z["versions"]
             robots, marks, above = z["seq_robots"], z["seq_marks"], z["seq_above"]
             counters = json.loads(str(z["counters"])) if "counters" in z.files else {}
+            visits = z["visits"] if "visits" in z.files else np.zeros(values.shape, np.int64)
             meta = json.loads(str(z["meta"])) if "meta" in z.files else {}
     except FileNotFoundError:
         raise
@@ -126,6 +128,8 @@ def load(service: QService, path: Path, resume: bool) -> None:
         )
     if not np.all(np.isfinite(values)):
         raise CheckpointError(f"{path}: holds non-finite values; refusing to start")
+    if visits.shape != values.shape or visits.dtype.kind not in "iu" or np.any(visits < 0):
+        raise CheckpointError(f"{path}: damaged visit counts; refusing to start")
     if not isinstance(counters, dict) or not all(isinstance(c, dict) for c in counters.values()):
         raise CheckpointError(f"{path}: damaged counters; refusing to start")
     try:
@@ -138,3 +142,21 @@ def load(service: QService, path: Path, resume: bool) -> None:
         )
     except (IndexError, TypeError, ValueError) as exc:  # arrays that do not fit together
         raise _damaged(path, exc) from None
+    if resume:  # a table's visits set its step sizes in the run it belongs to
+        for i, t in enumerate(ids.tolist()):
+            service.visits[t][:] = visits[i]
+
+
+def tables_of(scenario: Scenario, path: Path) -> tuple[dict[int, np.ndarray], int]:
+    """The tables of the checkpoint (or snapshot) at `path` as a Q service of `scenario` loads
+    them to start from (`swarm eval --table`: `load`, not resuming), by table id, and the
+    transitions merged into them (the `updates_applied` of its counters, every robot's)."""
+    service = QService(scenario)
+    load(service, path, resume=False)
+    with np.load(path, allow_pickle=False) as z:
+        counters = json.loads(str(z["counters"])) if "counters" in z.files else {}
+    try:
+        applied = sum(int(c.get("updates_applied", 0)) for c in counters.values())
+    except (TypeError, ValueError) as exc:
+        raise _damaged(path, exc) from None
+    return {t: v.copy() for t, v in service.tables.items()}, applied

@@ -35,7 +35,7 @@ from swarm.protocol import (
     Update,
     followed_table,
 )
-from swarm.qlearning import N_ACTIONS, delta_arrays, greedy, q_update, td_delta
+from swarm.qlearning import N_ACTIONS, StepSize, delta_arrays, greedy, q_update, td_delta
 
 
 @dataclass
@@ -115,6 +115,10 @@ class Learner:
         """With jitter: the next merged tick and the tick it reaches this robot."""
         self.encoder: Encoder = make_encoder(scenario)
         self.replica = np.zeros((self.encoder.n_states, N_ACTIONS))
+        self.step_size = StepSize.of(scenario.learning)
+        self.visits = np.zeros(self.replica.shape, dtype=np.int64)
+        """The robot's own updates of each (state, action), which set its local step size
+        under `learning.alpha_schedule = "visits"` (the Q service counts every robot's)."""
         self.version = 0
         """Server version the replica reflects (the last delta or table applied)."""
         self.merged_tick = -1
@@ -329,12 +333,13 @@ class Learner:
             self._episode.reward += r
             if not lrn.frozen:
                 self.batch.append(transition)
+                n = int(self.visits[s0, a0])
+                self.visits[s0, a0] = n + 1
+                alpha = self.step_size(n)
                 if lrn.merge == "td_delta":
-                    self.batch_deltas.append(
-                        td_delta(self.replica, transition, lrn.alpha, lrn.gamma)
-                    )
+                    self.batch_deltas.append(td_delta(self.replica, transition, alpha, lrn.gamma))
                 if lrn.local_updates:
-                    q_update(self.replica, transition, lrn.alpha, lrn.gamma)
+                    q_update(self.replica, transition, alpha, lrn.gamma)
         if status.finished:
             self._count_outcome(status)
             self._prev = None

@@ -87,7 +87,20 @@ class LearningConfig:
     """Watkins Q-learning with the paper's parameters and rewards, and how the table is shared."""
 
     alpha: float = 0.4
-    """Learning rate."""
+    """Learning rate: the step size of every update (`alpha_schedule = "constant"`, the paper),
+    or the first one of each (state, action) (`"visits"`)."""
+    alpha_schedule: Literal["constant", "visits"] = "constant"
+    """The step size of an update of (s, a): `alpha` always, or, by the visit count n of
+    (s, a) in the table before it, max(`alpha_min`, `alpha` * (1 + n) ** -`alpha_decay`), so
+    that a value settles on the mean of its returns instead of following the last few. The
+    Q service counts a table's visits over every robot that updates it; a robot's local
+    update counts its own (swarm/qlearning.py `StepSize`)."""
+    alpha_decay: float = 0.6
+    """alpha_schedule = "visits": the exponent omega (0.5 < omega <= 1 averages without
+    forgetting; smaller forgets sooner)."""
+    alpha_min: float = 0.02
+    """alpha_schedule = "visits": the smallest step size (a floor, so values still track a
+    table that its neighbours' change)."""
     gamma: float = 0.9
     """Discount factor."""
     epsilon: float = 0.125
@@ -661,6 +674,13 @@ def _validate(s: Scenario, source: str) -> None:
         r.sensor_half_width_deg,
     )
     check(0 < lrn.alpha <= 1, "learning.alpha", "a number in (0, 1]", lrn.alpha)
+    check(0 <= lrn.alpha_decay <= 1, "learning.alpha_decay", "a number in [0, 1]", lrn.alpha_decay)
+    check(
+        0 <= lrn.alpha_min <= lrn.alpha,
+        "learning.alpha_min",
+        f"a number in [0, learning.alpha = {lrn.alpha:g}]",
+        lrn.alpha_min,
+    )
     check(0 <= lrn.gamma < 1, "learning.gamma", "a number in [0, 1)", lrn.gamma)
     check(0 <= lrn.epsilon <= 1, "learning.epsilon", "a probability in [0, 1]", lrn.epsilon)
     check(

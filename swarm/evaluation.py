@@ -11,6 +11,11 @@ from swarm.protocol import Hit, Outcome
 
 EPISODES = 100
 """Greedy episodes of `swarm eval` without --episodes or --ticks."""
+START_JITTER = 0.1
+"""Start and goal jitter of a greedy evaluation unless told otherwise, metres."""
+CURVE_EPISODES = 20
+"""Greedy episodes per checkpoint of a learning curve (`swarm up --eval-every`) unless told
+otherwise."""
 HEADING_JITTER_DEG = 10.0
 """Start heading jitter of a greedy evaluation unless told otherwise."""
 

@@ -3,15 +3,40 @@
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
-from typing import Any
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from swarm.protocol import DELTA_COLUMNS, Delta, Transition
 
+if TYPE_CHECKING:
+    from swarm.config import LearningConfig
+
 N_ACTIONS = 4
 Table = np.ndarray | Mapping[int, list[float]] | list[list[float]]
 """Q-values by state then action."""
+
+
+@dataclass(frozen=True)
+class StepSize:
+    """The step size of an update of (s, a) by n, the updates (s, a) had before it:
+    `learning.alpha` always, or max(alpha_min, alpha * (1 + n) ** -alpha_decay) (the
+    `"visits"` schedule of `LearningConfig.alpha_schedule`)."""
+
+    alpha: float
+    visits: bool = False
+    decay: float = 0.0
+    floor: float = 0.0
+
+    @classmethod
+    def of(cls, lrn: LearningConfig) -> StepSize:
+        return cls(lrn.alpha, lrn.alpha_schedule == "visits", lrn.alpha_decay, lrn.alpha_min)
+
+    def __call__(self, n: int) -> float:
+        if not self.visits:
+            return self.alpha
+        return max(self.floor, self.alpha * (1.0 + n) ** -self.decay)
 
 
 def td_delta(table: Table, t: Transition, alpha: float, gamma: float) -> float:
@@ -35,15 +60,27 @@ def q_update(table: Table, t: Transition, alpha: float, gamma: float) -> float:
 def q_update_rows(
     rows: Mapping[int, list[float]] | list[list[float]],
     transitions: Iterable[Transition],
-    alpha: float,
+    step: StepSize,
     gamma: float,
+    visits: np.ndarray | None = None,
 ) -> None:
     """`q_update` of each transition in order, on a table's rows as lists: the same float64
-    arithmetic (the same operations in the same order), without two calls per transition."""
+    arithmetic (the same operations in the same order), without two calls per transition.
+    With a visits schedule, `visits` (states x actions) counts the updates and sets the step."""
+    if not step.visits:
+        alpha = step.alpha
+        for s, a, r, s2, terminal in transitions:
+            row = rows[s]
+            q = row[a]
+            row[a] = q + alpha * ((r if terminal else r + gamma * max(rows[s2])) - q)
+        return
+    assert visits is not None, "a visits schedule counts visits"
     for s, a, r, s2, terminal in transitions:
         row = rows[s]
         q = row[a]
-        row[a] = q + alpha * ((r if terminal else r + gamma * max(rows[s2])) - q)
+        n = int(visits[s, a])
+        visits[s, a] = n + 1
+        row[a] = q + step(n) * ((r if terminal else r + gamma * max(rows[s2])) - q)
 
 
 def check_transitions(

@@ -19,7 +19,9 @@ ALLOWED = {
     "robots": {"swarm"},
     "qserver": {"swarm"},
     "viz": {"swarm"},
-    "launch": {"swarm", "robots", "qserver"},  # the fork server runs robots; eval checks its table
+    # The fork server runs robots; eval checks its table; `swarm up --eval-every` evaluates the
+    # Q service's snapshots greedily in process after the run (lab.checkpoints).
+    "launch": {"swarm", "robots", "qserver", "lab"},
     "lab": {"swarm", "world", "robots", "qserver"},  # the cores, in process
     "deploy": set(),  # data: scenarios, studies, fault schedules, zenoh configs
     "cli": {"swarm", "world", "robots", "qserver", "viz", "launch", "lab"},

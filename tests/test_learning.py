@@ -8,7 +8,13 @@ import pytest
 from robots.learner import Learner
 from swarm.config import scenario_from_dict
 from swarm.protocol import NO_ACTION, Action, Delta, Obs, Status
-from swarm.qlearning import check_transition, check_transitions, q_update, q_update_rows
+from swarm.qlearning import (
+    StepSize,
+    check_transition,
+    check_transitions,
+    q_update,
+    q_update_rows,
+)
 
 SCENARIO = scenario_from_dict(
     {"name": "t", "robots": [{"start": [1, 1], "goal": [3, 1]}]}, source="test"
@@ -165,7 +171,7 @@ def test_the_merge_arithmetic_of_a_batch_is_that_of_each_transition_in_turn():
     for t in batch:
         q_update(one, t, 0.4, 0.9)
     rows = [[0.0] * 4 for _ in range(n)]
-    q_update_rows(rows, batch, 0.4, 0.9)
+    q_update_rows(rows, batch, StepSize(0.4), 0.9)
     assert rows == one
     columns = tuple(zip(*batch, strict=True))
     assert check_transitions(columns, n, (-5, 2)) is None

@@ -60,6 +60,8 @@ seeds = [5]
 episodes = 4
 eval_episodes = 2
 window = 2
+eval_every = 2
+checkpoint_episodes = 2
 runner = "{runner}"
 cross_eval = ["{scenario}", "{other}"]
 
@@ -102,6 +104,14 @@ def test_a_tiny_study_runs_end_to_end_and_both_runners_agree(procs, tmp_path):
         assert (out / name).stat().st_size > 0
     report = (out / "report.md").read_text()
     assert "| sharing=shared | inprocess |" in report and "Speed-up of sharing" in report
+    assert "## Speed-up of sharing, on the greedy curves" in report
+    assert (out / "greedy_curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with (out / "greedy_curves.csv").open() as f:
+        greedy = list(csv.DictReader(f))
+    assert [(g["learning.sharing"], g["seed"], g["episode"]) for g in greedy] == [
+        (side, "5", e) for side in ("shared", "independent") for e in ("0", "2", "4")
+    ]
+    assert {g["robots"] for g in greedy} == {"3"} and greedy[0]["transitions"] == "0"
     assert (out / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # The shared table is evaluated in both scenarios (its own is the evaluation itself); the
     # independent ones, whose robots the narrow passage does not have, are not.
@@ -115,7 +125,11 @@ def test_a_tiny_study_runs_end_to_end_and_both_runners_agree(procs, tmp_path):
     cells = json.loads((out / "cells.json").read_text())["cells"]
     assert cells[1]["scenario"]["learning"]["sharing"] == "independent" and cells[0]["seed"] == 5
 
-    _, swarm_rows = run_study(tmp_path, "swarm")
+    swarm_out, swarm_rows = run_study(tmp_path, "swarm")
+    # The Q service's snapshots at episode boundaries are the in-process runner's: the same
+    # greedy checkpoints, to the digit.
+    with (swarm_out / "greedy_curves.csv").open() as f:
+        assert list(csv.DictReader(f)) == greedy
     same = (
         "greedy_success",
         "greedy_collision",
@@ -138,6 +152,9 @@ def test_a_tiny_study_runs_end_to_end_and_both_runners_agree(procs, tmp_path):
         "greedy_contact_free",
         "greedy_min_separation",
         "greedy_mean_min_separation",
+        "greedy_episodes_to_target",
+        "greedy_auc",
+        "greedy_lowest_after_target",
     )
     for a, b in zip(rows, swarm_rows, strict=True):
         assert b["runner"] == "swarm"
@@ -421,6 +438,12 @@ def test_runs_read_back_as_they_were_written_less_a_line_cut_short(tmp_path):
     rows = [
         {"label": "a, b=1", "seed": s, "rate": 0.1 * s, "none": None, "runner": "inprocess"}
         | {"curve": curve}
+        | {
+            "greedy_curve": [
+                {"label": "a, b=1", "seed": s, "episode": e, "greedy_success": 0.1 * e}
+                for e in (0, 5)
+            ]
+        }
         for s in range(3)
     ]
     for r in rows:
