@@ -79,6 +79,22 @@ def episodes_to(points: Sequence[Checkpoint], threshold: float, hold: int = HOLD
     return None
 
 
+def episodes_at_least(points: Sequence[Checkpoint], threshold: float, hold: int = HOLD) -> int:
+    """A lower bound of `episodes_to` for a run that may not have reached it by its end: the
+    value itself if it did, else the earliest checkpoint from which it still could, had the
+    run gone on and held the threshold (the first of the last `hold` checkpoints from which
+    every one is at it), else one checkpoint interval past the last."""
+    reached = episodes_to(points, threshold, hold)
+    if reached is not None:
+        return reached
+    ok = [p.success >= threshold for p in points]
+    for i in range(max(0, len(points) - hold), len(points)):
+        if all(ok[i:]):
+            return points[i].episode
+    interval = points[-1].episode - points[-2].episode if len(points) > 1 else 0
+    return points[-1].episode + interval
+
+
 def area(points: Sequence[Checkpoint]) -> float | None:
     """The area under the greedy success curve over training episodes, as a fraction of the
     whole (trapezoids; 1: greedy success 1 from the first episode on). None without two

@@ -297,10 +297,18 @@ def figures(rows: list[dict]) -> list[str]:
 
 def greedy_points(rows: list[dict]) -> tuple[list[int], np.ndarray]:
     """The checkpoints' training episodes and greedy success (seeds x checkpoints) of a cell's
-    runs, over the checkpoints they all have."""
-    n = min(len(r["greedy_curve"]) for r in rows)
-    episodes = [p["episode"] for p in rows[0]["greedy_curve"][:n]]
-    return episodes, np.array([[p["greedy_success"] for p in r["greedy_curve"][:n]] for r in rows])
+    runs, over the checkpoint episodes they all have."""
+    common = set.intersection(*({p["episode"] for p in r["greedy_curve"]} for r in rows))
+    episodes = sorted(common)
+    success = [
+        [
+            p["greedy_success"]
+            for p in sorted(r["greedy_curve"], key=lambda p: p["episode"])
+            if p["episode"] in common
+        ]
+        for r in rows
+    ]
+    return episodes, np.array(success)
 
 
 def plot_greedy(rows: list[dict], path: Path) -> None:
@@ -378,7 +386,7 @@ def greedy_learning(study: Study, rows: list[dict]) -> list[str]:
 def greedy_speedups(study: Study, axes: tuple[Axis, ...], rows: list[dict]) -> list[str]:
     """Shared against independent tables on the greedy curves, per setting of the other axes:
     the ratio of median episodes to target and the difference of areas, paired by seed."""
-    if not any(a.field == "learning.sharing" for a in axes) or not any(
+    if not any(a.field == "learning.sharing" for a in axes) or not all(
         r["greedy_curve"] for r in rows
     ):
         return []
@@ -389,9 +397,9 @@ def greedy_speedups(study: Study, axes: tuple[Axis, ...], rows: list[dict]) -> l
         f"Speed-up: median episodes to greedy target ({study.target:.0%}, held) of independent "
         "tables over that of the shared table, with a bootstrap 95 % interval, resampled by "
         "seed (paired where both sides ran the same seeds). A run that never held the target "
-        "counts as its training episodes plus one checkpoint interval (the next checkpoint it "
-        "could have had): a lower bound of its true episodes, so the speed-up is a lower bound "
-        "where only independent runs miss, an upper bound where only shared ones do. Area "
+        "counts as the earliest checkpoint from which it still could have, had it gone on "
+        "(`greedy_episodes_at_least`): a lower bound of its episodes, so the speed-up is a lower "
+        "bound where only independent runs miss, an upper bound where only shared ones do. Area "
         "difference: the mean over seeds of shared minus independent area under the greedy "
         "curve (paired likewise). Resolved: the interval excludes 1 (speed-up) or 0 (area).",
         "",
@@ -411,13 +419,7 @@ def greedy_speedups(study: Study, axes: tuple[Axis, ...], rows: list[dict]) -> l
         paired = [r["seed"] for r in shared] == [r["seed"] for r in indep]
 
         def censored(g: list[dict]) -> list[float]:
-            return [
-                r["greedy_episodes_to_target"]
-                if r["greedy_episodes_to_target"] is not None
-                else r["train_episodes"]
-                + r["greedy_curve"][min(1, len(r["greedy_curve"]) - 1)]["episode"]
-                for r in g
-            ]
+            return [r["greedy_episodes_at_least"] for r in g]
 
         speed = stats.ratio_of_medians(censored(indep), censored(shared), paired)
         area = stats.mean_difference(

@@ -143,10 +143,14 @@ def run_cell(cell: Cell) -> dict:
 
 def greedy_progress(points: list[checkpoints.Checkpoint], target: float) -> dict:
     """What a run's greedy checkpoints say of its learning (None without checkpoints): the
-    training episodes to greedy success `target` held for `checkpoints.HOLD` more checkpoints,
-    the area under the greedy curve, and the lowest greedy success after first reaching it."""
+    training episodes to greedy success `target` held for `checkpoints.HOLD` more checkpoints
+    (and a lower bound of them for a run that did not get there by its end), the area under
+    the greedy curve, and the lowest greedy success after first reaching it."""
     return {
         "greedy_episodes_to_target": checkpoints.episodes_to(points, target),
+        "greedy_episodes_at_least": checkpoints.episodes_at_least(points, target)
+        if points
+        else None,
         "greedy_auc": None if not points else checkpoints.area(points),
         "greedy_lowest_after_target": checkpoints.lowest_after(points, target),
     }
@@ -201,7 +205,7 @@ class _SwarmRunner:
             )
         with tempfile.TemporaryDirectory(prefix="study-") as tmp:
             up = Path(tmp) / "up"
-            every = ["--eval-every", str(cell.eval_every)] if cell.eval_every else []
+            every = ["--snapshot-every", str(cell.eval_every)] if cell.eval_every else []
             up_args = [*settings, "--episodes", str(cell.episodes), *every]
             train = _swarm(cell, "up", cell.base, up_args, up)
             summary = json.loads((up / "summary.json").read_text())
@@ -248,7 +252,7 @@ def _snapshots(run_dir: Path, greedy: Scenario, episodes: int) -> list[Snapshot]
     found = {
         episode: path
         for path in (run_dir / snapshots.DIRECTORY).glob("episode-*.npz")
-        if (episode := snapshots.episode_of(path.name)) is not None
+        if (episode := snapshots.episode_of(path.name)) is not None and episode <= episodes
     }
     found.setdefault(episodes, run_dir / "qtable.npz")
     out = []

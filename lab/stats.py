@@ -20,8 +20,8 @@ SEED = 0x5747
 
 @dataclass(frozen=True)
 class Estimate:
-    """A statistic of seeds' values and its bootstrap interval (lo, hi None: too few values or
-    all of them equal, so no interval)."""
+    """A statistic of seeds' values and its bootstrap interval (lo, hi None: fewer than two
+    values, or an infinite statistic, so no interval)."""
 
     value: float
     lo: float | None
@@ -33,6 +33,8 @@ class Estimate:
         return self.lo is not None and self.hi is not None and (self.lo > x or self.hi < x)
 
     def fmt(self, spec: str = ".2f") -> str:
+        if not math.isfinite(self.value):
+            return f"undefined ({self.value}, n = {self.n})"
         if self.lo is None or self.hi is None:
             return f"{self.value:{spec}} (n = {self.n}, no interval)"
         return f"{self.value:{spec}} [{self.lo:{spec}}, {self.hi:{spec}}]"
@@ -45,8 +47,11 @@ def _interval(
     vectorized: bool = False,
 ) -> tuple[float | None, float | None]:
     n = min(len(d) for d in data)
-    if n < 2 or all(np.all(d == d[0]) for d in data):
+    if n < 2:
         return None, None
+    if all(np.all(d == d[0]) for d in data):  # every resample is the sample itself
+        v = float(statistic(*data))
+        return (v, v) if math.isfinite(v) else (None, None)
     res = stats.bootstrap(
         data,
         statistic,
@@ -77,11 +82,13 @@ def ratio_of_medians(num: Sequence[float], den: Sequence[float], paired: bool) -
     a, b = np.asarray(num, dtype=float), np.asarray(den, dtype=float)
 
     def ratio(x: np.ndarray, y: np.ndarray) -> float:
-        d = np.median(y)
-        return float(np.median(x) / d) if d > 0 else math.inf
+        d, u = np.median(y), np.median(x)
+        if d > 0:
+            return float(u / d)
+        return math.nan if u == 0 else math.inf  # nan: both at the target from the start
 
     value, n = ratio(a, b), min(len(a), len(b))
-    if not math.isfinite(value):  # no table reached anything on the denominator's side
+    if not math.isfinite(value):  # a side at zero: no ratio to resample
         return Estimate(value, None, None, n)
     return Estimate(value, *_interval((a, b), ratio, paired), n)
 
@@ -101,7 +108,7 @@ def mean_difference(a: Sequence[float], b: Sequence[float], paired: bool) -> Est
 def verdict(estimate: Estimate, null: float, what: str) -> str:
     """In words: whether the interval excludes `null`."""
     if estimate.lo is None:
-        return f"{what}: not resolved (no interval: {estimate.n} seed(s) or all equal)"
+        return f"{what}: not resolved (no interval: {estimate.n} seed(s), or a side at zero)"
     if estimate.excludes(null):
         return f"{what}: resolved (the {LEVEL:.0%} interval excludes {null:g})"
     return f"{what}: not resolved (the {LEVEL:.0%} interval includes {null:g})"

@@ -83,6 +83,13 @@ def add_up_args(p: argparse.ArgumentParser) -> None:
         "the last), each copy evaluated greedily after the run: greedy_curve.csv",
     )
     p.add_argument(
+        "--snapshot-every",
+        type=positive,
+        metavar="K",
+        help="only the Q service's copies of --eval-every, not evaluated (a study evaluates them "
+        "itself)",
+    )
+    p.add_argument(
         "--eval-episodes",
         type=positive,
         metavar="M",
@@ -97,6 +104,8 @@ def check_up_args(ns: argparse.Namespace) -> None:
         raise ConfigError(
             "--eval-episodes needs --eval-every: it sets the greedy episodes of each checkpoint"
         )
+    if ns.eval_every is not None and ns.snapshot_every is not None:
+        raise ConfigError("give --eval-every or --snapshot-every, not both")
 
 
 def add_eval_args(p: argparse.ArgumentParser) -> None:

@@ -237,8 +237,9 @@ def up(ns: argparse.Namespace, qserver_args: tuple[str, ...] = (), kind: str = "
         make_config(ZenohArgs(ns.zenoh_mode, (endpoint,), (), config_file=str(ns.zenoh_config)))
     schedule = load_schedule(ns.faults, scenario.n_robots) if ns.faults else []
     eval_every = getattr(ns, "eval_every", None)  # `swarm up` only
-    if eval_every:
-        qserver_args = (*qserver_args, "--snapshot-every", str(eval_every))
+    every = eval_every or getattr(ns, "snapshot_every", None)
+    if every:
+        qserver_args = (*qserver_args, "--snapshot-every", str(every))
     run_dir = ns.run_dir or default_run_dir(scenario, kind)
     run_dir.mkdir(parents=True, exist_ok=True)
     write_json(run_dir / "scenario.json", scenario.to_dict())

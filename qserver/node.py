@@ -161,7 +161,12 @@ class QNode(Node):
             self.snapshot(boundary)
 
     def snapshot(self, boundary: int) -> None:
-        """Copy the tables now as boundary `boundary`'s snapshot; written on the writer's thread."""
+        """Copy the tables now as boundary `boundary`'s snapshot; written on the writer's thread.
+        A file that is there already stays: a restarted service (resumed from its checkpoint)
+        must not write its tables over the snapshot its first life took of that boundary."""
+        if (self.snapshots.directory / snapshots.file_name(boundary)).exists():
+            log.warning("snapshot of episode %d is there already: kept", boundary)
+            return
         arrays = store.snapshot(self.service)
         arrays["episode"] = np.array(boundary, dtype=np.int64)
         self.snapshots.put(boundary, arrays)

@@ -30,6 +30,8 @@ from swarm.protocol import Episode
 DIRECTORY = "snapshots"
 """The run directory's subdirectory of the snapshot files."""
 
+RESYNC = 3
+"""Ticks that follow one another but not the latest, after which they are followed."""
 MAX_TICK_GAP = 1000
 """Ticks an announcement may skip ahead of the latest (as the lockstep merge allows)."""
 
@@ -77,7 +79,11 @@ class Boundaries:
         """The latest episode an Episode message was taken for (an earlier or equal one repeats)."""
         self.ignored_ticks = 0
         """Ticks that could not follow the ones before (an episode number that went back, or
-        moved on further than one a tick, or a tick too far ahead): no boundary is read in them."""
+        moved on by more than one, or a tick too far ahead): no boundary is read in them."""
+        self._run: list[tuple[int, int]] = []
+        """Ignored ticks that follow one another (tick + 1, the same episode or the next): after
+        `RESYNC` of them the world has gone on (or was forged ahead before), and they are
+        followed, with no boundary read at the jump."""
 
     def heard(self, tick: int, episode: int) -> Heard:
         """A Tick announcement (lockstep: one the merge took)."""
@@ -85,11 +91,14 @@ class Boundaries:
             t0, e0 = self.latest
             if tick <= t0:
                 if (tick, episode) != self.latest:
-                    self.ignored_ticks += 1
+                    self._ignore(tick, episode)
                 return Heard(None, None)
-            if tick - t0 > MAX_TICK_GAP or not e0 <= episode <= e0 + (tick - t0):
-                self.ignored_ticks += 1
+            # An episode moves on by one at a time, however many ticks went by unheard: a
+            # forged tick far ahead cannot carry the boundaries with it.
+            if tick - t0 > MAX_TICK_GAP or not e0 <= episode <= e0 + 1:
+                self._ignore(tick, episode)
                 return Heard(None, None)
+        self._run = []
         refuted = None
         e = self.ended
         if e is not None and e.episode == episode and e.tick < tick:
@@ -98,6 +107,18 @@ class Boundaries:
             self.taken = e.episode - 1  # the true end of that episode may still come
         self.latest = (tick, episode)
         return Heard(episode, refuted)
+
+    def _ignore(self, tick: int, episode: int) -> None:
+        self.ignored_ticks += 1
+        run = self._run
+        if run and (tick != run[-1][0] + 1 or not run[-1][1] <= episode <= run[-1][1] + 1):
+            run.clear()
+        run.append((tick, episode))
+        if len(run) >= RESYNC:  # follow the world from here, as the robots do (robots/order.py)
+            self.latest = (tick, episode)
+            if self.crossed is not None:
+                self.crossed = max(self.crossed, episode)
+            run.clear()
 
     def cross(self, episode: int) -> int | None:
         """A tick of `episode` merges next (realtime: was heard): the boundary to copy the tables

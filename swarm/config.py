@@ -675,12 +675,20 @@ def _validate(s: Scenario, source: str) -> None:
     )
     check(0 < lrn.alpha <= 1, "learning.alpha", "a number in (0, 1]", lrn.alpha)
     check(0 <= lrn.alpha_decay <= 1, "learning.alpha_decay", "a number in [0, 1]", lrn.alpha_decay)
-    check(
-        0 <= lrn.alpha_min <= lrn.alpha,
-        "learning.alpha_min",
-        f"a number in [0, learning.alpha = {lrn.alpha:g}]",
-        lrn.alpha_min,
-    )
+    if lrn.alpha_schedule == "visits":
+        check(
+            0 <= lrn.alpha_min <= lrn.alpha,
+            "learning.alpha_min",
+            f"a number in [0, learning.alpha = {lrn.alpha:g}]",
+            lrn.alpha_min,
+        )
+        check(
+            lrn.merge != "td_delta",
+            "learning.alpha_schedule",
+            '"constant" with merge = "td_delta" (the robots compute those steps, and no one '
+            "counts a shared table's visits)",
+            lrn.alpha_schedule,
+        )
     check(0 <= lrn.gamma < 1, "learning.gamma", "a number in [0, 1)", lrn.gamma)
     check(0 <= lrn.epsilon <= 1, "learning.epsilon", "a probability in [0, 1]", lrn.epsilon)
     check(

@@ -64,6 +64,23 @@ def test_episodes_to_target_needs_the_target_held_for_two_more_checkpoints(succe
     assert checkpoints.episodes_to(curve(*success), 0.9) == episodes
 
 
+@pytest.mark.parametrize(
+    ("success", "bound"),
+    [
+        ((0.0, 0.9, 0.95, 1.0), 10),  # reached: the value itself
+        ((0.0, 0.0, 0.0, 1.0, 1.0), 30),  # could still hold from episode 30 on
+        ((0.0, 0.0, 0.0, 0.0, 1.0), 40),
+        ((0.0, 0.0, 0.0, 0.0, 0.0), 50),  # one interval past the last
+    ],
+)
+def test_a_run_that_did_not_reach_counts_at_least_as_far_as_it_could_have(success, bound):
+    points = curve(*success)
+    assert checkpoints.episodes_at_least(points, 0.9) == bound
+    last = points[-1].episode
+    longer = [*points, *(Checkpoint(last + 10 * k, 0, 1.0, 0.0, 0.0) for k in (1, 2, 3))]
+    assert checkpoints.episodes_to(longer, 0.9) >= bound  # a bound, had it gone on at best
+
+
 def test_area_and_lowest_after():
     assert checkpoints.area(curve(0.0, 1.0, 1.0)) == pytest.approx(0.75)
     assert checkpoints.area(curve(0.5)) is None
@@ -102,16 +119,23 @@ def test_the_q_service_counts_every_robots_visits_of_the_shared_table():
 
 
 @pytest.mark.parametrize(
-    ("field", "value", "reason"),
+    ("learning", "reason"),
     [
-        ("alpha_schedule", "harmonic", "alpha_schedule"),
-        ("alpha_decay", 1.5, "alpha_decay"),
-        ("alpha_min", 0.5, "alpha_min"),
+        ({"alpha_schedule": "harmonic"}, "alpha_schedule"),
+        ({"alpha_decay": 1.5}, "alpha_decay"),
+        ({"alpha_schedule": "visits", "alpha_min": 0.5}, "alpha_min"),
+        ({"alpha_schedule": "visits", "merge": "td_delta"}, "alpha_schedule"),
     ],
 )
-def test_bad_step_size_options_are_refused(field, value, reason):
+def test_bad_step_size_options_are_refused(learning, reason):
     with pytest.raises(ConfigError, match=reason):
-        load_scenario(SCENARIOS / "crossing3.toml").replace(learning={field: value})
+        load_scenario(SCENARIOS / "crossing3.toml").replace(learning=learning)
+
+
+def test_a_constant_step_size_takes_any_alpha():
+    """The floor of the visits schedule does not bound the paper's constant step."""
+    lrn = load_scenario(SCENARIOS / "crossing3.toml").replace(learning={"alpha": 0.01}).learning
+    assert StepSize.of(lrn)(100) == 0.01
 
 
 def test_the_paper_reference_keeps_a_constant_step_size():
@@ -126,7 +150,10 @@ def test_bootstrap_intervals_hold_the_statistic_and_say_when_resolved():
     assert "resolved (the 95% interval excludes 1)" in stats.verdict(up, 1.0, "speed-up")
     same = stats.mean_difference([0.5, 0.6, 0.4, 0.7], [0.6, 0.5, 0.5, 0.6], True)
     assert not same.excludes(0.0) and "not resolved" in stats.verdict(same, 0.0, "area")
-    flat = stats.median([3.0, 3.0, 3.0])
-    assert flat.lo is None and "no interval" in stats.verdict(flat, 1.0, "x")
+    flat = stats.median([3.0, 3.0, 3.0])  # every seed the same: so is every resample
+    assert (flat.lo, flat.hi) == (3.0, 3.0) and flat.excludes(1.0)
+    one = stats.median([3.0])
+    assert one.lo is None and "no interval" in stats.verdict(one, 1.0, "x")
+    assert math.isnan(stats.ratio_of_medians([0.0, 0.0], [0.0, 0.0], True).value)
     assert stats.median([1.0, 2.0, 3.0, 4.0]).fmt(".1f").startswith("2.5 [")
     assert math.isinf(stats.ratio_of_medians([1.0, 2.0], [0.0, 0.0], True).value)

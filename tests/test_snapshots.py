@@ -339,3 +339,20 @@ def test_realtime_snapshots_are_taken_at_the_boundaries_heard(procs, tmp_path):
     assert transitions[0] == 0 and transitions == sorted(transitions)
     assert transitions[-1] == q["updates_applied"]
     assert "greedy success" in result.stderr
+
+
+def test_a_forged_tick_far_ahead_does_not_silence_the_boundaries_after_it():
+    """A forged Tick may carry an episode one ahead at most (its boundary is taken early: no
+    Tick is signed); the honest ticks after it are followed again after `RESYNC` of them, and
+    every boundary after that is taken."""
+    b = Boundaries(1, n_robots=2, max_ticks=100)
+
+    def crossed(*ticks):
+        return [b.cross(e) if e is not None else "ignored" for e in heard(b, *ticks)]
+
+    assert crossed((10, 2), (11, 2)) == [None, None]
+    assert crossed((900, 898)) == ["ignored"]  # many episodes at once
+    assert crossed((901, 3)) == [3]  # one ahead: taken, and the honest ticks now look old
+    assert crossed((12, 2), (13, 2), (14, 2)) == ["ignored"] * 3
+    assert b.latest == (14, 2)  # followed again
+    assert crossed((15, 2), (16, 3), (17, 3), (18, 4)) == [None, None, None, 4]

@@ -452,3 +452,31 @@ def test_runs_read_back_as_they_were_written_less_a_line_cut_short(tmp_path):
     results = tmp_path / "results.csv"
     results.write_text(results.read_text()[:-5])  # killed while writing the last row
     assert read_runs(tmp_path) == rows[:2]
+
+
+@pytest.mark.integration
+def test_the_lanes_sharing_study_reports_greedy_curves_and_a_speed_up(tmp_path):
+    """`swarm study deploy/studies/sharing_lanes.toml --quick`: greedy_curves.csv has a row per
+    checkpoint of every run with the cell's columns, and report.md the speed-up with its
+    interval and verdict per number of lanes."""
+    out = tmp_path / "lanes"
+    done = subprocess.run(
+        [sys.executable, "-m", "cli", "study", str(ROOT / "deploy/studies/sharing_lanes.toml"),
+         "--quick", "--run-dir", str(out)],
+        cwd=ROOT, capture_output=True, text=True, timeout=600, start_new_session=True,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    with (out / "greedy_curves.csv").open() as f:
+        points = list(csv.DictReader(f))
+    assert list(points[0])[:4] == ["label", "seed", "robots", "learning.sharing"]
+    assert {"episode", "greedy_success", "greedy_collision"} <= set(points[0])
+    runs = {(p["learning.sharing"], p["robots"], p["seed"]) for p in points}
+    assert runs == {
+        (s, n, seed) for s in ("shared", "independent") for n in "1248" for seed in "01"
+    }
+    assert sorted({int(p["episode"]) for p in points}) == [0, 3, 6]
+    report = (out / "report.md").read_text()
+    section = report.split("## Speed-up of sharing, on the greedy curves")[1]
+    for n in (1, 2, 4, 8):
+        assert f"| robots={n} |" in section
+    assert "resolved" in section
