@@ -120,9 +120,14 @@ def test_bandwidth_benchmark_hears_every_kind_of_key() -> None:
     proc = run_swarm_script("benchmarks/bandwidth.py", "--robots", "3", "--ticks", "60")
     assert proc.returncode == 0, proc.stderr
     (result,) = json.loads(proc.stdout)["results"]
-    assert result["robots"] == 3 and result["ticks_heard"] == 60
+    # The observer subscribes once the router listens, and the world may be ticking by then
+    # (it waits for robots and the Q service, not observers): on a loaded machine it hears the
+    # later ticks only, and the figures are per tick heard.
+    heard = result["ticks_heard"]
+    assert result["robots"] == 3 and 1 <= heard <= 60
     per_tick = {k: v["messages_per_tick"] for k, v in result["keys"].items()}
-    assert per_tick["world/tick"] == per_tick["world/state"] == 1.0
+    assert per_tick["world/tick"] == 1.0
+    assert per_tick["world/state"] == pytest.approx(1.0, abs=1 / heard + 0.01)
     for kind in ("robot/obs", "robot/cmd", "q/update"):  # one per running robot and tick
         assert 0 < per_tick[kind] <= 3
         assert result["keys"][kind]["bytes_per_robot_per_tick"] > 0
