@@ -117,14 +117,16 @@ def test_robot_step_benchmark_times_every_part() -> None:
 
 
 def test_bandwidth_benchmark_hears_every_kind_of_key() -> None:
-    proc = run_swarm_script("benchmarks/bandwidth.py", "--robots", "3", "--ticks", "60")
+    # 600 ticks (some 5 s): an observer that subscribes late still hears most of them (with 60
+    # it once heard none, the run over before its subscription reached the router).
+    proc = run_swarm_script("benchmarks/bandwidth.py", "--robots", "3", "--ticks", "600")
     assert proc.returncode == 0, proc.stderr
     (result,) = json.loads(proc.stdout)["results"]
     # The observer subscribes once the router listens, and the world may be ticking by then
     # (it waits for robots and the Q service, not observers): on a loaded machine it hears the
     # later ticks only, and the figures are per tick heard.
     heard = result["ticks_heard"]
-    assert result["robots"] == 3 and 1 <= heard <= 60
+    assert result["robots"] == 3 and 1 <= heard <= 600
     per_tick = {k: v["messages_per_tick"] for k, v in result["keys"].items()}
     assert per_tick["world/tick"] == 1.0
     assert per_tick["world/state"] == pytest.approx(1.0, abs=1 / heard + 0.01)
