@@ -249,11 +249,7 @@ def _snapshots(run_dir: Path, greedy: Scenario, episodes: int) -> list[Snapshot]
     episode order, loaded as the greedy evaluation's Q service loads a table; its final table
     stands for the last one if the Q service missed it (launch/curve.py says when). The cell
     evaluates them itself, with its own jitter."""
-    found = {
-        episode: path
-        for path in (run_dir / snapshots.DIRECTORY).glob("episode-*.npz")
-        if (episode := snapshots.episode_of(path.name)) is not None and episode <= episodes
-    }
+    found = {e: path for e, path in snapshots.files(run_dir).items() if e <= episodes}
     found.setdefault(episodes, run_dir / "qtable.npz")
     out = []
     for episode, path in sorted(found.items()):

@@ -50,11 +50,7 @@ def load_snapshots(
     no snapshot of it was written: a run that stopped mid-episode (`--ticks`), or one whose
     last Episode message the Q service did not get before it was stopped."""
     found: dict[int, Path] = {}
-    directory = run_dir / snapshots.DIRECTORY
-    for path in sorted(directory.glob("episode-*.npz")) if directory.is_dir() else []:
-        episode = snapshots.episode_of(path.name)
-        if episode is None:
-            continue
+    for episode, path in snapshots.files(run_dir).items():
         if finished is not None and episode > finished:
             console.print(
                 f"[yellow]{path}: of episode {episode}, after the run's last ({finished}): "

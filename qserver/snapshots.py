@@ -23,6 +23,7 @@ Where the boundaries are comes from the world's announcements, both untrusted:
 from __future__ import annotations
 
 import re
+from pathlib import Path
 from typing import NamedTuple
 
 from swarm.protocol import Episode
@@ -47,6 +48,17 @@ def episode_of(name: str) -> int | None:
     if m is None or file_name(int(m.group(1))) != name:
         return None
     return int(m.group(1))
+
+
+def files(run_dir: Path) -> dict[int, Path]:
+    """The snapshot files of a run directory by boundary (none: no snapshots there)."""
+    directory = run_dir / DIRECTORY
+    found = {}
+    for path in sorted(directory.glob("episode-*.npz")) if directory.is_dir() else []:
+        episode = episode_of(path.name)
+        if episode is not None:
+            found[episode] = path
+    return found
 
 
 class Heard(NamedTuple):
