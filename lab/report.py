@@ -250,6 +250,7 @@ def report(study: Study, axes: tuple[Axis, ...], rows: list[dict], study_path: P
     out += partners(rows)
     out += greedy_learning(study, rows)
     out += greedy_speedups(study, axes, rows)
+    out += greedy_effects(study, axes, rows)
     out += speedups(axes, rows)
     out += generalisation(study, rows)
     out += ["", "![learning curves](curves.png)", "", "![greedy evaluation](greedy.png)", ""]
@@ -432,6 +433,67 @@ def greedy_speedups(study: Study, axes: tuple[Axis, ...], rows: list[dict]) -> l
             f"{stats.verdict(speed, 1.0, 'speed-up')} | {area.fmt('+.2f')} | "
             f"{stats.verdict(area, 0.0, 'area')} |"
         )
+    return lines
+
+
+NOT_COMPARED = ("scenario", "robots", "learning.sharing")
+"""Axes `greedy_effects` does not compare along: other tasks, other swarm sizes, and sharing
+(which `greedy_speedups` compares)."""
+
+
+def greedy_effects(study: Study, axes: tuple[Axis, ...], rows: list[dict]) -> list[str]:
+    """Along each compared axis, every cell against the cell with that axis' first value and
+    the other axes alike (e.g. a delay against none), paired by seed: final greedy success and
+    area differences and the episodes-to-target ratio, each with its bootstrap interval."""
+    compared = [a for a in axes if a.field not in NOT_COMPARED and len(a.values) > 1]
+    if not compared or not all(r["greedy_curve"] for r in rows):
+        return []
+    lines = [
+        "",
+        "## Effects on the greedy curves, against each axis' first value",
+        "",
+        "Each cell against the cell that differs from it only in the first value of one axis "
+        "(the reference), paired by seed, with bootstrap 95 % intervals. Final success: the "
+        "difference of the final greedy evaluations' success (cell minus reference). Area: the "
+        "difference of the areas under the greedy curves. Episodes ratio: median episodes to "
+        f"the held greedy target ({study.target:.0%}) of the cell over the reference's (runs that "
+        "never held it counted at their lower bound, `greedy_episodes_at_least`); above 1: "
+        "slower. Resolved: the interval excludes 0 (differences) or 1 (ratio).",
+        "",
+        "| cell | reference | final success | verdict | area | verdict | episodes ratio | verdict |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    groups = by_label(rows)
+    for axis in compared:
+        first = axis.column(0)
+        for label, g in groups.items():
+            if g[0].get(axis.field) == first:
+                continue
+            like = [
+                ref
+                for ref in groups.values()
+                if ref[0].get(axis.field) == first
+                and all(ref[0].get(a.field) == g[0].get(a.field) for a in axes if a is not axis)
+            ]
+            if not like:
+                continue
+            ref = {r["seed"]: r for r in like[0]}
+            mine = [r for r in g if r["seed"] in ref]
+            if not mine:
+                continue
+            cols = {
+                k: ([r[k] for r in mine], [ref[r["seed"]][k] for r in mine])
+                for k in ("greedy_success", "greedy_auc", "greedy_episodes_at_least")
+            }
+            final = stats.mean_difference(*cols["greedy_success"], True)
+            area = stats.mean_difference(*cols["greedy_auc"], True)
+            ratio = stats.ratio_of_medians(*cols["greedy_episodes_at_least"], True)
+            lines.append(
+                f"| {label} | {like[0][0]['label']} | {final.fmt('+.3f')} | "
+                f"{stats.verdict(final, 0.0, 'success')} | {area.fmt('+.3f')} | "
+                f"{stats.verdict(area, 0.0, 'area')} | {ratio.fmt()} | "
+                f"{stats.verdict(ratio, 1.0, 'ratio')} |"
+            )
     return lines
 
 

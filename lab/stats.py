@@ -81,16 +81,17 @@ def ratio_of_medians(num: Sequence[float], den: Sequence[float], paired: bool) -
     the same order on both sides)."""
     a, b = np.asarray(num, dtype=float), np.asarray(den, dtype=float)
 
-    def ratio(x: np.ndarray, y: np.ndarray) -> float:
-        d, u = np.median(y), np.median(x)
-        if d > 0:
-            return float(u / d)
-        return math.nan if u == 0 else math.inf  # nan: both at the target from the start
+    def ratio(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray:
+        """Vectorised over resamples (scipy passes `axis`); nan: both sides at the target
+        from the start, inf: only the denominator."""
+        u, d = np.median(x, axis=axis), np.median(y, axis=axis)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(d > 0, u / np.where(d > 0, d, 1.0), np.where(u == 0, np.nan, np.inf))
 
-    value, n = ratio(a, b), min(len(a), len(b))
+    value, n = float(ratio(a, b)), min(len(a), len(b))
     if not math.isfinite(value):  # a side at zero: no ratio to resample
         return Estimate(value, None, None, n)
-    return Estimate(value, *_interval((a, b), ratio, paired), n)
+    return Estimate(value, *_interval((a, b), ratio, paired, True), n)
 
 
 def mean_difference(a: Sequence[float], b: Sequence[float], paired: bool) -> Estimate:
@@ -99,10 +100,10 @@ def mean_difference(a: Sequence[float], b: Sequence[float], paired: bool) -> Est
     if paired:
         return mean(x - y)
 
-    def diff(u: np.ndarray, v: np.ndarray) -> float:
-        return float(np.mean(u) - np.mean(v))
+    def diff(u: np.ndarray, v: np.ndarray, axis: int = -1) -> np.ndarray:
+        return np.mean(u, axis=axis) - np.mean(v, axis=axis)
 
-    return Estimate(diff(x, y), *_interval((x, y), diff, False), min(len(x), len(y)))
+    return Estimate(float(diff(x, y)), *_interval((x, y), diff, False, True), min(len(x), len(y)))
 
 
 def verdict(estimate: Estimate, null: float, what: str) -> str:

@@ -157,3 +157,48 @@ def test_bootstrap_intervals_hold_the_statistic_and_say_when_resolved():
     assert math.isnan(stats.ratio_of_medians([0.0, 0.0], [0.0, 0.0], True).value)
     assert stats.median([1.0, 2.0, 3.0, 4.0]).fmt(".1f").startswith("2.5 [")
     assert math.isinf(stats.ratio_of_medians([1.0, 2.0], [0.0, 0.0], True).value)
+
+
+def test_effects_compare_each_cell_with_its_axis_first_value_paired_by_seed():
+    """A delay that halves every seed's final success and area is resolved worse than none,
+    at each jitter; jitter that changes nothing is not resolved; scenarios are not compared."""
+    from lab.report import greedy_effects
+    from lab.study import Axis, Study
+
+    axes = (
+        Axis("scenario", ("a.toml", "b.toml")),
+        Axis("learning.sync_delay_ticks", (0, 20)),
+        Axis("learning.sync_jitter_ticks", (0, 5)),
+    )
+    rows = []
+    for scene in ("a", "b"):
+        for delay in (0, 20):
+            for jitter in (0, 5):
+                for seed in range(8):
+                    good = (0.9 + 0.01 * seed) / (2 if delay else 1)
+                    rows.append(
+                        {
+                            "label": f"{scene}, d={delay}, j={jitter}",
+                            "seed": seed,
+                            "scenario": scene,
+                            "learning.sync_delay_ticks": delay,
+                            "learning.sync_jitter_ticks": jitter,
+                            "greedy_success": good,
+                            "greedy_auc": good,
+                            "greedy_episodes_at_least": 100 + 10 * seed + 100 * (delay > 0),
+                            "greedy_curve": [{"episode": 0, "greedy_success": good}],
+                        }
+                    )
+    lines = greedy_effects(Study("s", "a.toml"), axes, rows)
+    rows_of_table = [ln for ln in lines if ln.startswith("| ")][1:]  # less the header
+    table = {tuple(c.strip() for c in ln.split("|")[1:3]): ln for ln in rows_of_table}
+    assert set(table) == {
+        (f"{s}, d={d}, j={j}", f"{s}, d={rd}, j={rj}")
+        for s in "ab"
+        for (d, j, rd, rj) in ((20, 0, 0, 0), (20, 5, 0, 5), (0, 5, 0, 0), (20, 5, 20, 0))
+    }
+    delayed = table[("a, d=20, j=5", "a, d=0, j=5")]
+    assert delayed.count("success: resolved") == 1 and delayed.count("area: resolved") == 1
+    assert "ratio: resolved" in delayed
+    jittered = table[("b, d=20, j=5", "b, d=20, j=0")]
+    assert "success: not resolved" in jittered and "area: not resolved" in jittered

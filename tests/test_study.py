@@ -3,6 +3,7 @@
 import contextlib
 import csv
 import json
+import math
 import os
 import signal
 import subprocess
@@ -480,3 +481,36 @@ def test_the_lanes_sharing_study_reports_greedy_curves_and_a_speed_up(tmp_path):
     for n in (1, 2, 4, 8):
         assert f"| robots={n} |" in section
     assert "resolved" in section
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize(
+    "name", ["sharing_crossing", "sharing_shipped", "delay", "loss", "merge", "step_size"]
+)
+def test_the_learning_studies_quick_forms_write_greedy_curves_and_effects(name, tmp_path):
+    """Each study docs/RESULTS.md reads greedy curves from runs in its --quick form (one seed
+    here): greedy_curves.csv has the cell's columns and a row per checkpoint of every run, and
+    report.md the comparison its axes make (sharing's speed-up, or effects against a reference)."""
+    from lab.study import load_study
+
+    path = ROOT / "deploy/studies" / f"{name}.toml"
+    study, axes = load_study(path)
+    out = tmp_path / name
+    done = subprocess.run(
+        [sys.executable, "-m", "cli", "study", str(path), "--quick", "--seeds", "0",
+         "--run-dir", str(out)],
+        cwd=ROOT, capture_output=True, text=True, timeout=600, start_new_session=True,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    with (out / "greedy_curves.csv").open() as f:
+        points = list(csv.DictReader(f))
+    assert {a.field for a in axes} | {"seed", "episode", "greedy_success"} <= set(points[0])
+    n_cells = math.prod(len(a.values) for a in axes)
+    q = study.quick
+    checkpoints = list(range(0, q.episodes + 1, q.eval_every))
+    assert len(points) == n_cells * len(checkpoints)
+    assert sorted({int(p["episode"]) for p in points}) == checkpoints
+    report = (out / "report.md").read_text()
+    fields = {a.field for a in axes}
+    wanted = "Speed-up of sharing, on the greedy" if "learning.sharing" in fields else "Effects on"
+    assert wanted in report

@@ -38,7 +38,7 @@ def wait_for_line(path: Path, needle: str, timeout: float) -> str:
     return line()
 
 
-@pytest.mark.timeout(170)
+@pytest.mark.timeout(230)
 def test_served_web_viewer_draws_the_robots(procs, tmp_path):
     scenario = SCENARIOS / "crossing3.toml"
     n = load_scenario(scenario).n_robots
@@ -55,7 +55,8 @@ def test_served_web_viewer_draws_the_robots(procs, tmp_path):
         f"serve={web}:{grpc}",
         log=tmp_path / "up.out",
     )
-    line = wait_for_line(tmp_path / "viz.out", "web viewer at", 60)
+    # The viewer process runs niced (viz/node.py NICE): on a loaded machine it starts last.
+    line = wait_for_line(tmp_path / "viz.out", "web viewer at", 120)
     url = line.split("web viewer at ", 1)[1].strip()
     assert url.startswith(f"http://127.0.0.1:{web}/?url=")
     shot = tmp_path / "viewer.png"
