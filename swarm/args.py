@@ -158,15 +158,20 @@ def override(text: str) -> tuple[str, str, object, str]:
 
 
 def scenario_from_args(ns: argparse.Namespace) -> Scenario:
-    """The scenario file, then each --set, then --robots: a larger arena set on the command line
-    is where --robots N random robots are placed."""
+    """The scenario file, then the --set flags, then --robots: a larger arena set on the command
+    line is where --robots N random robots are placed. The --set flags are checked together, so
+    settings that must change together (e.g. `merge` and `alpha_schedule`) can, in any order."""
     scenario = load_scenario(ns.scenario)
+    sets: dict[str, dict[str, object]] = {}
     for section, name, value, _ in ns.overrides:
         if section not in SECTIONS:
             raise ConfigError(
                 f"--set {section}.{name}: no section {section!r} (one of {', '.join(SECTIONS)})"
             )
-        scenario = scenario.replace(**{section: {name: value}}, source=f"--set {section}.{name}")
+        sets.setdefault(section, {})[name] = value
+    if sets:
+        given = ", ".join(f"{s}.{n}" for s, names in sets.items() for n in names)
+        scenario = scenario.replace(**sets, source=f"--set {given}")
     if ns.robots is not None:
         scenario = scenario.with_robots(ns.robots)
     changes: dict = {}

@@ -193,6 +193,8 @@ class Brain:
         self.tick_s = scenario["clock"]["tick_s"]
         self.encoder = Encoder(self.learning["encoder"], self.robot)
         self.q = [[0.0] * N_ACTIONS for _ in range(self.encoder.n_states)]
+        self.visits: dict[tuple[int, int], int] = {}
+        """This robot's own updates of each (state, action): its local step size."""
         self.rng = rng
         self.decision: tuple[int, int, int, float, int] | None = None
         """episode, state, action, distance at the decision, Obs it has been held for."""
@@ -233,11 +235,18 @@ class Brain:
         return r["max_speed"] * factor, turn
 
     def learn(self, t: Transition) -> float:
-        """Q(s,a) += alpha * (target - Q(s,a)) on the replica (if local updates); the TD delta."""
+        """Q(s,a) += alpha * (target - Q(s,a)) on the replica (if local updates); the TD delta.
+        alpha is `learning.alpha`, or under the "visits" schedule max(alpha_min, alpha (1 + n)
+        ** -alpha_decay), n this robot's earlier updates of (s, a)."""
         lrn = self.learning
         q = self.q[t.state][t.action]
         target = t.reward if t.terminal else t.reward + lrn["gamma"] * max(self.q[t.next_state])
-        delta = lrn["alpha"] * (target - q)
+        n = self.visits.get((t.state, t.action), 0)
+        self.visits[t.state, t.action] = n + 1
+        alpha = lrn["alpha"]
+        if lrn["alpha_schedule"] == "visits":
+            alpha = max(lrn["alpha_min"], alpha * (1.0 + n) ** -lrn["alpha_decay"])
+        delta = alpha * (target - q)
         if lrn["local_updates"]:
             self.q[t.state][t.action] = q + delta
         return delta

@@ -134,7 +134,8 @@ def test_bad_step_size_options_are_refused(learning, reason):
 
 def test_a_constant_step_size_takes_any_alpha():
     """The floor of the visits schedule does not bound the paper's constant step."""
-    lrn = load_scenario(SCENARIOS / "crossing3.toml").replace(learning={"alpha": 0.01}).learning
+    crossing = load_scenario(SCENARIOS / "crossing3.toml")
+    lrn = crossing.replace(learning={"alpha": 0.01, "alpha_schedule": "constant"}).learning
     assert StepSize.of(lrn)(100) == 0.01
 
 
@@ -142,6 +143,13 @@ def test_the_paper_reference_keeps_a_constant_step_size():
     lrn = load_scenario(SCENARIOS / "crossing3.toml").learning
     assert (lrn.alpha, lrn.gamma, lrn.epsilon) == (0.4, 0.9, 0.125)
     assert StepSize.of(lrn.__class__()) == StepSize(0.4, False, 0.6, 0.02)
+
+
+@pytest.mark.parametrize("name", ["crossing3", "narrow_passage", "lanes"])
+def test_the_scenes_step_size_studied_ships_the_visit_count_schedule_floored_at_0_1(name):
+    """What deploy/studies/step_size.toml measured better than the constant step (RESULTS.md)."""
+    lrn = load_scenario(SCENARIOS / f"{name}.toml").learning
+    assert StepSize.of(lrn) == StepSize(0.4, True, 0.6, 0.1)
 
 
 def test_bootstrap_intervals_hold_the_statistic_and_say_when_resolved():

@@ -199,8 +199,20 @@ def observation_stream(rng: np.random.Generator, episodes: int):
     "learning",
     [
         {},  # what crossing3 ships: kind, 6 ticks a decision, Ignore in free space
-        {"encoder": "paper", "action_ticks": 1, "free_space": "learn"},  # the paper's method
-        {"encoder": "kind_side", "action_ticks": 3, "merge": "td_delta", "reward_away": -0.3},
+        # the paper's method
+        {
+            "encoder": "paper",
+            "action_ticks": 1,
+            "free_space": "learn",
+            "alpha_schedule": "constant",
+        },
+        {
+            "encoder": "kind_side",
+            "action_ticks": 3,
+            "merge": "td_delta",
+            "alpha_schedule": "constant",  # the visit-count schedule takes the server's merge
+            "reward_away": -0.3,
+        },
     ],
     ids=["shipped", "paper", "td_delta"],
 )

@@ -22,7 +22,7 @@ PAPER = 'encoder="paper"', "action_ticks=1", 'free_space="learn"', "epsilon_deca
         PAPER,
         (*PAPER, "sync_delay_ticks=2"),
         ('encoder="motion_goal"', "action_ticks=3"),
-        ('merge="td_delta"', "sync_delay_ticks=1"),
+        ('merge="td_delta"', "sync_delay_ticks=1", 'alpha_schedule="constant"'),
         ('merge="average"', "average_ticks=40"),
         ("update_loss=0.3",),
         (*PAPER, "sync_delay_ticks=1", "sync_jitter_ticks=3"),

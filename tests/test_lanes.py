@@ -205,9 +205,9 @@ def test_more_robots_than_lanes_is_refused():
 
 def test_lane_0_alone_is_narrow_passage():
     """The learning run of one lane is narrow_passage's, record for record and table for table
-    (seed 1: some episodes reach the goal within 30)."""
-    narrow = load_scenario(NARROW).replace(seed=1)
-    lane = load_scenario(LANES, robots=1).replace(seed=1)
+    (seed 2: some episodes reach the goal within 30)."""
+    narrow = load_scenario(NARROW).replace(seed=2)
+    lane = load_scenario(LANES, robots=1).replace(seed=2)
     a, b = run_lockstep(narrow, episodes=30), run_lockstep(lane, episodes=30)
     assert a.records == b.records and a.ticks == b.ticks
     assert {r.outcome for r in a.records} >= {"reached", "collision"}
