@@ -149,3 +149,16 @@ def test_robots_are_placed_in_the_arena_the_command_line_sets():
     assert s.n_robots == 150 and s.arena.width == 7.5
     assert all(0 < r.start[0] < 7.5 and 0 < r.goal[1] < 7.5 for r in s.robots)
     assert max(r.start[0] for r in s.robots) > 6.0  # the whole arena is used
+
+
+def test_set_flags_are_checked_together_in_any_order():
+    """crossing3 ships the visit-count step size, which td_delta refuses: the two --set flags
+    that change both are one change, whichever comes first; either alone is refused by name."""
+    crossing = str(Path(__file__).parent.parent / "deploy" / "scenarios" / "crossing3.toml")
+    merge = ["--set", 'learning.merge="td_delta"']
+    constant = ["--set", 'learning.alpha_schedule="constant"']
+    for flags in ([*merge, *constant], [*constant, *merge]):
+        lrn = scenario_from_args(up_parser().parse_args([crossing, *flags])).learning
+        assert (lrn.merge, lrn.alpha_schedule) == ("td_delta", "constant")
+    with pytest.raises(ConfigError, match=r"--set learning\.merge: learning\.alpha_schedule"):
+        scenario_from_args(up_parser().parse_args([crossing, *merge]))
