@@ -504,13 +504,13 @@ def test_the_learning_studies_quick_forms_write_greedy_curves_and_effects(name, 
     assert done.returncode == 0, done.stderr
     with (out / "greedy_curves.csv").open() as f:
         points = list(csv.DictReader(f))
-    assert {a.field for a in axes} | {"seed", "episode", "greedy_success"} <= set(points[0])
+    fields = {a.field for a in axes}
+    assert fields | {"seed", "episode", "greedy_success"} <= set(points[0])
     n_cells = math.prod(len(a.values) for a in axes)
     q = study.quick
     checkpoints = list(range(0, q.episodes + 1, q.eval_every))
     assert len(points) == n_cells * len(checkpoints)
     assert sorted({int(p["episode"]) for p in points}) == checkpoints
     report = (out / "report.md").read_text()
-    fields = {a.field for a in axes}
     wanted = "Speed-up of sharing, on the greedy" if "learning.sharing" in fields else "Effects on"
     assert wanted in report
