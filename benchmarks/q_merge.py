@@ -70,8 +70,9 @@ def merge_rate(size: int, total: int, delta_every: int) -> dict:
     rows = np.zeros_like(service.tables[-1]).tolist()
     transitions = [t for p in payloads for t in decode(p, Update).transitions]
     bare = time.process_time()
-    visits = np.zeros_like(service.visits[-1]) if service.step.visits else None
-    q_update_rows(rows, tuple(transitions), service.step, service.gamma, visits)
+    step = service.steps[-1]
+    visits = np.zeros_like(service.visits[-1]) if step.visits else None
+    q_update_rows(rows, tuple(transitions), step, service.gamma, visits)
     bare = time.process_time() - bare
     return {
         "batch": size,

@@ -89,7 +89,6 @@ class QService:
         lrn = scenario.learning
         self.merge = lrn.merge
         self.alpha, self.gamma = lrn.alpha, lrn.gamma
-        self.step = StepSize.of(lrn)
         self.reward_bounds = lrn.reward_bounds
         self.rewards = lrn.rewards
         self.window = lrn.max_unacked
@@ -101,6 +100,11 @@ class QService:
         ids = self.published + (robots if self.merge == "average" else [])
         self.tables = {t: np.zeros((self.n_states, N_ACTIONS)) for t in ids}
         self.versions = dict.fromkeys(ids, 0)
+        self.steps = {
+            t: StepSize.of(lrn, sum(self.table_of(r) == t for r in robots) or 1) for t in ids
+        }
+        """Per table, its step size, whose floor may count the robots writing it
+        (`learning.alpha_floor`)."""
         self.visits = {t: np.zeros((self.n_states, N_ACTIONS), dtype=np.int64) for t in ids}
         """Per table, the updates each (state, action) had, which set the step size of the next
         one (counted under `learning.alpha_schedule = "visits"` only)."""
@@ -227,7 +231,7 @@ class QService:
                 rows[s][a] += d
         else:
             q_update_rows(
-                rows, zip(*upd.columns, strict=True), self.step, self.gamma, self.visits[tid]
+                rows, zip(*upd.columns, strict=True), self.steps[tid], self.gamma, self.visits[tid]
             )
         if whole:
             table[:] = rows

@@ -101,6 +101,14 @@ class LearningConfig:
     alpha_min: float = 0.02
     """alpha_schedule = "visits": the smallest step size (a floor, so values still track a
     table that its neighbours' change)."""
+    alpha_floor: Literal["table", "robot"] = "table"
+    """alpha_schedule = "visits": whom `alpha_min` is for. "table": it bounds every update of
+    the Q service's table. "robot": the Q service divides it by the robots whose batches go
+    into that table (all of them for a shared table, one for an independent one), so that per
+    episode a shared table moves no further than one robot's own would: at the floor it
+    averages the last 1 / alpha_min episodes of all its robots instead of following the last
+    1 / (N alpha_min) of them. A robot's own updates of its replica count one robot and keep
+    `alpha_min`."""
     gamma: float = 0.9
     """Discount factor."""
     epsilon: float = 0.125

@@ -30,8 +30,10 @@ class StepSize:
     floor: float = 0.0
 
     @classmethod
-    def of(cls, lrn: LearningConfig) -> StepSize:
-        return cls(lrn.alpha, lrn.alpha_schedule == "visits", lrn.alpha_decay, lrn.alpha_min)
+    def of(cls, lrn: LearningConfig, writers: int = 1) -> StepSize:
+        """The step size of a table that `writers` robots update (`learning.alpha_floor`)."""
+        floor = lrn.alpha_min / writers if lrn.alpha_floor == "robot" else lrn.alpha_min
+        return cls(lrn.alpha, lrn.alpha_schedule == "visits", lrn.alpha_decay, floor)
 
     def __call__(self, n: int) -> float:
         if not self.visits:

@@ -119,12 +119,35 @@ def test_the_q_service_counts_every_robots_visits_of_the_shared_table():
 
 
 @pytest.mark.parametrize(
+    ("sharing", "merge", "floors"),
+    [
+        ("shared", "q_learning", {SHARED_TABLE: 0.1 / 3}),
+        ("independent", "q_learning", dict.fromkeys(range(3), 0.1)),
+        ("shared", "average", {SHARED_TABLE: 0.1, **dict.fromkeys(range(3), 0.1)}),
+    ],
+)
+def test_a_floor_per_robot_divides_by_the_robots_writing_each_table(sharing, merge, floors):
+    """learning.alpha_floor = "robot": a table three robots update floors at a third of
+    alpha_min; a table one robot updates (independent, or its own under averaging) at it."""
+    learning = {"alpha_schedule": "visits", "alpha_min": 0.1, "alpha_floor": "robot"}
+    scenario = load_scenario(SCENARIOS / "crossing3.toml").replace(
+        learning={**learning, "sharing": sharing, "merge": merge}
+    )
+    service = QService(scenario)
+    assert {t: step.floor for t, step in service.steps.items()} == pytest.approx(floors)
+    assert service.steps[service.table_of(0)](10**6) == pytest.approx(floors[service.table_of(0)])
+    table = QService(scenario.replace(learning={"alpha_floor": "table"}))
+    assert {step.floor for step in table.steps.values()} == {0.1}
+
+
+@pytest.mark.parametrize(
     ("learning", "reason"),
     [
         ({"alpha_schedule": "harmonic"}, "alpha_schedule"),
         ({"alpha_decay": 1.5}, "alpha_decay"),
         ({"alpha_schedule": "visits", "alpha_min": 0.5}, "alpha_min"),
         ({"alpha_schedule": "visits", "merge": "td_delta"}, "alpha_schedule"),
+        ({"alpha_schedule": "visits", "alpha_floor": "robots"}, "alpha_floor"),
     ],
 )
 def test_bad_step_size_options_are_refused(learning, reason):
@@ -146,10 +169,12 @@ def test_the_paper_reference_keeps_a_constant_step_size():
 
 
 @pytest.mark.parametrize("name", ["crossing3", "narrow_passage", "lanes"])
-def test_the_scenes_step_size_studied_ships_the_visit_count_schedule_floored_at_0_1(name):
-    """What deploy/studies/step_size.toml measured better than the constant step (RESULTS.md)."""
+def test_the_scenes_step_size_studied_ships_the_visit_count_schedule_floored_per_robot(name):
+    """What deploy/studies/step_size.toml measured better than the constant step and than a
+    floor per update (RESULTS.md): 0.1 for one robot's table, 0.1 / N for N robots' one."""
     lrn = load_scenario(SCENARIOS / f"{name}.toml").learning
     assert StepSize.of(lrn) == StepSize(0.4, True, 0.6, 0.1)
+    assert StepSize.of(lrn, writers=4) == StepSize(0.4, True, 0.6, 0.025)
 
 
 def test_bootstrap_intervals_hold_the_statistic_and_say_when_resolved():
