@@ -105,9 +105,9 @@ class LearningConfig:
     """alpha_schedule = "visits": whom `alpha_min` is for. "table": it bounds every update of
     the Q service's table. "robot": the Q service divides it by the robots whose batches go
     into that table (all of them for a shared table, one for an independent one), so that per
-    episode a shared table moves no further than one robot's own would: at the floor it
-    averages the last 1 / alpha_min episodes of all its robots instead of following the last
-    1 / (N alpha_min) of them. A robot's own updates of its replica count one robot and keep
+    episode a shared table moves no further than one robot's own would: at the floor a value
+    a robot meets once an episode remembers about 1 / alpha_min episodes of all N robots, not
+    1 / (N alpha_min). A robot's own updates of its replica count one robot and keep
     `alpha_min`."""
     gamma: float = 0.9
     """Discount factor."""
