@@ -94,12 +94,16 @@ def run_lockstep(
     def drive(result: StepResult) -> dict[int, Cmd]:
         """One lockstep tick of every robot, then the merge of the tick, as the processes do."""
         merger.on_tick(world.tick, sorted(result.obs), now=0.0)
-        broadcasts = {
-            r: Motion(r, o.tick, o.x, o.y, o.heading, o.speed) for r, o in result.obs.items()
-        }
+        observed = {r: result.obs[r] for r in sorted(result.obs)}
+        # A robot's broadcast, made when a neighbour first hears it (most robots have none).
+        broadcasts: dict[int, Motion] = {}
         commands = {}
-        for robot in sorted(result.obs):
-            obs, learner = result.obs[robot], learners[robot]
+        for robot, obs in observed.items():
+            learner = learners[robot]
+            for j in obs.ir_peers:
+                if j not in broadcasts:
+                    o = observed[j]
+                    broadcasts[j] = Motion(j, o.tick, o.x, o.y, o.heading, o.speed)
             neighbours = {j: broadcasts[j] for j in sorted(obs.ir_peers)}
             commands[robot], update = learner.act(obs, neighbours, pulls[robot])
             merger.on_update(update)

@@ -296,49 +296,60 @@ def figures(rows: list[dict]) -> list[str]:
     return lines
 
 
-def greedy_points(rows: list[dict]) -> tuple[list[int], np.ndarray]:
-    """The checkpoints' training episodes and greedy success (seeds x checkpoints) of a cell's
-    runs, over the checkpoint episodes they all have."""
+def greedy_points(rows: list[dict], column: str = "greedy_success") -> tuple[list[int], np.ndarray]:
+    """The checkpoints' training episodes and `column` (seeds x checkpoints) of a cell's runs,
+    over the checkpoint episodes they all have."""
     common = set.intersection(*({p["episode"] for p in r["greedy_curve"]} for r in rows))
     episodes = sorted(common)
-    success = [
+    values = [
         [
-            p["greedy_success"]
+            p[column]
             for p in sorted(r["greedy_curve"], key=lambda p: p["episode"])
             if p["episode"] in common
         ]
         for r in rows
     ]
-    return episodes, np.array(success)
+    return episodes, np.array(values, dtype=float)
+
+
+GREEDY_PANELS = (
+    ("greedy_success", "episode", "greedy success", "training episodes"),
+    ("greedy_collision", "episode", "greedy collision", "training episodes"),
+    ("greedy_success", "transitions", "greedy success", "transitions merged (median over seeds)"),
+)
+"""The panels of greedy_curves.png: y column, x (training episodes, or the transitions merged
+into the tables by then), and their titles."""
 
 
 def plot_greedy(rows: list[dict], path: Path) -> None:
-    """Greedy success against training episodes: per cell the mean over seeds and its
-    bootstrap 95 % interval."""
+    """Greedy success and collision against training episodes, and success against transitions
+    merged: per cell the mean over seeds and its bootstrap 95 % interval."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(8, 4.5))
-    for label, group in by_label(rows).items():
-        if not all(r["greedy_curve"] for r in group):
-            continue
-        episodes, success = greedy_points(group)
-        means = [stats.mean(success[:, i]) for i in range(len(episodes))]
-        (line,) = ax.plot(
-            episodes, [m.value for m in means], marker=".", label=f"{label} ({len(group)} seeds)"
-        )
-        lo = [m.value if m.lo is None else m.lo for m in means]
-        hi = [m.value if m.hi is None else m.hi for m in means]
-        ax.fill_between(episodes, lo, hi, color=line.get_color(), alpha=0.15)
-    ax.set_xlabel("training episodes")
-    ax.set_ylabel("greedy success (mean over seeds, 95 % CI)")
-    ax.set_ylim(-0.02, 1.02)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    fig, axs = plt.subplots(1, len(GREEDY_PANELS), figsize=(16, 4.5))
+    for ax, (column, x_of, y_title, x_title) in zip(axs, GREEDY_PANELS, strict=True):
+        for label, group in by_label(rows).items():
+            if not all(r["greedy_curve"] for r in group):
+                continue
+            episodes, values = greedy_points(group, column)
+            x = episodes if x_of == "episode" else np.median(greedy_points(group, x_of)[1], axis=0)
+            means = [stats.mean(values[:, i]) for i in range(len(episodes))]
+            (line,) = ax.plot(
+                x, [m.value for m in means], marker=".", label=f"{label} ({len(group)} seeds)"
+            )
+            lo = [m.value if m.lo is None else m.lo for m in means]
+            hi = [m.value if m.hi is None else m.hi for m in means]
+            ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.15)
+        ax.set_xlabel(x_title)
+        ax.set_ylabel(f"{y_title} (mean over seeds, 95 % CI)")
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+    axs[0].legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=100)
     plt.close(fig)
 
 
@@ -544,12 +555,17 @@ def generalisation(study: Study, rows: list[dict]) -> list[str]:
 
 
 def speedups(axes: tuple[Axis, ...], rows: list[dict]) -> list[str]:
-    """Episodes-to-target of independent tables over that of the shared one, per other setting."""
-    if not any(a.field == "learning.sharing" for a in axes):
+    """Episodes-to-target of independent tables over that of the shared one, per other setting,
+    read from the training success rate: only for a study without greedy checkpoints, whose
+    `greedy_speedups` is the measure (the training rate counts exploration as failure)."""
+    if not any(a.field == "learning.sharing" for a in axes) or all(r["greedy_curve"] for r in rows):
         return []
     lines = [
         "",
-        "## Speed-up of sharing",
+        "## Speed-up of sharing, on the training success rate",
+        "",
+        "Exploration counts as failure here, and a moving window lags: `eval_every` gives the "
+        "greedy measure.",
         "",
         "| setting | independent / shared (median episodes to target) |",
         "|---|---|",

@@ -198,9 +198,13 @@ class QService:
             return f"TD deltas with merge = {self.merge!r}"
         return None
 
-    def apply(self, upd: Update) -> str | None:
-        """Apply one batch exactly once; returns why it was refused (or None). Counts everything."""
-        why = self.check(upd)
+    def apply(self, upd: Update, checked: bool = False) -> str | None:
+        """Apply one batch exactly once; returns why it was refused (or None). Counts everything.
+
+        `checked`: `check` passed when the batch was held for its tick's merge. Nothing it
+        tests can change while a batch is held (the sequence watermark only grows), so the
+        merge does not test it twice."""
+        why = None if checked else self.check(upd)
         if why:
             self.rejected_messages += 1
             if 0 <= upd.robot < self.scenario.n_robots:
@@ -378,7 +382,7 @@ class LockstepMerger:
                 for robot in sorted(self.pending[old]):
                     for upd in self.pending[old][robot]:
                         self.late_batches += 1
-                        self.service.apply(upd)
+                        self.service.apply(upd, checked=True)
                 del self.pending[old]
         for missing in range(self.next_tick, tick):  # a lost Tick: merge what came, without waiting
             self.expected.setdefault(missing, set())
@@ -428,7 +432,7 @@ class LockstepMerger:
             self.before_merge(t, episode)
         for robot in sorted(batches):
             for upd in batches[robot]:
-                self.service.apply(upd)
+                self.service.apply(upd, checked=True)
         self.pending.pop(t, None)
         del self.expected[t], self.deadline[t]
         if self.service.due_average(t):
@@ -443,7 +447,7 @@ class LockstepMerger:
         for tick in sorted(self.pending):
             for robot in sorted(self.pending[tick]):
                 for upd in self.pending[tick][robot]:
-                    self.service.apply(upd)
+                    self.service.apply(upd, checked=True)
                     self.early_batches += 1
         self.pending.clear()
 

@@ -106,6 +106,7 @@ def test_a_tiny_study_runs_end_to_end_and_both_runners_agree(procs, tmp_path):
     report = (out / "report.md").read_text()
     assert "| sharing=shared | inprocess |" in report and "Speed-up of sharing" in report
     assert "## Speed-up of sharing, on the greedy curves" in report
+    assert "on the training success rate" not in report  # the greedy measure replaces it
     assert (out / "greedy_curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with (out / "greedy_curves.csv").open() as f:
         greedy = list(csv.DictReader(f))
@@ -514,3 +515,19 @@ def test_the_learning_studies_quick_forms_write_greedy_curves_and_effects(name, 
     report = (out / "report.md").read_text()
     wanted = "Speed-up of sharing, on the greedy" if "learning.sharing" in fields else "Effects on"
     assert wanted in report
+
+
+def test_the_training_rate_speed_up_shows_only_without_greedy_checkpoints():
+    from lab.report import speedups
+    from lab.study import Axis
+
+    axes = (Axis("learning.sharing", ("shared", "independent")),)
+    rows = [
+        {"learning.sharing": side, "episodes_to_target": episodes, "greedy_curve": []}
+        for side, episodes in (("shared", 10), ("independent", 30))
+    ]
+    lines = speedups(axes, rows)
+    assert "## Speed-up of sharing, on the training success rate" in lines
+    assert "| all | 3.00 |" in lines
+    with_checkpoints = [r | {"greedy_curve": [{"episode": 0}]} for r in rows]
+    assert speedups(axes, with_checkpoints) == []

@@ -578,8 +578,9 @@ class World:
                 cmd = commands.get(i)
                 if cmd is not None and cmd.action != NO_ACTION:
                     speed[i], turn[i] = cmd.speed, cmd.turn_rate
-        speed = np.clip(speed[running], 0.0, self.scenario.robot.max_speed)
-        turn = np.clip(turn[running], -self._max_turn, self._max_turn)
+        # np.minimum(np.maximum()) is np.clip without its wrapper's cost, value for value.
+        speed = np.minimum(np.maximum(speed[running], 0.0), self.scenario.robot.max_speed)
+        turn = np.minimum(np.maximum(turn[running], -self._max_turn), self._max_turn)
         records, row = self._read_bodies()
         write = records[:, [0, 3, 4]]
         heading = wrap_angle(records[row[running], 0] + turn * dt)
@@ -717,7 +718,8 @@ def _segment_gaps(points: np.ndarray, segments: np.ndarray) -> np.ndarray:
     ax, ay, bx, by = segments.T
     ex, ey = bx - ax, by - ay
     dx, dy = points[:, :1] - ax, points[:, 1:] - ay
-    t = np.clip((dx * ex + dy * ey) / np.maximum(ex * ex + ey * ey, 1e-12), 0.0, 1.0)
+    along = (dx * ex + dy * ey) / np.maximum(ex * ex + ey * ey, 1e-12)
+    t = np.minimum(np.maximum(along, 0.0), 1.0)  # np.clip, less its wrapper
     return np.hypot(dx - t * ex, dy - t * ey).min(axis=1)
 
 

@@ -196,17 +196,7 @@ def _dot(u: np.ndarray, v: np.ndarray) -> np.ndarray:
 def _closest_on_segment(c: np.ndarray, a: np.ndarray, e: np.ndarray) -> np.ndarray:
     """The point of segment a + t e, t in [0, 1], nearest to c (broadcasting over leading axes)."""
     t = _dot(c - a, e) / np.maximum(_dot(e, e), _EPS)
-    return a + np.clip(t, 0.0, 1.0)[..., None] * e
-
-
-def _inside(
-    points: np.ndarray, c: np.ndarray, centre: np.ndarray, half_width: float, reach: float
-) -> np.ndarray:
-    """Whether points (P, S, 2) lie in the sectors of centres c (P, 2) and directions (P, S)."""
-    v = points - c[:, None, :]
-    d = np.hypot(v[..., 0], v[..., 1])
-    off = np.abs(wrap_angle(np.arctan2(v[..., 1], v[..., 0]) - centre))
-    return (d <= reach) & ((off <= half_width) | (d <= _EPS))
+    return a + np.minimum(np.maximum(t, 0.0), 1.0)[..., None] * e  # np.clip, less its wrapper
 
 
 def _edge_dirs(centre: np.ndarray, half_width: float) -> tuple[np.ndarray, np.ndarray]:
@@ -260,15 +250,18 @@ def _segment_nearest(
     centre is an endpoint inside the sector, a crossing of a boundary radius, or the segment's
     closest point to the centre when that one is inside.
     """
-    n_sectors = centre.shape[1]
     a, b = segments[:, :2], segments[:, 2:]
     e = b - a
     closest = _closest_on_segment(c, a, e)
-    candidates = [np.broadcast_to(p[:, None, :], (len(c), n_sectors, 2)) for p in (a, b, closest)]
-    best = np.full(centre.shape, np.inf)
-    for p in candidates:
-        dist = np.sqrt(_dot(p - c[:, None, :], p - c[:, None, :]))
-        best = np.where(_inside(p, c, centre, half_width, reach), np.minimum(best, dist), best)
+    # The three candidates (P, 3): where each lies from the centre is the same for every
+    # sector, so only its angle off each sector's direction is worked out per sector.
+    v = np.stack([a, b, closest], axis=1) - c[:, None, :]
+    dist = np.sqrt(_dot(v, v))
+    d = np.hypot(v[..., 0], v[..., 1])
+    off = np.abs(wrap_angle(np.arctan2(v[..., 1], v[..., 0])[:, :, None] - centre[:, None, :]))
+    inside = (d <= reach)[..., None] & ((off <= half_width) | (d <= _EPS)[..., None])
+    seen = np.where(inside, dist[..., None], np.inf)  # (P, 3, S)
+    best = np.minimum(np.minimum(seen[:, 0], seen[:, 1]), seen[:, 2])
 
     # Crossing of radius c + s R u (s in [0, 1]) with a + t e (t in [0, 1]).
     ux, uy = _edge_dirs(centre, half_width)  # (P, S, 2 edges)
