@@ -181,7 +181,7 @@ def measure(name: str, scenario: Scenario, ticks: int, repeat: int) -> dict[str,
         "scenario": name,
         "robots": scenario.n_robots,
         "arena_m": [round(scenario.arena.width, 2), round(scenario.arena.height, 2)],
-        **_rounded(median),
+        **rounded(median),
         "runs_ms_per_tick": [round(r["ms_per_tick"], 3) for r in runs],
         "median_cpu_ms_per_tick": round(cpu[len(cpu) // 2], 3),
         "target_ms": target,
@@ -189,9 +189,10 @@ def measure(name: str, scenario: Scenario, ticks: int, repeat: int) -> dict[str,
     }
 
 
-def _rounded(value: Any) -> Any:
+def rounded(value: Any) -> Any:
+    """A JSON document's floats to 3 decimals, in nested dicts too."""
     if isinstance(value, dict):
-        return {k: _rounded(v) for k, v in value.items()}
+        return {k: rounded(v) for k, v in value.items()}
     return round(value, 3) if isinstance(value, float) else value
 
 

@@ -116,6 +116,23 @@ def test_robot_step_benchmark_times_every_part() -> None:
     assert bad.returncode == 2 and "--steps must be at least 1" in bad.stderr
 
 
+def test_study_run_benchmark_splits_the_step_and_compares_a_checkout(tmp_path) -> None:
+    # Against this checkout itself: the same code must give the same records and tables.
+    args = ("--scenes", "narrow_passage", "--episodes", "2", "--repeat", "1", "--against", ROOT)
+    proc = run_script("benchmarks/study_run.py", *map(str, args))
+    assert proc.returncode == 0, proc.stderr
+    (scene,) = json.loads(proc.stdout)["scenes"]
+    this = scene["this"]
+    assert scene["same_results"] is True and this["robot_steps"] > 0
+    assert set(this["parts_cpu_us_per_robot_step"]) == {"world", "robots", "merge", "rest"}
+    assert all(v > 0 for k, v in this["parts_cpu_us_per_robot_step"].items() if k != "rest")
+    assert (
+        this["pymunk_floor_cpu_us_per_robot_step"] > 0 and scene["cpu_ratio_this_over_against"] > 0
+    )
+    bad = run_script("benchmarks/study_run.py", "--against", str(tmp_path))
+    assert bad.returncode == 2 and "not a checkout of this repository" in bad.stderr
+
+
 def test_bandwidth_benchmark_hears_every_kind_of_key() -> None:
     # 600 ticks (some 5 s): an observer that subscribes late still hears most of them (with 60
     # it once heard none, the run over before its subscription reached the router).
