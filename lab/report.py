@@ -353,6 +353,12 @@ def plot_greedy(rows: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+def transitions_at(curve: list[dict], episode: int | None) -> int | None:
+    """The transitions merged by the checkpoint of a run's greedy curve at `episode` (None for
+    None: a run that never held the target)."""
+    return next((p["transitions"] for p in curve if p["episode"] == episode), None)
+
+
 def greedy_learning(study: Study, rows: list[dict]) -> list[str]:
     """Per cell, what its greedy checkpoints say: episodes to the target held, the area under
     the curve, and whether the median curve stays up once there."""
@@ -368,14 +374,16 @@ def greedy_learning(study: Study, rows: list[dict]) -> list[str]:
         f"evaluation's jitter, the same seed at every checkpoint); `greedy_curves.csv` has "
         f"every checkpoint. Episodes to target: the first checkpoint from which greedy success "
         f"is at least {study.target:.0%} there and at the {hold} checkpoints after it; median "
-        f"over the seeds that did, with its bootstrap 95 % interval, and how many did. Area: "
+        f"over the seeds that did, with its bootstrap 95 % interval, and how many did. "
+        f"Transitions to target: the transitions merged into the cell's tables (every robot's) "
+        f"by that checkpoint, likewise: the experience it took. Area: "
         f"the area under the greedy success curve over training episodes, as a fraction "
         f"(mean over seeds [95 % CI]). Median curve: the median over seeds at each checkpoint; "
         f"where it first reaches {study.target:.0%}, and the lowest it falls to after that.",
         "",
-        "| cell | greedy success at the last checkpoint | episodes to target (n) | area | median "
-        "curve first at target | lowest after |",
-        "|---|---|---|---|---|---|",
+        "| cell | greedy success at the last checkpoint | episodes to target (n) | transitions "
+        "to target | area | median curve first at target | lowest after |",
+        "|---|---|---|---|---|---|---|",
     ]
     for label, g in by_label(rows).items():
         if not all(r["greedy_curve"] for r in g):
@@ -383,13 +391,16 @@ def greedy_learning(study: Study, rows: list[dict]) -> list[str]:
         reached = [r["greedy_episodes_to_target"] for r in g]
         got = [e for e in reached if e is not None]
         to = stats.median(got).fmt(".0f") if got else "never"
+        spent = [transitions_at(r["greedy_curve"], e) for r, e in zip(g, reached, strict=True)]
+        spent = [t for t in spent if t is not None]
+        experience = stats.median(spent).fmt(".0f") if spent else "never"
         episodes, success = greedy_points(g)
         med = np.median(success, axis=0)
         first = next((i for i, v in enumerate(med) if v >= study.target), None)
         after = "–" if first is None or first + 1 >= len(med) else f"{med[first + 1 :].min():.0%}"
         lines.append(
             f"| {label} | {stats.mean(success[:, -1]).fmt('.0%')} | {to} ({len(got)}/{len(g)}) | "
-            f"{stats.mean([r['greedy_auc'] for r in g]).fmt('.2f')} | "
+            f"{experience} | {stats.mean([r['greedy_auc'] for r in g]).fmt('.2f')} | "
             f"{'never' if first is None else episodes[first]} | {after} |"
         )
     return lines
