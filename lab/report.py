@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import io
+import math
 import os
 import re
 import statistics
@@ -450,12 +451,22 @@ def greedy_speedups(study: Study, axes: tuple[Axis, ...], rows: list[dict]) -> l
         )
         n_ok = lambda g: sum(r["greedy_episodes_to_target"] is not None for r in g)  # noqa: E731
         lines.append(
-            f"| {', '.join(f'{k}={v}' for k, v in key) or 'all'} | {speed.fmt()} | "
+            f"| {', '.join(f'{k}={v}' for k, v in key) or 'all'} | {_speed_up(speed)} | "
             f"{n_ok(shared)}/{len(shared)} | {n_ok(indep)}/{len(indep)} | "
             f"{stats.verdict(speed, 1.0, 'speed-up')} | {area.fmt('+.2f')} | "
             f"{stats.verdict(area, 0.0, 'area')} |"
         )
     return lines
+
+
+def _speed_up(speed: stats.Estimate) -> str:
+    """The speed-up, or in words why there is none: a median run that held the target from the
+    untrained table (episode 0) took no training to get there."""
+    if math.isnan(speed.value):
+        return "none to measure: both medians held the target untrained (episode 0)"
+    if math.isinf(speed.value):
+        return "unbounded: the shared median held the target untrained (episode 0)"
+    return speed.fmt()
 
 
 NOT_COMPARED = ("scenario", "robots", "learning.sharing")

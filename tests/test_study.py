@@ -531,3 +531,12 @@ def test_the_training_rate_speed_up_shows_only_without_greedy_checkpoints():
     assert "| all | 3.00 |" in lines
     with_checkpoints = [r | {"greedy_curve": [{"episode": 0}]} for r in rows]
     assert speedups(axes, with_checkpoints) == []
+
+
+def test_a_speed_up_with_a_side_at_episode_zero_says_why_there_is_none():
+    from lab.report import _speed_up
+    from lab.stats import ratio_of_medians
+
+    assert _speed_up(ratio_of_medians([0, 0, 5], [0, 0, 0], True)).startswith("none to measure")
+    assert _speed_up(ratio_of_medians([10, 20, 30], [0, 0, 5], True)).startswith("unbounded")
+    assert _speed_up(ratio_of_medians([20, 40, 60], [10, 20, 30], True)).startswith("2.00 [")
