@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -72,11 +73,13 @@ def run_lockstep(
     episodes: int = 0,
     tables: dict[int, np.ndarray] | None = None,
     snapshot_every: int = 0,
+    on_tick: Callable[[StepResult, Mapping[int, Cmd]], None] | None = None,
 ) -> InProcessRun:
     """Run until `ticks` ticks or `episodes` episodes (at least one of them non-zero), starting
     from `tables` (table id -> values, as a Q service loads them) if given; with
     `snapshot_every`, the tables are copied before the first episode, after every
-    `snapshot_every` episodes and after the last."""
+    `snapshot_every` episodes and after the last. `on_tick` sees each tick's observations and
+    the commands the robots chose on them (`lab.trace`)."""
     world = World.for_scenario(scenario)
     # Its robots are lockstep ones whatever the scenario's clock: one batch a tick, deltas due.
     robots = scenario.replace(clock={"mode": "lockstep"})
@@ -112,6 +115,8 @@ def run_lockstep(
                 for learner in learners:
                     if delta.table == learner.table_id:
                         learner.receive(delta)
+        if on_tick is not None:
+            on_tick(result, commands)
         return commands
 
     snapshots: list[Snapshot] = []
