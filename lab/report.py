@@ -78,7 +78,8 @@ def write_runs(run_dir: Path, rows: list[dict], window: int) -> None:
     _replace(run_dir / "curves.csv", CURVE_FIELDS, [x for r in rows for x in _curve(r, window)])
     points = [p for r in rows for p in r["greedy_curve"]]
     if points:
-        _replace(run_dir / GREEDY_CURVES, list(points[0]), [list(p.values()) for p in points])
+        header = list(points[0])
+        _replace(run_dir / GREEDY_CURVES, header, [[p[k] for k in header] for p in points])
     _replace(run_dir / "results.csv", fields, [[r[k] for k in fields] for r in rows])
 
 
@@ -96,11 +97,20 @@ def _curve(row: dict, window: int) -> list[list]:
 
 
 def _append(path: Path, header: list[str], lines: list[list]) -> None:
-    """`lines` (after `header` if the file is new) in one write, flushed."""
+    """`lines` (after `header` if the file is new) in one write, flushed. A file whose header
+    is another is refused: its columns would no longer be what they say."""
     buf = io.StringIO()
     w = csv.writer(buf)
     if not path.exists() or path.stat().st_size == 0:
         w.writerow(header)
+    else:
+        with path.open(newline="", encoding="utf-8") as f:
+            theirs = next(csv.reader(f), [])
+        if theirs != header:
+            raise ValueError(
+                f"{path}: its columns ({', '.join(theirs)}) are not this run's "
+                f"({', '.join(header)}); refusing to append"
+            )
     w.writerows(lines)
     with path.open("a", newline="", encoding="utf-8") as f:
         f.write(buf.getvalue())

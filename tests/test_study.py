@@ -540,3 +540,14 @@ def test_a_speed_up_with_a_side_at_episode_zero_says_why_there_is_none():
     assert _speed_up(ratio_of_medians([0, 0, 5], [0, 0, 0], True)).startswith("none to measure")
     assert _speed_up(ratio_of_medians([10, 20, 30], [0, 0, 5], True)).startswith("unbounded")
     assert _speed_up(ratio_of_medians([20, 40, 60], [10, 20, 30], True)).startswith("2.00 [")
+
+
+def test_appending_rows_of_other_columns_is_refused(tmp_path):
+    from lab.report import _append
+
+    path = tmp_path / "greedy_curves.csv"
+    _append(path, ["label", "seed", "episode"], [["a", 0, 0]])
+    _append(path, ["label", "seed", "episode"], [["a", 0, 5]])
+    with pytest.raises(ValueError, match="are not this run's"):
+        _append(path, ["label", "episode", "seed"], [["a", 10, 0]])
+    assert path.read_text().splitlines() == ["label,seed,episode", "a,0,0", "a,0,5"]
