@@ -12,10 +12,12 @@ import functools
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from lab import loop
+from qserver import store
 from qserver.merge import LockstepMerger, QService
 from robots.learner import Learner
 from swarm.config import Scenario
@@ -65,6 +67,14 @@ def snapshot(service: QService, episode: int) -> Snapshot:
 def pull_table(learner: Learner, service: QService) -> None:
     """What a robot that missed a table version does: load the whole table of the moment."""
     learner.load_table(service.snapshot(learner.table_id))
+
+
+def load_tables(scenario: Scenario, path: Path) -> dict[int, np.ndarray]:
+    """The tables of a saved table file, loaded as the Q service of `scenario` loads them
+    (`swarm eval`); `store.load`'s errors name what does not fit."""
+    service = QService(scenario)
+    store.load(service, path, resume=False)
+    return {t: v.copy() for t, v in service.tables.items()}
 
 
 def run_lockstep(

@@ -178,13 +178,10 @@ class _InProcessRunner:
 
     def evaluate(self, cell: Cell, scenario: Scenario) -> Episodes:
         """Greedy episodes of the cell's saved table in `scenario`, loaded as `swarm eval` loads it."""
-        from lab.inprocess import run_lockstep
-        from qserver.merge import QService
+        from lab.inprocess import load_tables, run_lockstep
 
         ev = eval_scenario(cell, scenario)
-        service = QService(ev)
-        store.load(service, Path(cell.table), resume=False)
-        tables = {t: v.copy() for t, v in service.tables.items()}
+        tables = load_tables(ev, Path(cell.table))
         return _episodes(run_lockstep(ev, episodes=cell.eval_episodes, tables=tables))
 
 

@@ -22,9 +22,7 @@ from collections import Counter
 from collections.abc import Mapping
 from pathlib import Path
 
-from lab.inprocess import run_lockstep
-from qserver import store
-from qserver.merge import QService
+from lab.inprocess import load_tables, run_lockstep
 from swarm import evaluation
 from swarm.args import add_scenario_args, non_negative, positive, scenario_from_args
 from swarm.config import ConfigError
@@ -46,6 +44,7 @@ COLUMNS = (
     "speed_cmd",
     "turn_rate",
 )
+EPISODE, ROBOT, ACTION = (COLUMNS.index(c) for c in ("episode", "robot", "action"))
 ACTIONS = {NO_ACTION: "none", **{a.value: a.name.lower() for a in Action}}
 """What the `action` column calls each action (`none`: the robot's episode had ended)."""
 
@@ -91,8 +90,7 @@ def main(argv: list[str] | None = None) -> int:
         if ns.jitter < 0 or ns.heading_jitter < 0:
             raise ConfigError("--jitter and --heading-jitter must be >= 0")
         greedy = evaluation.greedy_scenario(scenario_from_args(ns), ns.jitter, ns.heading_jitter)
-        service = QService(greedy)
-        store.load(service, ns.table, resume=False)
+        tables = load_tables(greedy, ns.table)
     except FileNotFoundError:
         print(f"error: {ns.table}: no such table", file=sys.stderr)
         return 2
@@ -107,9 +105,8 @@ def main(argv: list[str] | None = None) -> int:
         def write(result: StepResult, commands: Mapping[int, Cmd]) -> None:
             for row in rows(result, commands):
                 writer.writerow(row)
-                held[(row[0], row[2], row[10])] += 1
+                held[(row[EPISODE], row[ROBOT], row[ACTION])] += 1
 
-        tables = {t: v.copy() for t, v in service.tables.items()}
         run = run_lockstep(greedy, episodes=ns.episodes, tables=tables, on_tick=write)
     print(f"{ns.out}: {sum(held.values())} rows")
     for r in run.records:
