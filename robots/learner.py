@@ -6,10 +6,12 @@ observations (`act`) and table deltas (`receive`): both run the same step.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -36,6 +38,9 @@ from swarm.protocol import (
     followed_table,
 )
 from swarm.qlearning import N_ACTIONS, StepSize, delta_arrays, greedy, q_update, td_delta
+
+if TYPE_CHECKING:
+    from robots.mapping import InternalMap
 
 
 @dataclass
@@ -132,8 +137,15 @@ class Learner:
         """Its batches' sequence numbers, and those not acknowledged yet."""
         self.stats = RobotStats()
         self._episode = RobotEpisode(-1, "", 0, 0.0, 0, 0, 0)
-        self._prev: tuple[int, int, int, float, int] | None = None
-        """The decision in force: episode, state, action, distance at decision, ticks held."""
+        self._prev: tuple[int, int, int, float, int, float, float] | None = None
+        """The decision in force: episode, state, action, distance at decision, ticks held, and
+        the position it was taken at."""
+        self.map: InternalMap | None = None
+        """The robot's own occupancy map and way round (`map.memory`), or None."""
+        if scenario.map.memory != "off":
+            from robots.mapping import InternalMap  # scipy: only in robots that map
+
+            self.map = InternalMap(scenario)
         self.order = ObsOrder(scenario.episode.max_ticks)
         """The episode and tick acted on last, which the next observation must follow."""
 
@@ -294,6 +306,7 @@ class Learner:
         return self.outgoing(tick, self.lockstep, flush, lost)
 
     def reward(self, status: Status, distance: float, prev_distance: float) -> float:
+        """The paper's rewards: reaching, colliding, or a step that took the robot further."""
         lrn = self.scenario.learning
         if status is Status.COLLISION:
             return lrn.reward_collision
@@ -317,16 +330,21 @@ class Learner:
             self._episode = RobotEpisode(obs.episode, "", 0, 0.0, self.version, 0, 0)
         self.stats.ticks += 1
         self._episode.ticks += 1
+        if self.map is not None:
+            self.map.sense(obs)
         if prev is not None and not status.finished and prev[4] < lrn.action_ticks:
-            self._prev = (*prev[:4], prev[4] + 1)
-            speed, turn = self.motion(obs, Action(prev[2]))
+            self._prev = (*prev[:4], prev[4] + 1, *prev[5:])
+            speed, turn = self.motion(self.heading_for(obs), Action(prev[2]))
             return Cmd(self.robot, obs.tick, prev[2], speed, turn), None
-        state = self.encoder.encode(obs, neighbours)
+        if self.map is not None:
+            self.map.plan(obs)
+        heading_for = self.heading_for(obs)
+        state = self.encoder.encode(heading_for, neighbours)
         distance = math.hypot(obs.goal_x - obs.x, obs.goal_y - obs.y)
         transition: Transition | None = None
         if prev is not None:
-            _, s0, a0, d0, _ = prev
-            r = self.reward(status, distance, d0)
+            _, s0, a0, d0, _, x0, y0 = prev
+            r = self.reward(status, *self.progress(obs, distance, d0, x0, y0))
             terminal = status in (Status.REACHED, Status.COLLISION)
             transition = (s0, a0, r, state, terminal)
             self.stats.reward_sum += r
@@ -347,9 +365,30 @@ class Learner:
             self.stats.episodes_log.append(self._episode)
             return Cmd(self.robot, obs.tick, NO_ACTION, 0.0, 0.0), transition
         action = self.choose(state, free=all(k == IR_FREE for k in obs.ir_kind))
-        self._prev = (obs.episode, state, action, distance, 1)
-        speed, turn = self.motion(obs, Action(action))
+        self._prev = (obs.episode, state, action, distance, 1, obs.x, obs.y)
+        speed, turn = self.motion(heading_for, Action(action))
         return Cmd(self.robot, obs.tick, action, speed, turn), transition
+
+    def heading_for(self, obs: Obs) -> Obs:
+        """The observation as the encoder and the actions take it: with a map, its goal is the
+        sub-goal on the way round (`InternalMap.subgoal`); without one, the goal itself."""
+        if self.map is None:
+            return obs
+        x, y = self.map.subgoal(obs)
+        return dataclasses.replace(obs, goal_x=x, goal_y=y)
+
+    def progress(
+        self, obs: Obs, distance: float, d0: float, x0: float, y0: float
+    ) -> tuple[float, float]:
+        """The distances to the goal now and at the last decision that the away reward compares:
+        straight ones, or with `map.progress = "path"` both ways' lengths on the current map
+        (the straight ones if the map has no way from either place)."""
+        if self.map is None or self.scenario.map.progress == "straight":
+            return distance, d0
+        now, then = self.map.path_distance(obs.x, obs.y), self.map.path_distance(x0, y0)
+        if math.isfinite(now) and math.isfinite(then):
+            return now, then
+        return distance, d0
 
     def outgoing(
         self, tick: int, lockstep: bool, flush: bool = False, lost: bool = False

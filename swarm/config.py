@@ -24,7 +24,7 @@ from swarm import formations, seeding
 Vec2 = tuple[float, float]
 
 
-SECTIONS = ("arena", "robot", "learning", "clock", "episode", "run")
+SECTIONS = ("arena", "robot", "learning", "map", "clock", "episode", "run")
 """The scenario's tables of settings (what `--set SECTION.FIELD=VALUE` may change)."""
 
 
@@ -183,6 +183,30 @@ class LearningConfig:
         """The smallest and largest reward of one step (0 included: a step may earn nothing)."""
         rewards = (self.reward_collision, self.reward_away, self.reward_reached, 0.0)
         return min(rewards), max(rewards)
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    """The robot's own occupancy map, built from its IR readings and its pose, and the way round
+    it plans on it (robots/mapping.py). Off by default: the paper's robots head for the goal."""
+
+    memory: Literal["off", "episode", "kept"] = "off"
+    """"off": Ignore and Follow head for the goal. "episode": the robot maps what its sensors
+    read and heads for a point `lookahead` m along the shortest way to the goal on its map (a
+    sub-goal); the map starts empty at each of its episodes. "kept": the same map is kept
+    across its episodes, as a real robot remembers a place."""
+    cell: float = 0.1
+    """Side of a map cell, m."""
+    margin: float = 1.5
+    """The map covers the box of the episode's start and goal widened by this much on every
+    side, m (with "kept", the union of every episode's box)."""
+    clearance: float = 0.1
+    """The way round keeps the robot's edge this far from every mapped obstacle, m."""
+    lookahead: float = 0.4
+    """How far along the way round the sub-goal lies, m."""
+    progress: Literal["straight", "path"] = "path"
+    """What the away reward measures with a map: the straight distance to the goal (as without
+    a map), or the length of the way round on the robot's map, both ends on the current map."""
 
 
 @dataclass(frozen=True)
@@ -360,6 +384,8 @@ class Scenario:
     """The robot model shared by all robots."""
     learning: LearningConfig = field(default_factory=LearningConfig)
     """Learning parameters."""
+    map: MapConfig = field(default_factory=MapConfig)
+    """The robot's internal map and way round (off by default)."""
     clock: ClockConfig = field(default_factory=ClockConfig)
     """Clock mode and timeouts."""
     episode: EpisodeConfig = field(default_factory=EpisodeConfig)
@@ -661,6 +687,7 @@ def _validate(s: Scenario, source: str) -> None:
         ),
         ("episode", ("goal_tolerance",)),
         ("learning", ("publish_hz", "checkpoint_s")),
+        ("map", ("cell", "margin", "lookahead")),
     ):
         for n in names:
             v = getattr(getattr(s, sec), n)
@@ -697,6 +724,7 @@ def _validate(s: Scenario, source: str) -> None:
             "counts a shared table's visits)",
             lrn.alpha_schedule,
         )
+    check(s.map.clearance >= 0, "map.clearance", "a number >= 0", s.map.clearance)
     check(0 <= lrn.gamma < 1, "learning.gamma", "a number in [0, 1)", lrn.gamma)
     check(0 <= lrn.epsilon <= 1, "learning.epsilon", "a probability in [0, 1]", lrn.epsilon)
     check(

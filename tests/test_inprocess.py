@@ -11,7 +11,12 @@ from lab.inprocess import run_lockstep
 from swarm.config import load_scenario
 from tests.helpers import SCENARIOS, free_endpoint, read_json
 
-PAPER = 'encoder="paper"', "action_ticks=1", 'free_space="learn"', "epsilon_decay_episodes=0"
+PAPER = (
+    'learning.encoder="paper"',
+    "learning.action_ticks=1",
+    'learning.free_space="learn"',
+    "learning.epsilon_decay_episodes=0",
+)
 
 
 @pytest.mark.integration
@@ -20,25 +25,46 @@ PAPER = 'encoder="paper"', "action_ticks=1", 'free_space="learn"', "epsilon_deca
     [
         (),
         PAPER,
-        (*PAPER, "sync_delay_ticks=2"),
-        ('encoder="motion_goal"', "action_ticks=3"),
-        ('merge="td_delta"', "sync_delay_ticks=1", 'alpha_schedule="constant"'),
-        ('merge="average"', "average_ticks=40"),
-        ("update_loss=0.3",),
-        (*PAPER, "sync_delay_ticks=1", "sync_jitter_ticks=3"),
+        (*PAPER, "learning.sync_delay_ticks=2"),
+        ('learning.encoder="motion_goal"', "learning.action_ticks=3"),
+        (
+            'learning.merge="td_delta"',
+            "learning.sync_delay_ticks=1",
+            'learning.alpha_schedule="constant"',
+        ),
+        ('learning.merge="average"', "learning.average_ticks=40"),
+        ("learning.update_loss=0.3",),
+        (*PAPER, "learning.sync_delay_ticks=1", "learning.sync_jitter_ticks=3"),
+        ('map.memory="episode"',),
+        ('map.memory="kept"', 'map.progress="straight"', 'learning.encoder="goal"'),
     ],
-    ids=["shipped", "paper", "delay2", "motion-encoder", "td-delta", "average", "loss", "jitter"],
+    ids=[
+        "shipped",
+        "paper",
+        "delay2",
+        "motion-encoder",
+        "td-delta",
+        "average",
+        "loss",
+        "jitter",
+        "map",
+        "kept-map",
+    ],
 )
 def test_in_process_run_equals_the_multi_process_swarm(procs, tmp_path, extra):
     path = SCENARIOS / "crossing3.toml"
-    sets = [arg for setting in extra for arg in ("--set", f"learning.{setting}")]
+    sets = [arg for setting in extra for arg in ("--set", setting)]
     result = procs.run(
         "up", str(path), "--ticks", "500", "--seed", "3", "--swarm", procs.swarm,
         "--listen", free_endpoint(), "--run-dir", str(tmp_path / "run"), "--quiet", *sets,
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
-    learning = {k: tomllib.loads(f"v = {v}")["v"] for k, _, v in (s.partition("=") for s in extra)}
-    run = run_lockstep(load_scenario(path).replace(seed=3, learning=learning), ticks=500)
+    sections: dict[str, dict] = {}
+    for setting in extra:
+        name, _, value = setting.partition("=")
+        section, _, field = name.partition(".")
+        sections.setdefault(section, {})[field] = tomllib.loads(f"v = {value}")["v"]
+    run = run_lockstep(load_scenario(path).replace(seed=3, **sections), ticks=500)
 
     with np.load(tmp_path / "run" / "qtable.npz") as z:
         saved = dict(zip(z["ids"].tolist(), z["values"], strict=True))

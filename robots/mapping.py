@@ -1,0 +1,295 @@
+"""The robot's internal map: occupancy from its own IR readings and pose, and a way round on it.
+
+The paper's section 3.4 asks each robot to "build an implicit internal map (i.e., obstacles and
+free spaces) from sensor data, update it and use it". Five occupancy bits cannot say which way
+round an obstacle a robot had begun to go, so a greedy table dithers in front of it (docs/RESULTS.md,
+"Why four lanes do not resolve"). A map remembers what was seen, and the shortest way to the
+goal on it commits to one side: Ignore and Follow head for a point `map.lookahead` m along that
+way (the sub-goal) instead of the goal.
+
+Pure: numpy and scipy, no zenoh. What goes into the map is the robot's own: its pose and the
+readings of its sectors (`Obs`), never the world's obstacles. Obstacles only: a sector that
+reads a robot says that the cone before it is free, not that the robot's place is taken
+(robots move; their broadcasts are for steering). A moving obstacle is mapped where it was seen
+and cleared where a sector later reads through its old place.
+
+The sensor model: a sector is the cone of `sensor_half_width_deg` about its direction, from the
+robot's edge out to `ir_range` (world/sensors.py). A reading at distance d says that the cone is
+free of obstacles nearer than d, and that something lies on the arc at d (the classic sonar
+model: the arc's cells each gain evidence, and views from elsewhere clear the ones that were
+free). Evidence is kept as log-odds, clamped so that a cell can change its mind.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from swarm.config import Scenario
+from swarm.protocol import IR_OBSTACLE, Obs
+
+HIT = 0.9
+"""Log-odds gained by a cell on the arc of a sector that reads an obstacle."""
+MISS = 0.4
+"""Log-odds lost by a cell of a sector's cone nearer than its reading."""
+LOW, HIGH = -2.0, 3.5
+"""Bounds of a cell's log-odds, so that a cell can change its mind: an obstacle's cell seen
+free 8 times is free again (a moving obstacle's trail fades where the robot looks again).
+Clearing faster (0.7 a reading, bound 2.0) lost more robots to static obstacles on the
+narrow passage and dynamic8 (the untrained table, one robot at a time)."""
+OCCUPIED = 0.5
+"""Log-odds above which a cell counts as an obstacle (an unseen cell, 0, counts as free)."""
+NARROW = 10.0
+"""Cost per metre of a cell nearer a mapped obstacle than the clearance asks (1 elsewhere)."""
+
+NEIGHBOURS = ((0, 1, 1.0), (1, 0, 1.0), (1, 1, math.sqrt(2)), (1, -1, math.sqrt(2)))
+"""Half of the 8-connected grid's steps (row, column, length in cells); each also goes back."""
+
+
+@dataclass(frozen=True)
+class Grid:
+    """Where the map lies: the world point of cell (0, 0)'s corner, its cell side and shape."""
+
+    x0: float
+    y0: float
+    cell: float
+    rows: int
+    cols: int
+
+    @classmethod
+    def around(cls, points: list[tuple[float, float]], margin: float, cell: float) -> Grid:
+        """The grid covering `points` widened by `margin`, its corner on multiples of `cell` (so
+        that two grids' cells line up and a kept map can be copied into a larger one)."""
+        xs, ys = [p[0] for p in points], [p[1] for p in points]
+        i0, j0 = math.floor((min(xs) - margin) / cell), math.floor((min(ys) - margin) / cell)
+        i1, j1 = math.ceil((max(xs) + margin) / cell), math.ceil((max(ys) + margin) / cell)
+        return cls(i0 * cell, j0 * cell, cell, j1 - j0, i1 - i0)
+
+    def union(self, other: Grid) -> Grid:
+        x0, y0 = min(self.x0, other.x0), min(self.y0, other.y0)
+        x1 = max(self.x0 + self.cols * self.cell, other.x0 + other.cols * other.cell)
+        y1 = max(self.y0 + self.rows * self.cell, other.y0 + other.rows * other.cell)
+        return Grid(x0, y0, self.cell, round((y1 - y0) / self.cell), round((x1 - x0) / self.cell))
+
+    def offset(self, other: Grid) -> tuple[int, int]:
+        """Rows and columns from this grid's cell (0, 0) to `other`'s."""
+        return round((other.y0 - self.y0) / self.cell), round((other.x0 - self.x0) / self.cell)
+
+    def cells(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Rows, columns and an inside mask of the cells of world points."""
+        r = np.floor((y - self.y0) / self.cell).astype(np.int64)
+        c = np.floor((x - self.x0) / self.cell).astype(np.int64)
+        return r, c, (r >= 0) & (r < self.rows) & (c >= 0) & (c < self.cols)
+
+    def centre(self, r: int, c: int) -> tuple[float, float]:
+        return self.x0 + (c + 0.5) * self.cell, self.y0 + (r + 0.5) * self.cell
+
+
+class InternalMap:
+    """One robot's occupancy map and the way to its goal on it.
+
+    `begin` at each of the robot's episodes, `sense` at every observation, `plan` when it
+    decides; `subgoal` and `path_distance` read the last plan.
+    """
+
+    def __init__(self, scenario: Scenario) -> None:
+        cfg, robot = scenario.map, scenario.robot
+        self.cfg = cfg
+        self.radius = robot.radius
+        # Sample points of one sector's cone, in the robot's frame: half a cell apart in range
+        # and along the farthest arc, from the robot's edge out to its IR range.
+        step = cfg.cell / 2
+        half = math.radians(robot.sensor_half_width_deg)
+        n_r = max(2, math.ceil(robot.ir_range / step))
+        n_a = max(3, math.ceil(2 * half * (robot.radius + robot.ir_range) / step) + 1)
+        ranges = np.arange(n_r + 1) * (robot.ir_range / n_r)
+        spread = np.linspace(-half, half, n_a)
+        sectors = np.radians(robot.sensor_angles_deg)
+        n = ranges.size * spread.size
+        self.sample_sector = np.repeat(np.arange(sectors.size), n)
+        """The sector of each sample, sectors in `Obs.ir_kind`'s order."""
+        self.sample_range = np.tile(np.repeat(ranges, spread.size), sectors.size)
+        """Distance of each sample from the robot's edge."""
+        angle = np.repeat(sectors, n) + np.tile(spread, ranges.size * sectors.size)
+        reach = robot.radius + self.sample_range
+        self.sample_x, self.sample_y = reach * np.cos(angle), reach * np.sin(angle)
+        """Each sample in the robot's frame (x ahead, y to its left), m."""
+        self.grid: Grid | None = None
+        self.log_odds = np.zeros((0, 0))
+        self.episode = -1
+        self._cost: np.ndarray | None = None
+        self._goal: tuple[int, int] | None = None
+        self.dist = np.zeros((0, 0))
+        """Length of the way to the goal from each cell's centre, m (inf: none on the map)."""
+        self.pred = np.zeros(0, dtype=np.int64)
+        """Each cell's next cell on its way to the goal (flat index; negative: none)."""
+        self.clear = np.zeros((0, 0))
+        """Distance from each cell's centre to the nearest mapped obstacle's, m (inf: none)."""
+        self.plans = 0
+        """Shortest-way searches run (a plan is searched again only when the map changed)."""
+
+    # --- the map ----------------------------------------------------------------------------
+
+    def begin(self, obs: Obs) -> None:
+        """A new episode of the robot: an empty map ("episode"), or the kept one grown to cover
+        this episode's start and goal ("kept")."""
+        self.episode = obs.episode
+        grid = Grid.around(
+            [(obs.x, obs.y), (obs.goal_x, obs.goal_y)], self.cfg.margin, self.cfg.cell
+        )
+        if self.grid is not None and self.cfg.memory == "kept":
+            grid = self.grid.union(grid)
+            if grid != self.grid:
+                grown = np.zeros((grid.rows, grid.cols))
+                r, c = grid.offset(self.grid)
+                grown[r : r + self.grid.rows, c : c + self.grid.cols] = self.log_odds
+                self.log_odds = grown
+        else:
+            self.log_odds = np.zeros((grid.rows, grid.cols))
+        self.grid = grid
+        self._cost, self._goal = None, None
+
+    def sense(self, obs: Obs) -> None:
+        """Take in one observation's IR readings from the robot's pose."""
+        if self.grid is None or obs.episode != self.episode:
+            self.begin(obs)
+        grid = self.grid
+        assert grid is not None
+        cos, sin = math.cos(obs.heading), math.sin(obs.heading)
+        x = obs.x + self.sample_x * cos - self.sample_y * sin
+        y = obs.y + self.sample_x * sin + self.sample_y * cos
+        r, c, inside = grid.cells(x, y)
+        kinds = np.asarray(obs.ir_kind)[self.sample_sector]
+        d = np.asarray(obs.ir_dist, dtype=float)[self.sample_sector]
+        rng = self.sample_range
+        # Nearer than the reading, by more than half a cell: no obstacle there. A robot read at
+        # d says nothing of what lies behind it.
+        free = inside & (rng < d - grid.cell / 2)
+        hit = inside & (kinds == IR_OBSTACLE) & (np.abs(rng - d) <= grid.cell / 2)
+        odds = self.log_odds
+        fr, fc = r[free], c[free]
+        odds[fr, fc] = np.maximum(odds[fr, fc] - MISS, LOW)
+        hr, hc = r[hit], c[hit]
+        odds[hr, hc] = np.minimum(odds[hr, hc] + HIT, HIGH)
+
+    @property
+    def occupied(self) -> np.ndarray:
+        return self.log_odds > OCCUPIED
+
+    # --- the way round ----------------------------------------------------------------------
+
+    def plan(self, obs: Obs) -> None:
+        """The cheapest way to the goal from every cell; searched again only if the map's costs
+        or the goal's cell changed. A mapped obstacle's cell cannot be crossed; a cell nearer
+        one than the robot's radius and `map.clearance` costs `NARROW` times its length, so the
+        way keeps clear where it can, and a robot already that near gets out by the shortest
+        way (a hard border would leave it no way at all)."""
+        grid = self.grid
+        assert grid is not None
+        occupied = self.occupied
+        if occupied.any():
+            self.clear = ndimage.distance_transform_edt(~occupied, sampling=grid.cell)
+        else:
+            self.clear = np.full(occupied.shape, np.inf)
+        cost = np.where(self.clear < self.radius + self.cfg.clearance + grid.cell / 2, NARROW, 1.0)
+        cost[occupied] = np.inf
+        gr, gc, inside = grid.cells(np.array([obs.goal_x]), np.array([obs.goal_y]))
+        goal = (int(gr[0]), int(gc[0])) if inside[0] else None
+        if goal == self._goal and self._cost is not None and np.array_equal(cost, self._cost):
+            return
+        self._cost, self._goal = cost, goal
+        self.plans += 1
+        if goal is None:
+            self.dist = np.full(cost.shape, np.inf)
+            self.pred = np.full(cost.size, -9999, dtype=np.int64)
+            return
+        cost[goal] = 1.0
+        self.dist, self.pred = self._search(cost, goal)
+
+    def _search(self, cost: np.ndarray, goal: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+        """Dijkstra from the goal over the 8-connected grid (scipy.sparse.csgraph): a step costs
+        its length times the mean of its two cells' costs."""
+        rows, cols = cost.shape
+        index = np.arange(rows * cols).reshape(rows, cols)
+        heads, tails, weights = [], [], []
+        for dr, dc, length in NEIGHBOURS:
+            r0, r1 = max(0, -dr), rows - max(0, dr)
+            c0, c1 = max(0, -dc), cols - max(0, dc)
+            step = (cost[r0:r1, c0:c1] + cost[r0 + dr : r1 + dr, c0 + dc : c1 + dc]) / 2
+            ok = np.isfinite(step)
+            a, b = index[r0:r1, c0:c1][ok], index[r0 + dr : r1 + dr, c0 + dc : c1 + dc][ok]
+            w = step[ok] * (length * self.cfg.cell)
+            heads += [a, b]
+            tails += [b, a]
+            weights += [w, w]
+        graph = csr_matrix(
+            (np.concatenate(weights), (np.concatenate(heads), np.concatenate(tails))),
+            shape=(rows * cols, rows * cols),
+        )
+        dist, pred = dijkstra(graph, indices=goal[0] * cols + goal[1], return_predecessors=True)
+        return dist.reshape(rows, cols), pred
+
+    def _entry(self, x: float, y: float) -> tuple[int, float]:
+        """The cell near (x, y) whose way to the goal, plus the straight step to its centre, is
+        shortest (the robot's own cell may lie within the widened obstacles): its flat index and
+        that length (inf and -1 if none)."""
+        grid = self.grid
+        assert grid is not None
+        reach = math.ceil((self.radius + self.cfg.clearance) / grid.cell) + 1
+        r, c, _ = grid.cells(np.array([x]), np.array([y]))
+        rr = np.arange(r[0] - reach, r[0] + reach + 1)
+        cc = np.arange(c[0] - reach, c[0] + reach + 1)
+        rr, cc = rr[(rr >= 0) & (rr < grid.rows)], cc[(cc >= 0) & (cc < grid.cols)]
+        if not rr.size or not cc.size:
+            return -1, math.inf
+        dist = self.dist[np.ix_(rr, cc)]
+        cx = grid.x0 + (cc + 0.5) * grid.cell
+        cy = grid.y0 + (rr + 0.5) * grid.cell
+        total = dist + np.hypot(cx[None, :] - x, cy[:, None] - y)
+        k = int(np.argmin(total))
+        best = float(total.flat[k])
+        if not math.isfinite(best):
+            return -1, math.inf
+        return int(rr[k // cc.size]) * grid.cols + int(cc[k % cc.size]), best
+
+    def path_distance(self, x: float, y: float) -> float:
+        """The length of the way from (x, y) to the goal on the last plan (inf if none)."""
+        return self._entry(x, y)[1]
+
+    def subgoal(self, obs: Obs) -> tuple[float, float]:
+        """The point the robot heads for: `map.lookahead` m along its way to the goal, the goal
+        itself when that is nearer, or when the map has no way to it (a map is not the world:
+        what it does not know it treats as free, and a goal it cannot reach, it still tries)."""
+        goal = (obs.goal_x, obs.goal_y)
+        grid = self.grid
+        assert grid is not None
+        if math.hypot(obs.goal_x - obs.x, obs.goal_y - obs.y) <= self.cfg.lookahead:
+            return goal
+        cell, _ = self._entry(obs.x, obs.y)
+        if cell < 0:
+            return goal
+        way = [grid.centre(*divmod(cell, grid.cols))]
+        while math.hypot(way[-1][0] - obs.x, way[-1][1] - obs.y) < self.cfg.lookahead:
+            cell = int(self.pred[cell])
+            way.append(grid.centre(*divmod(cell, grid.cols)) if cell >= 0 else goal)
+            if cell < 0:
+                break
+        # Pure pursuit of a point further along a bend cuts its corner: the sub-goal is the
+        # farthest point of the way that the robot can head for straight.
+        return next((p for p in reversed(way[1:]) if self._in_sight(obs.x, obs.y, p)), way[-1])
+
+    def _in_sight(self, x: float, y: float, point: tuple[float, float]) -> bool:
+        """Whether the straight line from (x, y) to `point` keeps the clearance from every mapped
+        obstacle (or, for a robot already nearer one, comes no nearer than it is)."""
+        grid = self.grid
+        assert grid is not None
+        n = max(1, math.ceil(math.hypot(point[0] - x, point[1] - y) / (grid.cell / 2)))
+        t = np.linspace(0.0, 1.0, n + 1)
+        r, c, inside = grid.cells(x + t * (point[0] - x), y + t * (point[1] - y))
+        clear = np.where(inside, self.clear[np.where(inside, r, 0), np.where(inside, c, 0)], np.inf)
+        return bool(np.all(clear[1:] >= min(self.radius + self.cfg.clearance, clear[0])))

@@ -1,0 +1,205 @@
+"""The robot's internal map (robots/mapping.py): what a reading puts in it, the way round it plans,
+and how the learner heads for it."""
+
+import math
+
+import numpy as np
+import pytest
+
+from robots.learner import Learner
+from robots.mapping import HIT, MISS, Grid, InternalMap
+from swarm.config import ConfigError, Scenario, load_scenario
+from swarm.protocol import IR_FREE, IR_OBSTACLE, IR_ROBOT, Action, Obs, Status
+from tests.helpers import SCENARIOS
+
+FREE5 = (IR_FREE,) * 5
+
+
+def scenario(**map_fields) -> Scenario:
+    """The narrow passage's robot, mapping as `map_fields` say."""
+    return load_scenario(SCENARIOS / "narrow_passage.toml").replace(
+        map={"memory": "episode", **map_fields}
+    )
+
+
+def obs(
+    x=1.0, y=1.0, heading=0.0, kinds=FREE5, dists=(0.5,) * 5, goal=(3.0, 1.0), episode=0, tick=0
+):
+    return Obs(tick, episode, int(Status.RUNNING), x, y, heading, 0.0, *goal, kinds, dists, ())
+
+
+def ahead(kind, dist):
+    """The five sectors free but the middle one (0 degrees), which reads `kind` at `dist`."""
+    kinds, dists = list(FREE5), [0.5] * 5
+    kinds[2], dists[2] = kind, dist
+    return tuple(kinds), tuple(dists)
+
+
+def cell_at(m: InternalMap, x: float, y: float) -> tuple[int, int]:
+    r, c, inside = m.grid.cells(np.array([x]), np.array([y]))
+    assert inside[0]
+    return int(r[0]), int(c[0])
+
+
+def test_the_grid_covers_start_and_goal_with_its_margin_on_multiples_of_a_cell():
+    g = Grid.around([(1.03, 2.0), (3.6, 0.55)], margin=0.5, cell=0.1)
+    assert (g.x0, g.y0) == pytest.approx((0.5, 0.0))
+    assert g.x0 + g.cols * g.cell >= 4.1 and g.y0 + g.rows * g.cell >= 2.5
+    bigger = g.union(Grid.around([(5.0, 5.0)], margin=0.5, cell=0.1))
+    assert bigger.offset(g) == (0, 0) and bigger.cols > g.cols and bigger.rows > g.rows
+
+
+def test_an_obstacle_reading_marks_its_arc_occupied_and_the_cone_before_it_free():
+    m = InternalMap(scenario())
+    m.sense(obs(kinds=ahead(IR_OBSTACLE, 0.2)[0], dists=ahead(IR_OBSTACLE, 0.2)[1]))
+    # The robot's edge is 0.1 m from its centre: the reading lies 0.3 m ahead, at x = 1.3.
+    assert m.log_odds[cell_at(m, 1.32, 1.02)] == pytest.approx(HIT)
+    assert m.log_odds[cell_at(m, 1.15, 1.02)] == pytest.approx(-MISS)
+    assert m.occupied.sum() >= 1 and not m.occupied[:, : cell_at(m, 1.25, 1.0)[1]].any()
+    # A sector that read nothing clears out to its range; nothing behind a reading is touched.
+    assert m.log_odds[cell_at(m, 1.02, 1.55)] == pytest.approx(-MISS)
+    assert m.log_odds[cell_at(m, 1.55, 1.02)] == 0.0
+
+
+def test_a_robot_reading_takes_no_cell_and_repeated_views_clear_a_moved_obstacle():
+    m = InternalMap(scenario())
+    kinds, dists = ahead(IR_ROBOT, 0.2)
+    m.sense(obs(kinds=kinds, dists=dists))
+    assert not m.occupied.any()
+    kinds, dists = ahead(IR_OBSTACLE, 0.2)
+    m.sense(obs(kinds=kinds, dists=dists))
+    assert m.occupied[cell_at(m, 1.32, 1.02)]
+    for _ in range(3):  # the obstacle moved on: the sector now reads free through its place
+        m.sense(obs())
+    assert not m.occupied.any()
+
+
+def test_on_an_empty_map_the_way_is_the_octile_distance():
+    m = InternalMap(scenario(cell=0.1))
+    o = obs(x=1.05, y=1.05, goal=(1.35, 1.25))  # three cells right, two up: 1 straight, 2 diagonal
+    m.sense(o)
+    m.plan(o)
+    assert m.dist[cell_at(m, 1.05, 1.05)] == pytest.approx(0.1 * (1 + 2 * math.sqrt(2)))
+    # From a point, the way may start with a straight step to any cell near it: here the goal's.
+    assert m.path_distance(1.05, 1.05) == pytest.approx(math.hypot(0.3, 0.2))
+    assert m.path_distance(1.35, 1.25) == pytest.approx(0.0)
+
+
+def wall_map(memory="episode") -> tuple[InternalMap, Obs]:
+    """A map with a wall of obstacle cells at x = 2.0 .. 2.1 from y = 0.6 to 1.4, across the straight
+    way from (1, 1) to (3, 1)."""
+    m = InternalMap(scenario(memory=memory, clearance=0.1))
+    o = obs()
+    m.sense(o)
+    r0, c = cell_at(m, 2.05, 0.65)
+    r1, _ = cell_at(m, 2.05, 1.35)
+    m.log_odds[r0 : r1 + 1, c] = 3.0
+    return m, o
+
+
+def test_the_way_round_a_wall_goes_round_its_end_and_the_subgoal_commits_to_that_side():
+    m, o = wall_map()
+    m.plan(o)
+    straight = 2.0
+    assert m.path_distance(1.0, 1.0) > straight + 0.2
+    sub = m.subgoal(o)
+    # At least the lookahead away, at most a diagonal step and the way in from the robot more.
+    assert 0.4 <= math.hypot(sub[0] - 1.0, sub[1] - 1.0) <= 0.4 + 0.15
+    side = math.copysign(1.0, sub[1] - 1.0)
+    # Walk the sub-goals: every one stays on the side first chosen until the wall is passed.
+    x, y = 1.0, 1.0
+    for _ in range(20):
+        sx, sy = m.subgoal(obs(x=x, y=y))
+        step = 0.1 / math.hypot(sx - x, sy - y)
+        x, y = x + (sx - x) * step, y + (sy - y) * step
+        if x < 2.2:
+            assert math.copysign(1.0, y - 1.0) == side or abs(y - 1.0) < 1e-9
+        assert not (1.9 < x < 2.2 and abs(y - 1.0) < 0.45), (x, y)
+    assert x > 2.2
+
+
+def test_a_plan_is_searched_again_only_when_the_map_or_the_goal_changed():
+    m, o = wall_map()
+    m.plan(o)
+    m.plan(o)
+    assert m.plans == 1
+    m.plan(obs(goal=(3.0, 1.5)))
+    assert m.plans == 2
+
+
+def test_a_goal_off_the_map_or_walled_in_is_still_headed_for():
+    m, o = wall_map()
+    m.log_odds[:, :] = 3.0
+    m.plan(o)
+    assert m.subgoal(o) == (3.0, 1.0) and math.isinf(m.path_distance(1.0, 1.0))
+
+
+def test_an_episode_map_starts_empty_and_a_kept_one_grows_and_remembers():
+    m, _ = wall_map(memory="episode")
+    m.sense(obs(episode=1))
+    assert not m.occupied.any()
+    kept, _ = wall_map(memory="kept")
+    before = kept.occupied.sum()
+    kept.sense(obs(episode=1, goal=(6.0, 1.0)))
+    assert kept.grid.cols > wall_map()[0].grid.cols and kept.occupied.sum() == before
+
+
+@pytest.mark.parametrize(
+    ("fields", "reason"),
+    [
+        ({"memory": "always"}, "map.memory"),
+        ({"cell": 0.0}, "map.cell"),
+        ({"lookahead": -1.0}, "map.lookahead"),
+        ({"clearance": -0.1}, "map.clearance"),
+        ({"progress": "euclid"}, "map.progress"),
+    ],
+)
+def test_bad_map_options_are_refused_by_name(fields, reason):
+    with pytest.raises(ConfigError, match=reason):
+        scenario(**fields)
+
+
+def test_with_a_map_ignore_heads_for_the_subgoal_and_progress_is_measured_along_the_way():
+    s = load_scenario(SCENARIOS / "narrow_passage.toml").replace(map={"memory": "episode"})
+    learner = Learner.for_robot(s, 0)
+    start = obs(x=1.4, y=2.0, goal=(3.6, 2.0))
+    learner.step(start, {})
+    assert learner.map is not None and learner.map.plans == 1
+    m = learner.map
+    r0, c = cell_at(m, 2.45, 1.45)
+    r1, _ = cell_at(m, 2.45, 2.55)
+    m.log_odds[r0 : r1 + 1, c] = 3.0
+    m.plan(start)
+    sub = learner.heading_for(start)
+    assert (sub.goal_x, sub.goal_y) == m.subgoal(start) and abs(sub.goal_y - 2.0) > 0.1
+    _, turn = learner.motion(sub, Action.IGNORE)
+    assert math.copysign(1.0, turn) == math.copysign(1.0, sub.goal_y - 2.0)
+    # A step sideways, towards the end of the boxes the way round passes, is progress on the
+    # map, though it takes the robot further from the goal in a straight line.
+    side = 2.0 + math.copysign(0.2, sub.goal_y - 2.0)
+    now, then = learner.progress(obs(x=1.9, y=side, goal=(3.6, 2.0)), 0.0, 0.0, 1.9, 2.0)
+    assert now < then
+    assert math.hypot(3.6 - 1.9, side - 2.0) > 3.6 - 1.9
+    straight = learner.progress(obs(x=1.9, y=side, goal=(3.6, 2.0)), 1.0, 2.0, 1.9, 2.0)
+    assert straight != (1.0, 2.0)
+
+
+def test_a_step_costs_its_length_times_its_cells_mean_cost():
+    m = InternalMap(scenario(cell=0.1))
+    cost = np.ones((1, 4))
+    cost[0, 2] = 10.0  # a cell nearer an obstacle than the clearance asks
+    dist, pred = m._search(cost, (0, 0))
+    assert dist[0, 3] == pytest.approx(0.1 * (1 + 1) / 2 + 0.1 * (1 + 10) / 2 + 0.1 * (10 + 1) / 2)
+    assert list(pred[1:]) == [0, 1, 2]
+    cost[0, 2] = np.inf  # an obstacle's cell: no way past it in one row
+    dist, _ = m._search(cost, (0, 0))
+    assert math.isinf(dist[0, 3])
+
+
+def test_a_robot_already_too_near_an_obstacle_is_led_away_from_it():
+    m, _ = wall_map()
+    o = obs(x=1.88, y=1.0)  # its edge 0.02 m from the wall's mapped cells
+    m.plan(o)
+    assert math.isfinite(m.path_distance(o.x, o.y))
+    sx, _ = m.subgoal(o)
+    assert sx < 1.88
