@@ -486,7 +486,7 @@ def test_the_lanes_sharing_study_reports_greedy_curves_and_a_speed_up(tmp_path):
 
 @pytest.mark.integration
 @pytest.mark.parametrize(
-    "name", ["sharing_crossing", "sharing_shipped", "delay", "loss", "merge", "step_size"]
+    "name", ["sharing_crossing", "sharing_shipped", "delay", "loss", "merge", "step_size", "crowd"]
 )
 def test_the_learning_studies_quick_forms_write_greedy_curves_and_effects(name, tmp_path):
     """Each study docs/RESULTS.md reads greedy curves from runs in its --quick form (one seed
