@@ -29,7 +29,7 @@ SECTIONS = ("arena", "robot", "learning", "map", "clock", "episode", "run")
 
 
 EncoderName = Literal[
-    "paper", "goal", "bands", "kind", "kind_bands", "kind_side", "motion", "motion_goal"
+    "paper", "goal", "bands", "kind", "kind_bands", "kind_side", "motion", "motion_goal", "kind_ttc"
 ]
 """The state encoders a scenario may name (`swarm.encoders.ENCODERS` holds one of each)."""
 

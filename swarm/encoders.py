@@ -17,6 +17,7 @@ of the same sensing, for studies (never a silent change of the reference):
 | kind_side | free / obstacle / robot | goal left or right of the heading | 486 |
 | motion | free / occupied / a robot approaching (from its broadcast) | | 243 |
 | motion_goal | as motion | goal bearing | 972 |
+| kind_ttc | free / obstacle / robot / a robot on collision course (from its broadcast) | | 1,024 |
 """
 
 from __future__ import annotations
@@ -165,12 +166,64 @@ class MotionEncoder(SectorEncoder):
             closing = (m.speed * math.cos(m.heading) - vx) * dx + (
                 m.speed * math.sin(m.heading) - vy
             ) * dy
-            if closing >= 0:
-                continue
-            bearing = math.atan2(dy, dx) - obs.heading
-            for i, angle in enumerate(self.angles):
-                if abs(math.remainder(bearing - angle, math.tau)) <= self.half_width:
-                    digits[i] = 2
+            if closing < 0:
+                self.mark(digits, obs, dx, dy, 2)
+        return digits
+
+    def mark(self, digits: list[int], obs: Obs, dx: float, dy: float, digit: int) -> None:
+        """Set `digit` in every sector whose cone holds the bearing of (dx, dy) (on a boundary,
+        both sectors)."""
+        bearing = math.atan2(dy, dx) - obs.heading
+        for i, angle in enumerate(self.angles):
+            if abs(math.remainder(bearing - angle, math.tau)) <= self.half_width:
+                digits[i] = digit
+
+
+TTC_HORIZON_S = 1.0
+"""`kind_ttc`: a heard robot is on collision course when the two bodies would touch within this
+many seconds, both keeping their velocities (a decision is held 0.3 s; robots link within
+0.7 m, 0.7 s at a closing speed of 1 m/s)."""
+
+
+def time_to_contact(dx: float, dy: float, vx: float, vy: float, reach: float) -> float:
+    """Seconds until two bodies whose centres are (dx, dy) apart, the second moving at (vx, vy)
+    relative to the first, come within `reach` of each other (the sum of their radii): 0 if
+    they are already, inf if they never do. The first root of |d + v t| = reach."""
+    c = dx * dx + dy * dy - reach * reach
+    if c <= 0:
+        return 0.0
+    b = dx * vx + dy * vy
+    if b >= 0:
+        return math.inf
+    a = vx * vx + vy * vy
+    disc = b * b - a * c
+    if disc < 0:
+        return math.inf
+    return (-b - math.sqrt(disc)) / a
+
+
+class KindTtcEncoder(MotionEncoder):
+    """`kind`, and 3 in every sector that holds a robot on collision course: its broadcast and
+    the robot's own motion say the two touch within `TTC_HORIZON_S`.
+
+    The crowd's collisions in dynamic8 are robots, static and moving obstacles about evenly
+    (docs/RESULTS.md); `kind` cannot tell a robot crossing ahead from one that will pass. Moving
+    obstacles send no broadcast: they read as obstacles, their motion unknown."""
+
+    radix = 4
+
+    def __init__(self, scenario: Scenario) -> None:
+        super().__init__(scenario, with_goal=False)
+        self.reach = 2 * scenario.robot.radius
+
+    def digits(self, obs: Obs, neighbours: Mapping[int, Motion]) -> list[int]:
+        digits = list(obs.ir_kind)
+        vx, vy = obs.speed * math.cos(obs.heading), obs.speed * math.sin(obs.heading)
+        for m in neighbours.values():
+            dx, dy = m.x - obs.x, m.y - obs.y
+            ux, uy = m.speed * math.cos(m.heading) - vx, m.speed * math.sin(m.heading) - vy
+            if time_to_contact(dx, dy, ux, uy, self.reach) <= TTC_HORIZON_S:
+                self.mark(digits, obs, dx, dy, 3)
         return digits
 
 
@@ -183,6 +236,7 @@ ENCODERS: dict[EncoderName, Callable[[Scenario], Encoder]] = {
     "kind_side": KindSideEncoder,
     "motion": lambda s: MotionEncoder(s, with_goal=False),
     "motion_goal": lambda s: MotionEncoder(s, with_goal=True),
+    "kind_ttc": KindTtcEncoder,
 }
 
 

@@ -116,6 +116,18 @@ def goal_side(obs: Obs) -> int:
     return 0 if goal_bearing(obs) >= 0 else 1
 
 
+def contact_time(dx: float, dy: float, vx: float, vy: float, reach: float) -> float:
+    """When |(dx, dy) + (vx, vy) t| first equals reach: 0 if it is below already, inf never."""
+    if math.hypot(dx, dy) <= reach:
+        return 0.0
+    a, b = vx * vx + vy * vy, 2 * (dx * vx + dy * vy)
+    c = dx * dx + dy * dy - reach * reach
+    disc = b * b - 4 * a * c
+    if b >= 0 or disc < 0:
+        return math.inf
+    return (-b - math.sqrt(disc)) / (2 * a)
+
+
 class Encoder:
     """Sector digits, digit 0 the first sensor (90 degrees: the left), optionally times a goal
     factor: state = sum d_i * radix**i + radix**n * g."""
@@ -129,6 +141,7 @@ class Encoder:
         "kind_side": 3,
         "motion": 3,
         "motion_goal": 3,
+        "kind_ttc": 4,
     }
     FACTOR: ClassVar[dict] = {"goal": goal_bin, "motion_goal": goal_bin, "kind_side": goal_side}
     VALUES: ClassVar[dict] = {goal_bin: 4, goal_side: 2}
@@ -141,6 +154,7 @@ class Encoder:
         self.angles = [math.radians(a) for a in robot["sensor_angles_deg"]]
         self.half_width = math.radians(robot["sensor_half_width_deg"])
         self.near = robot["ir_range"] / 2
+        self.radius = robot["radius"]
         self.sectors = self.radix ** len(self.angles)
         self.factor = self.FACTOR.get(name)
         self.n_states = self.sectors * (self.VALUES[self.factor] if self.factor else 1)
@@ -161,17 +175,21 @@ class Encoder:
                 0 if k == FREE else 2 * k - 1 + (d < self.near)
                 for k, d in zip(kinds, dists, strict=True)
             ]
-        digits = [0 if k == FREE else 1 for k in kinds]  # motion, motion_goal
+        ttc = self.name == "kind_ttc"
+        digits = list(kinds) if ttc else [0 if k == FREE else 1 for k in kinds]
         vx, vy = obs.speed * math.cos(obs.heading), obs.speed * math.sin(obs.heading)
         for m in heard:
             dx, dy = m.x - obs.x, m.y - obs.y
             ux, uy = m.speed * math.cos(m.heading), m.speed * math.sin(m.heading)
-            if (ux - vx) * dx + (uy - vy) * dy >= 0:
-                continue  # not approaching
+            if ttc:
+                if contact_time(dx, dy, ux - vx, uy - vy, 2 * self.radius) > 1.0:
+                    continue  # no contact within the horizon, 1 s
+            elif (ux - vx) * dx + (uy - vy) * dy >= 0:
+                continue  # motion, motion_goal: not approaching
             bearing = math.atan2(dy, dx) - obs.heading
             for i, angle in enumerate(self.angles):
                 if abs(math.remainder(bearing - angle, math.tau)) <= self.half_width:
-                    digits[i] = 2
+                    digits[i] = 3 if ttc else 2
         return digits
 
     def state(self, obs: Obs, heard: list[Motion] = ()) -> int:

@@ -5,7 +5,7 @@ import math
 import pytest
 
 from swarm.config import scenario_from_dict
-from swarm.encoders import ENCODERS, goal_bin, make_encoder
+from swarm.encoders import ENCODERS, goal_bin, make_encoder, time_to_contact
 from swarm.protocol import Motion, Obs
 
 
@@ -34,6 +34,7 @@ def obs(kinds=(0, 0, 0, 0, 0), dists=(0.5,) * 5, heading=0.0, goal=(3.0, 1.0), s
         ("kind_bands", 3125),
         ("motion", 243),
         ("motion_goal", 972),
+        ("kind_ttc", 1024),
     ],
 )
 def test_state_counts(name, n):
@@ -88,6 +89,31 @@ def test_motion_marks_only_approaching_robots_in_their_sector():
     assert enc.encode(ahead, leaving) == 1 * 9
     left = {7: Motion(7, 0, 1.0, 1.5, -math.pi / 2, 0.5)}  # on our left, coming down at us
     assert enc.encode(obs((2, 0, 0, 0, 0)), left) == 2
+
+
+@pytest.mark.parametrize(
+    ("offset", "velocity", "expected"),
+    [
+        ((0.4, 0.0), (-0.8, 0.0), 0.25),  # head-on: the 0.2 m gap closes at 0.8 m/s
+        ((0.3, 0.4), (-0.3, -0.4), 0.6),  # 0.5 m apart, 0.3 m to close at 0.5 m/s
+        ((0.4, 0.0), (0.0, 0.5), math.inf),  # crossing clear ahead of us, never nearer
+        ((0.4, 0.0), (0.8, 0.0), math.inf),  # moving away
+        ((0.15, 0.0), (0.8, 0.0), 0.0),  # touching already
+        ((0.4, 0.3), (-0.8, 0.0), math.inf),  # passes 0.3 m abeam: never within 0.2 m
+    ],
+)
+def test_time_to_contact_is_the_first_root(offset, velocity, expected):
+    assert time_to_contact(*offset, *velocity, 0.2) == pytest.approx(expected)
+
+
+def test_kind_ttc_marks_robots_on_collision_course_within_the_horizon():
+    enc = make_encoder(scenario("kind_ttc"))
+    ahead = obs((0, 0, 2, 0, 0), speed=0.0)  # standing at (1, 1), facing +x
+    coming = {7: Motion(7, 0, 1.5, 1.0, math.pi, 0.5)}  # 0.3 m to close at 0.5 m/s: 0.6 s
+    slow = {7: Motion(7, 0, 1.5, 1.0, math.pi, 0.2)}  # 1.5 s: beyond the horizon
+    assert enc.encode(ahead, coming) == 3 * 16
+    assert enc.encode(ahead, slow) == 2 * 16
+    assert enc.encode(obs((1, 0, 0, 0, 0)), {}) == 1  # an obstacle stays an obstacle
 
 
 def test_kind_bands_tell_kind_and_distance_apart():
