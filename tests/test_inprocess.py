@@ -36,7 +36,7 @@ PAPER = (
         ("learning.update_loss=0.3",),
         (*PAPER, "learning.sync_delay_ticks=1", "learning.sync_jitter_ticks=3"),
         ('map.memory="episode"',),
-        ('map.memory="kept"', 'map.progress="straight"', 'learning.encoder="goal"'),
+        ('map.memory="kept"', 'map.progress="straight"', 'learning.encoder="kind_ttc"'),
     ],
     ids=[
         "shipped",
@@ -48,7 +48,7 @@ PAPER = (
         "loss",
         "jitter",
         "map",
-        "kept-map",
+        "kept-map-ttc",
     ],
 )
 def test_in_process_run_equals_the_multi_process_swarm(procs, tmp_path, extra):
