@@ -143,7 +143,7 @@ class Learner:
         self.map: InternalMap | None = None
         """The robot's own occupancy map and way round (`map.memory`), or None."""
         if scenario.map.memory != "off":
-            from robots.mapping import InternalMap  # scipy: only in robots that map
+            from robots.mapping import InternalMap  # its extensions: only in robots that map
 
             self.map = InternalMap(scenario)
         self.order = ObsOrder(scenario.episode.max_ticks)

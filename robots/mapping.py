@@ -7,7 +7,9 @@ round an obstacle a robot had begun to go, so a greedy table dithers in front of
 goal on it commits to one side: Ignore and Follow head for a point `map.lookahead` m along that
 way (the sub-goal) instead of the goal.
 
-Pure: numpy and scipy, no zenoh. What goes into the map is the robot's own: its pose and the
+Pure: numpy, `edt` (the Euclidean distance transform) and `dijkstra3d` (shortest ways on a
+grid), two small numpy-only extensions (scipy's equivalents cost a robot process 30 MB more than
+these 2 MB, over its budget); no zenoh. What goes into the map is the robot's own: its pose and the
 readings of its sectors (`Obs`), never the world's obstacles. Obstacles only: a sector that
 reads a robot says that the cone before it is free, not that the robot's place is taken
 (robots move; their broadcasts are for steering). A moving obstacle is mapped where it was seen
@@ -25,10 +27,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import dijkstra3d
+import edt
 import numpy as np
-from scipy import ndimage
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import dijkstra
 
 from swarm.config import Scenario
 from swarm.protocol import IR_OBSTACLE, Obs
@@ -44,11 +45,10 @@ Clearing faster (0.7 a reading, bound 2.0) lost more robots to static obstacles 
 narrow passage and dynamic8 (the untrained table, one robot at a time)."""
 OCCUPIED = 0.5
 """Log-odds above which a cell counts as an obstacle (an unseen cell, 0, counts as free)."""
-NARROW = 10.0
-"""Cost per metre of a cell nearer a mapped obstacle than the clearance asks (1 elsewhere)."""
-
-NEIGHBOURS = ((0, 1, 1.0), (1, 0, 1.0), (1, 1, math.sqrt(2)), (1, -1, math.sqrt(2)))
-"""Half of the 8-connected grid's steps (row, column, length in cells); each also goes back."""
+STEPS = tuple(
+    (dr, dc, math.hypot(dr, dc)) for dr in (-1, 0, 1) for dc in (-1, 0, 1) if (dr, dc) != (0, 0)
+)
+"""The 8-connected grid's steps: rows, columns, and length in cells."""
 
 
 @dataclass(frozen=True)
@@ -122,7 +122,7 @@ class InternalMap:
         self.grid: Grid | None = None
         self.log_odds = np.zeros((0, 0))
         self.episode = -1
-        self._cost: np.ndarray | None = None
+        self._passable: np.ndarray | None = None
         self._goal: tuple[int, int] | None = None
         self.dist = np.zeros((0, 0))
         """Length of the way to the goal from each cell's centre, m (inf: none on the map)."""
@@ -152,7 +152,7 @@ class InternalMap:
         else:
             self.log_odds = np.zeros((grid.rows, grid.cols))
         self.grid = grid
-        self._cost, self._goal = None, None
+        self._passable, self._goal = None, None
 
     def sense(self, obs: Obs) -> None:
         """Take in one observation's IR readings from the robot's pose."""
@@ -184,78 +184,82 @@ class InternalMap:
     # --- the way round ----------------------------------------------------------------------
 
     def plan(self, obs: Obs) -> None:
-        """The cheapest way to the goal from every cell; searched again only if the map's costs
-        or the goal's cell changed. A mapped obstacle's cell cannot be crossed; a cell nearer
-        one than the robot's radius and `map.clearance` costs `NARROW` times its length, so the
-        way keeps clear where it can, and a robot already that near gets out by the shortest
-        way (a hard border would leave it no way at all)."""
+        """The shortest way to the goal from every cell, around the mapped obstacles widened by
+        the robot's radius and `map.clearance` (edt, then dijkstra3d's 8-connected Euclidean
+        distance field); searched again only if that or the goal's cell changed."""
         grid = self.grid
         assert grid is not None
         occupied = self.occupied
         if occupied.any():
-            self.clear = ndimage.distance_transform_edt(~occupied, sampling=grid.cell)
+            self.clear = edt.edt(~occupied, anisotropy=(grid.cell, grid.cell), black_border=False)
         else:
             self.clear = np.full(occupied.shape, np.inf)
-        cost = np.where(self.clear < self.radius + self.cfg.clearance + grid.cell / 2, NARROW, 1.0)
-        cost[occupied] = np.inf
+        passable = self.clear >= self.radius + self.cfg.clearance + grid.cell / 2
         gr, gc, inside = grid.cells(np.array([obs.goal_x]), np.array([obs.goal_y]))
         goal = (int(gr[0]), int(gc[0])) if inside[0] else None
-        if goal == self._goal and self._cost is not None and np.array_equal(cost, self._cost):
+        if (
+            goal == self._goal
+            and self._passable is not None
+            and np.array_equal(passable, self._passable)
+        ):
             return
-        self._cost, self._goal = cost, goal
+        self._passable, self._goal = passable, goal
         self.plans += 1
         if goal is None:
-            self.dist = np.full(cost.shape, np.inf)
-            self.pred = np.full(cost.size, -9999, dtype=np.int64)
+            self.dist = np.full(passable.shape, np.inf)
+            self.pred = np.full(passable.size, -1, dtype=np.int64)
             return
-        cost[goal] = 1.0
-        self.dist, self.pred = self._search(cost, goal)
+        passable = passable.copy()
+        passable[goal] = True
+        self.dist = dijkstra3d.euclidean_distance_field(
+            passable, source=goal, anisotropy=(grid.cell, grid.cell, 1.0)
+        ).astype(float)
+        self.pred = self._descent(self.dist)
 
-    def _search(self, cost: np.ndarray, goal: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-        """Dijkstra from the goal over the 8-connected grid (scipy.sparse.csgraph): a step costs
-        its length times the mean of its two cells' costs."""
-        rows, cols = cost.shape
+    def _descent(self, dist: np.ndarray) -> np.ndarray:
+        """Each cell's next cell on its way to the goal: the neighbour whose distance plus the
+        step to it is least, which is the cell's own distance (flat indices; -1: none, at the
+        goal or where no way leads)."""
+        rows, cols = dist.shape
+        padded = np.pad(dist, 1, constant_values=np.inf)
+        best = np.full(dist.shape, np.inf)
+        pred = np.full(dist.shape, -1, dtype=np.int64)
         index = np.arange(rows * cols).reshape(rows, cols)
-        heads, tails, weights = [], [], []
-        for dr, dc, length in NEIGHBOURS:
-            r0, r1 = max(0, -dr), rows - max(0, dr)
-            c0, c1 = max(0, -dc), cols - max(0, dc)
-            step = (cost[r0:r1, c0:c1] + cost[r0 + dr : r1 + dr, c0 + dc : c1 + dc]) / 2
-            ok = np.isfinite(step)
-            a, b = index[r0:r1, c0:c1][ok], index[r0 + dr : r1 + dr, c0 + dc : c1 + dc][ok]
-            w = step[ok] * (length * self.cfg.cell)
-            heads += [a, b]
-            tails += [b, a]
-            weights += [w, w]
-        graph = csr_matrix(
-            (np.concatenate(weights), (np.concatenate(heads), np.concatenate(tails))),
-            shape=(rows * cols, rows * cols),
-        )
-        dist, pred = dijkstra(graph, indices=goal[0] * cols + goal[1], return_predecessors=True)
-        return dist.reshape(rows, cols), pred
+        for dr, dc, length in STEPS:
+            through = (
+                padded[1 + dr : 1 + dr + rows, 1 + dc : 1 + dc + cols] + length * self.cfg.cell
+            )
+            better = through < best
+            best[better] = through[better]
+            pred[better] = (index + dr * cols + dc)[better]
+        # The field is float32: a step on the way matches to within its rounding, never exactly.
+        on_way = np.isfinite(dist) & (dist > 0) & (best <= dist + 1e-5)
+        pred[~on_way] = -1
+        return pred.ravel()
 
     def _entry(self, x: float, y: float) -> tuple[int, float]:
-        """The cell near (x, y) whose way to the goal, plus the straight step to its centre, is
-        shortest (the robot's own cell may lie within the widened obstacles): its flat index and
-        that length (inf and -1 if none)."""
+        """Where the robot at (x, y) joins the way: the cell near it whose way to the goal plus
+        the straight step to its centre is shortest; if none near it has a way (it stands within
+        a widened obstacle), the nearest cell that has one. Its flat index and that length (-1
+        and inf if no cell has a way)."""
         grid = self.grid
         assert grid is not None
         reach = math.ceil((self.radius + self.cfg.clearance) / grid.cell) + 1
         r, c, _ = grid.cells(np.array([x]), np.array([y]))
-        rr = np.arange(r[0] - reach, r[0] + reach + 1)
-        cc = np.arange(c[0] - reach, c[0] + reach + 1)
-        rr, cc = rr[(rr >= 0) & (rr < grid.rows)], cc[(cc >= 0) & (cc < grid.cols)]
-        if not rr.size or not cc.size:
-            return -1, math.inf
-        dist = self.dist[np.ix_(rr, cc)]
-        cx = grid.x0 + (cc + 0.5) * grid.cell
-        cy = grid.y0 + (rr + 0.5) * grid.cell
-        total = dist + np.hypot(cx[None, :] - x, cy[:, None] - y)
-        k = int(np.argmin(total))
-        best = float(total.flat[k])
-        if not math.isfinite(best):
-            return -1, math.inf
-        return int(rr[k // cc.size]) * grid.cols + int(cc[k % cc.size]), best
+        rr = np.arange(max(0, r[0] - reach), min(grid.rows, r[0] + reach + 1))
+        cc = np.arange(max(0, c[0] - reach), min(grid.cols, c[0] + reach + 1))
+        for rows, cols in ((rr, cc), (np.arange(grid.rows), np.arange(grid.cols))):
+            if not rows.size or not cols.size:
+                continue
+            dist = self.dist[np.ix_(rows, cols)]
+            cx = grid.x0 + (cols + 0.5) * grid.cell
+            cy = grid.y0 + (rows + 0.5) * grid.cell
+            total = dist + np.hypot(cx[None, :] - x, cy[:, None] - y)
+            k = int(np.argmin(total))
+            best = float(total.flat[k])
+            if math.isfinite(best):
+                return int(rows[k // cols.size]) * grid.cols + int(cols[k % cols.size]), best
+        return -1, math.inf
 
     def path_distance(self, x: float, y: float) -> float:
         """The length of the way from (x, y) to the goal on the last plan (inf if none)."""

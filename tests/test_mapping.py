@@ -127,11 +127,13 @@ def test_a_plan_is_searched_again_only_when_the_map_or_the_goal_changed():
     assert m.plans == 2
 
 
-def test_a_goal_off_the_map_or_walled_in_is_still_headed_for():
+def test_a_goal_walled_in_on_the_map_is_still_headed_for():
     m, o = wall_map()
     m.log_odds[:, :] = 3.0
     m.plan(o)
-    assert m.subgoal(o) == (3.0, 1.0) and math.isinf(m.path_distance(1.0, 1.0))
+    # No cell but the goal's has a way: the robot heads straight for it.
+    assert m.subgoal(o) == pytest.approx((3.0, 1.0), abs=m.grid.cell)
+    assert m.path_distance(1.0, 1.0) == pytest.approx(2.0, abs=m.grid.cell)
 
 
 def test_an_episode_map_starts_empty_and_a_kept_one_grows_and_remembers():
@@ -184,16 +186,12 @@ def test_with_a_map_ignore_heads_for_the_subgoal_and_progress_is_measured_along_
     assert straight != (1.0, 2.0)
 
 
-def test_a_step_costs_its_length_times_its_cells_mean_cost():
+def test_each_cell_leads_to_the_neighbour_on_its_shortest_way():
     m = InternalMap(scenario(cell=0.1))
-    cost = np.ones((1, 4))
-    cost[0, 2] = 10.0  # a cell nearer an obstacle than the clearance asks
-    dist, pred = m._search(cost, (0, 0))
-    assert dist[0, 3] == pytest.approx(0.1 * (1 + 1) / 2 + 0.1 * (1 + 10) / 2 + 0.1 * (10 + 1) / 2)
-    assert list(pred[1:]) == [0, 1, 2]
-    cost[0, 2] = np.inf  # an obstacle's cell: no way past it in one row
-    dist, _ = m._search(cost, (0, 0))
-    assert math.isinf(dist[0, 3])
+    dist = np.array([[0.0, 0.1, 0.2], [0.1, 0.1 * math.sqrt(2), np.inf]])
+    pred = m._descent(dist).reshape(dist.shape)
+    assert pred[0, 0] == -1 and pred[1, 2] == -1  # the goal, and a cell with no way
+    assert pred[0, 2] == 1 and pred[1, 1] == 0  # the diagonal step is the shorter
 
 
 def test_a_robot_already_too_near_an_obstacle_is_led_away_from_it():
