@@ -144,6 +144,13 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
         action="store_true",
         help="pass --exec-robots to swarm up (robots as new interpreters, not forked)",
     )
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.FIELD=VALUE",
+        help="pass to swarm up, e.g. 'map.memory=\"episode\"' (a robot's own map)",
+    )
     ns = ap.parse_args(argv)
     if ns.quick:
         ns.robots = ns.robots or [2]
@@ -192,14 +199,17 @@ def main(argv: list[str] | None = None) -> int:
     ns = parse(argv)
     exit_on_sigterm()
     try:
+        flags = ("--exec-robots",) if ns.exec_robots else ()
+        flags += tuple(arg for text in ns.set for arg in ("--set", text))
         results = [
-            measure(n, emu, echo, ns.timeout, ("--exec-robots",) if ns.exec_robots else ())
+            measure(n, emu, echo, ns.timeout, flags)
             for n, emu, echo in zip(ns.robots, ns.emulator_ticks, ns.echo_ticks, strict=True)
         ]
     except (BenchmarkError, EchoError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    emit({"machine": machine(), "exec_robots": ns.exec_robots, "results": results}, ns.output)
+    doc = {"machine": machine(), "exec_robots": ns.exec_robots, "set": ns.set, "results": results}
+    emit(doc, ns.output)
     return 0
 
 

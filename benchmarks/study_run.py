@@ -10,6 +10,7 @@ and the JSON gives the ratio of CPU per robot-step and whether both gave the sam
 tables, bit for bit (a speed-up must not change what is learnt). Prints JSON:
 
     python benchmarks/study_run.py --episodes 12 --repeat 3
+    python benchmarks/study_run.py --scenes crossing3 --set 'map.memory="episode"'
     git worktree add /tmp/before HEAD~1
     python benchmarks/study_run.py --against /tmp/before
 """
@@ -33,14 +34,15 @@ SCENES = ("lanes:8", "crossing3", "random:8", "random:16")
 and swarms of robots sensing each other."""
 
 
-def measure(scene: str, episodes: int) -> dict[str, Any]:
-    """Train `episodes` episodes of `scene` in process; CPU per tick and per part, and a hash
-    of its records and tables."""
+def measure(scene: str, episodes: int, sets: list[str]) -> dict[str, Any]:
+    """Train `episodes` episodes of `scene` (changed by `sets`, `--set` flags) in process; CPU
+    per tick and per part, and a hash of its records and tables."""
     import numpy as np
 
     from lab import inprocess
     from qserver.merge import LockstepMerger, QService
     from robots.learner import Learner
+    from swarm.args import override
     from swarm.config import load_scenario
     from world.core import World
 
@@ -51,6 +53,10 @@ def measure(scene: str, episodes: int) -> dict[str, Any]:
     scenario = load_scenario(
         ROOT / "deploy" / "scenarios" / f"{name}.toml", int(robots or 0) or None
     )
+    changes: dict[str, dict[str, object]] = {}
+    for section, field, value, _ in map(override, sets):
+        changes.setdefault(section, {})[field] = value
+    scenario = scenario.replace(**changes, source="--set") if changes else scenario
     world, robot, merge = Timer(), Timer(), Timer()
     patched = [
         (World, "step", world),
@@ -100,11 +106,12 @@ def measure(scene: str, episodes: int) -> dict[str, Any]:
     )
 
 
-def measure_with(code: Path | None, scene: str, episodes: int) -> dict[str, Any]:
+def measure_with(code: Path | None, scene: str, episodes: int, sets: list[str]) -> dict[str, Any]:
     """`measure` in a fresh interpreter whose imports come from checkout `code` (this one if
     None): every side starts cold, the same way."""
     env = dict(os.environ, PYTHONPATH=str(code or ROOT))
     argv = [sys.executable, __file__, "--one", scene, "--episodes", str(episodes)]
+    argv += [arg for text in sets for arg in ("--set", text)]
     out = subprocess.run(argv, env=env, capture_output=True, text=True, check=False)
     if out.returncode != 0:
         sys.exit(f"{scene} with the code of {code or ROOT} failed:\n{out.stderr}")
@@ -124,11 +131,18 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=12, help="training episodes per run")
     ap.add_argument("--repeat", type=int, default=3, help="runs per scene and side (least CPU)")
     ap.add_argument("--against", type=Path, help="another checkout to compare, in turns")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.FIELD=VALUE",
+        help="change every scene as `swarm up --set` does (e.g. 'map.memory=\"episode\"')",
+    )
     ap.add_argument("--one", help=argparse.SUPPRESS)
     ap.add_argument("--output", type=Path)
     ns = ap.parse_args()
     if ns.one:
-        print(json.dumps(measure(ns.one, ns.episodes)))
+        print(json.dumps(measure(ns.one, ns.episodes, ns.set)))
         return
     if ns.episodes < 1 or ns.repeat < 1:
         ap.error("--episodes and --repeat must be at least 1")
@@ -138,9 +152,9 @@ def main() -> None:
     for scene in ns.scenes:
         mine, theirs = [], []
         for _ in range(ns.repeat):
-            mine.append(measure_with(None, scene, ns.episodes))
+            mine.append(measure_with(None, scene, ns.episodes, ns.set))
             if ns.against is not None:
-                theirs.append(measure_with(ns.against, scene, ns.episodes))
+                theirs.append(measure_with(ns.against, scene, ns.episodes, ns.set))
         doc = {"this": best(mine)}
         if theirs:
             doc["against"] = best(theirs)
@@ -158,6 +172,7 @@ def main() -> None:
             "episodes": ns.episodes,
             "repeat": ns.repeat,
             "against": None if ns.against is None else str(ns.against),
+            "set": ns.set,
             "machine": machine(),
             "scenes": scenes,
         },
