@@ -8,8 +8,8 @@ goal on it commits to one side: Ignore and Follow head for a point `map.lookahea
 way (the sub-goal) instead of the goal.
 
 Pure: numpy, `edt` (the Euclidean distance transform) and `dijkstra3d` (shortest ways on a
-grid), two small numpy-only extensions (scipy's equivalents cost a robot process 30 MB more than
-these 2 MB, over its budget); no zenoh. What goes into the map is the robot's own: its pose and the
+grid), two small numpy-only extensions: on scipy.ndimage and scipy.sparse.csgraph a mapping
+robot measured 71 MB resident, on these 44 MB (docs/PERFORMANCE.md); no zenoh. What goes into the map is the robot's own: its pose and the
 readings of its sectors (`Obs`), never the world's obstacles. Obstacles only: a sector that
 reads a robot says that the cone before it is free, not that the robot's place is taken
 (robots move; their broadcasts are for steering). A moving obstacle is mapped where it was seen
