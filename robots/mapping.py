@@ -86,6 +86,11 @@ class Grid:
         c = np.floor((x - self.x0) / self.cell).astype(np.int64)
         return r, c, (r >= 0) & (r < self.rows) & (c >= 0) & (c < self.cols)
 
+    def cell_of(self, x: float, y: float) -> tuple[int, int] | None:
+        """The row and column of the cell holding (x, y), or None off the grid."""
+        r, c, inside = self.cells(np.array([x]), np.array([y]))
+        return (int(r[0]), int(c[0])) if inside[0] else None
+
     def centre(self, r: int, c: int) -> tuple[float, float]:
         return self.x0 + (c + 0.5) * self.cell, self.y0 + (r + 0.5) * self.cell
 
@@ -122,7 +127,7 @@ class InternalMap:
         self.grid: Grid | None = None
         self.log_odds = np.zeros((0, 0))
         self.episode = -1
-        self._passable: np.ndarray | None = None
+        self._occupied: np.ndarray | None = None
         self._goal: tuple[int, int] | None = None
         self.dist = np.zeros((0, 0))
         """Length of the way to the goal from each cell's centre, m (inf: none on the map)."""
@@ -152,7 +157,7 @@ class InternalMap:
         else:
             self.log_odds = np.zeros((grid.rows, grid.cols))
         self.grid = grid
-        self._passable, self._goal = None, None
+        self._occupied, self._goal = None, None
 
     def sense(self, obs: Obs) -> None:
         """Take in one observation's IR readings from the robot's pose."""
@@ -186,30 +191,28 @@ class InternalMap:
     def plan(self, obs: Obs) -> None:
         """The shortest way to the goal from every cell, around the mapped obstacles widened by
         the robot's radius and `map.clearance` (edt, then dijkstra3d's 8-connected Euclidean
-        distance field); searched again only if that or the goal's cell changed."""
+        distance field); worked out again only if the obstacles or the goal's cell changed."""
         grid = self.grid
         assert grid is not None
         occupied = self.occupied
+        goal = grid.cell_of(obs.goal_x, obs.goal_y)
+        if (
+            goal == self._goal
+            and self._occupied is not None
+            and np.array_equal(occupied, self._occupied)
+        ):
+            return
+        self._occupied, self._goal = occupied, goal
+        self.plans += 1
         if occupied.any():
             self.clear = edt.edt(~occupied, anisotropy=(grid.cell, grid.cell), black_border=False)
         else:
             self.clear = np.full(occupied.shape, np.inf)
         passable = self.clear >= self.radius + self.cfg.clearance + grid.cell / 2
-        gr, gc, inside = grid.cells(np.array([obs.goal_x]), np.array([obs.goal_y]))
-        goal = (int(gr[0]), int(gc[0])) if inside[0] else None
-        if (
-            goal == self._goal
-            and self._passable is not None
-            and np.array_equal(passable, self._passable)
-        ):
-            return
-        self._passable, self._goal = passable, goal
-        self.plans += 1
         if goal is None:
             self.dist = np.full(passable.shape, np.inf)
             self.pred = np.full(passable.size, -1, dtype=np.int64)
             return
-        passable = passable.copy()
         passable[goal] = True
         self.dist = dijkstra3d.euclidean_distance_field(
             passable, source=goal, anisotropy=(grid.cell, grid.cell, 1.0)

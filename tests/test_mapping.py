@@ -36,9 +36,9 @@ def ahead(kind, dist):
 
 
 def cell_at(m: InternalMap, x: float, y: float) -> tuple[int, int]:
-    r, c, inside = m.grid.cells(np.array([x]), np.array([y]))
-    assert inside[0]
-    return int(r[0]), int(c[0])
+    cell = m.grid.cell_of(x, y)
+    assert cell is not None
+    return cell
 
 
 def test_the_grid_covers_start_and_goal_with_its_margin_on_multiples_of_a_cell():
