@@ -20,7 +20,7 @@ import numpy as np
 
 from qserver import store
 from qserver.merge import QService
-from swarm.config import load_scenario
+from swarm.config import PAPER_ACTIONS, load_scenario
 from swarm.encoders import ENCODERS, SectorEncoder, make_encoder
 from swarm.protocol import SHARED_TABLE, Action
 
@@ -38,7 +38,7 @@ def rule(occupied: list[bool]) -> Action:
 
 def table(encoder: SectorEncoder) -> np.ndarray:
     """1 for the rule's action in every state, 0 elsewhere."""
-    q = np.zeros((encoder.n_states, len(Action)))
+    q = np.zeros((encoder.n_states, len(PAPER_ACTIONS)))
     for state in range(encoder.n_states):
         sectors = state % encoder.n_sector_states
         occupied = [

@@ -561,7 +561,7 @@ def partners(rows: list[dict]) -> list[str]:
 
 
 def generalisation(study: Study, rows: list[dict]) -> list[str]:
-    """Greedy success / collision of each cell's tables in each `cross_eval` scenario."""
+    """Greedy success / collision / timeout of each cell's tables in each `cross_eval` scenario."""
     names = [Path(p).stem for p in study.cross_eval]
     if not names:
         return []
@@ -569,9 +569,9 @@ def generalisation(study: Study, rows: list[dict]) -> list[str]:
         "",
         "## Greedy evaluation in other scenarios",
         "",
-        "Each shared-table run's table, evaluated greedily in each scenario with the run's robot "
-        "and learning settings (independent tables are not: their robots differ). Success / "
-        "collision, medians over seeds with [min–max].",
+        "Each shared-table run's table, evaluated greedily in each scenario with the run's robot, "
+        "learning and map settings (independent tables are not: their robots differ). Success / "
+        "collision / timeout, medians over seeds with [min–max].",
         "",
         f"| cell | {' | '.join(names)} |",
         f"|---|{'---|' * len(names)}",
@@ -579,9 +579,11 @@ def generalisation(study: Study, rows: list[dict]) -> list[str]:
     for label, g in by_label(rows).items():
         got = []
         for name in names:
-            success = metrics.spread(r.get(f"cross_{name}_success") for r in g)
-            collision = metrics.spread(r.get(f"cross_{name}_collision") for r in g)
-            got.append("–" if success["n"] == 0 else f"{_fmt(success)} / {_fmt(collision)}")
+            rates = [
+                metrics.spread(r.get(f"cross_{name}_{outcome}") for r in g)
+                for outcome in ("success", "collision", "timeout")
+            ]
+            got.append("–" if rates[0]["n"] == 0 else " / ".join(map(_fmt, rates)))
         lines.append(f"| {label} | {' | '.join(got)} |")
     return lines
 

@@ -40,12 +40,18 @@ def eval_scenario(cell: Cell, scenario: Scenario) -> Scenario:
     )
 
 
+ROBOT_SECTIONS = ("robot", "learning", "map")
+"""The sections a robot brings along from its training: its body and sensors, its learning,
+and its own map's settings."""
+
+
 def cross_scenario(trained: Scenario, path: str) -> Scenario:
     """The world of the scenario at `path` (arena, obstacles, robots, episode rules) with the
-    robot and learning settings of a run trained in `trained`: the same robots, elsewhere."""
+    robot-side settings (`ROBOT_SECTIONS`) of a run trained in `trained`: the same robots,
+    elsewhere."""
     d = load_scenario(path).to_dict()
     mine = trained.to_dict()
-    d.update(robot=mine["robot"], learning=mine["learning"], seed=trained.seed)
+    d.update({section: mine[section] for section in ROBOT_SECTIONS}, seed=trained.seed)
     return scenario_from_dict(d, source=f"{path}, with the robots of {trained.name}")
 
 
@@ -229,11 +235,11 @@ class _SwarmRunner:
         return train, evaluation, counters, snaps
 
     def cross_eval(self, cell: Cell, trained: Scenario, path: str) -> Episodes:
-        """`swarm eval` in the scenario at `path` with every robot and learning field of the
-        trained run set on the command line, so that the file's own do not apply."""
+        """`swarm eval` in the scenario at `path` with every robot-side field of the trained
+        run (`ROBOT_SECTIONS`) set on the command line, so that the file's own do not apply."""
         settings = [
             f"--set={section}.{k}={json.dumps(v)}"
-            for section in ("robot", "learning")
+            for section in ROBOT_SECTIONS
             for k, v in trained.to_dict()[section].items()
         ]
         args = [*settings, *_eval_args(cell, cross_scenario(trained, path))]

@@ -117,8 +117,8 @@ class Study:
     """What the study asks."""
     cross_eval: tuple[str, ...] = ()
     """Scenario files (relative to the study file) in which every shared-table run's trained
-    table is also evaluated greedily, with the run's robot and learning settings: how far what
-    was learnt carries over to other environments."""
+    table is also evaluated greedily, with the run's robot, learning and map settings: how far
+    what was learnt carries over to other environments."""
     quick: Quick = field(default_factory=Quick)
     """The --quick sizes."""
 

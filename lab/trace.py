@@ -25,8 +25,8 @@ from pathlib import Path
 from lab.inprocess import load_tables, run_lockstep
 from swarm import evaluation
 from swarm.args import add_scenario_args, non_negative, positive, scenario_from_args
-from swarm.config import ConfigError
-from swarm.protocol import NO_ACTION, Action, Cmd
+from swarm.config import ConfigError, Scenario
+from swarm.protocol import NO_ACTION, Cmd
 from world.core import StepResult
 
 COLUMNS = (
@@ -45,12 +45,19 @@ COLUMNS = (
     "turn_rate",
 )
 EPISODE, ROBOT, ACTION = (COLUMNS.index(c) for c in ("episode", "robot", "action"))
-ACTIONS = {NO_ACTION: "none", **{a.value: a.name.lower() for a in Action}}
-"""What the `action` column calls each action (`none`: the robot's episode had ended)."""
 
 
-def rows(result: StepResult, commands: Mapping[int, Cmd]) -> list[list[object]]:
-    """One tick's rows: every robot observed, with the command it chose on that observation."""
+def action_names(scenario: Scenario) -> dict[int, str]:
+    """What the `action` column calls each command's action: its column's name in
+    `learning.actions` (`none`: the robot's episode had ended)."""
+    return {NO_ACTION: "none", **dict(enumerate(scenario.learning.actions))}
+
+
+def rows(
+    result: StepResult, commands: Mapping[int, Cmd], names: Mapping[int, str]
+) -> list[list[object]]:
+    """One tick's rows: every robot observed, with the command it chose on that observation
+    (`names`: `action_names`)."""
     out: list[list[object]] = []
     for robot in sorted(result.obs):
         o, cmd = result.obs[robot], commands[robot]
@@ -66,7 +73,7 @@ def rows(result: StepResult, commands: Mapping[int, Cmd]) -> list[list[object]]:
                 round(o.speed, 4),
                 round(math.hypot(o.goal_x - o.x, o.goal_y - o.y), 4),
                 "".join(map(str, o.ir_kind)),
-                ACTIONS[cmd.action],
+                names[cmd.action],
                 round(cmd.speed, 4),
                 round(cmd.turn_rate, 4),
             ]
@@ -98,12 +105,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     held: Counter[tuple[int, int, str]] = Counter()
+    names = action_names(greedy)
     with ns.out.open("w", newline="", encoding="utf-8") as f:
         writer = csv.writer(f)
         writer.writerow(COLUMNS)
 
         def write(result: StepResult, commands: Mapping[int, Cmd]) -> None:
-            for row in rows(result, commands):
+            for row in rows(result, commands, names):
                 writer.writerow(row)
                 held[(row[EPISODE], row[ROBOT], row[ACTION])] += 1
 
@@ -112,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
     for r in run.records:
         actions = ", ".join(
             f"{name} {held[(r.episode, r.robot, name)]}"
-            for name in ACTIONS.values()
+            for name in names.values()
             if held[(r.episode, r.robot, name)]
         )
         print(f"episode {r.episode} robot {r.robot}: {r.outcome.value}, {r.ticks} ticks; {actions}")

@@ -18,7 +18,6 @@ from swarm.config import Scenario
 from swarm.encoders import make_encoder
 from swarm.protocol import LOCKSTEP_NONE, SHARED_TABLE, Delta, Table, Update, published_tables
 from swarm.qlearning import (
-    N_ACTIONS,
     StepSize,
     check_transitions,
     delta_columns,
@@ -85,6 +84,8 @@ class QService:
     def __init__(self, scenario: Scenario) -> None:
         self.scenario = scenario
         self.n_states = make_encoder(scenario).n_states
+        self.shape = (self.n_states, scenario.learning.n_actions)
+        """Every table's (states, actions)."""
         self.independent = scenario.learning.sharing == "independent"
         lrn = scenario.learning
         self.merge = lrn.merge
@@ -98,14 +99,14 @@ class QService:
         self.published = published_tables(lrn.sharing, scenario.n_robots)
         """The tables robots follow (deltas, queries); `average` also keeps one per robot."""
         ids = self.published + (robots if self.merge == "average" else [])
-        self.tables = {t: np.zeros((self.n_states, N_ACTIONS)) for t in ids}
+        self.tables = {t: np.full(self.shape, lrn.initial_q) for t in ids}
         self.versions = dict.fromkeys(ids, 0)
         self.steps = {
             t: StepSize.of(lrn, sum(self.table_of(r) == t for r in robots) or 1) for t in ids
         }
         """Per table, its step size, whose floor may count the robots writing it
         (`learning.alpha_floor`)."""
-        self.visits = {t: np.zeros((self.n_states, N_ACTIONS), dtype=np.int64) for t in ids}
+        self.visits = {t: np.zeros(self.shape, dtype=np.int64) for t in ids}
         """Per table, the updates each (state, action) had, which set the step size of the next
         one (counted under `learning.alpha_schedule = "visits"` only)."""
         self.seqs: dict[int, SeqTracker] = {}
@@ -179,7 +180,7 @@ class QService:
                 f"sequence number {upd.seq} is more than {self.window} (learning.max_unacked) "
                 f"past robot {upd.robot}'s last contiguous batch, {watermark}"
             )
-        why = check_transitions(upd.columns, self.n_states, self.reward_bounds)
+        why = check_transitions(upd.columns, self.shape, self.reward_bounds)
         if why:
             return why
         _, _, rewards, _, terminals = upd.columns
@@ -265,7 +266,7 @@ class QService:
         self.versions[SHARED_TABLE] += 1
         # Every entry: robots' replicas drifted apart from the mean everywhere they learnt.
         self._changed[SHARED_TABLE] = {
-            (s, a) for s in range(self.n_states) for a in range(N_ACTIONS)
+            (s, a) for s in range(self.n_states) for a in range(self.shape[1])
         }
 
     def due_average(self, tick: int) -> bool:
@@ -315,8 +316,7 @@ class QService:
             tid,
             self.versions[tid],
             self.merged_tick,
-            self.n_states,
-            N_ACTIONS,
+            *self.shape,
             table.astype("<f8").tobytes(),
             self.acks(robots),
         )

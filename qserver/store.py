@@ -124,7 +124,7 @@ def load(service: QService, path: Path, resume: bool) -> None:
     shape = next(iter(service.tables.values())).shape
     if values.shape[1:] != shape:
         raise CheckpointError(
-            f"{path}: tables of shape {values.shape[1:]}, the encoder needs {shape}"
+            f"{path}: tables of shape {values.shape[1:]}, the scenario needs {shape} (encoder, learning.actions)"
         )
     if not np.all(np.isfinite(values)):
         raise CheckpointError(f"{path}: holds non-finite values; refusing to start")

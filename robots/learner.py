@@ -1,4 +1,4 @@
-"""The robot's learner: rewards, epsilon-greedy Q-learning on a replica, and the four actions.
+"""The robot's learner: rewards, epsilon-greedy Q-learning on a replica, and its actions.
 
 Pure: no zenoh. The adapter in robots/node.py, and lab/inprocess.py in its place, feed it
 observations (`act`) and table deltas (`receive`): both run the same step.
@@ -37,10 +37,17 @@ from swarm.protocol import (
     Update,
     followed_table,
 )
-from swarm.qlearning import N_ACTIONS, StepSize, delta_arrays, greedy, q_update, td_delta
+from swarm.qlearning import StepSize, delta_arrays, greedy, q_update, td_delta
 
 if TYPE_CHECKING:
+    from robots.avoidance import Avoidance
     from robots.mapping import InternalMap
+
+
+def listens(scenario: Scenario) -> bool:
+    """Whether a robot of `scenario` uses its neighbours' motion broadcasts: its encoder reads
+    them, or its Avoid action steers by them (robots that do not, need not hear them)."""
+    return make_encoder(scenario).uses_neighbours or "avoid" in scenario.learning.actions
 
 
 @dataclass
@@ -119,7 +126,18 @@ class Learner:
         self._next_arrival: tuple[int, int] | None = None
         """With jitter: the next merged tick and the tick it reaches this robot."""
         self.encoder: Encoder = make_encoder(scenario)
-        self.replica = np.zeros((self.encoder.n_states, N_ACTIONS))
+        self.actions = tuple(Action[name.upper()] for name in scenario.learning.actions)
+        """What each column of the table does (`learning.actions`)."""
+        self.n_actions = len(self.actions)
+        self.free_action = self.actions.index(Action.IGNORE) if Action.IGNORE in self.actions else 0
+        """The column `learning.free_space = "forward"` takes: Ignore, or the first action."""
+        self.avoidance: Avoidance | None = None
+        """The Avoid action's velocity choice, if the robot has that action."""
+        if Action.AVOID in self.actions:
+            from robots.avoidance import Avoidance
+
+            self.avoidance = Avoidance(scenario)
+        self.replica = np.full((self.encoder.n_states, self.n_actions), scenario.learning.initial_q)
         self.step_size = StepSize.of(scenario.learning)
         self.visits = np.zeros(self.replica.shape, dtype=np.int64)
         """The robot's own updates of each (state, action), which set its local step size
@@ -207,10 +225,11 @@ class Learner:
         states, actions, values = delta.columns()
         if states:  # builtins on packed columns: every robot checks every delta
             n = self.replica.shape[0]
-            if max(states) >= n or max(actions) >= N_ACTIONS:
+            k = self.n_actions
+            if max(states) >= n or max(actions) >= k:
                 pairs = zip(states, actions, strict=True)
-                s, a = next((s, a) for s, a in pairs if s >= n or a >= N_ACTIONS)
-                return f"entry ({s}, {a}) outside the {n} x {N_ACTIONS} table"
+                s, a = next((s, a) for s, a in pairs if s >= n or a >= k)
+                return f"entry ({s}, {a}) outside the {n} x {k} table"
             low, high = self.value_bounds
             # Summed TD deltas of several robots may overshoot a bound; the Q-learning merge may not.
             if self.scenario.learning.merge != "q_learning":
@@ -224,10 +243,8 @@ class Learner:
 
     @functools.cached_property
     def value_bounds(self) -> tuple[float, float]:
-        """Bounds no Q-value of this scenario's rewards can leave: reward bounds / (1 - gamma)."""
-        low, high = self.scenario.learning.reward_bounds
-        k = 1.0 / (1.0 - self.scenario.learning.gamma)
-        return min(0.0, low * k), max(0.0, high * k)
+        """Bounds no Q-value of this scenario's rewards can leave (`LearningConfig.value_bounds`)."""
+        return self.scenario.learning.value_bounds
 
     def apply_delta(self, delta: Delta) -> bool:
         """Overwrite the entries the server changed; False if a version was missed (pull the table)."""
@@ -248,12 +265,12 @@ class Learner:
         values = np.frombuffer(table.values, dtype="<f8")
         if (
             table.n_states != self.replica.shape[0]
-            or table.n_actions != N_ACTIONS
+            or table.n_actions != self.n_actions
             or values.size != self.replica.size
         ):
             raise ValueError(
-                f"table of {table.n_states} x {table.n_actions} does not fit the encoder's "
-                f"{self.replica.shape[0]} x {N_ACTIONS}"
+                f"table of {table.n_states} x {table.n_actions} does not fit the scenario's "
+                f"{self.replica.shape[0]} x {self.n_actions} (encoder, learning.actions)"
             )
         if not np.all(np.isfinite(values)):
             raise ValueError("table holds non-finite values")
@@ -334,7 +351,7 @@ class Learner:
             self.map.sense(obs)
         if prev is not None and not status.finished and prev[4] < lrn.action_ticks:
             self._prev = (*prev[:4], prev[4] + 1, *prev[5:])
-            speed, turn = self.motion(self.heading_for(obs), Action(prev[2]))
+            speed, turn = self.motion(obs, self.heading_for(obs), prev[2], neighbours)
             return Cmd(self.robot, obs.tick, prev[2], speed, turn), None
         if self.map is not None:
             self.map.plan(obs)
@@ -366,7 +383,7 @@ class Learner:
             return Cmd(self.robot, obs.tick, NO_ACTION, 0.0, 0.0), transition
         action = self.choose(state, free=all(k == IR_FREE for k in obs.ir_kind))
         self._prev = (obs.episode, state, action, distance, 1, obs.x, obs.y)
-        speed, turn = self.motion(heading_for, Action(action))
+        speed, turn = self.motion(obs, heading_for, action, neighbours)
         return Cmd(self.robot, obs.tick, action, speed, turn), transition
 
     def heading_for(self, obs: Obs) -> Obs:
@@ -449,23 +466,32 @@ class Learner:
         """Epsilon-greedy (Forward in free space if `learning.free_space` says so); always draws
         twice so the random stream does not depend on the table."""
         explore = self.rng.random() < self.epsilon
-        random_action = int(self.rng.integers(N_ACTIONS))
+        random_action = int(self.rng.integers(self.n_actions))
         self._episode.decisions += 1
         if free and self.scenario.learning.free_space == "forward":
-            return int(Action.IGNORE)
+            return self.free_action
         if explore:
             self.stats.explored += 1
             self._episode.explored += 1
             return random_action
         return greedy(self.replica[state])
 
-    def motion(self, obs: Obs, action: Action) -> tuple[float, float]:
-        """The unicycle command (speed m/s, turn rate rad/s) that carries out `action` for one tick."""
+    def motion(
+        self, obs: Obs, heading_for: Obs, column: int, neighbours: Mapping[int, Motion]
+    ) -> tuple[float, float]:
+        """The unicycle command (speed m/s, turn rate rad/s) that carries out the action of
+        `column` for one tick, on `obs` heading for the goal of `heading_for`."""
         cfg = self.scenario.robot
+        action = self.actions[column]
+        if action is Action.STOP:
+            return 0.0, 0.0
+        if action is Action.AVOID:
+            assert self.avoidance is not None
+            return self.avoidance.motion(obs, neighbours, (heading_for.goal_x, heading_for.goal_y))
         if action in (Action.TURN_L, Action.TURN_R):
             rate = math.radians(cfg.turn_rate_deg_s)
             return cfg.max_speed * cfg.turn_speed_factor, rate if action is Action.TURN_L else -rate
-        bearing = goal_bearing(obs)
+        bearing = goal_bearing(heading_for)
         max_rate = math.radians(cfg.max_turn_rate_deg_s)
         turn = max(-max_rate, min(max_rate, bearing / self.scenario.clock.tick_s))
         speed = cfg.max_speed * (1.0 if action is Action.IGNORE else cfg.follow_speed_factor)

@@ -14,10 +14,9 @@ from pathlib import Path
 
 import zenoh
 
-from robots.learner import Learner, RobotEpisode, RobotStats
+from robots.learner import Learner, RobotEpisode, RobotStats, listens
 from swarm.codec import decode, encode
 from swarm.config import Scenario
-from swarm.encoders import make_encoder
 from swarm.keys import Keys
 from swarm.protocol import Delta, Motion, Obs, ProtocolError, Table, Update
 from swarm.runtime import STOP, LazyPublisher, Node, fetch_scenario, liveliness_put, write_json
@@ -170,7 +169,7 @@ class RobotNode(Node):
         self.learner = Learner.for_robot(scenario, robot)
         self.lockstep = self.learner.lockstep
         self.table_id = self.learner.table_id
-        listen = self.learner.encoder.uses_neighbours
+        listen = listens(scenario)
         self.exact_links = exact = self.lockstep and listen
         self.links = IRLinks(self, margin=2 if exact else 1, lazy=not exact, listen=listen)
         self.qserver_alive = False
@@ -554,7 +553,7 @@ def _session(z: ZenohArgs, keys: Keys, wait_s: float) -> tuple[zenoh.Session, Sc
     except BaseException:
         session.close()
         raise
-    if not make_encoder(scenario).uses_neighbours:
+    if not listens(scenario):
         return session, scenario
     session.close()
     return open_session(z), scenario

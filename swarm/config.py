@@ -32,6 +32,10 @@ EncoderName = Literal[
     "paper", "goal", "bands", "kind", "kind_bands", "kind_side", "motion", "motion_goal", "kind_ttc"
 ]
 """The state encoders a scenario may name (`swarm.encoders.ENCODERS` holds one of each)."""
+ActionName = Literal["ignore", "follow", "turn_l", "turn_r", "stop", "avoid"]
+"""The actions a learner may be given (`swarm.protocol.Action`; robots/learner.py moves by them)."""
+PAPER_ACTIONS: tuple[ActionName, ...] = ("ignore", "follow", "turn_l", "turn_r")
+"""The paper's four actions, in the columns the paper's table has."""
 
 
 class ConfigError(ValueError):
@@ -122,6 +126,18 @@ class LearningConfig:
     encoder: EncoderName = "paper"
     """State encoder name (swarm.encoders implements each); 'paper' is the 5-bit occupancy
     pattern."""
+    actions: tuple[ActionName, ...] = PAPER_ACTIONS
+    """The table's columns, in order: the actions the learner chooses among (a command's
+    `action` is its column). The paper's four, or a study's set: "stop" stands still (a yield),
+    "avoid" heads for the goal by the velocity of least cost against what the robot senses and
+    hears (robots/avoidance.py; PROTOCOL.md defines it); a set of one is that action as a
+    fixed controller."""
+    initial_q: float = 0.0
+    """Every table entry's value before its first update (0: the paper). With the paper's
+    rewards, mostly 0 or below, zeros make every action not tried yet look better than one
+    tried: the greedy choice leaves the first column at its first bad outcome. A value below
+    what acting earns, such as reward_away / (1 - gamma) = -1 (moving away for ever), keeps
+    the first column until the table learns better of another (pessimistic initial values)."""
     sharing: Literal["shared", "independent"] = "shared"
     """One score base for all robots, or one table per robot (the no-sharing baseline)."""
     action_ticks: int = 1
@@ -177,6 +193,18 @@ class LearningConfig:
                 (0.0, False),
             }
         )
+
+    @property
+    def value_bounds(self) -> tuple[float, float]:
+        """Bounds no Q-value of these rewards can leave: reward bounds / (1 - gamma)."""
+        low, high = self.reward_bounds
+        k = 1.0 / (1.0 - self.gamma)
+        return min(0.0, low * k), max(0.0, high * k)
+
+    @property
+    def n_actions(self) -> int:
+        """Columns of the table: one per action of `actions`."""
+        return len(self.actions)
 
     @property
     def reward_bounds(self) -> tuple[float, float]:
@@ -708,6 +736,12 @@ def _validate(s: Scenario, source: str) -> None:
         "a number in (0, 90]",
         r.sensor_half_width_deg,
     )
+    check(
+        bool(lrn.actions) and len(set(lrn.actions)) == len(lrn.actions),
+        "learning.actions",
+        "at least one action, none twice",
+        list(lrn.actions),
+    )
     check(0 < lrn.alpha <= 1, "learning.alpha", "a number in (0, 1]", lrn.alpha)
     check(0 <= lrn.alpha_decay <= 1, "learning.alpha_decay", "a number in [0, 1]", lrn.alpha_decay)
     if lrn.alpha_schedule == "visits":
@@ -726,6 +760,13 @@ def _validate(s: Scenario, source: str) -> None:
         )
     check(s.map.clearance >= 0, "map.clearance", "a number >= 0", s.map.clearance)
     check(0 <= lrn.gamma < 1, "learning.gamma", "a number in [0, 1)", lrn.gamma)
+    low, high = lrn.value_bounds
+    check(
+        low <= lrn.initial_q <= high,
+        "learning.initial_q",
+        f"a value in [{low:g}, {high:g}] (the rewards' bounds / (1 - gamma))",
+        lrn.initial_q,
+    )
     check(0 <= lrn.epsilon <= 1, "learning.epsilon", "a probability in [0, 1]", lrn.epsilon)
     check(
         0 <= lrn.epsilon_final <= 1,

@@ -100,12 +100,15 @@ class Hit(StrEnum):
 
 
 class Action(IntEnum):
-    """The paper's four actions."""
+    """The paper's four actions, then the ones a study may add (`learning.actions`, whose
+    order makes the table's columns: a command's `action` is a column, not this value)."""
 
     IGNORE = 0
     FOLLOW = 1
     TURN_L = 2
     TURN_R = 3
+    STOP = 4
+    AVOID = 5
 
 
 IR_FREE, IR_OBSTACLE, IR_ROBOT = 0, 1, 2

@@ -13,7 +13,6 @@ from swarm.protocol import DELTA_COLUMNS, Delta, Transition
 if TYPE_CHECKING:
     from swarm.config import LearningConfig
 
-N_ACTIONS = 4
 Table = np.ndarray | Mapping[int, list[float]] | list[list[float]]
 """Q-values by state then action."""
 
@@ -86,7 +85,9 @@ def q_update_rows(
 
 
 def check_transitions(
-    columns: Sequence[Sequence[Any]], n_states: int, reward_bounds: tuple[float, float]
+    columns: Sequence[Sequence[Any]],
+    shape: tuple[int, int],
+    reward_bounds: tuple[float, float],
 ) -> str | None:
     """`check_transition` of a whole batch given as columns (state, action, reward, next state,
     terminal) of equal length: their ranges at once, each transition only to name the one that
@@ -94,6 +95,7 @@ def check_transitions(
     s, a, r, s2, _ = columns
     if not s:
         return None
+    n_states, n_actions = shape
     lo, hi = reward_bounds
     if (
         min(s) >= 0
@@ -101,26 +103,28 @@ def check_transitions(
         and max(s) < n_states
         and max(s2) < n_states
         and min(a) >= 0
-        and max(a) < N_ACTIONS
+        and max(a) < n_actions
         and lo <= min(r)
         and max(r) <= hi
     ):
         return None
     rows = zip(*columns, strict=True)
-    return next(filter(None, (check_transition(t, n_states, reward_bounds) for t in rows)))
+    return next(filter(None, (check_transition(t, shape, reward_bounds) for t in rows)))
 
 
 def check_transition(
-    t: Transition, n_states: int, reward_bounds: tuple[float, float]
+    t: Transition, shape: tuple[int, int], reward_bounds: tuple[float, float]
 ) -> str | None:
-    """Why a transition cannot be applied to a table of `n_states` rows, or None if it can."""
+    """Why a transition cannot be applied to a table of `shape` (states, actions), or None if it
+    can."""
     s, a, r, s2, _ = t
+    n_states, n_actions = shape
     if not 0 <= s < n_states:
         return f"state {s} outside [0, {n_states})"
     if not 0 <= s2 < n_states:
         return f"next state {s2} outside [0, {n_states})"
-    if not 0 <= a < N_ACTIONS:
-        return f"action {a} outside [0, {N_ACTIONS})"
+    if not 0 <= a < n_actions:
+        return f"action {a} outside [0, {n_actions})"
     lo, hi = reward_bounds
     if not lo <= r <= hi:
         return f"reward {r} outside [{lo}, {hi}]"

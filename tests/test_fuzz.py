@@ -77,7 +77,7 @@ from hypothesis import strategies as st
 
 from robots.node import DELTA_BACKLOG, RobotNode
 from swarm.codec import decode, encode
-from swarm.config import Scenario, scenario_from_dict
+from swarm.config import PAPER_ACTIONS, Scenario, scenario_from_dict
 from swarm.encoders import make_encoder
 from swarm.keys import Keys
 from swarm.protocol import (
@@ -102,7 +102,6 @@ from swarm.protocol import (
     Tick,
     Update,
 )
-from swarm.qlearning import N_ACTIONS
 from swarm.transport import ZenohArgs, open_session
 from tests.helpers import (
     SCENARIOS,
@@ -586,7 +585,7 @@ class Fuzzer:
     def bad_cmd(self, t: Target) -> Cmd:
         robot, action = self.other_robot(t.robot), self.action()
         if t.robot is not None and self.rng.random() < 0.5:
-            robot, action = t.robot, int(self.rng.integers(N_ACTIONS, 2**40))
+            robot, action = t.robot, int(self.rng.integers(len(PAPER_ACTIONS), 2**40))
         return Cmd(robot, self.tick(), action, 0.1, 0.0)
 
     def bad_update(self, t: Target) -> Update:
@@ -612,7 +611,7 @@ class Fuzzer:
         bad = {
             "state": (big, a, r, s2, done),
             "next": (s, a, r, big, done),
-            "action": (s, int(self.rng.integers(N_ACTIONS, 2**40)), r, s2, done),
+            "action": (s, int(self.rng.integers(len(PAPER_ACTIONS), 2**40)), r, s2, done),
             "reward": (
                 s,
                 a,
@@ -728,7 +727,7 @@ class Fuzzer:
         )
 
     def action(self) -> int:
-        return int(self.rng.integers(-1, N_ACTIONS))
+        return int(self.rng.integers(-1, len(PAPER_ACTIONS)))
 
     def other_robot(self, robot: int | None) -> int:
         """A robot id that is not `robot`: another robot, or one that does not exist."""
@@ -741,7 +740,7 @@ class Fuzzer:
         for _ in range(int(self.rng.integers(1, 5))):
             reward, terminal = self.rewards[int(self.rng.integers(len(self.rewards)))]
             s, s2 = (int(x) for x in self.rng.integers(self.n_states, size=2))
-            out.append((s, int(self.rng.integers(N_ACTIONS)), reward, s2, terminal))
+            out.append((s, int(self.rng.integers(len(PAPER_ACTIONS))), reward, s2, terminal))
         return tuple(out)
 
     def junk(self, depth: int) -> Any:

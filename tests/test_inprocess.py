@@ -37,6 +37,7 @@ PAPER = (
         (*PAPER, "learning.sync_delay_ticks=1", "learning.sync_jitter_ticks=3"),
         ('map.memory="episode"',),
         ('map.memory="kept"', 'map.progress="straight"', 'learning.encoder="kind_ttc"'),
+        ('map.memory="episode"', 'learning.actions=["avoid", "ignore", "turn_l", "stop"]'),
     ],
     ids=[
         "shipped",
@@ -49,6 +50,7 @@ PAPER = (
         "jitter",
         "map",
         "kept-map-ttc",
+        "avoid-stop",
     ],
 )
 def test_in_process_run_equals_the_multi_process_swarm(procs, tmp_path, extra):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from robots.learner import Learner
-from swarm.config import scenario_from_dict
+from swarm.config import ConfigError, scenario_from_dict
 from swarm.protocol import NO_ACTION, Action, Delta, Obs, Status
 from swarm.qlearning import (
     StepSize,
@@ -34,11 +34,11 @@ def test_q_update_matches_hand_computation():
 
 
 def test_transition_checks():
-    assert check_transition((0, 0, 2.0, 31, True), 32, (-5, 2)) is None
-    assert "state 32" in check_transition((32, 0, 0.0, 1, False), 32, (-5, 2))
-    assert "next state -1" in check_transition((0, 0, 0.0, -1, False), 32, (-5, 2))
-    assert "action 4" in check_transition((0, 4, 0.0, 1, False), 32, (-5, 2))
-    assert "reward 7" in check_transition((0, 0, 7.0, 1, False), 32, (-5, 2))
+    assert check_transition((0, 0, 2.0, 31, True), (32, 4), (-5, 2)) is None
+    assert "state 32" in check_transition((32, 0, 0.0, 1, False), (32, 4), (-5, 2))
+    assert "next state -1" in check_transition((0, 0, 0.0, -1, False), (32, 4), (-5, 2))
+    assert "action 4" in check_transition((0, 4, 0.0, 1, False), (32, 4), (-5, 2))
+    assert "reward 7" in check_transition((0, 0, 7.0, 1, False), (32, 4), (-5, 2))
 
 
 def obs(tick, x, status=Status.RUNNING, kinds=(0, 0, 0, 0, 0), episode=0, heading=0.0):
@@ -126,12 +126,12 @@ def test_actions_move_as_documented():
     lrn = Learner(SCENARIO, 0, np.random.default_rng(0))
     o = obs(0, 1.0, heading=math.pi / 2)  # facing +y, goal along +x
     rate = math.radians(SCENARIO.robot.max_turn_rate_deg_s)
-    assert lrn.motion(o, Action.IGNORE) == (0.5, pytest.approx(-rate))
-    assert lrn.motion(o, Action.FOLLOW) == (0.25, pytest.approx(-rate))
-    assert lrn.motion(o, Action.TURN_L) == (0.25, pytest.approx(math.pi))
-    assert lrn.motion(o, Action.TURN_R) == (0.25, pytest.approx(-math.pi))
+    assert lrn.motion(o, o, Action.IGNORE, {}) == (0.5, pytest.approx(-rate))
+    assert lrn.motion(o, o, Action.FOLLOW, {}) == (0.25, pytest.approx(-rate))
+    assert lrn.motion(o, o, Action.TURN_L, {}) == (0.25, pytest.approx(math.pi))
+    assert lrn.motion(o, o, Action.TURN_R, {}) == (0.25, pytest.approx(-math.pi))
     facing = obs(0, 1.0, heading=0.0)
-    assert lrn.motion(facing, Action.IGNORE) == (0.5, 0.0)
+    assert lrn.motion(facing, facing, Action.IGNORE, {}) == (0.5, 0.0)
 
 
 def test_observations_that_cannot_come_from_this_world_are_named():
@@ -174,12 +174,14 @@ def test_the_merge_arithmetic_of_a_batch_is_that_of_each_transition_in_turn():
     q_update_rows(rows, batch, StepSize(0.4), 0.9)
     assert rows == one
     columns = tuple(zip(*batch, strict=True))
-    assert check_transitions(columns, n, (-5, 2)) is None
-    assert check_transitions(((),) * 5, n, (-5, 2)) is None
+    assert check_transitions(columns, (n, 4), (-5, 2)) is None
+    assert check_transitions(((),) * 5, (n, 4), (-5, 2)) is None
     for bad in ((n, 0, 0.0, 1, False), (0, 4, 0.0, 1, False), (0, 0, 7.0, 1, False)):
         faulty = (*batch[:100], bad, *batch[100:], (0, 0, -9.0, 1, False))
         faulty_columns = tuple(zip(*faulty, strict=True))
-        assert check_transitions(faulty_columns, n, (-5, 2)) == check_transition(bad, n, (-5, 2))
+        assert check_transitions(faulty_columns, (n, 4), (-5, 2)) == check_transition(
+            bad, (n, 4), (-5, 2)
+        )
 
 
 class _Scripted:
@@ -254,3 +256,22 @@ def test_a_batch_lost_to_an_injected_fault_is_counted_and_takes_no_number():
     assert lrn.stats.updates_sent == 1 and lrn.stats.updates_dropped == 1
     _, update = lrn.act(obs(2, 1.0), {}, lambda: None)
     assert update.seq == 1 and lrn.outbox.seq == 1
+
+
+def test_initial_values_start_every_table_and_keep_the_first_column_until_it_does_worse():
+    from qserver.merge import QService
+
+    s = SCENARIO.replace(learning={"initial_q": -1.0, "epsilon": 0.0})  # greedy choices
+    service, lrn = QService(s), Learner(s, 0, np.random.default_rng(0))
+    assert np.all(service.tables[-1] == -1.0) and np.all(lrn.replica == -1.0)
+    assert np.all(QService(SCENARIO).tables[-1] == 0.0)  # the paper: zeros
+    # A step of no progress: -1 + 0.4 * (0 + 0.9 * -1 - -1) = -0.96, above the untried -1.
+    assert q_update(lrn.replica, (0, 0, 0.0, 1, False), 0.4, 0.9) == pytest.approx(-0.96)
+    assert lrn.choose(0) == 0
+    # Moving away for ever is worth exactly -1 (-0.1 + 0.9 * -1): no reason to leave it.
+    assert q_update(lrn.replica, (2, 0, -0.1, 1, False), 0.4, 0.9) == pytest.approx(-1.0)
+    # A collision: -1 + 0.4 * (-5 + 1) = -2.6, and the untried columns win.
+    q_update(lrn.replica, (3, 0, -5.0, 1, True), 0.4, 0.9)
+    assert lrn.replica[3, 0] == pytest.approx(-2.6) and lrn.choose(3) == 1
+    with pytest.raises(ConfigError, match=r"learning.initial_q: expected a value in \[-50, 20\]"):
+        SCENARIO.replace(learning={"initial_q": -51.0})

@@ -174,7 +174,7 @@ def test_with_a_map_ignore_heads_for_the_subgoal_and_progress_is_measured_along_
     m.plan(start)
     sub = learner.heading_for(start)
     assert (sub.goal_x, sub.goal_y) == m.subgoal(start) and abs(sub.goal_y - 2.0) > 0.1
-    _, turn = learner.motion(sub, Action.IGNORE)
+    _, turn = learner.motion(start, sub, Action.IGNORE, {})
     assert math.copysign(1.0, turn) == math.copysign(1.0, sub.goal_y - 2.0)
     # A step sideways, towards the end of the boxes the way round passes, is progress on the
     # map, though it takes the robot further from the goal in a straight line.

@@ -7,7 +7,7 @@ from lab import reactive
 from lab.inprocess import run_lockstep
 from qserver import store
 from qserver.merge import QService
-from swarm.config import load_scenario
+from swarm.config import PAPER_ACTIONS, load_scenario
 from swarm.encoders import make_encoder
 from swarm.protocol import SHARED_TABLE, Action
 from tests.helpers import SCENARIOS
@@ -27,7 +27,7 @@ def test_the_table_holds_the_rule_in_every_state(encoder):
     scenario = load_scenario(SCENARIOS / "crossing3.toml").replace(learning={"encoder": encoder})
     enc = make_encoder(scenario)
     q = reactive.table(enc)
-    assert q.shape == (enc.n_states, len(Action)) and np.all(q.sum(axis=1) == 1)
+    assert q.shape == (enc.n_states, len(PAPER_ACTIONS)) and np.all(q.sum(axis=1) == 1)
     assert q[0].argmax() == Action.IGNORE  # nothing sensed
     ahead = enc.radix**2  # the first non-free reading of the sector ahead
     assert q[ahead].argmax() == Action.TURN_L

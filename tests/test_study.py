@@ -8,11 +8,13 @@ import os
 import signal
 import subprocess
 import sys
+from pathlib import Path
 
 import psutil
 import pytest
 
 from swarm import metrics
+from swarm.config import load_scenario
 from tests.helpers import ROOT, SCENARIOS
 
 
@@ -456,18 +458,23 @@ def test_runs_read_back_as_they_were_written_less_a_line_cut_short(tmp_path):
     assert read_runs(tmp_path) == rows[:2]
 
 
+def quick_study(name: str, out: Path, *flags: str) -> None:
+    """`swarm study deploy/studies/NAME.toml --quick --run-dir OUT FLAGS`, which must succeed."""
+    done = subprocess.run(
+        [sys.executable, "-m", "cli", "study", str(ROOT / "deploy/studies" / f"{name}.toml"),
+         "--quick", "--run-dir", str(out), *flags],
+        cwd=ROOT, capture_output=True, text=True, timeout=600, start_new_session=True,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+
+
 @pytest.mark.integration
 def test_the_lanes_sharing_study_reports_greedy_curves_and_a_speed_up(tmp_path):
     """`swarm study deploy/studies/sharing_lanes.toml --quick`: greedy_curves.csv has a row per
     checkpoint of every run with the cell's columns, and report.md the speed-up with its
     interval and verdict per number of lanes."""
     out = tmp_path / "lanes"
-    done = subprocess.run(
-        [sys.executable, "-m", "cli", "study", str(ROOT / "deploy/studies/sharing_lanes.toml"),
-         "--quick", "--run-dir", str(out)],
-        cwd=ROOT, capture_output=True, text=True, timeout=600, start_new_session=True,
-    )  # fmt: skip
-    assert done.returncode == 0, done.stderr
+    quick_study("sharing_lanes", out)
     with (out / "greedy_curves.csv").open() as f:
         points = list(csv.DictReader(f))
     assert list(points[0])[:4] == ["label", "seed", "robots", "learning.sharing"]
@@ -497,12 +504,7 @@ def test_the_learning_studies_quick_forms_write_greedy_curves_and_effects(name, 
     path = ROOT / "deploy/studies" / f"{name}.toml"
     study, axes = load_study(path)
     out = tmp_path / name
-    done = subprocess.run(
-        [sys.executable, "-m", "cli", "study", str(path), "--quick", "--seeds", "0",
-         "--run-dir", str(out)],
-        cwd=ROOT, capture_output=True, text=True, timeout=600, start_new_session=True,
-    )  # fmt: skip
-    assert done.returncode == 0, done.stderr
+    quick_study(name, out, "--seeds", "0")
     with (out / "greedy_curves.csv").open() as f:
         points = list(csv.DictReader(f))
     fields = {a.field for a in axes}
@@ -515,6 +517,24 @@ def test_the_learning_studies_quick_forms_write_greedy_curves_and_effects(name, 
     report = (out / "report.md").read_text()
     wanted = "Speed-up of sharing, on the greedy" if "learning.sharing" in fields else "Effects on"
     assert wanted in report
+
+
+@pytest.mark.integration
+def test_the_zero_shot_study_reports_each_scene_s_success_collisions_and_timeouts(tmp_path):
+    """`swarm study deploy/studies/zero_shot.toml --quick`: tables trained on random starts are
+    evaluated in the three paper scenes, whose outcomes add up for every run."""
+    out = tmp_path / "zero_shot"
+    quick_study("zero_shot", out)
+    with (out / "results.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [r["preset"] for r in rows] == ["shipped learning", "map + avoid", "map, avoid alone"]
+    for r in rows:
+        for scene in ("dynamic8", "crossing3", "narrow_passage"):
+            rates = [float(r[f"cross_{scene}_{o}"]) for o in ("success", "collision", "timeout")]
+            assert sum(rates) == pytest.approx(1.0)
+    section = (out / "report.md").read_text().split("## Greedy evaluation in other scenarios")[1]
+    assert "Success / collision / timeout" in section
+    assert "| cell | dynamic8 | crossing3 | narrow_passage |" in section
 
 
 def test_the_training_rate_speed_up_shows_only_without_greedy_checkpoints():
@@ -551,3 +571,16 @@ def test_appending_rows_of_other_columns_is_refused(tmp_path):
     with pytest.raises(ValueError, match="are not this run's"):
         _append(path, ["label", "episode", "seed"], [["a", 10, 0]])
     assert path.read_text().splitlines() == ["label,seed,episode", "a,0,0", "a,0,5"]
+
+
+def test_a_cross_evaluation_takes_the_trained_robots_own_settings_elsewhere():
+    from lab.runners import cross_scenario
+
+    trained = load_scenario(SCENARIOS / "random.toml").replace(
+        seed=5, map={"memory": "kept"}, learning={"actions": ["avoid"], "encoder": "kind"}
+    )
+    there = cross_scenario(trained, str(SCENARIOS / "narrow_passage.toml"))
+    assert (there.map, there.learning, there.robot, there.seed) == (
+        trained.map, trained.learning, trained.robot, 5,
+    )  # fmt: skip
+    assert there.obstacles == load_scenario(SCENARIOS / "narrow_passage.toml").obstacles

@@ -33,7 +33,7 @@ def test_a_trace_has_a_row_per_robot_and_tick_and_changes_nothing(tmp_path, caps
     printed = capsys.readouterr().out
     for r in plain.records:
         assert f"episode {r.episode} robot {r.robot}: {r.outcome.value}, {r.ticks} ticks" in printed
-    assert {r["action"] for r in rows} <= set(trace.ACTIONS.values())
+    assert {r["action"] for r in rows} <= set(trace.action_names(greedy).values())
     assert all(len(r["ir_kinds"]) == 5 and set(r["ir_kinds"]) <= set("012") for r in rows)
 
 
@@ -47,3 +47,8 @@ def test_a_missing_or_foreign_table_is_named(tmp_path, capsys):
     assert "encoder 'paper'" in capsys.readouterr().err
     assert trace.main([*argv, "--table", str(paper), "--jitter", "-1"]) == 2
     assert "--jitter and --heading-jitter must be >= 0" in capsys.readouterr().err
+
+
+def test_the_action_column_names_the_scenarios_own_columns():
+    s = load_scenario(SCENARIOS / "crossing3.toml").replace(learning={"actions": ["avoid", "stop"]})
+    assert trace.action_names(s) == {-1: "none", 0: "avoid", 1: "stop"}

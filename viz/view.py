@@ -43,7 +43,7 @@ from swarm.protocol import (
     Table,
     published_tables,
 )
-from swarm.qlearning import N_ACTIONS, delta_arrays
+from swarm.qlearning import delta_arrays
 
 APP_ID = "zenoh-swarm"
 TRAIL_TICKS = 30
@@ -256,7 +256,11 @@ class SwarmView:
         self._text: list[tuple[int, float, str, str]] = []
         self.n_states = make_encoder(scenario).n_states
         ids = published_tables(scenario.learning.sharing, self.n)
-        self.tables = {tid: np.zeros((self.n_states, N_ACTIONS)) for tid in ids}
+        self.n_actions = scenario.learning.n_actions
+        self.tables = {
+            tid: np.full((self.n_states, self.n_actions), scenario.learning.initial_q)
+            for tid in ids
+        }
         self.versions = dict.fromkeys(ids, 0)
         self._table_logged: dict[int, int] = dict.fromkeys(ids, -1)
         self._table_at = -math.inf
@@ -402,7 +406,7 @@ class SwarmView:
             self.counters.table_gaps += 1
             return False
         states, actions, values = delta_arrays(delta)
-        keep = (states < self.n_states) & (actions < N_ACTIONS) & np.isfinite(values)
+        keep = (states < self.n_states) & (actions < self.n_actions) & np.isfinite(values)
         self.tables[delta.table][states[keep], actions[keep]] = values[keep]
         self.versions[delta.table] = delta.version
         return True
@@ -412,15 +416,15 @@ class SwarmView:
         values = np.frombuffer(table.values, dtype="<f8")
         if (
             table.table not in self.tables
-            or (table.n_states, table.n_actions) != (self.n_states, N_ACTIONS)
-            or values.size != self.n_states * N_ACTIONS
+            or (table.n_states, table.n_actions) != (self.n_states, self.n_actions)
+            or values.size != self.n_states * self.n_actions
         ):
             raise ValueError(
                 f"table {table.table} of {table.n_states} x {table.n_actions}: this scenario's "
-                f"tables are {sorted(self.tables)} of {self.n_states} x {N_ACTIONS}"
+                f"tables are {sorted(self.tables)} of {self.n_states} x {self.n_actions}"
             )
         if table.version >= self.versions[table.table]:
-            self.tables[table.table] = values.reshape(self.n_states, N_ACTIONS).copy()
+            self.tables[table.table] = values.reshape(self.n_states, self.n_actions).copy()
             self.versions[table.table] = table.version
 
     def on_qstats(self, q: QStats, wall: float) -> None:

@@ -19,7 +19,6 @@ from swarm.config import Scenario
 from swarm.keys import Keys
 from swarm.protocol import (
     NO_ACTION,
-    Action,
     Cmd,
     Config,
     ProtocolError,
@@ -211,8 +210,9 @@ class WorldNode(Node):
         if cmd.robot != self.keys.robot_of(key) or not 0 <= cmd.robot < self.scenario.n_robots:
             self.reject(key, f"command of robot {cmd.robot} on the key of another")
             return
-        if not NO_ACTION <= cmd.action < len(Action):
-            self.reject(key, f"action {cmd.action} outside [{NO_ACTION}, {len(Action)})")
+        if not NO_ACTION <= cmd.action < self.scenario.learning.n_actions:
+            n = self.scenario.learning.n_actions
+            self.reject(key, f"action {cmd.action} outside [{NO_ACTION}, {n}) (learning.actions)")
             return
         if cmd.tick > self.world.tick:
             self.reject(key, f"command for tick {cmd.tick}, ahead of the world's {self.world.tick}")
