@@ -243,8 +243,8 @@ class InternalMap:
     def _entry(self, x: float, y: float) -> tuple[int, float]:
         """Where the robot at (x, y) joins the way: the cell near it whose way to the goal plus
         the straight step to its centre is shortest; if none near it has a way (it stands within
-        a widened obstacle), the nearest cell that has one. Its flat index and that length (-1
-        and inf if no cell has a way)."""
+        a widened obstacle, or mapped obstacles wall it in), the cell of the whole map that is
+        shortest so. Its flat index and that length (-1 and inf if no cell has a way)."""
         grid = self.grid
         assert grid is not None
         reach = math.ceil((self.radius + self.cfg.clearance) / grid.cell) + 1
