@@ -21,6 +21,7 @@ from swarm.qlearning import (
     StepSize,
     check_transitions,
     delta_columns,
+    initial_table,
     q_update_rows,
 )
 
@@ -99,7 +100,7 @@ class QService:
         self.published = published_tables(lrn.sharing, scenario.n_robots)
         """The tables robots follow (deltas, queries); `average` also keeps one per robot."""
         ids = self.published + (robots if self.merge == "average" else [])
-        self.tables = {t: np.full(self.shape, lrn.initial_q) for t in ids}
+        self.tables = {t: initial_table(lrn, self.n_states) for t in ids}
         self.versions = dict.fromkeys(ids, 0)
         self.steps = {
             t: StepSize.of(lrn, sum(self.table_of(r) == t for r in robots) or 1) for t in ids

@@ -37,7 +37,14 @@ from swarm.protocol import (
     Update,
     followed_table,
 )
-from swarm.qlearning import StepSize, delta_arrays, greedy, q_update, td_delta
+from swarm.qlearning import (
+    StepSize,
+    delta_arrays,
+    greedy,
+    initial_table,
+    q_update,
+    td_delta,
+)
 
 if TYPE_CHECKING:
     from robots.avoidance import Avoidance
@@ -137,7 +144,7 @@ class Learner:
             from robots.avoidance import Avoidance
 
             self.avoidance = Avoidance(scenario)
-        self.replica = np.full((self.encoder.n_states, self.n_actions), scenario.learning.initial_q)
+        self.replica = initial_table(scenario.learning, self.encoder.n_states)
         self.step_size = StepSize.of(scenario.learning)
         self.visits = np.zeros(self.replica.shape, dtype=np.int64)
         """The robot's own updates of each (state, action), which set its local step size

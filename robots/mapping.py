@@ -9,8 +9,8 @@ way (the sub-goal) instead of the goal.
 
 Pure: numpy, `edt` (the Euclidean distance transform) and `dijkstra3d` (shortest ways on a
 grid), two small numpy-only extensions: on scipy.ndimage and scipy.sparse.csgraph a mapping
-robot measured 71 MB resident, on these 44 MB (docs/PERFORMANCE.md); no zenoh. What goes into the map is the robot's own: its pose and the
-readings of its sectors (`Obs`), never the world's obstacles. Obstacles only: a sector that
+robot measured 71 MB resident, on these 44 MB (docs/PERFORMANCE.md); no zenoh. What goes into
+the map is the robot's own: its pose and the readings of its sectors (`Obs`), never the world's obstacles. Obstacles only: a sector that
 reads a robot says that the cone before it is free, not that the robot's place is taken
 (robots move; their broadcasts are for steering). A moving obstacle is mapped where it was seen
 and cleared where a sector later reads through its old place.

@@ -40,6 +40,12 @@ class StepSize:
         return max(self.floor, self.alpha * (1.0 + n) ** -self.decay)
 
 
+def initial_table(lrn: LearningConfig, n_states: int) -> np.ndarray:
+    """A table before any update: `n_states` rows of `lrn.n_actions` entries of
+    `lrn.initial_q` (the Q service's, every replica and the viewer's alike)."""
+    return np.full((n_states, lrn.n_actions), lrn.initial_q)
+
+
 def td_delta(table: Table, t: Transition, alpha: float, gamma: float) -> float:
     """alpha * (r + gamma * max Q(s',.) - Q(s,a)); a terminal transition does not bootstrap."""
     s, a, r, s2, terminal = t

@@ -43,7 +43,7 @@ from swarm.protocol import (
     Table,
     published_tables,
 )
-from swarm.qlearning import delta_arrays
+from swarm.qlearning import delta_arrays, initial_table
 
 APP_ID = "zenoh-swarm"
 TRAIL_TICKS = 30
@@ -257,10 +257,7 @@ class SwarmView:
         self.n_states = make_encoder(scenario).n_states
         ids = published_tables(scenario.learning.sharing, self.n)
         self.n_actions = scenario.learning.n_actions
-        self.tables = {
-            tid: np.full((self.n_states, self.n_actions), scenario.learning.initial_q)
-            for tid in ids
-        }
+        self.tables = {tid: initial_table(scenario.learning, self.n_states) for tid in ids}
         self.versions = dict.fromkeys(ids, 0)
         self._table_logged: dict[int, int] = dict.fromkeys(ids, -1)
         self._table_at = -math.inf

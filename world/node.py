@@ -210,8 +210,8 @@ class WorldNode(Node):
         if cmd.robot != self.keys.robot_of(key) or not 0 <= cmd.robot < self.scenario.n_robots:
             self.reject(key, f"command of robot {cmd.robot} on the key of another")
             return
-        if not NO_ACTION <= cmd.action < self.scenario.learning.n_actions:
-            n = self.scenario.learning.n_actions
+        n = self.scenario.learning.n_actions
+        if not NO_ACTION <= cmd.action < n:
             self.reject(key, f"action {cmd.action} outside [{NO_ACTION}, {n}) (learning.actions)")
             return
         if cmd.tick > self.world.tick:
