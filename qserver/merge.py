@@ -19,9 +19,11 @@ from swarm.encoders import make_encoder
 from swarm.protocol import LOCKSTEP_NONE, SHARED_TABLE, Delta, Table, Update, published_tables
 from swarm.qlearning import (
     StepSize,
+    TileQ,
     check_transitions,
     delta_columns,
     initial_table,
+    make_q,
     q_update_rows,
 )
 
@@ -84,9 +86,12 @@ class QService:
 
     def __init__(self, scenario: Scenario) -> None:
         self.scenario = scenario
-        self.n_states = make_encoder(scenario).n_states
-        self.shape = (self.n_states, scenario.learning.n_actions)
-        """Every table's (states, actions)."""
+        encoder = make_encoder(scenario)
+        self.n_states = encoder.n_states
+        """The states a transition may name."""
+        self.shape = (encoder.n_rows, scenario.learning.n_actions)
+        """Every table's (rows, actions): a row per state, or per tile (`encoder = "tiles"`)."""
+        self.q = make_q(encoder, scenario.learning.value_bounds)
         self.independent = scenario.learning.sharing == "independent"
         lrn = scenario.learning
         self.merge = lrn.merge
@@ -100,7 +105,7 @@ class QService:
         self.published = published_tables(lrn.sharing, scenario.n_robots)
         """The tables robots follow (deltas, queries); `average` also keeps one per robot."""
         ids = self.published + (robots if self.merge == "average" else [])
-        self.tables = {t: initial_table(lrn, self.n_states) for t in ids}
+        self.tables = {t: initial_table(lrn, encoder) for t in ids}
         self.versions = dict.fromkeys(ids, 0)
         self.steps = {
             t: StepSize.of(lrn, sum(self.table_of(r) == t for r in robots) or 1) for t in ids
@@ -181,7 +186,7 @@ class QService:
                 f"sequence number {upd.seq} is more than {self.window} (learning.max_unacked) "
                 f"past robot {upd.robot}'s last contiguous batch, {watermark}"
             )
-        why = check_transitions(upd.columns, self.shape, self.reward_bounds)
+        why = check_transitions(upd.columns, (self.n_states, self.shape[1]), self.reward_bounds)
         if why:
             return why
         _, _, rewards, _, terminals = upd.columns
@@ -224,7 +229,27 @@ class QService:
             return None
         tracker.add(upd.seq)
         tid = self.table_of(upd.robot)
+        if isinstance(self.q, TileQ):
+            self._apply_tiles(upd, tid)
+        else:
+            self._apply_table(upd, tid)
+        c.updates_applied += n
+        if self.merge == "average":  # staleness in averagings the robot had not seen
+            stale = max(0, self.versions[SHARED_TABLE] - upd.version)
+        else:
+            stale = max(0, self.versions[tid] - upd.version)
+            self.versions[tid] += 1
+        c.staleness[stale] += n
+        if self.applied is not None:
+            self.applied.append(
+                Applied(upd.robot, upd.tick, sum(upd.rewards), upd.actions[-1], stale, n, upd.seq)
+            )
+        return None
+
+    def _apply_table(self, upd: Update, tid: int) -> None:
+        """A checked batch into table `tid` whose rows are the states."""
         table = self.tables[tid]
+        n = len(upd.states)
         # The rows the batch reads, as lists: five times faster per transition than numpy
         # scalars, the same float64 arithmetic; written back once.
         whole = 8 * n >= len(table)  # a big batch: the whole table at once is cheaper
@@ -245,18 +270,19 @@ class QService:
             for s in set(upd.states):
                 table[s] = rows[s]
         self._changed[tid].update(zip(upd.states, upd.actions, strict=True))
-        c.updates_applied += n
-        if self.merge == "average":  # staleness in averagings the robot had not seen
-            stale = max(0, self.versions[SHARED_TABLE] - upd.version)
-        else:
-            stale = max(0, self.versions[tid] - upd.version)
-            self.versions[tid] += 1
-        c.staleness[stale] += n
-        if self.applied is not None:
-            self.applied.append(
-                Applied(upd.robot, upd.tick, sum(upd.rewards), upd.actions[-1], stale, n, upd.seq)
-            )
-        return None
+
+    def _apply_tiles(self, upd: Update, tid: int) -> None:
+        """A checked batch into table `tid` of tiles (`TileQ`), transition by transition."""
+        q, table, changed = self.q, self.tables[tid], self._changed[tid]
+        assert isinstance(q, TileQ)
+        if self.merge == "td_delta":
+            for s, a, d in zip(upd.states, upd.actions, upd.deltas, strict=True):
+                q.add(table, s, a, d)
+                changed.update((int(row), a) for row in q.rows(s))
+            return
+        for t in zip(*upd.columns, strict=True):
+            q.update(table, t, self.steps[tid], self.gamma, self.visits[tid])
+            changed.update((int(row), t[1]) for row in q.rows(t[0]))
 
     def average(self) -> None:
         """Federated step: the shared table becomes the mean of the robots' tables, and so do they."""
@@ -267,7 +293,7 @@ class QService:
         self.versions[SHARED_TABLE] += 1
         # Every entry: robots' replicas drifted apart from the mean everywhere they learnt.
         self._changed[SHARED_TABLE] = {
-            (s, a) for s in range(self.n_states) for a in range(self.shape[1])
+            (s, a) for s in range(self.shape[0]) for a in range(self.shape[1])
         }
 
     def due_average(self, tick: int) -> bool:

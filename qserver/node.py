@@ -392,7 +392,9 @@ def _serve(
             node.service.mark_durable()  # what was loaded, or nothing yet
         node.start()
         log.info(
-            "serving %s table(s) of %d states", scenario.learning.sharing, node.service.n_states
+            "serving %s table(s) of %d rows x %d actions",
+            scenario.learning.sharing,
+            *node.service.shape,
         )
         node.run()
         node.finish()

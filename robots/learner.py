@@ -37,14 +37,7 @@ from swarm.protocol import (
     Update,
     followed_table,
 )
-from swarm.qlearning import (
-    StepSize,
-    delta_arrays,
-    greedy,
-    initial_table,
-    q_update,
-    td_delta,
-)
+from swarm.qlearning import StepSize, delta_arrays, greedy, initial_table, make_q
 
 if TYPE_CHECKING:
     from robots.avoidance import Avoidance
@@ -144,10 +137,12 @@ class Learner:
             from robots.avoidance import Avoidance
 
             self.avoidance = Avoidance(scenario)
-        self.replica = initial_table(scenario.learning, self.encoder.n_states)
+        self.replica = initial_table(scenario.learning, self.encoder)
+        self.q = make_q(self.encoder, scenario.learning.value_bounds)
+        """The Q arithmetic on the replica: a table's, or linear over tiles (`encoder = "tiles"`)."""
         self.step_size = StepSize.of(scenario.learning)
         self.visits = np.zeros(self.replica.shape, dtype=np.int64)
-        """The robot's own updates of each (state, action), which set its local step size
+        """The robot's own updates of each (row, action), which set its local step size
         under `learning.alpha_schedule = "visits"` (the Q service counts every robot's)."""
         self.version = 0
         """Server version the replica reflects (the last delta or table applied)."""
@@ -375,13 +370,11 @@ class Learner:
             self._episode.reward += r
             if not lrn.frozen:
                 self.batch.append(transition)
-                n = int(self.visits[s0, a0])
-                self.visits[s0, a0] = n + 1
-                alpha = self.step_size(n)
-                if lrn.merge == "td_delta":
-                    self.batch_deltas.append(td_delta(self.replica, transition, alpha, lrn.gamma))
+                if lrn.merge == "td_delta":  # a constant step size (the config says so)
+                    delta = self.q.td_delta(self.replica, transition, lrn.alpha, lrn.gamma)
+                    self.batch_deltas.append(delta)
                 if lrn.local_updates:
-                    q_update(self.replica, transition, alpha, lrn.gamma)
+                    self.q.update(self.replica, transition, self.step_size, lrn.gamma, self.visits)
         if status.finished:
             self._count_outcome(status)
             self._prev = None
@@ -481,7 +474,7 @@ class Learner:
             self.stats.explored += 1
             self._episode.explored += 1
             return random_action
-        return greedy(self.replica[state])
+        return greedy(self.q.values(self.replica, state))
 
     def motion(
         self, obs: Obs, heading_for: Obs, column: int, neighbours: Mapping[int, Motion]

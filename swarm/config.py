@@ -29,7 +29,16 @@ SECTIONS = ("arena", "robot", "learning", "map", "clock", "episode", "run")
 
 
 EncoderName = Literal[
-    "paper", "goal", "bands", "kind", "kind_bands", "kind_side", "motion", "motion_goal", "kind_ttc"
+    "paper",
+    "goal",
+    "bands",
+    "kind",
+    "kind_bands",
+    "kind_side",
+    "motion",
+    "motion_goal",
+    "kind_ttc",
+    "tiles",
 ]
 """The state encoders a scenario may name (`swarm.encoders.ENCODERS` holds one of each)."""
 ActionName = Literal["ignore", "follow", "turn_l", "turn_r", "stop", "avoid"]
@@ -125,7 +134,13 @@ class LearningConfig:
     """Reward on a collision."""
     encoder: EncoderName = "paper"
     """State encoder name (swarm.encoders implements each); 'paper' is the 5-bit occupancy
-    pattern."""
+    pattern. "tiles" is not a table but linear Q over tile coding of the distances read and the
+    goal bearing (`tilings`, `tile_bins`)."""
+    tilings: int = 8
+    """encoder = "tiles": overlapping tilings, each offset by 1 / tilings of a tile (1 to 16)."""
+    tile_bins: int = 4
+    """encoder = "tiles": tiles of one tiling across the IR range (1 to 8); the goal bearing
+    gets twice as many round the circle."""
     actions: tuple[ActionName, ...] = PAPER_ACTIONS
     """The table's columns, in order: the actions the learner chooses among (a command's
     `action` is its column). The paper's four, or a study's set: "stop" stands still (a yield),
@@ -211,6 +226,20 @@ class LearningConfig:
         """The smallest and largest reward of one step (0 included: a step may earn nothing)."""
         rewards = (self.reward_collision, self.reward_away, self.reward_reached, 0.0)
         return min(rewards), max(rewards)
+
+
+TILE_ROWS_MAX = 1 << 20
+"""The most rows `encoder = "tiles"` may make (a Delta numbers rows in 32 bits; each robot
+holds the whole table)."""
+
+
+def tile_sizes(n_sectors: int, tilings: int, bins: int) -> tuple[int, int]:
+    """`encoder = "tiles"`: its states and its table's rows for `n_sectors` IR sectors
+    (swarm/encoders.py `TileEncoder` says what they are)."""
+    levels = bins * tilings
+    n_states = levels**n_sectors * 4**n_sectors * 2 * levels
+    n_rows = tilings * n_sectors * (bins + 1) * 4 * 2 * bins + 4**n_sectors * 4
+    return n_states, n_rows
 
 
 @dataclass(frozen=True)
@@ -742,6 +771,18 @@ def _validate(s: Scenario, source: str) -> None:
         "at least one action, none twice",
         list(lrn.actions),
     )
+    check(1 <= lrn.tilings <= 16, "learning.tilings", "an integer in [1, 16]", lrn.tilings)
+    check(1 <= lrn.tile_bins <= 8, "learning.tile_bins", "an integer in [1, 8]", lrn.tile_bins)
+    if lrn.encoder == "tiles":
+        n_states, n_rows = tile_sizes(len(r.sensor_angles_deg), lrn.tilings, lrn.tile_bins)
+        check(
+            n_states < 2**63 and n_rows <= TILE_ROWS_MAX,
+            "learning.encoder",
+            f"an encoder whose states fit 63 bits and whose rows are at most {TILE_ROWS_MAX} "
+            f'("tiles" with {len(r.sensor_angles_deg)} sensors, tilings = {lrn.tilings} and '
+            f"tile_bins = {lrn.tile_bins} makes {n_states} states and {n_rows} rows)",
+            lrn.encoder,
+        )
     check(0 < lrn.alpha <= 1, "learning.alpha", "a number in (0, 1]", lrn.alpha)
     check(0 <= lrn.alpha_decay <= 1, "learning.alpha_decay", "a number in [0, 1]", lrn.alpha_decay)
     if lrn.alpha_schedule == "visits":

@@ -18,26 +18,44 @@ of the same sensing, for studies (never a silent change of the reference):
 | motion | free / occupied / a robot approaching (from its broadcast) | | 243 |
 | motion_goal | as motion | goal bearing | 972 |
 | kind_ttc | free / obstacle / robot / a robot on collision course (from its broadcast) | | 1,024 |
+| tiles | kind_ttc's four, and the distance read | goal bearing | 2^41 (10,496 rows) |
+
+Every encoder but `tiles` is a table's: a state is its own row. `tiles` is linear Q over tile
+coding (`TileEncoder`): the state is the readings quantised as finely as the tilings tell them
+apart, and it activates one row per sector and tiling plus one for the pattern of kinds, whose
+sum is its Q-value (swarm/qlearning.py `TileQ`).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Mapping
 from typing import Protocol
 
+import numpy as np
+
 from swarm import geometry
-from swarm.config import EncoderName, Scenario
+from swarm.config import EncoderName, Scenario, tile_sizes
 from swarm.protocol import IR_FREE, Motion, Obs
 
 
 class Encoder(Protocol):
-    """Maps an observation (and the neighbours heard) to a state in range(n_states)."""
+    """Maps an observation (and the neighbours heard) to a state in range(n_states), and a state
+    to the rows of the table whose sum is its Q-value."""
 
     n_states: int
+    n_rows: int
+    """Rows of the table (of parameters): `n_states` for a table, the tiles for `tiles`."""
+    n_active: int
+    """Rows each state activates: 1 for a table."""
     uses_neighbours: bool
 
     def encode(self, obs: Obs, neighbours: Mapping[int, Motion]) -> int: ...
+
+    def active(self, state: int) -> np.ndarray | None:
+        """The rows a state activates, or None where the state is its own row (a table)."""
+        ...
 
 
 GOAL_BINS = 4
@@ -68,6 +86,7 @@ class SectorEncoder:
 
     radix = 2
     uses_neighbours = False
+    n_active = 1
 
     def __init__(self, scenario: Scenario, with_goal: bool) -> None:
         robot = scenario.robot
@@ -77,6 +96,13 @@ class SectorEncoder:
         self.with_goal = with_goal
         self.n_sector_states = self.radix ** len(self.angles)
         self.n_states = self.n_sector_states * (GOAL_BINS if with_goal else 1)
+
+    @property
+    def n_rows(self) -> int:
+        return self.n_states
+
+    def active(self, state: int) -> None:
+        return None
 
     def digits(self, obs: Obs, neighbours: Mapping[int, Motion]) -> list[int]:
         return [1 if kind != IR_FREE else 0 for kind in obs.ir_kind]
@@ -227,6 +253,85 @@ class KindTtcEncoder(MotionEncoder):
         return digits
 
 
+class TileEncoder(KindTtcEncoder):
+    """Linear Q over tile coding (Sutton & Barto 2018, 9.5.4): readings that differ a little
+    share most of their rows, so what is learnt in one situation carries to the ones near it,
+    which a table of `kind` states cannot do.
+
+    Per sector, its `kind_ttc` digit, the distance read (in [0, 1] of the IR range, 1 when
+    free) and the bearing of the goal (the sub-goal, with a map): each of `learning.tilings`
+    tilings, offset from the others by 1 / tilings of a tile (by 1 in distance and 3 in bearing:
+    asymmetric offsets), cuts the distance into `learning.tile_bins` tiles and the bearing into
+    twice as many round the circle, and gives one row per (tiling, sector). One more row for the
+    five digits together and the quarter of the circle the goal bearing is in: the sectors'
+    joint pattern, as the `kind_ttc` table has it. Q(s, a) is the sum of those rows' values.
+
+    The state is each reading quantised to 1 / tilings of a tile, in which every tiling's tile
+    is exact: bearing level + bearing levels x (the `kind_ttc` state + 4^sectors x the distance
+    levels, sector 0 least significant), so that a transition still travels as one integer per
+    state and the Q service works out the same rows (PROTOCOL.md, "Tiles")."""
+
+    n_rows = 0  # set per scenario (a table's encoders derive it from their states)
+
+    def __init__(self, scenario: Scenario) -> None:
+        super().__init__(scenario)
+        lrn = scenario.learning
+        self.tilings, self.bins = lrn.tilings, lrn.tile_bins
+        self.n_sectors = len(self.angles)
+        self.dist_levels = self.bins * self.tilings
+        self.bearing_levels = 2 * self.bins * self.tilings
+        self.n_states, self.n_rows = tile_sizes(self.n_sectors, self.tilings, self.bins)
+        self.block = (self.bins + 1) * 4 * 2 * self.bins
+        """Rows of one (tiling, sector): distance tiles (one more than bins: the offsets) x
+        digits x bearing tiles (round the circle)."""
+        self.n_active = self.tilings * self.n_sectors + 1
+        j = np.arange(self.tilings)
+        self._offsets = (j % self.tilings, (3 * j) % self.tilings)
+        self._bases = (j[:, None] * self.n_sectors + np.arange(self.n_sectors)) * self.block
+        self.active = functools.lru_cache(maxsize=256)(self._active)
+        """The rows of a state; the last few remembered (a decision reads its state twice, the
+        Q service a state and the next one)."""
+
+    def encode(self, obs: Obs, neighbours: Mapping[int, Motion]) -> int:
+        digits = self.digits(obs, neighbours)
+        levels = 0
+        for kind, dist in zip(reversed(digits), reversed(obs.ir_dist), strict=True):
+            d = 1.0 if kind == IR_FREE else min(1.0, max(0.0, dist / self.ir_range))
+            levels = levels * self.dist_levels + min(
+                int(d * self.dist_levels), self.dist_levels - 1
+            )
+        pattern = sum(digit * 4**i for i, digit in enumerate(digits))  # kind_ttc's state
+        u = (goal_bearing(obs) + math.pi) / math.tau
+        bearing = min(int(u * self.bearing_levels), self.bearing_levels - 1)
+        return bearing + self.bearing_levels * (pattern + 4**self.n_sectors * levels)
+
+    def decode(self, state: int) -> tuple[list[int], int, int]:
+        """A state's fine distance level per sector, its pattern of digits (`kind_ttc`'s state)
+        and its fine bearing level."""
+        rest, bearing = divmod(state, self.bearing_levels)
+        levels, pattern = divmod(rest, 4**self.n_sectors)
+        dists = []
+        for _ in range(self.n_sectors):
+            levels, level = divmod(levels, self.dist_levels)
+            dists.append(level)
+        return dists, pattern, bearing
+
+    def _active(self, state: int) -> np.ndarray:
+        """The rows of `state`, ascending by (tiling, sector), the pattern's row last."""
+        dists, pattern, bearing = self.decode(state)
+        kinds = [pattern // 4**i % 4 for i in range(self.n_sectors)]
+        k, n = self.tilings, 2 * self.bins
+        d_off, b_off = self._offsets
+        d_tile = (np.asarray(dists)[None, :] + d_off[:, None]) // k
+        b_tile = ((bearing + b_off) // k) % n
+        rows = self._bases + (d_tile * 4 + np.asarray(kinds)[None, :]) * n + b_tile[:, None]
+        quarter = ((4 * bearing + self.bearing_levels // 2) // self.bearing_levels) % 4
+        last = self.tilings * self.n_sectors * self.block + pattern * 4 + quarter
+        out = np.append(rows.ravel(), last)
+        out.flags.writeable = False
+        return out
+
+
 ENCODERS: dict[EncoderName, Callable[[Scenario], Encoder]] = {
     "paper": PaperEncoder,
     "goal": lambda s: SectorEncoder(s, with_goal=True),
@@ -237,6 +342,7 @@ ENCODERS: dict[EncoderName, Callable[[Scenario], Encoder]] = {
     "motion": lambda s: MotionEncoder(s, with_goal=False),
     "motion_goal": lambda s: MotionEncoder(s, with_goal=True),
     "kind_ttc": KindTtcEncoder,
+    "tiles": TileEncoder,
 }
 
 

@@ -1,8 +1,11 @@
-"""Watkins Q-learning arithmetic on a dense table, shared by the robots' replicas and the Q service."""
+"""Watkins Q-learning arithmetic on a dense table, shared by the robots' replicas and the Q service.
+
+A table's row is a state (`q_update` and its kin), or, with `encoder = "tiles"`, the Q-value of
+a state is the sum of the rows it activates: linear Q with binary features (`TileQ`)."""
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -12,6 +15,7 @@ from swarm.protocol import DELTA_COLUMNS, Delta, Transition
 
 if TYPE_CHECKING:
     from swarm.config import LearningConfig
+    from swarm.encoders import Encoder
 
 Table = np.ndarray | Mapping[int, list[float]] | list[list[float]]
 """Q-values by state then action."""
@@ -39,11 +43,88 @@ class StepSize:
             return self.alpha
         return max(self.floor, self.alpha * (1.0 + n) ** -self.decay)
 
+    def of_counts(self, n: np.ndarray) -> np.ndarray | float:
+        """The step sizes of updates of entries that had `n` updates before (`__call__` each)."""
+        if not self.visits:
+            return self.alpha
+        return np.maximum(self.floor, self.alpha * (1.0 + n) ** -self.decay)
 
-def initial_table(lrn: LearningConfig, n_states: int) -> np.ndarray:
-    """A table before any update: `n_states` rows of `lrn.n_actions` entries of
-    `lrn.initial_q` (the Q service's, every replica and the viewer's alike)."""
-    return np.full((n_states, lrn.n_actions), lrn.initial_q)
+
+def initial_table(lrn: LearningConfig, encoder: Encoder) -> np.ndarray:
+    """A table before any update (the Q service's, every replica and the viewer's alike): every
+    state's Q-values `lrn.initial_q`, so each of the `encoder.n_active` rows a state sums holds
+    that share of it."""
+    return np.full((encoder.n_rows, lrn.n_actions), lrn.initial_q / encoder.n_active)
+
+
+class TableQ:
+    """Q-values of a table whose rows are the states: `q_update` and `td_delta`."""
+
+    @staticmethod
+    def values(table: np.ndarray, state: int) -> np.ndarray:
+        return table[state]
+
+    @staticmethod
+    def td_delta(table: np.ndarray, t: Transition, alpha: float, gamma: float) -> float:
+        return td_delta(table, t, alpha, gamma)
+
+    @staticmethod
+    def update(
+        table: np.ndarray, t: Transition, step: StepSize, gamma: float, visits: np.ndarray
+    ) -> None:
+        """One transition's update, its step size by the visits of (s, a) (counted here)."""
+        n = int(visits[t[0], t[1]])
+        visits[t[0], t[1]] = n + 1
+        q_update(table, t, step(n), gamma)
+
+
+class TileQ:
+    """Linear Q over binary features: Q(s, .) is the sum of the rows `active(s)` of the table
+    (swarm/encoders.py `TileEncoder`), and an update moves each of those n rows by its step size
+    / n times the TD error (semi-gradient Q-learning; Sutton & Barto 2018, 10.1 and 9.5.4), its
+    value then kept within the value bounds, so that a Delta's every value can be checked as a
+    table's are."""
+
+    def __init__(
+        self, active: Callable[[int], np.ndarray], n_active: int, bounds: tuple[float, float]
+    ) -> None:
+        self.rows = active
+        self.n_active = n_active
+        self.bounds = bounds
+
+    def values(self, table: np.ndarray, state: int) -> np.ndarray:
+        return table[self.rows(state)].sum(axis=0)
+
+    def error(self, table: np.ndarray, t: Transition, gamma: float) -> float:
+        """r + gamma * max Q(s',.) - Q(s,a); a terminal transition does not bootstrap."""
+        s, a, r, s2, terminal = t
+        target = r if terminal else r + gamma * float(self.values(table, s2).max())
+        return target - float(self.values(table, s)[a])
+
+    def td_delta(self, table: np.ndarray, t: Transition, alpha: float, gamma: float) -> float:
+        return alpha * self.error(table, t, gamma)
+
+    def update(
+        self, table: np.ndarray, t: Transition, step: StepSize, gamma: float, visits: np.ndarray
+    ) -> None:
+        """One transition's update, each row's step size by its own visits (counted here)."""
+        rows, a = self.rows(t[0]), t[1]
+        error = self.error(table, t, gamma)
+        alpha = step.of_counts(visits[rows, a])
+        if step.visits:
+            visits[rows, a] += 1
+        table[rows, a] = np.clip(table[rows, a] + alpha / self.n_active * error, *self.bounds)
+
+    def add(self, table: np.ndarray, state: int, action: int, delta: float) -> None:
+        """A robot's TD delta (alpha * error) into Q(state, action): its share into each row."""
+        table[self.rows(state), action] += delta / self.n_active
+
+
+def make_q(encoder: Encoder, bounds: tuple[float, float]) -> TableQ | TileQ:
+    """The Q arithmetic of this encoder's table: a table's, or linear over its active rows."""
+    if encoder.n_active == 1:
+        return TableQ()
+    return TileQ(encoder.active, encoder.n_active, bounds)
 
 
 def td_delta(table: Table, t: Transition, alpha: float, gamma: float) -> float:

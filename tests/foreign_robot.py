@@ -142,14 +142,16 @@ class Encoder:
         "motion": 3,
         "motion_goal": 3,
         "kind_ttc": 4,
+        "tiles": 4,
     }
     FACTOR: ClassVar[dict] = {"goal": goal_bin, "motion_goal": goal_bin, "kind_side": goal_side}
     VALUES: ClassVar[dict] = {goal_bin: 4, goal_side: 2}
 
-    def __init__(self, name: str, robot: dict) -> None:
+    def __init__(self, name: str, robot: dict, learning: dict | None = None) -> None:
         if name not in self.RADIX:
             raise ValueError(f"unknown encoder {name!r}")
         self.name = name
+        self.ir_range = robot["ir_range"]
         self.radix = self.RADIX[name]
         self.angles = [math.radians(a) for a in robot["sensor_angles_deg"]]
         self.half_width = math.radians(robot["sensor_half_width_deg"])
@@ -158,6 +160,11 @@ class Encoder:
         self.sectors = self.radix ** len(self.angles)
         self.factor = self.FACTOR.get(name)
         self.n_states = self.sectors * (self.VALUES[self.factor] if self.factor else 1)
+        if name == "tiles":  # PROTOCOL.md, "Tiles"
+            n = len(self.angles)
+            self.tilings, self.bins = learning["tilings"], learning["tile_bins"]
+            self.levels = self.tilings * self.bins
+            self.n_states = self.levels**n * 4**n * 2 * self.levels
 
     def digits(self, obs: Obs, heard: list[Motion]) -> list[int]:
         kinds, dists = obs.ir_kind, obs.ir_dist
@@ -175,7 +182,7 @@ class Encoder:
                 0 if k == FREE else 2 * k - 1 + (d < self.near)
                 for k, d in zip(kinds, dists, strict=True)
             ]
-        ttc = self.name == "kind_ttc"
+        ttc = self.name in ("kind_ttc", "tiles")
         digits = list(kinds) if ttc else [0 if k == FREE else 1 for k in kinds]
         vx, vy = obs.speed * math.cos(obs.heading), obs.speed * math.sin(obs.heading)
         for m in heard:
@@ -193,8 +200,40 @@ class Encoder:
         return digits
 
     def state(self, obs: Obs, heard: list[Motion] = ()) -> int:
+        if self.name == "tiles":
+            return self.tile_state(obs, self.digits(obs, list(heard)))
         sectors = sum(d * self.radix**i for i, d in enumerate(self.digits(obs, list(heard))))
         return sectors + (self.sectors * self.factor(obs) if self.factor else 0)
+
+    def tile_state(self, obs: Obs, digits: list[int]) -> int:
+        """bearing level + B * (digits' number + 4**n * distance levels' number), sector 0 the
+        least significant digit of both."""
+        levels = 0
+        for i, (k, d) in enumerate(zip(digits, obs.ir_dist, strict=True)):
+            x = 1.0 if k == FREE else min(1.0, max(0.0, d / self.ir_range))
+            levels += min(int(x * self.levels), self.levels - 1) * self.levels**i
+        pattern = sum(k * 4**i for i, k in enumerate(digits))
+        b = 2 * self.levels
+        u = (goal_bearing(obs) + math.pi) / math.tau
+        return min(int(u * b), b - 1) + b * (pattern + 4 ** len(digits) * levels)
+
+    def tile_rows(self, state: int) -> list[int]:
+        """The rows a tiles state activates: per tiling j and sector i, then the pattern's."""
+        n, k, m = len(self.angles), self.tilings, self.bins
+        b = 2 * self.levels
+        rest, bearing = divmod(state, b)
+        rest, pattern = divmod(rest, 4**n)
+        digits = [pattern // 4**i % 4 for i in range(n)]
+        levels = [rest // self.levels**i % self.levels for i in range(n)]
+        block = (m + 1) * 4 * 2 * m
+        rows = []
+        for j in range(k):
+            b_tile = (bearing + 3 * j % k) // k % (2 * m)
+            for i in range(n):
+                d_tile = (levels[i] + j % k) // k
+                rows.append((j * n + i) * block + (d_tile * 4 + digits[i]) * 2 * m + b_tile)
+        quarter = (4 * bearing + b // 2) // b % 4
+        return [*rows, k * n * block + pattern * 4 + quarter]
 
 
 # --- deciding and learning --------------------------------------------------------------------

@@ -114,6 +114,12 @@ def client_obs(obs: Obs) -> foreign.Obs:
     return foreign.Obs(*dataclasses.astuple(obs))
 
 
+def client_encoder(name: str, scenario) -> foreign.Encoder:
+    return foreign.Encoder(
+        name, dataclasses.asdict(scenario.robot), dataclasses.asdict(scenario.learning)
+    )
+
+
 def test_the_docs_worked_examples_are_what_the_project_and_the_client_compute():
     scenario = load_scenario(CROSSING)
     examples = worked_examples()
@@ -122,7 +128,7 @@ def test_the_docs_worked_examples_are_what_the_project_and_the_client_compute():
         obs = project_obs(e["ir_kind"], e["ir_dist"], e["pose"], e["goal"])
         heard = [(r + 10, 0, *m) for r, m in enumerate(e["heard"])]
         theirs = ENCODERS[e["encoder"]](scenario)
-        mine = foreign.Encoder(e["encoder"], dataclasses.asdict(scenario.robot))
+        mine = client_encoder(e["encoder"], scenario)
         assert theirs.n_states == mine.n_states
         assert theirs.digits(obs, {m[0]: Motion(*m) for m in heard}) == e["digits"], e
         assert theirs.encode(obs, {m[0]: Motion(*m) for m in heard}) == e["state"], e
@@ -163,13 +169,15 @@ def random_observation(rng: random.Random) -> tuple[Obs, list[tuple]]:
 def test_the_clients_encoders_number_states_as_the_project_does(name):
     scenario = load_scenario(CROSSING)
     theirs = ENCODERS[name](scenario)
-    mine = foreign.Encoder(name, dataclasses.asdict(scenario.robot))
+    mine = client_encoder(name, scenario)
     rng = random.Random(name)
     seen = set()
     for _ in range(2000):
         obs, heard = random_observation(rng)
         state = theirs.encode(obs, {m[0]: Motion(*m) for m in heard})
         assert mine.state(client_obs(obs), [foreign.Motion(*m) for m in heard]) == state, obs
+        if name == "tiles":
+            assert mine.tile_rows(state) == theirs.active(state).tolist(), obs
         seen.add(state)
     assert len(seen) > min(theirs.n_states, 2000) / 4  # the observations cover the numbering
 

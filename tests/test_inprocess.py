@@ -38,6 +38,7 @@ PAPER = (
         ('map.memory="episode"',),
         ('map.memory="kept"', 'map.progress="straight"', 'learning.encoder="kind_ttc"'),
         ('map.memory="episode"', 'learning.actions=["avoid", "ignore", "turn_l", "stop"]'),
+        ('map.memory="episode"', 'learning.encoder="tiles"'),
     ],
     ids=[
         "shipped",
@@ -51,6 +52,7 @@ PAPER = (
         "map",
         "kept-map-ttc",
         "avoid-stop",
+        "map-tiles",
     ],
 )
 def test_in_process_run_equals_the_multi_process_swarm(procs, tmp_path, extra):

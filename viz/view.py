@@ -254,10 +254,13 @@ class SwarmView:
         self._q_rows: list[tuple[int, float, float]] = []
         self._last_qstats: tuple[float, int] | None = None
         self._text: list[tuple[int, float, str, str]] = []
-        self.n_states = make_encoder(scenario).n_states
+        encoder = make_encoder(scenario)
+        self.n_rows = encoder.n_rows
+        self.row_name = "state" if encoder.n_active == 1 else "tile"
+        """What a table's row is: a state, or a tile (`encoder = "tiles"`)."""
         ids = published_tables(scenario.learning.sharing, self.n)
         self.n_actions = scenario.learning.n_actions
-        self.tables = {tid: initial_table(scenario.learning, self.n_states) for tid in ids}
+        self.tables = {tid: initial_table(scenario.learning, encoder) for tid in ids}
         self.versions = dict.fromkeys(ids, 0)
         self._table_logged: dict[int, int] = dict.fromkeys(ids, -1)
         self._table_at = -math.inf
@@ -403,7 +406,7 @@ class SwarmView:
             self.counters.table_gaps += 1
             return False
         states, actions, values = delta_arrays(delta)
-        keep = (states < self.n_states) & (actions < self.n_actions) & np.isfinite(values)
+        keep = (states < self.n_rows) & (actions < self.n_actions) & np.isfinite(values)
         self.tables[delta.table][states[keep], actions[keep]] = values[keep]
         self.versions[delta.table] = delta.version
         return True
@@ -413,15 +416,15 @@ class SwarmView:
         values = np.frombuffer(table.values, dtype="<f8")
         if (
             table.table not in self.tables
-            or (table.n_states, table.n_actions) != (self.n_states, self.n_actions)
-            or values.size != self.n_states * self.n_actions
+            or (table.n_states, table.n_actions) != (self.n_rows, self.n_actions)
+            or values.size != self.n_rows * self.n_actions
         ):
             raise ValueError(
                 f"table {table.table} of {table.n_states} x {table.n_actions}: this scenario's "
-                f"tables are {sorted(self.tables)} of {self.n_states} x {self.n_actions}"
+                f"tables are {sorted(self.tables)} of {self.n_rows} x {self.n_actions}"
             )
         if table.version >= self.versions[table.table]:
-            self.tables[table.table] = values.reshape(self.n_states, self.n_actions).copy()
+            self.tables[table.table] = values.reshape(self.n_rows, self.n_actions).copy()
             self.versions[table.table] = table.version
 
     def on_qstats(self, q: QStats, wall: float) -> None:
@@ -887,7 +890,7 @@ class SwarmView:
             chunk = "shared" if tid == SHARED_TABLE else str(tid)
             self.rec.log(
                 f"q/table/{chunk}",
-                rr.Tensor(table.copy(), dim_names=("state", "action")),
+                rr.Tensor(table.copy(), dim_names=(self.row_name, "action")),
             )
             self.rec.log(f"q/version/{chunk}", rr.Scalars(float(version)))
             self.counters.tables_logged += 1
