@@ -3,7 +3,8 @@
 A sampling velocity obstacle (van den Berg, Lin & Manocha 2008, "Reciprocal velocity obstacles
 for real-time multi-agent navigation", section 5): among candidate velocities, the one that
 minimises its distance to the preferred velocity (full speed towards the target) plus
-`CONTACT_WEIGHT_M` / its time to contact, and a little more for passing on the left. Times to
+`CONTACT_WEIGHT_M` / its time to contact (within a horizon: 2 s for a heard robot, 0.5 s for a
+still point), and a little more for passing on the left. Times to
 contact come from what the robot knows without the world's help: the heard robots' broadcasts
 (their position extrapolated to this tick, and their velocity), and its own IR readings, each
 taken as three still points across the sector's cone at the distance read. A moving obstacle
@@ -29,7 +30,13 @@ CONTACT_WEIGHT_M = 1.0
 """A contact t seconds ahead costs this / t, in the cost's m/s: at 1 s ahead, more than a
 90-degree detour at full speed (0.71 m/s off the preferred velocity)."""
 HORIZON_S = 2.0
-"""Contacts further ahead than this do not count (ORCA's horizon in lab/orca.py)."""
+"""Contacts with heard robots further ahead than this do not count (ORCA's horizon in
+lab/orca.py)."""
+STILL_HORIZON_S = 0.5
+"""Contacts with what the IR sectors read (still points) further ahead than this do not count:
+a robot can still turn from a still thing it would touch 0.5 s on, and with a 2 s horizon every
+way between two obstacles read 0.4 m off cost more than standing still, so robots froze there
+(docs/RESULTS.md, "Avoid and Stop")."""
 KEEP_RIGHT = 0.1
 """Of two ways round, the left one costs more by this fraction of its velocity's component
 left of the preferred one: several robots meeting go round like a roundabout, not stand off."""
@@ -85,7 +92,7 @@ class Avoidance:
         """What may be in the way: offsets from the robot (n, 2), velocities (n, 2) and contact
         distances (n,). Heard robots at their position now; three points per sector that reads
         an obstacle, or a robot no broadcast accounts for."""
-        offsets, velocities, reach = [], [], []
+        offsets, velocities, reach, horizon = [], [], [], []
         for m in neighbours.values():
             ahead = (obs.tick - m.tick) * self.tick_s * m.speed
             vx, vy = m.speed * math.cos(m.heading), m.speed * math.sin(m.heading)
@@ -97,6 +104,7 @@ class Avoidance:
             )
             velocities.append((vx, vy))
             reach.append(2 * self.radius + MARGIN_M)
+            horizon.append(HORIZON_S)
         heard = np.array(offsets) if offsets else np.zeros((0, 2))
         for angle, kind, dist in zip(self.angles, obs.ir_kind, obs.ir_dist, strict=True):
             if kind == IR_FREE:
@@ -112,9 +120,10 @@ class Avoidance:
             offsets.extend(map(tuple, points))
             velocities.extend([(0.0, 0.0)] * 3)
             reach.extend([self.radius + MARGIN_M] * 3)
+            horizon.extend([STILL_HORIZON_S] * 3)
         if not offsets:
-            return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)
-        return np.array(offsets), np.array(velocities), np.array(reach)
+            return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), np.zeros(0)
+        return np.array(offsets), np.array(velocities), np.array(reach), np.array(horizon)
 
     def _near(self, heard: np.ndarray, point: np.ndarray) -> bool:
         return bool(np.min(np.hypot(*(heard - point).T)) <= 2 * self.radius + MARGIN_M)
@@ -124,7 +133,7 @@ class Avoidance:
     ) -> int:
         """The index of the candidate velocity of least cost, towards `target` (the goal, or a
         sub-goal on the way to it; a tie: the first, the robot's own heading at full speed).
-        Contacts further than the goal at full speed do not count: the episode ends there."""
+        Contacts further than the goal at full speed, or than the body's horizon, do not count."""
         headings = obs.heading + self.turns
         candidates = self.speeds[:, None] * np.column_stack([np.cos(headings), np.sin(headings)])
         to_goal = math.atan2(target[1] - obs.y, target[0] - obs.x)
@@ -135,10 +144,11 @@ class Avoidance:
         cost = np.hypot(*(candidates - preferred).T)
         left = preferred[0] * candidates[:, 1] - preferred[1] * candidates[:, 0]  # p x v
         cost += KEEP_RIGHT / self.max_speed * np.maximum(0.0, left)
-        offsets, velocities, reach = self.bodies(obs, neighbours)
+        offsets, velocities, reach, horizons = self.bodies(obs, neighbours)
         if reach.size:
-            ttc = contact_times(offsets, velocities, candidates, reach).min(axis=1)
-            cost += np.where(ttc < horizon, CONTACT_WEIGHT_M / np.maximum(ttc, TTC_FLOOR_S), 0.0)
+            t = contact_times(offsets, velocities, candidates, reach)
+            ttc = np.where(t < np.minimum(horizons, horizon)[None, :], t, np.inf).min(axis=1)
+            cost += np.where(np.isfinite(ttc), CONTACT_WEIGHT_M / np.maximum(ttc, TTC_FLOOR_S), 0.0)
         return int(np.argmin(cost))
 
     def motion(

@@ -80,25 +80,36 @@ def test_avoid_keeps_right_of_a_robot_coming_head_on():
     _, rate = avoid.motion(obs(**ahead(IR_ROBOT, 0.3)), coming, (3.0, 1.0))
     assert rate < 0  # the right: away from the straight line that meets it in 0.25 s
     # The robot's reading is the robot heard: one body, not three points of an obstacle.
-    _, _, reach = avoid.bodies(obs(**ahead(IR_ROBOT, 0.3)), coming)
+    _, _, reach, _ = avoid.bodies(obs(**ahead(IR_ROBOT, 0.3)), coming)
     assert reach.size == 1
-    _, velocities, unheard = avoid.bodies(obs(**ahead(IR_ROBOT, 0.3)), {})
+    _, velocities, unheard, _ = avoid.bodies(obs(**ahead(IR_ROBOT, 0.3)), {})
     assert unheard.size == 3 and not velocities.any()
 
 
 def test_a_heard_robot_is_taken_where_it_is_now():
     s = scenario()
     heard = Motion(1, -1, 1.5, 1.0, 0.0, 0.5)  # broadcast a tick ago, driving along x
-    offsets, velocities, _ = Avoidance(s).bodies(obs(), {1: heard})
+    offsets, velocities, _, _ = Avoidance(s).bodies(obs(), {1: heard})
     assert offsets[0] == pytest.approx([0.5 + 0.5 * s.clock.tick_s, 0.0])
     assert velocities[0] == pytest.approx([0.5, 0.0])
 
 
 def test_avoid_drives_on_to_a_goal_before_a_wall_but_not_into_a_wall_before_its_goal():
     avoid = Avoidance(scenario())
-    wall = ahead(IR_OBSTACLE, 0.3)  # a wall 0.4 m from the centre, contact in 0.5 s
-    assert avoid.motion(obs(goal=(1.2, 1.0), **wall), {}, (1.2, 1.0)) == (0.5, 0.0)
+    wall = ahead(IR_OBSTACLE, 0.2)  # a wall 0.3 m from the centre, contact in 0.3 s
+    assert avoid.motion(obs(goal=(1.12, 1.0), **wall), {}, (1.12, 1.0)) == (0.5, 0.0)
     assert avoid.motion(obs(**wall), {}, (3.0, 1.0)) != (0.5, 0.0)
+
+
+def test_avoid_passes_between_obstacles_read_some_way_off():
+    # Four sectors read obstacles 0.34-0.49 m off, the goal beyond them (dynamic8, seed 0, a
+    # robot that stood there to its timeout while still points counted 2 s ahead).
+    avoid = Avoidance(load_scenario(SCENARIOS / "dynamic8.toml"))
+    kinds, dists = (IR_FREE, *[IR_OBSTACLE] * 4), (0.5, 0.34, 0.49, 0.37, 0.35)
+    stuck = obs(x=2.17, y=2.68, heading=math.radians(-27), speed=0.0, goal=(3.62, 1.99),
+                kinds=kinds, dists=dists)  # fmt: skip
+    speed, _ = avoid.motion(stuck, {}, (3.62, 1.99))
+    assert speed == 0.5
 
 
 def test_stop_stands_still_and_free_space_takes_ignore_or_the_first_action():
