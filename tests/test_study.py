@@ -527,7 +527,8 @@ def test_the_zero_shot_study_reports_each_scene_s_success_collisions_and_timeout
     quick_study("zero_shot", out)
     with (out / "results.csv").open() as f:
         rows = list(csv.DictReader(f))
-    assert [r["preset"] for r in rows] == ["shipped learning", "map + avoid", "map, avoid alone"]
+    presets = ["shipped learning", "map + avoid", "map, avoid alone", "map + tiles"]
+    assert [r["preset"] for r in rows] == presets
     for r in rows:
         for scene in ("dynamic8", "crossing3", "narrow_passage"):
             rates = [float(r[f"cross_{scene}_{o}"]) for o in ("success", "collision", "timeout")]
