@@ -286,7 +286,8 @@ class TileEncoder(KindTtcEncoder):
         digits x bearing tiles (round the circle)."""
         self.n_active = self.tilings * self.n_sectors + 1
         j = np.arange(self.tilings)
-        self._offsets = (j % self.tilings, (3 * j) % self.tilings)
+        self._offsets = (j, (3 * j) % self.tilings)
+        """Each tiling's offset in distance and in bearing levels (1 and 3 per tiling)."""
         self._bases = (j[:, None] * self.n_sectors + np.arange(self.n_sectors)) * self.block
         self.active = functools.lru_cache(maxsize=256)(self._active)
         """The rows of a state; the last few remembered (a decision reads its state twice, the
