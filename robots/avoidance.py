@@ -4,10 +4,10 @@ A sampling velocity obstacle (van den Berg, Lin & Manocha 2008, "Reciprocal velo
 for real-time multi-agent navigation", section 5): among candidate velocities, the one that
 minimises its distance to the preferred velocity (full speed towards the target) plus
 `CONTACT_WEIGHT_M` / its time to contact (within a horizon: 2 s for a heard robot, 0.5 s for a
-still point), and a little more for passing on the left. Times to
-contact come from what the robot knows without the world's help: the heard robots' broadcasts
-(their position extrapolated to this tick, and their velocity), and its own IR readings, each
-taken as three still points across the sector's cone at the distance read. A moving obstacle
+still point), and a little more for passing on the left. Times to contact come from what the
+robot knows without the world's help: the heard robots' broadcasts (their position
+extrapolated to this tick, and their velocity), and its own IR readings, each taken as three
+still points across the sector's cone at the distance read. A moving obstacle
 sends no broadcast, so it is one of these, its motion not estimated: the choice is made anew
 every tick, from the new readings.
 
@@ -88,10 +88,11 @@ class Avoidance:
 
     def bodies(
         self, obs: Obs, neighbours: Mapping[int, Motion]
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """What may be in the way: offsets from the robot (n, 2), velocities (n, 2) and contact
-        distances (n,). Heard robots at their position now; three points per sector that reads
-        an obstacle, or a robot no broadcast accounts for."""
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """What may be in the way: offsets from the robot (n, 2), velocities (n, 2), contact
+        distances (n,) and horizons (n,: `HORIZON_S` or `STILL_HORIZON_S`). Heard robots at
+        their position now; three points per sector that reads an obstacle, or a robot no
+        broadcast accounts for."""
         offsets, velocities, reach, horizon = [], [], [], []
         for m in neighbours.values():
             ahead = (obs.tick - m.tick) * self.tick_s * m.speed

@@ -2,17 +2,17 @@
 
 The paper's section 3.4 asks each robot to "build an implicit internal map (i.e., obstacles and
 free spaces) from sensor data, update it and use it". Five occupancy bits cannot say which way
-round an obstacle a robot had begun to go, so a greedy table dithers in front of it (docs/RESULTS.md,
-"Why four lanes do not resolve"). A map remembers what was seen, and the shortest way to the
-goal on it commits to one side: Ignore and Follow head for a point `map.lookahead` m along that
-way (the sub-goal) instead of the goal.
+round an obstacle a robot had begun to go, so a greedy table dithers in front of it
+(docs/RESULTS.md, "Why four lanes do not resolve"). A map remembers what was seen, and the
+shortest way to the goal on it commits to one side: Ignore and Follow head for a point
+`map.lookahead` m along that way (the sub-goal) instead of the goal.
 
 Pure: numpy, `edt` (the Euclidean distance transform) and `dijkstra3d` (shortest ways on a
 grid), two small numpy-only extensions: on scipy.ndimage and scipy.sparse.csgraph a mapping
 robot measured 71 MB resident, on these 44 MB (docs/PERFORMANCE.md); no zenoh. What goes into
-the map is the robot's own: its pose and the readings of its sectors (`Obs`), never the world's obstacles. Obstacles only: a sector that
-reads a robot says that the cone before it is free, not that the robot's place is taken
-(robots move; their broadcasts are for steering). A moving obstacle is mapped where it was seen
+the map is the robot's own: its pose and the readings of its sectors (`Obs`), never the
+world's obstacles. Obstacles only: a sector that reads a robot says that the cone before it is
+free, not that the robot's place is taken (robots move; their broadcasts are for steering). A moving obstacle is mapped where it was seen
 and cleared where a sector later reads through its old place.
 
 The sensor model: a sector is the cone of `sensor_half_width_deg` about its direction, from the
