@@ -19,7 +19,10 @@ The sensor model: a sector is the cone of `sensor_half_width_deg` about its dire
 robot's edge out to `ir_range` (world/sensors.py). A reading at distance d says that the cone is
 free of obstacles nearer than d, and that something lies on the arc at d (the classic sonar
 model: the arc's cells each gain evidence, and views from elsewhere clear the ones that were
-free). Evidence is kept as log-odds, clamped so that a cell can change its mind.
+free). Evidence is kept as log-odds, clamped so that a cell can change its mind. With
+`map.hit_arc` < 1 only the middle of the arc gains it, a narrower beam: a whole arc at 0.4 m
+is 0.3 m wide, and once widened by the robot's radius and clearance, the gaps between dynamic8's
+obstacles closed on the map and robots went far round them (docs/RESULTS.md).
 """
 
 from __future__ import annotations
@@ -120,6 +123,10 @@ class InternalMap:
         """The sector of each sample, sectors in `Obs.ir_kind`'s order."""
         self.sample_range = np.tile(np.repeat(ranges, spread.size), sectors.size)
         """Distance of each sample from the robot's edge."""
+        beam = max(cfg.hit_arc * half, float(np.abs(spread).min())) + 1e-9
+        self.sample_beam = np.tile(np.abs(spread) <= beam, ranges.size * sectors.size)
+        """Whether a sample lies within the middle `map.hit_arc` of its cone, or is the middle
+        one (where a reading marks an obstacle)."""
         angle = np.repeat(sectors, n) + np.tile(spread, ranges.size * sectors.size)
         reach = robot.radius + self.sample_range
         self.sample_x, self.sample_y = reach * np.cos(angle), reach * np.sin(angle)
@@ -175,7 +182,9 @@ class InternalMap:
         # Nearer than the reading, by more than half a cell: no obstacle there. A robot read at
         # d says nothing of what lies behind it.
         free = inside & (rng < d - grid.cell / 2)
-        hit = inside & (kinds == IR_OBSTACLE) & (np.abs(rng - d) <= grid.cell / 2)
+        hit = (
+            inside & self.sample_beam & (kinds == IR_OBSTACLE) & (np.abs(rng - d) <= grid.cell / 2)
+        )
         odds = self.log_odds
         fr, fc = r[free], c[free]
         odds[fr, fc] = np.maximum(odds[fr, fc] - MISS, LOW)

@@ -261,6 +261,11 @@ class MapConfig:
     """The way round keeps the robot's edge this far from every mapped obstacle, m."""
     lookahead: float = 0.4
     """How far along the way round the sub-goal lies, m."""
+    hit_arc: float = 1.0
+    """The middle fraction of a sector's cone whose cells at the reading's distance gain an
+    obstacle's evidence: 1, the whole arc (the sonar model); less, a narrower beam, so that a
+    small obstacle read at the cone's width is not mapped that wide (the cone before the reading
+    is cleared whole either way)."""
     progress: Literal["straight", "path"] = "path"
     """What the away reward measures with a map: the straight distance to the goal (as without
     a map), or the length of the way round on the robot's map, both ends on the current map."""
@@ -800,6 +805,7 @@ def _validate(s: Scenario, source: str) -> None:
             lrn.alpha_schedule,
         )
     check(s.map.clearance >= 0, "map.clearance", "a number >= 0", s.map.clearance)
+    check(0 <= s.map.hit_arc <= 1, "map.hit_arc", "a number in [0, 1]", s.map.hit_arc)
     check(0 <= lrn.gamma < 1, "learning.gamma", "a number in [0, 1)", lrn.gamma)
     low, high = lrn.value_bounds
     check(

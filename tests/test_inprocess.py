@@ -36,7 +36,11 @@ PAPER = (
         ("learning.update_loss=0.3",),
         (*PAPER, "learning.sync_delay_ticks=1", "learning.sync_jitter_ticks=3"),
         ('map.memory="kept"', 'map.progress="straight"', 'learning.encoder="kind_ttc"'),
-        ('map.memory="episode"', 'learning.actions=["avoid", "ignore", "turn_l", "stop"]'),
+        (
+            'map.memory="episode"',
+            "map.hit_arc=0.5",
+            'learning.actions=["avoid", "ignore", "turn_l", "stop"]',
+        ),
         ('map.memory="episode"', 'learning.encoder="tiles"'),
     ],
     ids=[

@@ -61,6 +61,26 @@ def test_an_obstacle_reading_marks_its_arc_occupied_and_the_cone_before_it_free(
     assert m.log_odds[cell_at(m, 1.55, 1.02)] == 0.0
 
 
+def test_with_a_narrower_hit_arc_only_the_middle_of_the_arc_is_marked():
+    kinds, dists = ahead(IR_OBSTACLE, 0.2)
+    whole, narrow = InternalMap(scenario()), InternalMap(scenario(hit_arc=0.2))
+    for m in (whole, narrow):
+        m.sense(obs(kinds=kinds, dists=dists))
+        # On the sector's middle, 0.3 m ahead: marked either way; the cone before it cleared.
+        assert m.log_odds[cell_at(m, 1.32, 1.02)] == pytest.approx(HIT)
+        assert m.log_odds[cell_at(m, 1.15, 1.02)] == pytest.approx(-MISS)
+    # 0.3 m out at the cone's edge (22.5 degrees: y = 1 + 0.3 sin 22.5 = 1.115): only the whole
+    # arc reaches it; a beam of 0.2 of the cone (4.5 degrees) stays within 0.03 m of y = 1. The
+    # free 45-degree sector's cone clears the cell in both.
+    assert whole.log_odds[cell_at(whole, 1.25, 1.15)] == pytest.approx(HIT - MISS)
+    assert narrow.log_odds[cell_at(narrow, 1.25, 1.15)] == pytest.approx(-MISS)
+    assert (narrow.log_odds > 0).sum() < (whole.log_odds > 0).sum()
+    # hit_arc 0 still marks the middle sample's cells.
+    none = InternalMap(scenario(hit_arc=0.0))
+    none.sense(obs(kinds=kinds, dists=dists))
+    assert none.occupied[cell_at(none, 1.32, 1.02)]
+
+
 def test_a_robot_reading_takes_no_cell_and_repeated_views_clear_a_moved_obstacle():
     m = InternalMap(scenario())
     kinds, dists = ahead(IR_ROBOT, 0.2)
@@ -153,6 +173,7 @@ def test_an_episode_map_starts_empty_and_a_kept_one_grows_and_remembers():
         ({"cell": 0.0}, "map.cell"),
         ({"lookahead": -1.0}, "map.lookahead"),
         ({"clearance": -0.1}, "map.clearance"),
+        ({"hit_arc": 1.5}, "map.hit_arc"),
         ({"progress": "euclid"}, "map.progress"),
     ],
 )

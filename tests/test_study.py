@@ -527,7 +527,13 @@ def test_the_zero_shot_study_reports_each_scene_s_success_collisions_and_timeout
     quick_study("zero_shot", out)
     with (out / "results.csv").open() as f:
         rows = list(csv.DictReader(f))
-    presets = ["shipped learning", "map + avoid", "map, avoid alone", "map + tiles"]
+    presets = [
+        "shipped learning",
+        "map + avoid",
+        "map, avoid alone",
+        "map + tiles",
+        "map (hit arc 0.5), avoid alone",
+    ]
     assert [r["preset"] for r in rows] == presets
     for r in rows:
         for scene in ("dynamic8", "crossing3", "narrow_passage"):
