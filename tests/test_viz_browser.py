@@ -38,7 +38,7 @@ def wait_for_line(path: Path, needle: str, timeout: float) -> str:
     return line()
 
 
-@pytest.mark.timeout(230)
+@pytest.mark.timeout(300)
 def test_served_web_viewer_draws_the_robots(procs, tmp_path):
     scenario = SCENARIOS / "crossing3.toml"
     n = load_scenario(scenario).n_robots
@@ -60,7 +60,11 @@ def test_served_web_viewer_draws_the_robots(procs, tmp_path):
     url = line.split("web viewer at ", 1)[1].strip()
     assert url.startswith(f"http://127.0.0.1:{web}/?url=")
     shot = tmp_path / "viewer.png"
-    counts = webviewer.capture_rendered(url, shot, robot_colours(n), timeout_s=90, size=(1200, 800))
+    # Under the whole suite on 2 cores the niced viewer has shown "48 s latency" and no data
+    # after 90 s (in one full run of this session and one of the last): it gets 150 s to draw.
+    counts = webviewer.capture_rendered(
+        url, shot, robot_colours(n), timeout_s=150, size=(1200, 800)
+    )
     assert min(counts) >= 30, f"robot colours in the screenshot {shot}: {counts} pixels"
     os.kill(up.pid, signal.SIGINT)
     assert up.wait(timeout=40) == 130
