@@ -12,17 +12,19 @@ grid), two small numpy-only extensions: on scipy.ndimage and scipy.sparse.csgrap
 robot measured 71 MB resident, on these 44 MB (docs/PERFORMANCE.md); no zenoh. What goes into
 the map is the robot's own: its pose and the readings of its sectors (`Obs`), never the
 world's obstacles. Obstacles only: a sector that reads a robot says that the cone before it is
-free, not that the robot's place is taken (robots move; their broadcasts are for steering). A moving obstacle is mapped where it was seen
-and cleared where a sector later reads through its old place.
+free, not that the robot's place is taken (robots move; their broadcasts are for steering). A
+moving obstacle is mapped where it was seen and cleared where a sector later reads through its
+old place.
 
 The sensor model: a sector is the cone of `sensor_half_width_deg` about its direction, from the
 robot's edge out to `ir_range` (world/sensors.py). A reading at distance d says that the cone is
 free of obstacles nearer than d, and that something lies on the arc at d (the classic sonar
 model: the arc's cells each gain evidence, and views from elsewhere clear the ones that were
 free). Evidence is kept as log-odds, clamped so that a cell can change its mind. With
-`map.hit_arc` < 1 only the middle of the arc gains it, a narrower beam: a whole arc at 0.4 m
-is 0.3 m wide, and once widened by the robot's radius and clearance, the gaps between dynamic8's
-obstacles closed on the map and robots went far round them (docs/RESULTS.md).
+`map.hit_arc` < 1 only the middle of the arc gains it, a narrower beam: a whole arc 0.4 m
+from the robot's centre is 0.3 m long, and once widened by the robot's radius and clearance,
+the gaps between dynamic8's obstacles closed on the map and robots went far round them
+(docs/RESULTS.md).
 """
 
 from __future__ import annotations
