@@ -6,8 +6,8 @@ reset as they end (resets are timed apart from ticks). Above 64 robots the rando
 arena grows to keep its density (64 robots in 6 x 6 m), robots start on a jittered lattice and
 their goals are the lattice points shuffled (the scenario's rejection sampler is quadratic in
 N). Wall and CPU time per tick are measured; the CPU time is split into pymunk's `space.step`
-(less the collision callbacks), the collision callbacks, sensing (`sense` and the pair search
-it shares with the IR links) and the rest. The floor is a bare pymunk space set up as the
+(less the collision callbacks), the collision callbacks, sensing (`world.sensors.observe`: IR
+sectors, links and separations in one compiled pass) and the rest. The floor is a bare pymunk space set up as the
 world's, with the same bodies and velocities, stepped the same way (its discs are sensors).
 Each N runs `--repeat` times; the run with the median wall time is reported. Prints JSON:
 
@@ -101,8 +101,8 @@ def run(scenario: Scenario, ticks: int) -> dict[str, Any]:
     world = World(scenario, np.random.default_rng(0))
     steps, physics, contacts, sensing, resets = Timer(), Timer(), Timer(), Timer(), Timer()
     world._on_contact = contacts.wrap(world._on_contact)  # bound into each episode's handlers
-    sense, near_pairs = core.sense, core.near_pairs  # the pair search serves sensing (and links)
-    core.sense, core.near_pairs = sensing.wrap(sense), sensing.wrap(near_pairs)
+    observe = core.observe
+    core.observe = sensing.wrap(observe)
     for i in range(scenario.n_robots):
         world.join(i)
 
@@ -123,7 +123,7 @@ def run(scenario: Scenario, ticks: int) -> dict[str, Any]:
             result = steps.wrap(world.step)(greedy(result.obs, scenario))
             running.append(len(result.obs))
     finally:
-        core.sense, core.near_pairs = sense, near_pairs
+        core.observe = observe
     start = time.process_time()
     dict(first.obs)
     obs_objects = time.process_time() - start

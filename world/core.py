@@ -23,8 +23,6 @@ from swarm.geometry import convex_pieces, outline, outline_edges, wrap_angle
 from swarm.protocol import (
     EVENT_COLLISION,
     EVENT_REACHED,
-    IR_OBSTACLE,
-    IR_ROBOT,
     NO_ACTION,
     OTHER_OBSTACLE,
     OTHER_REACHED,
@@ -36,7 +34,8 @@ from swarm.protocol import (
     State,
     Status,
 )
-from world.sensors import near_pairs, sense
+from world import drive
+from world.sensors import observe
 
 SUBSTEPS = 2
 """Physics substeps per tick (robots move at most max_speed * tick_s / SUBSTEPS per substep)."""
@@ -53,12 +52,17 @@ def _columns(fields: batch.BodyFields, *parts: batch.BodyFields) -> list[int]:
     return [layout[f][0] + k for f in parts for k in range(layout[f][1])]
 
 
+_RUNNING, _FAILED = int(Status.RUNNING), int(Status.FAILED)
+"""Statuses as ints: comparing an array with the IntEnum costs numpy six times as much."""
+
 _F = batch.BodyFields
 _READ = _F.BODY_ID | _F.ANGLE | _F.POSITION | _F.VELOCITY
-_READ_COLUMNS = _columns(_READ, _F.ANGLE, _F.POSITION, _F.VELOCITY)
+_READ_COLUMNS = np.array(_columns(_READ, _F.ANGLE, _F.POSITION, _F.VELOCITY))
 """angle, x, y, vx, vy of a body read in one batch (a Python access per body costs ~1 us)."""
 _WRITE = _F.ANGLE | _F.VELOCITY
-_WRITE_COLUMNS = _columns(_WRITE, _F.ANGLE, _F.VELOCITY)
+_WRITE_COLUMNS = np.array(_columns(_WRITE, _F.ANGLE, _F.VELOCITY))
+_ID_BYTES = np.dtype(np.uintp).itemsize
+_WRITE_WIDTH = sum(batch.get_body_layout(_WRITE)[f][1] for f in (_F.ANGLE, _F.VELOCITY))
 """angle, vx, vy of a body written in one batch."""
 
 
@@ -82,7 +86,7 @@ class EpisodeRecord:
     min_separation: float = 0.0
     """The smallest surface-to-surface distance from the robot to any other body (robot,
     static or moving obstacle, wall) at the ticks it ran, its start included, m; 0 if it
-    collided. Exact: how near it came, however far that is (`_separation`)."""
+    collided. Exact: how near it came, however far that is (`world.sensors.observe`)."""
 
 
 @dataclass(frozen=True)
@@ -289,7 +293,7 @@ class World:
             + [outline_edges(c) for c in outlines]
         )
         self._edges = _off_walls(self._segments, w, h)
-        """The segments not along the arena's walls (`_separation` measures those as a box)."""
+        """The segments not along the arena's walls (`world.sensors.observe` measures those as a box)."""
         r = scenario.robot
         self._sensor_angles = np.radians(np.asarray(r.sensor_angles_deg, dtype=float))
         self._half_width = math.radians(r.sensor_half_width_deg)
@@ -299,7 +303,7 @@ class World:
         self._robot_of_shape: dict[pymunk.Shape, int] = {}
         self._robot_of_body: dict[int, int] = {}
         """pymunk body id -> robot id, for the batch records."""
-        self._body_rows: tuple[np.ndarray, np.ndarray] | None = None
+        self._body_rows: tuple[bytes, np.ndarray] | None = None
         """The body ids of the last batch read, in pymunk's order, and each robot's record; None
         once bodies were added or removed (a new body may reuse a freed one's id)."""
         self._hits: dict[int, int] = {}
@@ -355,7 +359,7 @@ class World:
         # draws of the others.
         scale = np.array([ep.start_jitter] * 4 + [math.radians(ep.heading_jitter_deg)])
         jitter = self.rng.uniform(-1.0, 1.0, size=(len(self._robots), 5)) * scale
-        frozen = (self._status == Status.FAILED) & self._in_arena
+        frozen = (self._status == _FAILED) & self._in_arena
         self._build_space()
         self._leaving = []
         self._min_sep[:] = np.inf
@@ -383,7 +387,7 @@ class World:
             elif self._status[i] != Status.FAILED:
                 self._status[i] = Status.ABSENT
                 self._place(i, (*start, float(wrap_angle(heading + dh))), dynamic=False)
-        running = np.flatnonzero(self._status == Status.RUNNING)
+        running = np.flatnonzero(self._status == _RUNNING)
         return StepResult(self._observe(running, np.zeros(len(running))), [], False)
 
     def step(self, commands: Mapping[int, Cmd] | Commands) -> StepResult:
@@ -395,8 +399,7 @@ class World:
         for i in sorted(self._leaving):
             self._retire(i)
         self._leaving = []
-        running = np.flatnonzero(self._status == Status.RUNNING)
-        before = self._pose[running, :2]
+        running = np.flatnonzero(self._status == _RUNNING)
         t_next = (self.tick - self._episode_start) * dt
         targets = [m.at(t_next) for m in self._movers]
         for body, target in zip(self._mover_bodies, targets, strict=True):
@@ -410,13 +413,17 @@ class World:
             body.position = tuple(target)
 
         records, row = self._read_bodies()
-        mine = records[row[running]]
-        self._pose[running] = np.column_stack([mine[:, 1:3], wrap_angle(mine[:, 0])])
-        self._ticks[running] += 1
-        moved = self._pose[running, :2] - before
-        self._path[running] += np.sqrt(moved[:, 0] * moved[:, 0] + moved[:, 1] * moved[:, 1])
-        to_goal = self._pose[running, :2] - self._goal[running]
-        near = np.hypot(to_goal[:, 0], to_goal[:, 1]) <= self.scenario.episode.goal_tolerance
+        near, speed = drive.advance(
+            records,
+            _READ_COLUMNS,
+            row,
+            running,
+            self._pose,
+            self._ticks,
+            self._path,
+            self._goal,
+            float(self.scenario.episode.goal_tolerance),
+        )
         events: list[tuple[int, int, int]] = []
         for i in sorted({*self._hits, *running[near].tolist()}):
             if i in self._hits:
@@ -428,14 +435,13 @@ class World:
             self._robots[i].outcome = Status(int(self._status[i]))
             self._leaving.append(i)
 
-        still = running[self._status[running] == Status.RUNNING]
+        still = running[self._status[running] == _RUNNING]
         truncated = self.tick - self._episode_start >= self.scenario.episode.max_ticks
         self._over = not len(still) or truncated
         if self._over:
             self._status[still] = Status.TIMEOUT
             for i in still.tolist():
                 self._robots[i].outcome = Status.TIMEOUT
-        speed = np.hypot(mine[:, 3], mine[:, 4])
         result = StepResult(self._observe(running, speed), events, self._over)
         if self._over:
             self._record()
@@ -544,7 +550,8 @@ class World:
             _freeze(r.body)
 
     def _read_bodies(self) -> tuple[np.ndarray, np.ndarray]:
-        """Every body's (angle, x, y, vx, vy) record, and the record of each robot in the arena.
+        """Every body's batch record (`_READ_COLUMNS` are its angle, x, y, vx, vy), and the
+        record of each robot in the arena (-1 if none).
 
         Records come in pymunk's own order (which adding, removing and freezing bodies
         changes), so they are matched to robots by body id whenever the ids differ from the
@@ -552,18 +559,19 @@ class World:
         """
         buffer = batch.Buffer()
         batch.get_space_bodies(self._space, _READ, buffer)
-        ids = np.frombuffer(buffer.int_buf(), dtype=np.uintp)
-        records = np.frombuffer(buffer.float_buf()).reshape(len(ids), -1)[:, _READ_COLUMNS]
-        if self._body_rows is None or not np.array_equal(self._body_rows[0], ids):
+        ids = bytes(buffer.int_buf())
+        records = np.frombuffer(buffer.float_buf()).reshape(len(ids) // _ID_BYTES, -1)
+        if self._body_rows is None or self._body_rows[0] != ids:
+            read = np.frombuffer(ids, dtype=np.uintp)
             known = np.fromiter(self._robot_of_body, dtype=np.uintp, count=len(self._robot_of_body))
             robots = np.fromiter(self._robot_of_body.values(), dtype=np.intp, count=len(known))
             order = np.argsort(known)
             known, robots = np.append(known[order], 0), np.append(robots[order], -1)
-            at = np.searchsorted(known[:-1], ids)  # ids not known (the static body): robot -1
-            robot = np.where(known[at] == ids, robots[at], -1)
+            at = np.searchsorted(known[:-1], read)  # ids not known (the static body): robot -1
+            robot = np.where(known[at] == read, robots[at], -1)
             row = np.full(len(self._robots), -1, dtype=np.intp)
             row[robot[robot >= 0]] = np.flatnonzero(robot >= 0)
-            self._body_rows = ids.copy(), row
+            self._body_rows = ids, row
         return records, self._body_rows[1]
 
     def _drive(
@@ -578,19 +586,23 @@ class World:
                 cmd = commands.get(i)
                 if cmd is not None and cmd.action != NO_ACTION:
                     speed[i], turn[i] = cmd.speed, cmd.turn_rate
-        # np.minimum(np.maximum()) is np.clip without its wrapper's cost, value for value.
-        speed = np.minimum(np.maximum(speed[running], 0.0), self.scenario.robot.max_speed)
-        turn = np.minimum(np.maximum(turn[running], -self._max_turn), self._max_turn)
         records, row = self._read_bodies()
-        write = records[:, [0, 3, 4]]
-        heading = wrap_angle(records[row[running], 0] + turn * dt)
-        write[row[running]] = np.column_stack(
-            [heading, speed * np.cos(heading), speed * np.sin(heading)]
-        )
         buffer = batch.Buffer()
-        packed = np.empty((len(write), len(_WRITE_COLUMNS)))
-        packed[:, _WRITE_COLUMNS] = write
-        buffer.set_float_buf(packed.ravel())
+        buffer.set_float_buf(
+            drive.command(
+                records,
+                _READ_COLUMNS,
+                row,
+                running,
+                speed,
+                turn,
+                float(self.scenario.robot.max_speed),
+                float(self._max_turn),
+                float(dt),
+                _WRITE_COLUMNS,
+                _WRITE_WIDTH,
+            )
+        )
         batch.set_space_bodies(self._space, _WRITE, buffer)
 
     def _on_contact(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data: object) -> None:
@@ -614,49 +626,35 @@ class World:
     def _observe(self, ids: np.ndarray, speed: np.ndarray) -> Observations:
         """Observations of robots `ids` (ascending) at the current tick, with exact IR readings."""
         rc = self.scenario.robot
-        in_arena = np.flatnonzero(self._in_arena)
-        row = np.full(len(self._robots), -1)
+        row = np.full(len(self._robots), -1, dtype=np.intp)
         row[ids] = np.arange(len(ids))
-        mover_discs = [
+        movers = [
             (*b.position, m.radius) for b, m in zip(self._mover_bodies, self._movers, strict=True)
         ]
-        circles = np.concatenate(
-            [
-                np.column_stack([self._pose[in_arena, :2], np.full(len(in_arena), rc.radius)]),
-                self._discs,
-                np.array(mover_discs, dtype=float).reshape(-1, 3),
-            ]
+        circles, kind, owner = drive.circles(
+            self._pose,
+            np.flatnonzero(self._in_arena),
+            row,
+            float(rc.radius),
+            self._discs,
+            np.array(movers, dtype=float).reshape(-1, 3),
         )
-        kind = np.full(len(circles), IR_OBSTACLE, dtype=np.int8)
-        kind[: len(in_arena)] = IR_ROBOT
-        owner = np.full(len(circles), -1)
-        owner[: len(in_arena)] = row[in_arena]
         poses = self._pose[ids]
-        # One grid search serves both the IR sectors and the IR links.
-        cutoff = max(rc.radius + rc.ir_range + circles[:, 2].max(initial=0.0), rc.link_range)
-        near = near_pairs(poses[:, :2], circles[:, :2], cutoff)
         arena = self.scenario.arena
-        self._min_sep[ids] = _separation(
-            poses[:, :2],
-            rc.radius,
-            circles,
-            owner,
-            near,
-            cutoff,
-            (arena.width, arena.height, self._edges),
-            self._min_sep[ids],
-        )
-        kinds, dists = sense(
+        kinds, dists, self._min_sep[ids], start, peers = observe(
             poses,
             rc.radius,
             self._sensor_angles,
             self._half_width,
             rc.ir_range,
+            rc.link_range,
             circles,
             kind,
             owner,
             self._segments,
-            near,
+            self._edges,
+            (arena.width, arena.height),
+            self._min_sep[ids],
         )
         return Observations(
             self.tick,
@@ -668,97 +666,8 @@ class World:
             self._goal[ids],
             kinds,
             dists,
-            _links(owner, near, ids, rc.link_range),
+            (start, ids[peers]),
         )
-
-
-def _separation(
-    points: np.ndarray,
-    radius: float,
-    circles: np.ndarray,
-    owner: np.ndarray,
-    near: tuple[np.ndarray, np.ndarray, np.ndarray],
-    cutoff: float,
-    statics: tuple[float, float, np.ndarray],
-    bound: np.ndarray,
-) -> np.ndarray:
-    """The least of `bound` and each robot's surface-to-surface distance to the nearest other
-    body, exactly: the discs `circles` but its own, and `statics`, the arena's width, height
-    and the segments not along its walls.
-
-    The walls are measured as the arena's box, the other segments (few) one by one, and in a
-    small scene every disc. In a large one the sensing's pair search (`near`, centres within
-    `cutoff`) holds every disc nearer than `cutoff - radius - the largest disc radius`; only
-    robots with nothing that near, and no bound nearer, look farther (`_far_discs`).
-    """
-    x, y = points[:, 0], points[:, 1]
-    w, h, edges = statics
-    best = np.minimum(bound, np.minimum(np.minimum(x, w - x), np.minimum(y, h - y)) - radius)
-    if len(edges):
-        best = np.minimum(best, _segment_gaps(points, edges) - radius)
-    if len(points) * len(circles) <= _ALL_PAIRS:
-        rows = np.arange(len(points))
-        return np.minimum(best, _disc_gaps(points, rows, circles, owner) - radius)
-    a, disc, gap = near
-    surface = gap - circles[disc, 2] - radius
-    surface[owner[disc] == a] = np.inf
-    np.minimum.at(best, a, surface)
-    left = np.flatnonzero(best > cutoff - radius - circles[:, 2].max())
-    if len(left):
-        best[left] = _far_discs(points[left], left, radius, circles, owner, cutoff, best[left])
-    return best
-
-
-_ALL_PAIRS = 1024
-"""Up to this many (robot, disc) pairs `_separation` measures them all, at once."""
-
-
-def _segment_gaps(points: np.ndarray, segments: np.ndarray) -> np.ndarray:
-    """The distance from each point to the nearest of `segments` (x1, y1, x2, y2)."""
-    ax, ay, bx, by = segments.T
-    ex, ey = bx - ax, by - ay
-    dx, dy = points[:, :1] - ax, points[:, 1:] - ay
-    along = (dx * ex + dy * ey) / np.maximum(ex * ex + ey * ey, 1e-12)
-    t = np.minimum(np.maximum(along, 0.0), 1.0)  # np.clip, less its wrapper
-    return np.hypot(dx - t * ex, dy - t * ey).min(axis=1)
-
-
-def _disc_gaps(
-    points: np.ndarray, rows: np.ndarray, circles: np.ndarray, owner: np.ndarray
-) -> np.ndarray:
-    """The distance from each point to the nearest disc's edge, but the disc of its robot
-    (`rows`: each point's index in `owner`'s terms)."""
-    gaps = np.hypot(points[:, :1] - circles[:, 0], points[:, 1:] - circles[:, 1]) - circles[:, 2]
-    gaps[owner == rows[:, None]] = np.inf
-    return gaps.min(axis=1, initial=np.inf)
-
-
-def _far_discs(
-    points: np.ndarray,
-    rows: np.ndarray,
-    radius: float,
-    circles: np.ndarray,
-    owner: np.ndarray,
-    cutoff: float,
-    bound: np.ndarray,
-) -> np.ndarray:
-    """`_separation` of the robots `rows` (at `points`) that have no disc within `cutoff`:
-    pair searches with a doubling cutoff until each robot's nearest disc, or a bound nearer,
-    is found (at `span` every disc is paired)."""
-    if len(points) * len(circles) <= _ALL_PAIRS:
-        return np.minimum(bound, _disc_gaps(points, rows, circles, owner) - radius)
-    best = bound.copy()
-    largest = circles[:, 2].max()
-    span = float(np.hypot(*np.ptp(np.concatenate([points, circles[:, :2]]), axis=0)))
-    left = np.arange(len(points))
-    while len(left) and cutoff < span:
-        cutoff = min(2 * cutoff, span)
-        i, j, gap = near_pairs(points[left], circles[:, :2], cutoff)
-        surface = gap - circles[j, 2] - radius
-        surface[owner[j] == rows[left[i]]] = np.inf
-        np.minimum.at(best, left[i], surface)
-        left = left[best[left] > cutoff - radius - largest]
-    return best
 
 
 def _off_walls(segments: np.ndarray, width: float, height: float) -> np.ndarray:
@@ -768,28 +677,6 @@ def _off_walls(segments: np.ndarray, width: float, height: float) -> np.ndarray:
     along_x = (x1 == x2) & ((x1 == 0) | (x1 == width))
     along_y = (y1 == y2) & ((y1 == 0) | (y1 == height))
     return segments[~(along_x | along_y)]
-
-
-def _links(
-    owner: np.ndarray,
-    near: tuple[np.ndarray, np.ndarray, np.ndarray],
-    ids: np.ndarray,
-    link_range: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Each observed robot's IR peers (other observed robots within link range), in id order.
-
-    Returned as (row starts plus the end, peer ids). Peers are the near discs owned by another
-    observed robot, so the sensing's pair search finds them too.
-    """
-    a, disc, gap = near
-    b = owner[disc]
-    peer = (b >= 0) & (b != a) & (gap <= link_range)
-    a, b = a[peer], b[peer]
-    start = np.zeros(len(ids) + 1, dtype=np.intp)
-    np.cumsum(np.bincount(a, minlength=len(ids)), out=start[1:])
-    # By observer, then by peer id; the pairs come grouped by observer, which suits timsort.
-    by_peer = np.sort(a * len(ids) + b, kind="stable")
-    return start, ids[by_peer % len(ids)]
 
 
 def new_space(scenario: Scenario) -> pymunk.Space:
