@@ -105,16 +105,24 @@ def observe(
     cdef double reach = radius + ir_range
     cdef Py_ssize_t i, j, k, s, q, a, b, c, ring, ci, cj, total
     cdef double x, y, wall, dx, dy, gap, near, largest = 0.0, cutoff
-    cdef bint edge_a
+    cdef bint side_a
     obstacle_a = np.full((n, n_sectors), INFINITY)
     robot_a = np.full((n, n_sectors), INFINITY)
     centre_a = np.empty((n, n_sectors))
+    # The unit boundary radii of every sector, (x, y) of its two edges: the same for every
+    # object the robot is tested against.
+    edges_a = np.empty((n, n_sectors, 4))
     best_a = np.empty(n)
     cdef double[:, ::1] obstacle = obstacle_a, other_robot = robot_a, centre = centre_a
+    cdef double[:, :, ::1] edge = edges_a
     cdef double[::1] best = best_a
     for i in range(n):
         for s in range(n_sectors):
             centre[i, s] = poses[i, 2] + angles[s]
+            edge[i, s, 0] = cos(centre[i, s] + -half_width)
+            edge[i, s, 1] = sin(centre[i, s] + -half_width)
+            edge[i, s, 2] = cos(centre[i, s] + half_width)
+            edge[i, s, 3] = sin(centre[i, s] + half_width)
     for i in range(n):
         x, y = poses[i, 0], poses[i, 1]
         wall = min(min(x, width - x), min(y, height - y)) - radius
@@ -123,8 +131,8 @@ def observe(
             best[i] = min(best[i], _segment_gap(x, y, &edges[k, 0]) - radius)
         for k in range(segments.shape[0]):
             _sense_segment(
-                x, y, &segments[k, 0], &centre[i, 0], n_sectors, half_width, reach,
-                &obstacle[i, 0],
+                x, y, &segments[k, 0], &centre[i, 0], &edge[i, 0, 0], n_sectors, half_width,
+                reach, &obstacle[i, 0],
             )
 
     for j in range(m):
@@ -149,9 +157,9 @@ def observe(
             for a in range(ci - ring, ci + ring + 1):
                 if a < 0 or a >= grid.cols:
                     continue
-                edge_a = a == ci - ring or a == ci + ring
+                side_a = a == ci - ring or a == ci + ring
                 for b in range(cj - ring, cj + ring + 1):
-                    if b < 0 or b >= grid.rows or not (edge_a or b == cj - ring or b == cj + ring):
+                    if b < 0 or b >= grid.rows or not (side_a or b == cj - ring or b == cj + ring):
                         continue
                     c = a * grid.rows + b
                     for q in range(start[c], start[c + 1]):
@@ -177,8 +185,8 @@ def observe(
                             total += 1
                         if gap <= reach + circles[j, 2]:
                             _sense_disc(
-                                dx, dy, gap, circles[j, 2], &centre[i, 0], n_sectors,
-                                half_width, reach,
+                                dx, dy, gap, circles[j, 2], &centre[i, 0], &edge[i, 0, 0],
+                                n_sectors, half_width, reach,
                                 &other_robot[i, 0] if kind[j] == _ROBOT else &obstacle[i, 0],
                             )
             ring += 1
@@ -243,7 +251,7 @@ cdef class _Grid:
             start[key[j] + 1] += 1
         for c in range(self.cols * self.rows):
             start[c + 1] += start[c]
-        fill_a = self.start[:-1].copy()
+        fill_a = self.start[: self.cols * self.rows].copy()
         cdef long[::1] fill = fill_a
         for j in range(circles.shape[0]):
             order[fill[key[j]]] = j
@@ -266,11 +274,12 @@ cdef inline double _segment_gap(double x, double y, const double* segment):
 
 
 cdef void _sense_disc(
-    double vx, double vy, double d, double r, const double* centre, Py_ssize_t n_sectors,
-    double half_width, double reach, double* nearest,
+    double vx, double vy, double d, double r, const double* centre, const double* edge,
+    Py_ssize_t n_sectors, double half_width, double reach, double* nearest,
 ):
     """Lower `nearest` (S,) to the distance from a robot centre to the nearest point of disc ∩
-    sector, for a disc at (vx, vy) from the centre, d = |v|, of radius r.
+    sector, for a disc at (vx, vy) from the centre, d = |v|, of radius r; `edge` holds each
+    sector's unit boundary radii (x, y, x, y).
 
     Only the sectors within the disc's angular radius can meet it (every sector when the centre
     is inside the disc): the others, usually four of five, are skipped. If the disc centre's
@@ -280,7 +289,7 @@ cdef void _sense_disc(
     """
     cdef double bearing = atan2(vy, vx)
     cdef double spread = asin(min(r / max(d, _EPS), 1.0)) if d > r else _PI
-    cdef double turn, rough, along, dist, edge, proj, disc2, root, side
+    cdef double turn, rough, along, dist, proj, disc2, root
     cdef Py_ssize_t s, e
     for s in range(n_sectors):
         turn = bearing - centre[s]
@@ -295,9 +304,7 @@ cdef void _sense_disc(
             # t = u.v - sqrt((u.v)^2 - d^2 + r^2).
             dist = INFINITY
             for e in range(2):
-                side = -half_width if e == 0 else half_width
-                edge = centre[s] + side
-                proj = cos(edge) * vx + sin(edge) * vy
+                proj = edge[4 * s + 2 * e] * vx + edge[4 * s + 2 * e + 1] * vy
                 disc2 = proj * proj - (d * d - r * r)
                 root = sqrt(max(disc2, 0.0))
                 if disc2 >= 0 and proj + root >= 0 and proj - root <= reach:
@@ -306,11 +313,11 @@ cdef void _sense_disc(
 
 
 cdef void _sense_segment(
-    double x, double y, const double* segment, const double* centre, Py_ssize_t n_sectors,
-    double half_width, double reach, double* nearest,
+    double x, double y, const double* segment, const double* centre, const double* edge,
+    Py_ssize_t n_sectors, double half_width, double reach, double* nearest,
 ):
     """Lower `nearest` (S,) to the distance from (x, y) to the nearest point of segment ∩ sector,
-    for a segment (x1, y1, x2, y2) that passes within `reach`.
+    for a segment (x1, y1, x2, y2) that passes within `reach` (`edge` as `_sense_disc`'s).
 
     The part of a segment inside a convex sector is a sub-segment; its nearest point to the
     centre is an endpoint inside the sector, a crossing of a boundary radius, or the segment's
@@ -323,26 +330,31 @@ cdef void _sense_segment(
     cdef double px = ax + t * ex, py = ay + t * ey
     if not sqrt((px - x) * (px - x) + (py - y) * (py - y)) <= reach:
         return
-    cdef double cand_x[3]
-    cdef double cand_y[3]
-    cand_x[0], cand_x[1], cand_x[2] = ax - x, segment[2] - x, px - x
-    cand_y[0], cand_y[1], cand_y[2] = ay - y, segment[3] - y, py - y
-    cdef double ox = ax - x, oy = ay - y
-    cdef double best, vx, vy, d, off, edge, rx, ry, denom, along, side
+    # The three candidates: where each lies from the centre is the same for every sector, so
+    # only its angle off each sector's direction is worked out per sector.
+    cdef double vx[3]
+    cdef double vy[3]
+    cdef double d[3]
+    cdef double dist[3]
+    cdef double bearing[3]
+    vx[0], vx[1], vx[2] = ax - x, segment[2] - x, px - x
+    vy[0], vy[1], vy[2] = ay - y, segment[3] - y, py - y
     cdef Py_ssize_t s, k, e
+    for k in range(3):
+        d[k] = hypot(vx[k], vy[k])
+        dist[k] = sqrt(vx[k] * vx[k] + vy[k] * vy[k])
+        bearing[k] = atan2(vy[k], vx[k])
+    cdef double ox = ax - x, oy = ay - y
+    cdef double best, off, rx, ry, denom, along
     for s in range(n_sectors):
         best = INFINITY
         for k in range(3):
-            vx, vy = cand_x[k], cand_y[k]
-            d = hypot(vx, vy)
-            off = fabs(wrap(atan2(vy, vx) - centre[s]))
-            if d <= reach and (off <= half_width or d <= _EPS):
-                best = min(best, sqrt(vx * vx + vy * vy))
+            off = fabs(wrap(bearing[k] - centre[s]))
+            if d[k] <= reach and (off <= half_width or d[k] <= _EPS):
+                best = min(best, dist[k])
         # Crossing of radius c + s R u (s in [0, 1]) with a + t e (t in [0, 1]).
         for e in range(2):
-            side = -half_width if e == 0 else half_width
-            edge = centre[s] + side
-            rx, ry = reach * cos(edge), reach * sin(edge)
+            rx, ry = reach * edge[4 * s + 2 * e], reach * edge[4 * s + 2 * e + 1]
             denom = rx * ey - ry * ex
             if fabs(denom) > _EPS:
                 along = (ox * ey - oy * ex) / denom
