@@ -61,9 +61,11 @@ _READ_COLUMNS = np.array(_columns(_READ, _F.ANGLE, _F.POSITION, _F.VELOCITY))
 """angle, x, y, vx, vy of a body read in one batch (a Python access per body costs ~1 us)."""
 _WRITE = _F.ANGLE | _F.VELOCITY
 _WRITE_COLUMNS = np.array(_columns(_WRITE, _F.ANGLE, _F.VELOCITY))
-_ID_BYTES = np.dtype(np.uintp).itemsize
-_WRITE_WIDTH = sum(batch.get_body_layout(_WRITE)[f][1] for f in (_F.ANGLE, _F.VELOCITY))
 """angle, vx, vy of a body written in one batch."""
+_WRITE_WIDTH = sum(batch.get_body_layout(_WRITE)[f][1] for f in (_F.ANGLE, _F.VELOCITY))
+"""Floats per body in a batch written."""
+_ID_BYTES = np.dtype(np.uintp).itemsize
+"""Bytes of a body id in a batch read."""
 
 
 @dataclass
@@ -293,7 +295,8 @@ class World:
             + [outline_edges(c) for c in outlines]
         )
         self._edges = _off_walls(self._segments, w, h)
-        """The segments not along the arena's walls (`world.sensors.observe` measures those as a box)."""
+        """The segments not along the arena's walls (`world.sensors.observe` measures those as a
+        box)."""
         r = scenario.robot
         self._sensor_angles = np.radians(np.asarray(r.sensor_angles_deg, dtype=float))
         self._half_width = math.radians(r.sensor_half_width_deg)
