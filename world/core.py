@@ -425,7 +425,7 @@ class World:
             self._ticks,
             self._path,
             self._goal,
-            float(self.scenario.episode.goal_tolerance),
+            self.scenario.episode.goal_tolerance,
         )
         events: list[tuple[int, int, int]] = []
         for i in sorted({*self._hits, *running[near].tolist()}):
@@ -599,9 +599,9 @@ class World:
                 running,
                 speed,
                 turn,
-                float(self.scenario.robot.max_speed),
-                float(self._max_turn),
-                float(dt),
+                self.scenario.robot.max_speed,
+                self._max_turn,
+                dt,
                 _WRITE_COLUMNS,
                 _WRITE_WIDTH,
             )
@@ -638,7 +638,7 @@ class World:
             self._pose,
             np.flatnonzero(self._in_arena),
             row,
-            float(rc.radius),
+            rc.radius,
             self._discs,
             np.array(movers, dtype=float).reshape(-1, 3),
         )
