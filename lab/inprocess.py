@@ -103,10 +103,15 @@ def run_lockstep(
     merger = LockstepMerger(service, timeout_s=math.inf)
     for i in range(scenario.n_robots):
         world.join(i)
+    # A frozen table takes no transition: unless the merge averages the robots' tables on a
+    # clock of its own, the Q service has nothing to merge or publish, and the robots' empty
+    # batches would only go round. Greedy runs, most of a study's episodes, skip it.
+    inert = scenario.learning.frozen and scenario.learning.merge != "average"
 
     def drive(result: StepResult) -> dict[int, Cmd]:
         """One lockstep tick of every robot, then the merge of the tick, as the processes do."""
-        merger.on_tick(world.tick, sorted(result.obs), now=0.0)
+        if not inert:
+            merger.on_tick(world.tick, sorted(result.obs), now=0.0)
         observed = {r: result.obs[r] for r in sorted(result.obs)}
         # A robot's broadcast, made when a neighbour first hears it (most robots have none).
         broadcasts: dict[int, Motion] = {}
@@ -119,8 +124,9 @@ def run_lockstep(
                     broadcasts[j] = Motion(j, o.tick, o.x, o.y, o.heading, o.speed)
             neighbours = {j: broadcasts[j] for j in sorted(obs.ir_peers)}
             commands[robot], update = learner.act(obs, neighbours, pulls[robot])
-            merger.on_update(update)
-        while merger.merge_next(math.inf) is not None:
+            if not inert:
+                merger.on_update(update)
+        while not inert and merger.merge_next(math.inf) is not None:
             for delta in service.take_deltas():
                 for learner in learners:
                     if delta.table == learner.table_id:

@@ -25,6 +25,7 @@ from swarm.config import ConfigError
 from swarm.faults import FaultError, Target, check_fault, make_fault
 from swarm.keys import Keys
 from swarm.protocol import Delta, Fault, ProtocolError, Tick
+from swarm.runtime import liveliness_put
 
 CONTROL_TIMEOUT_S = 3.0
 """How long a robot may take to answer a link fault."""
@@ -32,13 +33,17 @@ FIELDS = ("action", "target", "link", "ms", "jitter", "p", "from")
 """Options of a scheduled fault, named as `swarm inject`'s flags."""
 
 
-class MergeWatch:
-    """The latest tick the Q service has merged, from its deltas: before a scheduled process
-    fault at tick t the launcher waits until tick t-1 is merged, so the batches a robot sent
-    before the fault are in (a lockstep run then replays whatever the timing)."""
+class QServiceWatch:
+    """What the launcher needs to know of the Q service at a scheduled tick. Before a process
+    fault at tick t it waits until tick t-1 is merged (from the deltas), so the batches a robot
+    sent before the fault are in; after restarting the Q service it waits until the new one
+    announces itself, so the world goes on with a serving Q service however long the start
+    takes (a lockstep run then replays whatever the timing)."""
 
     def __init__(self) -> None:
         self.tick = -1
+        self.lives = 0
+        """How many times the Q service's liveliness token has appeared."""
         self._cond = threading.Condition()
 
     def on_delta(self, sample: zenoh.Sample) -> None:
@@ -51,9 +56,20 @@ class MergeWatch:
                 self.tick = tick
                 self._cond.notify_all()
 
+    def on_alive(self, sample: zenoh.Sample) -> None:
+        if liveliness_put(sample):
+            with self._cond:
+                self.lives += 1
+                self._cond.notify_all()
+
     def wait_for(self, tick: int, timeout_s: float) -> bool:
         with self._cond:
             return self._cond.wait_for(lambda: self.tick >= tick, timeout_s)
+
+    def wait_for_life(self, lives: int, timeout_s: float) -> bool:
+        """Wait until the token has appeared more than `lives` times."""
+        with self._cond:
+            return self._cond.wait_for(lambda: self.lives > lives, timeout_s)
 
 
 class NoLauncher(FaultError):

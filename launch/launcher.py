@@ -25,7 +25,7 @@ from pathlib import Path
 import zenoh
 from rich.markup import escape
 
-from launch.injector import Injector, MergeWatch, Scheduled, describe, load_schedule
+from launch.injector import Injector, QServiceWatch, Scheduled, describe, load_schedule
 from launch.summary import eval_block, report, write_summary
 from launch.supervisor import Child, Launcher, LaunchError, console
 from qserver import store
@@ -53,6 +53,8 @@ VIZ_START_S = 60.0
 """How long the launcher waits for the viewer to subscribe before it starts the swarm."""
 HOLD_MERGE_S = 10.0
 """How long a scheduled process fault waits for the Q service to merge the tick before it."""
+QSERVER_START_S = 30.0
+"""How long the world is held for a restarted Q service to serve (within the world's HOLD_S)."""
 WINDOW = 50
 """Episodes in the moving window of the progress rates."""
 
@@ -365,7 +367,7 @@ def watch(
     def on_tick(sample) -> None:
         injector.last_tick = sample
 
-    merges = MergeWatch()
+    qservice = QServiceWatch()
     decls = [
         session.declare_subscriber(keys.episode, inbox.handler("episode")),
         session.declare_subscriber(keys.qstats, inbox.handler("qstats")),
@@ -375,8 +377,10 @@ def watch(
     ]
     if any(s.at_tick is not None and s.fault.action in PROCESS_ACTIONS for s in faults.schedule):
         # Only then: decoding every delta costs the launcher a little CPU each tick.
-        callback = zenoh.handlers.Callback(merges.on_delta, indirect=False)
+        callback = zenoh.handlers.Callback(qservice.on_delta, indirect=False)
         decls.append(session.declare_subscriber(keys.delta("*"), callback))
+        callback = zenoh.handlers.Callback(qservice.on_alive, indirect=False)
+        decls.append(session.liveliness().declare_subscriber(keys.alive("qserver"), callback))
     timed = deque(s for s in faults.schedule if s.at_s is not None)
     by_tick: dict[int, list[Fault]] = {}
     for s in faults.schedule:
@@ -423,7 +427,7 @@ def watch(
                 elif tag == "hold":
                     q = launcher.child("qserver").proc
                     merging = q is not None and q.poll() is None
-                    answer_hold(injector, payload, by_tick, merges if merging else None)
+                    answer_hold(injector, payload, by_tick, qservice, merging)
                 elif tag in ("episode", "qstats"):
                     try:
                         msg = decode(
@@ -475,12 +479,13 @@ def answer_hold(
     injector: Injector,
     query: zenoh.Query,
     by_tick: dict[int, list[Fault]],
-    merges: MergeWatch | None,
+    qservice: QServiceWatch,
+    merging: bool,
 ) -> None:
     """The world holds at a scheduled tick until its faults are carried out; the reply names
     the robots killed, which the world marks failed at this very tick (lockstep replays).
-    `merges` is None while the Q service is not running (killed by an earlier fault): there is
-    no merge to wait for then."""
+    `merging` is False while the Q service is not running (killed by an earlier fault): there
+    is no merge to wait for then. A restarted Q service is waited for until it serves."""
     try:
         held = decode(query.payload.to_bytes(), Tick) if query.payload is not None else None
     except ProtocolError:
@@ -489,18 +494,27 @@ def answer_hold(
     if held is not None:
         due = by_tick.pop(held.tick, [])
         if (
-            merges is not None
+            merging
             and any(f.action in PROCESS_ACTIONS for f in due)
-            and not merges.wait_for(held.tick - 1, HOLD_MERGE_S)
+            and not qservice.wait_for(held.tick - 1, HOLD_MERGE_S)
         ):
             console.print(
                 f"[yellow]tick {held.tick}: the Q service has not merged the tick before[/yellow]"
             )
+        lives = qservice.lives
         for fault in due:
             scheduled_fault(injector, fault, held.tick)
             target = Target.parse(fault.target)
             if fault.action in ("kill", "restart") and target.robot is not None:
                 killed.append(target.robot)
+        restarted = any(
+            f.action == "restart" and Target.parse(f.target).process == "qserver" for f in due
+        )
+        if restarted and not qservice.wait_for_life(lives, QSERVER_START_S):
+            console.print(
+                f"[yellow]tick {held.tick}: the restarted Q service did not come up within "
+                f"{QSERVER_START_S:g} s; the world goes on without it[/yellow]"
+            )
         query.reply(query.key_expr, encode(Tick(held.tick, held.episode, tuple(killed))))
     else:
         query.reply_err(b"refused: expected a Tick")

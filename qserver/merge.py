@@ -179,6 +179,8 @@ class QService:
         n = len(upd.states)
         if upd.seq < 0 or (upd.seq == 0) != (n == 0):
             return f"sequence number {upd.seq} with {n} transitions"
+        if not n and not upd.deltas:
+            return None  # an empty lockstep marker, most ticks' batch: nothing more to check
         tracker = self.seqs.get(upd.robot)
         watermark = tracker.watermark if tracker is not None else 0
         if upd.seq > watermark + self.window:  # the watermark only grows: true at apply too

@@ -43,6 +43,9 @@ if TYPE_CHECKING:
     from robots.avoidance import Avoidance
     from robots.mapping import InternalMap
 
+_STATUS = tuple(Status)
+"""Status by value: indexing costs less than the enum's call, which every tick made twice."""
+
 
 def listens(scenario: Scenario) -> bool:
     """Whether a robot of `scenario` uses its neighbours' motion broadcasts: its encoder reads
@@ -199,6 +202,8 @@ class Learner:
         False if a version was missed: the caller pulls the whole table.
         """
         need = None if tick is None else self.needed_tick(tick)
+        if not self.pending:
+            return True
         due = sorted(
             (d for d in self.pending if need is None or d.tick <= need), key=lambda d: d.version
         )
@@ -224,8 +229,9 @@ class Learner:
 
     def check_delta(self, delta: Delta) -> str | None:
         """Why this delta cannot come from the Q service of this scenario, or None."""
-        states, actions, values = delta.columns()
-        if states:  # builtins on packed columns: every robot checks every delta
+        # Most ticks' deltas are empty. Builtins on packed columns: every robot checks every delta.
+        if delta.states or delta.actions or delta.values:
+            states, actions, values = delta.columns()
             n = self.replica.shape[0]
             k = self.n_actions
             if max(states) >= n or max(actions) >= k:
@@ -254,8 +260,9 @@ class Learner:
             return True
         if delta.base_version != self.version:
             return False
-        states, actions, values = delta_arrays(delta)
-        self.replica[states, actions] = values
+        if delta.actions:
+            states, actions, values = delta_arrays(delta)
+            self.replica[states, actions] = values
         self.version = delta.version
         self.merged_tick = max(self.merged_tick, delta.tick)
         self.stats.deltas_applied += 1
@@ -314,7 +321,7 @@ class Learner:
             pull()
         cmd, _ = self.step(obs, neighbours)
         # A robot whose episode ended acts no more until the next one: its batch goes now.
-        return cmd, self.send(obs.tick, Status(obs.status).finished, lose)
+        return cmd, self.send(obs.tick, obs.status != Status.RUNNING, lose)
 
     def send(
         self, tick: int, flush: bool = False, lose: Callable[[], bool] | None = None
@@ -341,7 +348,7 @@ class Learner:
         for this tick and that transition (None on ticks without one).
         """
         lrn = self.scenario.learning
-        status = Status(obs.status)
+        status = _STATUS[obs.status]
         self.order.acted(obs.episode, obs.tick)
         prev = self._prev if self._prev is not None and self._prev[0] == obs.episode else None
         if prev is None:

@@ -233,8 +233,9 @@ class Update:
         deltas: tuple[float, ...] = (),
     ) -> Update:
         """The Update of these (state, action, reward, next_state, terminal) rows."""
-        columns = tuple(zip(*transitions, strict=True)) or ((),) * 5
-        return cls(robot, seq, tick, version, *columns, deltas)
+        if not transitions:  # most ticks' batch in lockstep
+            return cls(robot, seq, tick, version, (), (), (), (), (), deltas)
+        return cls(robot, seq, tick, version, *zip(*transitions, strict=True), deltas)
 
     @property
     def columns(self) -> tuple[tuple[Any, ...], ...]:

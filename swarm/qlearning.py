@@ -5,7 +5,7 @@ a state is the sum of the rows it activates: linear Q with binary features (`Til
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -224,8 +224,10 @@ def delta_arrays(delta: Delta) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.asarray(states), np.frombuffer(actions, np.uint8), np.asarray(values)
 
 
-def delta_columns(table: np.ndarray, cells: Iterable[tuple[int, int]]) -> tuple[bytes, ...]:
+def delta_columns(table: np.ndarray, cells: Collection[tuple[int, int]]) -> tuple[bytes, ...]:
     """A Delta's packed columns for these (state, action) cells of `table`, in ascending order."""
+    if not cells:  # most ticks change nothing a robot follows
+        return b"", b"", b""
     sa = np.array(sorted(cells), dtype=np.int64).reshape(-1, 2)
     s, a = sa[:, 0], sa[:, 1]
     values = table[s, a]

@@ -219,7 +219,9 @@ target = "qserver"
 def test_batches_a_restarted_q_service_applies_again_count_once_per_episode(procs, tmp_path):
     """The Q service is killed before its first checkpoint (none within the run), so the batches
     its first life applied are resent and applied again: qserver-batches.csv lists them twice,
-    episode-staleness.csv once, as the service's own counters do."""
+    episode-staleness.csv once, as the service's own counters do. The world is held at the
+    restart until the new Q service serves, so it applies every batch however slowly it starts
+    (on a loaded host the world used to finish first)."""
     schedule = tmp_path / "faults.toml"
     schedule.write_text(QSERVER_RESTART)
     run = tmp_path / "run"

@@ -66,6 +66,8 @@ _WRITE_WIDTH = sum(batch.get_body_layout(_WRITE)[f][1] for f in (_F.ANGLE, _F.VE
 """Floats per body in a batch written."""
 _ID_BYTES = np.dtype(np.uintp).itemsize
 """Bytes of a body id in a batch read."""
+_NO_DISCS = np.empty((0, 3))
+"""No moving obstacle's disc (x, y, r), made once: most scenes have none."""
 
 
 @dataclass
@@ -390,7 +392,7 @@ class World:
             elif self._status[i] != Status.FAILED:
                 self._status[i] = Status.ABSENT
                 self._place(i, (*start, float(wrap_angle(heading + dh))), dynamic=False)
-        running = np.flatnonzero(self._status == _RUNNING)
+        running = (self._status == _RUNNING).nonzero()[0]
         return StepResult(self._observe(running, np.zeros(len(running))), [], False)
 
     def step(self, commands: Mapping[int, Cmd] | Commands) -> StepResult:
@@ -402,7 +404,9 @@ class World:
         for i in sorted(self._leaving):
             self._retire(i)
         self._leaving = []
-        running = np.flatnonzero(self._status == _RUNNING)
+        # `nonzero` rather than np.flatnonzero, a Python wrapper round it: a tick of a few
+        # robots is mostly the cost of calls.
+        running = (self._status == _RUNNING).nonzero()[0]
         t_next = (self.tick - self._episode_start) * dt
         targets = [m.at(t_next) for m in self._movers]
         for body, target in zip(self._mover_bodies, targets, strict=True):
@@ -458,7 +462,7 @@ class World:
     ) -> State:
         """The protocol State of the current tick: robots in the arena, movers, the given events,
         what the robots of `sensed` (this tick's observations) sense, the robots `late`."""
-        ids = np.flatnonzero(self._in_arena)
+        ids = self._in_arena.nonzero()[0]
         x, y, heading = self._pose[ids].T.tolist()
         return State(
             self.tick,
@@ -629,18 +633,16 @@ class World:
     def _observe(self, ids: np.ndarray, speed: np.ndarray) -> Observations:
         """Observations of robots `ids` (ascending) at the current tick, with exact IR readings."""
         rc = self.scenario.robot
-        row = np.full(len(self._robots), -1, dtype=np.intp)
-        row[ids] = np.arange(len(ids))
         movers = [
             (*b.position, m.radius) for b, m in zip(self._mover_bodies, self._movers, strict=True)
         ]
         circles, kind, owner = drive.circles(
             self._pose,
-            np.flatnonzero(self._in_arena),
-            row,
+            self._in_arena.nonzero()[0],
+            ids,
             rc.radius,
             self._discs,
-            np.array(movers, dtype=float).reshape(-1, 3),
+            np.array(movers, dtype=float).reshape(-1, 3) if movers else _NO_DISCS,
         )
         poses = self._pose[ids]
         arena = self.scenario.arena

@@ -91,33 +91,38 @@ def advance(
 def circles(
     const double[:, ::1] pose,
     const long[::1] in_arena,
-    const long[::1] row,
+    const long[::1] observed,
     double radius,
     const double[:, ::1] discs,
     const double[:, ::1] movers,
 ):
     """The discs the robots sense and keep apart from, as `world.sensors.observe` takes them:
     the robots in the arena (ids `in_arena`, at `pose`), then the static `discs` and the moving
-    obstacles (`movers`, x y r rows); with their kinds (robots IR_ROBOT) and owners (`row[i]`:
-    robot i's row among the observed ones, or -1)."""
+    obstacles (`movers`, x y r rows); with their kinds (robots IR_ROBOT) and owners (robot i's
+    row among the `observed` ones, or -1). Both id lists ascend."""
     cdef Py_ssize_t n = in_arena.shape[0], nd = discs.shape[0], total
     total = n + nd + movers.shape[0]
     out_a = np.empty((total, 3))
-    kind_a = np.full(total, IR_OBSTACLE, dtype=np.int8)
-    owner_a = np.full(total, -1, dtype=np.intp)
+    kind_a = np.empty(total, dtype=np.int8)  # np.full is a Python function: dearer at small n
+    owner_a = np.empty(total, dtype=np.intp)
     cdef double[:, ::1] out = out_a
     cdef signed char[::1] kind = kind_a
     cdef long[::1] owner = owner_a
-    cdef signed char robot = IR_ROBOT
-    cdef Py_ssize_t k, i, c
+    cdef signed char robot = IR_ROBOT, obstacle = IR_OBSTACLE
+    cdef Py_ssize_t k, i, c, r = 0
     for k in range(n):
         i = in_arena[k]
         out[k, 0], out[k, 1], out[k, 2] = pose[i, 0], pose[i, 1], radius
-        kind[k], owner[k] = robot, row[i]
+        while r < observed.shape[0] and observed[r] < i:
+            r += 1
+        kind[k] = robot
+        owner[k] = r if r < observed.shape[0] and observed[r] == i else -1
     for k in range(nd):
         for c in range(3):
             out[n + k, c] = discs[k, c]
     for k in range(movers.shape[0]):
         for c in range(3):
             out[n + nd + k, c] = movers[k, c]
+    for k in range(n, total):
+        kind[k], owner[k] = obstacle, -1
     return out_a, kind_a, owner_a

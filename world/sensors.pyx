@@ -106,8 +106,9 @@ def observe(
     cdef Py_ssize_t i, j, k, s, q, a, b, c, ring, ci, cj, total
     cdef double x, y, wall, dx, dy, gap, near, largest = 0.0, cutoff
     cdef bint side_a
-    obstacle_a = np.full((n, n_sectors), INFINITY)
-    robot_a = np.full((n, n_sectors), INFINITY)
+    # np.empty and a fill here: np.full is a Python function, dearer than the fill at small n.
+    obstacle_a = np.empty((n, n_sectors))
+    robot_a = np.empty((n, n_sectors))
     centre_a = np.empty((n, n_sectors))
     # The unit boundary radii of every sector, (x, y) of its two edges: the same for every
     # object the robot is tested against.
@@ -118,6 +119,7 @@ def observe(
     cdef double[::1] best = best_a
     for i in range(n):
         for s in range(n_sectors):
+            obstacle[i, s] = other_robot[i, s] = INFINITY
             centre[i, s] = poses[i, 2] + angles[s]
             edge[i, s, 0] = cos(centre[i, s] + -half_width)
             edge[i, s, 1] = sin(centre[i, s] + -half_width)
