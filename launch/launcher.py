@@ -501,15 +501,13 @@ def answer_hold(
             console.print(
                 f"[yellow]tick {held.tick}: the Q service has not merged the tick before[/yellow]"
             )
-        lives = qservice.lives
+        lives, restarted = qservice.lives, False
         for fault in due:
             scheduled_fault(injector, fault, held.tick)
             target = Target.parse(fault.target)
             if fault.action in ("kill", "restart") and target.robot is not None:
                 killed.append(target.robot)
-        restarted = any(
-            f.action == "restart" and Target.parse(f.target).process == "qserver" for f in due
-        )
+            restarted |= fault.action == "restart" and target.process == "qserver"
         if restarted and not qservice.wait_for_life(lives, QSERVER_START_S):
             console.print(
                 f"[yellow]tick {held.tick}: the restarted Q service did not come up within "

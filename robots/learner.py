@@ -201,6 +201,7 @@ class Learner:
 
         False if a version was missed: the caller pulls the whole table.
         """
+        # needed_tick first, pending or not: with sync_jitter_ticks it draws the jitter stream.
         need = None if tick is None else self.needed_tick(tick)
         if not self.pending:
             return True
