@@ -35,6 +35,7 @@ __all__ = [
     "processes_of",
     "read_json",
     "read_rrd",
+    "start_realtime",
     "start_up",
     "swarm_cmd",
     "swarm_name",
@@ -138,6 +139,17 @@ def start_up(procs: Procs, run_dir: Path, endpoint: str, ticks: int) -> subproce
     return procs.start(
         "up", CROSSING, "--ticks", str(ticks), "--swarm", procs.swarm, "--listen", endpoint,
         "--run-dir", str(run_dir), "--quiet", log=run_dir / "up.out",
+    )  # fmt: skip
+
+
+def start_realtime(procs: Procs, run_dir: Path, endpoint: str, ticks: int) -> subprocess.Popen:
+    """`swarm up` of the crossing in realtime at 50 Hz, in the background: a test that acts on
+    the running swarm from outside has the run's seconds to do it in (a lockstep run of a few
+    hundred ticks can end before the test's own session has subscribed)."""
+    return procs.start(
+        "up", CROSSING, "--mode", "realtime", "--set", "clock.tick_s=0.02", "--ticks", str(ticks),
+        "--swarm", procs.swarm, "--listen", endpoint, "--run-dir", str(run_dir), "--quiet",
+        log=run_dir / "up.out",
     )  # fmt: skip
 
 

@@ -20,6 +20,7 @@ from tests.helpers import (
     observer,
     processes_of,
     read_json,
+    start_realtime,
     start_up,
     wait_for_tick,
 )
@@ -160,15 +161,6 @@ def assert_only_robot_1_held_back_commands(summary):
     own counts: how much later the others' commands come depends on the machine's load)."""
     delayed = {r: s.get("delayed_by_link", {}).get("cmd", 0) for r, s in summary["robots"].items()}
     assert delayed.pop("1") > 0 and set(delayed.values()) == {0}, delayed
-
-
-def start_realtime(procs, run_dir, endpoint, ticks):
-    """`swarm up` of the crossing in realtime at 50 Hz, in the background."""
-    return procs.start(
-        "up", CROSSING, "--mode", "realtime", "--set", "clock.tick_s=0.02", "--ticks", str(ticks),
-        "--swarm", procs.swarm, "--listen", endpoint, "--run-dir", str(run_dir), "--quiet",
-        log=run_dir / "up.out",
-    )  # fmt: skip
 
 
 @pytest.mark.integration

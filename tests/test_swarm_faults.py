@@ -14,6 +14,7 @@ from tests.helpers import (
     observer,
     processes_of,
     read_json,
+    start_realtime,
     start_up,
     wait_for_tick,
 )
@@ -23,7 +24,7 @@ pytestmark = pytest.mark.integration
 
 def test_a_killed_robot_is_marked_failed_and_the_swarm_goes_on(procs, tmp_path):
     endpoint = free_endpoint()
-    launcher = start_up(procs, tmp_path, endpoint, ticks=500)
+    launcher = start_realtime(procs, tmp_path, endpoint, ticks=500)
     with observer(endpoint) as s:
         wait_for_tick(s, Keys(procs.swarm), 20)
         (victim,) = [p for p in processes_of(procs.swarm) if p.cmdline()[3:5] == ["robot", "1"]]
