@@ -11,17 +11,26 @@ still points across the sector's cone at the distance read. A moving obstacle
 sends no broadcast, so it is one of these, its motion not estimated: the choice is made anew
 every tick, from the new readings.
 
-Pure: numpy only, no state, so that a robot in another language can do the same (PROTOCOL.md).
+The ORCA action (`Reciprocal`): optimal reciprocal collision avoidance (van den Berg, Guy, Lin
+& Manocha 2011, through RVO2's pyrvo bindings, the library lab/orca.py's oracle uses) from the
+same robot-local knowledge: the heard robots as agents that take half of each avoidance, and
+each sector's reading as a short wall across its cone that the robot avoids alone.
+
+Pure: no state, no zenoh, so that a robot in another language can do the same (PROTOCOL.md).
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from swarm.config import Scenario
+
+if TYPE_CHECKING:
+    import pyrvo
 from swarm.protocol import IR_FREE, IR_ROBOT, Motion, Obs
 
 HEADINGS = 24
@@ -46,6 +55,9 @@ SPREAD = 0.5
 """A sector's reading stands for three points across the middle `SPREAD` of its cone: its
 nearest point may lie anywhere in it, and the cone's edges at the reading's distance would
 close gaps the robot can pass."""
+ORCA_MARGIN_M = 0.05
+"""Metres the ORCA action adds to every body's radius: to its own against the walls it reads,
+to both against a heard robot (whose broadcast is a tick or more old)."""
 TTC_FLOOR_S = 1e-3
 """A contact now costs `CONTACT_WEIGHT_M` / this: any velocity that does not touch beats it."""
 
@@ -93,20 +105,25 @@ class Avoidance:
         distances (n,) and horizons (n,: `HORIZON_S` or `STILL_HORIZON_S`). Heard robots at
         their position now; three points per sector that reads an obstacle, or a robot no
         broadcast accounts for."""
-        offsets, velocities, reach, horizon = [], [], [], []
-        for m in neighbours.values():
-            ahead = (obs.tick - m.tick) * self.tick_s * m.speed
-            vx, vy = m.speed * math.cos(m.heading), m.speed * math.sin(m.heading)
-            offsets.append(
-                (
-                    m.x - obs.x + ahead * math.cos(m.heading),
-                    m.y - obs.y + ahead * math.sin(m.heading),
-                )
-            )
-            velocities.append((vx, vy))
-            reach.append(2 * self.radius + MARGIN_M)
-            horizon.append(HORIZON_S)
-        heard = np.array(offsets) if offsets else np.zeros((0, 2))
+        heard, heard_velocities = heard_now(obs, neighbours, self.tick_s)
+        offsets = [tuple(p) for p in heard]
+        velocities = [tuple(v) for v in heard_velocities]
+        reach = [2 * self.radius + MARGIN_M] * len(offsets)
+        horizon = [HORIZON_S] * len(offsets)
+        for points in self.readings(obs, heard):
+            offsets.extend(map(tuple, points))
+            velocities.extend([(0.0, 0.0)] * 3)
+            reach.extend([self.radius + MARGIN_M] * 3)
+            horizon.extend([STILL_HORIZON_S] * 3)
+        if not offsets:
+            return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), np.zeros(0)
+        return np.array(offsets), np.array(velocities), np.array(reach), np.array(horizon)
+
+    def readings(self, obs: Obs, heard: np.ndarray) -> list[np.ndarray]:
+        """Per sector that reads an obstacle, or a robot that no heard robot (`heard`: offsets,
+        (n, 2)) within a body's width of the reading accounts for: three points (3, 2) across the
+        middle `SPREAD` of its cone at the distance read, offsets from the robot."""
+        out = []
         for angle, kind, dist in zip(self.angles, obs.ir_kind, obs.ir_dist, strict=True):
             if kind == IR_FREE:
                 continue
@@ -115,16 +132,10 @@ class Avoidance:
                 obs.heading + angle + SPREAD * np.array([-self.half_width, 0.0, self.half_width])
             )
             points = rng * np.column_stack([np.cos(across), np.sin(across)])
-            # A heard robot within a body's width of the reading accounts for it.
             if kind == IR_ROBOT and heard.size and self._near(heard, points[1]):
                 continue
-            offsets.extend(map(tuple, points))
-            velocities.extend([(0.0, 0.0)] * 3)
-            reach.extend([self.radius + MARGIN_M] * 3)
-            horizon.extend([STILL_HORIZON_S] * 3)
-        if not offsets:
-            return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), np.zeros(0)
-        return np.array(offsets), np.array(velocities), np.array(reach), np.array(horizon)
+            out.append(points)
+        return out
 
     def _near(self, heard: np.ndarray, point: np.ndarray) -> bool:
         return bool(np.min(np.hypot(*(heard - point).T)) <= 2 * self.radius + MARGIN_M)
@@ -155,10 +166,102 @@ class Avoidance:
     def motion(
         self, obs: Obs, neighbours: Mapping[int, Motion], target: tuple[float, float]
     ) -> tuple[float, float]:
-        """The unicycle command (speed m/s, turn rate rad/s) for one tick: turn towards the chosen
-        velocity as fast as Ignore may, and drive at its projection on the new heading."""
+        """The unicycle command (speed m/s, turn rate rad/s) for one tick towards the chosen
+        velocity (`steer`)."""
         best = self.choose(obs, neighbours, target)
-        turn = math.remainder(float(self.turns[best]), math.tau)
-        rate = max(-self.max_rate, min(self.max_rate, turn / self.tick_s))
-        left = turn - rate * self.tick_s
-        return float(self.speeds[best]) * max(0.0, math.cos(left)), rate
+        return steer(float(self.turns[best]), float(self.speeds[best]), self.max_rate, self.tick_s)
+
+
+def heard_now(
+    obs: Obs, neighbours: Mapping[int, Motion], tick_s: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The heard robots' offsets from the robot (n, 2), each moved on along its heading from its
+    broadcast's tick to the observation's, and their velocities (n, 2)."""
+    offsets, velocities = [], []
+    for m in neighbours.values():
+        ahead = (obs.tick - m.tick) * tick_s * m.speed
+        offsets.append(
+            (
+                m.x - obs.x + ahead * math.cos(m.heading),
+                m.y - obs.y + ahead * math.sin(m.heading),
+            )
+        )
+        velocities.append((m.speed * math.cos(m.heading), m.speed * math.sin(m.heading)))
+    if not offsets:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    return np.array(offsets), np.array(velocities)
+
+
+def steer(turn: float, speed: float, max_rate: float, tick_s: float) -> tuple[float, float]:
+    """The unicycle command for a velocity `turn` rad from the robot's heading at `speed` m/s:
+    turn towards it as fast as Ignore may, and drive at its projection on the new heading."""
+    turn = math.remainder(turn, math.tau)
+    rate = max(-max_rate, min(max_rate, turn / tick_s))
+    left = turn - rate * tick_s
+    return speed * max(0.0, math.cos(left)), rate
+
+
+class Reciprocal:
+    """The ORCA action's motion for one robot of `scenario`: each tick, a fresh RVO2 simulator
+    holds the robot, the robots it hears (`heard_now`) and one wall per sector reading
+    (`Avoidance.readings`: from its first point to its last), and RVO2 gives the velocity
+    nearest to full speed towards the target that keeps off the robots for `HORIZON_S` and off
+    the walls for `STILL_HORIZON_S`."""
+
+    def __init__(self, scenario: Scenario) -> None:
+        import pyrvo  # an optional dependency: swarm.config refuses "orca" without it
+
+        self._rvo = pyrvo
+        self.sensing = Avoidance(scenario)
+        cfg = scenario.robot
+        self.body = cfg.radius + ORCA_MARGIN_M
+        self.link_range = cfg.link_range
+        self.tick_s = scenario.clock.tick_s
+        self.max_speed = cfg.max_speed
+        self.max_rate = math.radians(cfg.max_turn_rate_deg_s)
+
+    def velocity(
+        self, obs: Obs, neighbours: Mapping[int, Motion], target: tuple[float, float]
+    ) -> tuple[float, float]:
+        """ORCA's new velocity for the robot (m/s, world frame). Heard robots enter by ascending
+        id, so that the order they were heard in cannot change it."""
+        heard, velocities = heard_now(obs, dict(sorted(neighbours.items())), self.tick_s)
+        sim: pyrvo.RVOSimulator = self._rvo.RVOSimulator(
+            self.tick_s,
+            self.link_range,
+            max(1, len(heard)),
+            HORIZON_S,
+            STILL_HORIZON_S,
+            self.body,
+            self.max_speed,
+        )
+        for points in self.sensing.readings(obs, heard):
+            sim.add_obstacle([(obs.x + px, obs.y + py) for px, py in points[[0, -1]]])
+        sim.process_obstacles()
+        gx, gy = target[0] - obs.x, target[1] - obs.y
+        scale = min(self.max_speed, math.hypot(gx, gy) / self.tick_s) / max(
+            math.hypot(gx, gy), 1e-9
+        )
+        me = sim.add_agent((obs.x, obs.y))
+        sim.set_agent_velocity(
+            me, (obs.speed * math.cos(obs.heading), obs.speed * math.sin(obs.heading))
+        )
+        sim.set_agent_pref_velocity(me, (gx * scale, gy * scale))
+        for (dx, dy), (vx, vy) in zip(heard.tolist(), velocities.tolist(), strict=True):
+            other = sim.add_agent((obs.x + dx, obs.y + dy))
+            sim.set_agent_velocity(other, (vx, vy))
+            sim.set_agent_pref_velocity(other, (vx, vy))
+        sim.do_step()
+        v = sim.get_agent_velocity(me)
+        return v.x, v.y
+
+    def motion(
+        self, obs: Obs, neighbours: Mapping[int, Motion], target: tuple[float, float]
+    ) -> tuple[float, float]:
+        """The unicycle command (speed m/s, turn rate rad/s) for one tick towards ORCA's velocity
+        (`steer`); standing, if ORCA stands."""
+        vx, vy = self.velocity(obs, neighbours, target)
+        speed = math.hypot(vx, vy)
+        if speed < 1e-9:
+            return 0.0, 0.0
+        return steer(math.atan2(vy, vx) - obs.heading, speed, self.max_rate, self.tick_s)

@@ -40,7 +40,7 @@ from swarm.protocol import (
 from swarm.qlearning import StepSize, delta_arrays, greedy, initial_table, make_q
 
 if TYPE_CHECKING:
-    from robots.avoidance import Avoidance
+    from robots.avoidance import Avoidance, Reciprocal
     from robots.mapping import InternalMap
 
 _STATUS = tuple(Status)
@@ -49,8 +49,9 @@ _STATUS = tuple(Status)
 
 def listens(scenario: Scenario) -> bool:
     """Whether a robot of `scenario` uses its neighbours' motion broadcasts: its encoder reads
-    them, or its Avoid action steers by them (robots that do not, need not hear them)."""
-    return make_encoder(scenario).uses_neighbours or "avoid" in scenario.learning.actions
+    them, or its Avoid or ORCA action steers by them (robots that do not, need not hear them)."""
+    steers = {"avoid", "orca"} & set(scenario.learning.actions)
+    return make_encoder(scenario).uses_neighbours or bool(steers)
 
 
 @dataclass
@@ -134,12 +135,13 @@ class Learner:
         self.n_actions = len(self.actions)
         self.free_action = self.actions.index(Action.IGNORE) if Action.IGNORE in self.actions else 0
         """The column `learning.free_space = "forward"` takes: Ignore, or the first action."""
-        self.avoidance: Avoidance | None = None
-        """The Avoid action's velocity choice, if the robot has that action."""
-        if Action.AVOID in self.actions:
-            from robots.avoidance import Avoidance
+        self.steering: dict[Action, Avoidance | Reciprocal] = {}
+        """The motion of each of the Avoid and ORCA actions the robot has."""
+        if {Action.AVOID, Action.ORCA} & set(self.actions):
+            from robots.avoidance import Avoidance, Reciprocal
 
-            self.avoidance = Avoidance(scenario)
+            kinds = {Action.AVOID: Avoidance, Action.ORCA: Reciprocal}
+            self.steering = {a: kinds[a](scenario) for a in self.actions if a in kinds}
         self.replica = initial_table(scenario.learning, self.encoder)
         self.q = make_q(self.encoder, scenario.learning.value_bounds)
         """The Q arithmetic on the replica: a table's, or linear over tiles (`encoder = "tiles"`)."""
@@ -493,9 +495,9 @@ class Learner:
         action = self.actions[column]
         if action is Action.STOP:
             return 0.0, 0.0
-        if action is Action.AVOID:
-            assert self.avoidance is not None
-            return self.avoidance.motion(obs, neighbours, (heading_for.goal_x, heading_for.goal_y))
+        steering = self.steering.get(action)
+        if steering is not None:
+            return steering.motion(obs, neighbours, (heading_for.goal_x, heading_for.goal_y))
         if action in (Action.TURN_L, Action.TURN_R):
             rate = math.radians(cfg.turn_rate_deg_s)
             return cfg.max_speed * cfg.turn_speed_factor, rate if action is Action.TURN_L else -rate

@@ -14,6 +14,7 @@ import types
 import typing
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from importlib.util import find_spec
 from pathlib import Path
 from typing import Any, Literal
 
@@ -41,7 +42,7 @@ EncoderName = Literal[
     "tiles",
 ]
 """The state encoders a scenario may name (`swarm.encoders.ENCODERS` holds one of each)."""
-ActionName = Literal["ignore", "follow", "turn_l", "turn_r", "stop", "avoid"]
+ActionName = Literal["ignore", "follow", "turn_l", "turn_r", "stop", "avoid", "orca"]
 """The actions a learner may be given (`swarm.protocol.Action`; robots/learner.py moves by them)."""
 PAPER_ACTIONS: tuple[ActionName, ...] = ("ignore", "follow", "turn_l", "turn_r")
 """The paper's four actions, in the columns the paper's table has."""
@@ -145,8 +146,8 @@ class LearningConfig:
     """The table's columns, in order: the actions the learner chooses among (a command's
     `action` is its column). The paper's four, or a study's set: "stop" stands still (a yield),
     "avoid" heads for the goal by the velocity of least cost against what the robot senses and
-    hears (robots/avoidance.py; PROTOCOL.md defines it); a set of one is that action as a
-    fixed controller."""
+    hears (robots/avoidance.py; PROTOCOL.md defines it), "orca" by ORCA from the same (RVO2,
+    the `baselines` extra); a set of one is that action as a fixed controller."""
     initial_q: float = 0.0
     """Every table entry's value before its first update (0: the paper). With the paper's
     rewards, mostly 0 or below, zeros make every action not tried yet look better than one
@@ -774,6 +775,12 @@ def _validate(s: Scenario, source: str) -> None:
         bool(lrn.actions) and len(set(lrn.actions)) == len(lrn.actions),
         "learning.actions",
         "at least one action, none twice",
+        list(lrn.actions),
+    )
+    check(
+        "orca" not in lrn.actions or find_spec("pyrvo") is not None,
+        "learning.actions",
+        "no \"orca\" here: it needs RVO2's bindings, pyrvo (pip install -e '.[baselines]')",
         list(lrn.actions),
     )
     check(1 <= lrn.tilings <= 16, "learning.tilings", "an integer in [1, 16]", lrn.tilings)

@@ -109,6 +109,7 @@ class Action(IntEnum):
     TURN_R = 3
     STOP = 4
     AVOID = 5
+    ORCA = 6
 
 
 IR_FREE, IR_OBSTACLE, IR_ROBOT = 0, 1, 2

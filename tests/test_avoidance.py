@@ -1,5 +1,6 @@
-"""The Stop and Avoid actions (`learning.actions`, robots/avoidance.py): times to contact against
-hand-computed values, what Avoid steers round, and the action sets a scenario may give."""
+"""The Stop, Avoid and ORCA actions (`learning.actions`, robots/avoidance.py): times to contact
+and ORCA's speed before a wall against hand-computed values, what Avoid and ORCA steer round,
+and the action sets a scenario may give."""
 
 import math
 
@@ -7,7 +8,14 @@ import numpy as np
 import pytest
 
 from qserver.merge import QService
-from robots.avoidance import Avoidance, contact_times
+from robots.avoidance import (
+    ORCA_MARGIN_M,
+    SPREAD,
+    STILL_HORIZON_S,
+    Avoidance,
+    Reciprocal,
+    contact_times,
+)
 from robots.learner import Learner, listens
 from swarm.config import ConfigError, Scenario, load_scenario
 from swarm.encoders import time_to_contact
@@ -15,7 +23,7 @@ from swarm.protocol import IR_FREE, IR_OBSTACLE, IR_ROBOT, Motion, Obs, Status, 
 from tests.helpers import SCENARIOS
 
 FREE5 = (IR_FREE,) * 5
-ALL = ["ignore", "follow", "turn_l", "turn_r", "stop", "avoid"]
+ALL = ["ignore", "follow", "turn_l", "turn_r", "stop", "avoid", "orca"]
 
 
 def scenario(actions=ALL) -> Scenario:
@@ -112,14 +120,51 @@ def test_avoid_passes_between_obstacles_read_some_way_off():
     assert speed == 0.5
 
 
+def test_orca_heads_for_the_target_when_nothing_is_in_the_way():
+    orca = Reciprocal(scenario(["orca"]))
+    assert orca.velocity(obs(), {}, (3.0, 1.0)) == (0.5, 0.0)
+    assert orca.motion(obs(), {}, (3.0, 1.0)) == (0.5, 0.0)
+
+
+@pytest.mark.parametrize("dist", [0.1, 0.2, 0.3])
+def test_orca_slows_before_a_wall_to_reach_it_in_the_obstacle_horizon(dist):
+    # The reading is a wall across the middle half of the cone, (radius + dist) * cos(w / 4)
+    # ahead; ORCA's velocity towards it is what closes the gap to the widened body in 0.5 s.
+    s = scenario(["orca"])
+    gap = (s.robot.radius + dist) * math.cos(SPREAD * math.radians(s.robot.sensor_half_width_deg))
+    expected = (gap - s.robot.radius - ORCA_MARGIN_M) / STILL_HORIZON_S
+    vx, vy = Reciprocal(s).velocity(obs(**ahead(IR_OBSTACLE, dist)), {}, (3.0, 1.0))
+    assert vx == pytest.approx(expected, abs=1e-6) and vy == pytest.approx(0.0, abs=1e-6)
+
+
+def test_orca_turns_away_from_a_robot_heard_coming_head_on():
+    orca = Reciprocal(scenario(["orca"]))
+    reading = ahead(IR_ROBOT, 0.3)  # the robot heard: an agent, not a wall as well
+    for side in (1, -1):
+        coming = {1: Motion(1, 0, 1.5, 1.0 + 0.02 * side, math.pi, 0.5)}
+        vx, vy = orca.velocity(obs(**reading), coming, (3.0, 1.0))
+        assert 0 < vx < 0.5 and vy * side < 0  # slower, and to the side it is not on
+        assert orca.motion(obs(**reading), coming, (3.0, 1.0))[1] * side < 0
+    # The same reading unheard is a wall: ORCA then slows straight on.
+    vx, vy = orca.velocity(obs(**reading), {}, (3.0, 1.0))
+    assert vx < 0.5 and vy == pytest.approx(0.0, abs=1e-6)
+
+
+def test_orca_without_rvo2_is_refused_by_name(monkeypatch):
+    monkeypatch.setattr("swarm.config.find_spec", lambda name: None)
+    with pytest.raises(ConfigError, match=r"learning\.actions.*pyrvo.*baselines"):
+        scenario(["ignore", "orca"])
+
+
 def test_stop_stands_still_and_free_space_takes_ignore_or_the_first_action():
     s = scenario(["avoid", "stop", "ignore"]).replace(learning={"free_space": "forward"})
     learner = Learner.for_robot(s, 0)
     assert learner.motion(obs(), obs(), 1, {}) == (0.0, 0.0)
     assert learner.free_action == 2 and learner.replica.shape[1] == 3
     assert Learner.for_robot(scenario(["stop", "avoid"]), 0).free_action == 0
-    # Avoid steers by the neighbours' broadcasts: its robots listen to them.
-    assert listens(scenario(["avoid"])) and not listens(scenario(["ignore", "stop"]))
+    # Avoid and ORCA steer by the neighbours' broadcasts: their robots listen to them.
+    assert listens(scenario(["avoid"])) and listens(scenario(["orca"]))
+    assert not listens(scenario(["ignore", "stop"]))
 
 
 @pytest.mark.parametrize(
@@ -138,8 +183,8 @@ def test_bad_action_sets_are_refused_by_name(actions, says):
 
 def test_the_q_service_takes_actions_within_the_scenarios_set():
     paper = QService(load_scenario(SCENARIOS / "crossing3.toml"))
-    six = QService(scenario())
-    update = Update.of(0, 1, 0, 0, ((0, 5, 0.0, 1, False),))
-    assert "action 5 outside [0, 4)" in (paper.check(update) or "")
-    assert six.check(update) is None
-    assert six.snapshot(-1).n_actions == 6
+    seven = QService(scenario())
+    update = Update.of(0, 1, 0, 0, ((0, 6, 0.0, 1, False),))
+    assert "action 6 outside [0, 4)" in (paper.check(update) or "")
+    assert seven.check(update) is None
+    assert seven.snapshot(-1).n_actions == 7

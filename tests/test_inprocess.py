@@ -41,6 +41,7 @@ PAPER = (
             "map.hit_arc=0.5",
             'learning.actions=["avoid", "ignore", "turn_l", "stop"]',
         ),
+        ('map.memory="kept"', "map.hit_arc=0.5", 'learning.actions=["orca"]'),
         ('map.memory="episode"', 'learning.encoder="tiles"'),
     ],
     ids=[
@@ -54,6 +55,7 @@ PAPER = (
         "jitter",
         "kept-map-ttc",
         "avoid-stop",
+        "kept-map-orca",
         "map-tiles",
     ],
 )
