@@ -4,8 +4,11 @@ For each N it runs `swarm up` on the random scenario with N robot processes and 
 world's counters from summary.json, samples the robots' resident memory while they run, then
 runs benchmarks/echo.py with the same process layout twice: the bare echo (the issue's ceiling)
 and the echo of the emulator's own message flow with nothing computed (`--flow emulator`, the
-ceiling of any implementation of that flow). One JSON document goes to stdout (progress to
-stderr):
+ceiling of any implementation of that flow). Beside them, what a user would pick for speed:
+PettingZoo MPE's `simple_spread` (the `mpe2` package, `pip install -e '.[bench]'`) with N agents
+taking random actions in this process, in agent-steps/s. Each process's own CPU counter
+(`cpu_s` in summary.json, start-up included) gives the world's, the Q service's and the robots'
+CPU per robot-step. One JSON document goes to stdout (progress to stderr):
 
     python benchmarks/lockstep_throughput.py --robots 4 16 64 --output bench.json
 """
@@ -49,6 +52,8 @@ POLL_S = 0.1
 """How often the world's log is checked for the start of the run."""
 RSS_EVERY_S = 1.0
 """How often the robots' memory is sampled while the run goes on."""
+MPE_STEPS = 20_000
+"""Default MPE steps are this over N agents (of 25 steps an episode, simple_spread's default)."""
 
 
 def _world_running(world_log: Path) -> bool:
@@ -107,13 +112,43 @@ def run_emulator(
             p.kill()
     if up.returncode != 0:
         raise BenchmarkError(f"swarm up exited with code {up.returncode}; logs in {run_dir}")
-    world = json.loads((run_dir / "summary.json").read_text(encoding="utf-8"))["world"]
+    summary = json.loads((run_dir / "summary.json").read_text(encoding="utf-8"))
     shutil.rmtree(run_dir)
+    world = summary["world"]
+    steps = world["robot_steps"]
+    robots_cpu = sum(r["cpu_s"] for r in summary["robots"].values())
     return {
-        "steps_per_s": world["robot_steps"] / world["run_s"],
+        "steps_per_s": steps / world["run_s"],
         "ticks": world["ticks"],
         "memory": memory,
+        "cpu_us_per_robot_step": {
+            "world": round(world["cpu_s"] / steps * 1e6, 1),
+            "qserver": round(summary["qserver"]["cpu_s"] / steps * 1e6, 1),
+            "robot": round(robots_cpu / steps * 1e6, 1),
+        },
     }
+
+
+def run_mpe(agents: int, steps: int) -> dict[str, Any] | str:
+    """PettingZoo MPE `simple_spread` with `agents` agents taking random actions for `steps`
+    parallel steps (a new episode whenever one ends), in this process: agent-steps/s. A string
+    says why not, if `mpe2` is not installed."""
+    try:
+        from mpe2 import simple_spread_v4
+    except ModuleNotFoundError:
+        return "mpe2 is not installed: pip install -e '.[bench]'"
+    env = simple_spread_v4.parallel_env(N=agents, continuous_actions=False)
+    env.reset(seed=0)
+    for agent in env.possible_agents:
+        env.action_space(agent).seed(0)
+    started = time.perf_counter()
+    for step in range(steps):
+        if not env.agents:
+            env.reset(seed=step)
+        env.step({a: env.action_space(a).sample() for a in env.agents})
+    elapsed = time.perf_counter() - started
+    env.close()
+    return {"agent_steps_per_s": round(steps * agents / elapsed, 1), "steps": steps}
 
 
 def per_robots(values: list[int] | None, robots: list[int], total: int, flag: str) -> list[int]:
@@ -136,6 +171,13 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument(
         "--echo-ticks", type=int, nargs="+", metavar="T", help=f"default: {ECHO_STEPS}/N"
     )
+    ap.add_argument(
+        "--mpe-steps",
+        type=int,
+        nargs="+",
+        metavar="T",
+        help=f"MPE simple_spread steps; 0: no MPE (default: {MPE_STEPS}/N)",
+    )
     ap.add_argument("--quick", action="store_true", help=f"2 robots, {QUICK_TICKS} ticks each")
     ap.add_argument("--timeout", type=float, default=600.0, help="seconds per run (default: 600)")
     ap.add_argument("--output", type=Path, help="also write the JSON document here")
@@ -156,9 +198,11 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
         ns.robots = ns.robots or [2]
         ns.emulator_ticks = ns.emulator_ticks or [QUICK_TICKS]
         ns.echo_ticks = ns.echo_ticks or [QUICK_TICKS]
+        ns.mpe_steps = ns.mpe_steps or [QUICK_TICKS]
     ns.robots = ns.robots or [4, 16, 64]
     ns.emulator_ticks = per_robots(ns.emulator_ticks, ns.robots, EMULATOR_STEPS, "--emulator-ticks")
     ns.echo_ticks = per_robots(ns.echo_ticks, ns.robots, ECHO_STEPS, "--echo-ticks")
+    ns.mpe_steps = per_robots(ns.mpe_steps, ns.robots, MPE_STEPS, "--mpe-steps")
     return ns
 
 
@@ -172,7 +216,12 @@ def ratio(a: float, b: float) -> float:
 
 
 def measure(
-    robots: int, emulator_ticks: int, echo_ticks: int, timeout_s: float, up_flags: tuple[str, ...]
+    robots: int,
+    emulator_ticks: int,
+    echo_ticks: int,
+    mpe_steps: int,
+    timeout_s: float,
+    up_flags: tuple[str, ...],
 ) -> dict[str, Any]:
     print(f"N={robots}: emulator, {emulator_ticks} ticks", file=sys.stderr)
     emu = run_emulator(robots, emulator_ticks, timeout_s, up_flags)
@@ -181,6 +230,15 @@ def measure(
     print(f"N={robots}: echo {echo['robot_steps_per_s']:,.0f} robot-steps/s", file=sys.stderr)
     flow = run_echo(robots, echo_ticks, echo_warmup(echo_ticks), timeout_s, flow="emulator")
     print(f"N={robots}: flow echo {flow['robot_steps_per_s']:,.0f} robot-steps/s", file=sys.stderr)
+    mpe = run_mpe(robots, mpe_steps) if mpe_steps else "not run (--mpe-steps 0)"
+    if isinstance(mpe, dict):
+        print(f"N={robots}: MPE {mpe['agent_steps_per_s']:,.0f} agent-steps/s", file=sys.stderr)
+        versus_mpe: dict[str, Any] = {
+            "mpe_agent_steps_per_s": mpe["agent_steps_per_s"],
+            "ratio_to_mpe": ratio(emu["steps_per_s"], mpe["agent_steps_per_s"]),
+        }
+    else:
+        versus_mpe = {"mpe_agent_steps_per_s": None, "mpe": mpe}
     return {
         "robots": robots,
         "emulator_steps_per_s": round(emu["steps_per_s"], 1),
@@ -189,6 +247,8 @@ def measure(
         "flow_echo_steps_per_s": flow["robot_steps_per_s"],
         "flow_echo_ratio": ratio(flow["robot_steps_per_s"], echo["robot_steps_per_s"]),
         "ratio_to_flow_echo": ratio(emu["steps_per_s"], flow["robot_steps_per_s"]),
+        **versus_mpe,
+        "cpu_us_per_robot_step": emu["cpu_us_per_robot_step"],
         "emulator_ticks": emu["ticks"],
         "echo_ticks": echo["ticks"],
         **{f"robot_{k}": v for k, v in (emu["memory"] or {}).items()},
@@ -201,10 +261,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         flags = ("--exec-robots",) if ns.exec_robots else ()
         flags += tuple(arg for text in ns.set for arg in ("--set", text))
-        results = [
-            measure(n, emu, echo, ns.timeout, flags)
-            for n, emu, echo in zip(ns.robots, ns.emulator_ticks, ns.echo_ticks, strict=True)
-        ]
+        sizes = zip(ns.robots, ns.emulator_ticks, ns.echo_ticks, ns.mpe_steps, strict=True)
+        results = [measure(n, emu, echo, mpe, ns.timeout, flags) for n, emu, echo, mpe in sizes]
     except (BenchmarkError, EchoError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

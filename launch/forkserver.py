@@ -33,14 +33,16 @@ from typing import Any
 import setproctitle
 
 from robots.command import COMMAND as ROBOT
+from robots.command import without_openssl
 from swarm import args
 from swarm.runtime import die_with_parent
 
 PRELOADED = ("robots.node", "numpy.random", "shutil")
 """What the server imports before it forks (after `swarm`, which sets the environment numpy
 reads when it loads): the robot code, and what a robot imports only once it runs (its random
-streams: numpy.random with hashlib and OpenSSL; argparse's help formatter: shutil with bz2 and
-lzma). Imported here, a robot shares their pages instead of making its own."""
+streams: numpy.random with hashlib, OpenSSL kept out (`without_openssl`); argparse's help
+formatter: shutil with bz2 and lzma). Imported here, a robot shares their pages instead of
+making its own."""
 START_S = 30.0
 """How long the launcher waits for the server to answer a request."""
 
@@ -149,6 +151,7 @@ def main() -> int:
     # The protocol's own descriptor, before anything can print: stdout goes to stderr.
     replies = os.dup(1)
     os.dup2(2, 1)
+    without_openssl()
     for name in PRELOADED:
         importlib.import_module(name)
     # What the imports made lives as long as the robots: in the permanent generation, no robot's

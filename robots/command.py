@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 from swarm.args import Command, add_process_args, non_negative
 from swarm.transport import zenoh_args
@@ -18,7 +19,15 @@ def add_args(p: argparse.ArgumentParser) -> None:
     add_process_args(p, "the robot's counters")
 
 
+def without_openssl() -> None:
+    """Keep OpenSSL's libcrypto out of a robot process, before numpy.random loads: its import
+    of `secrets` brings `hmac`, whose `_hashlib` maps libcrypto in every robot, which hashes
+    nothing. hashlib and hmac fall back to their built-in code without it."""
+    sys.modules.setdefault("_hashlib", None)  # type: ignore[arg-type]
+
+
 def run(ns: argparse.Namespace) -> int:
+    without_openssl()
     from robots.node import main
 
     return main(ns.id, zenoh_args(ns), ns.swarm, ns.run_dir, ns.wait, ns.resume)

@@ -138,6 +138,8 @@ class InternalMap:
         self.episode = -1
         self._occupied: np.ndarray | None = None
         self._goal: tuple[int, int] | None = None
+        self._clearance = cfg.clearance
+        """The clearance the last plan keeps (0 after `map.no_way = "nearest"` squeezed it)."""
         self.dist = np.zeros((0, 0))
         """Length of the way to the goal from each cell's centre, m (inf: none on the map)."""
         self.pred = np.zeros(0, dtype=np.int64)
@@ -202,24 +204,39 @@ class InternalMap:
     def plan(self, obs: Obs) -> None:
         """The shortest way to the goal from every cell, around the mapped obstacles widened by
         the robot's radius and `map.clearance` (edt, then dijkstra3d's 8-connected Euclidean
-        distance field); worked out again only if the obstacles or the goal's cell changed."""
+        distance field); worked out again only if the obstacles or the goal's cell changed.
+        With `map.no_way = "nearest"`, if no cell near the robot has a way (it starts or ends
+        near an obstacle, or was pushed near one), again without the clearance."""
         grid = self.grid
         assert grid is not None
         occupied = self.occupied
         goal = grid.cell_of(obs.goal_x, obs.goal_y)
-        if (
+        if not (
             goal == self._goal
             and self._occupied is not None
             and np.array_equal(occupied, self._occupied)
         ):
-            return
-        self._occupied, self._goal = occupied, goal
+            self._occupied, self._goal = occupied, goal
+            self._search(occupied, goal, self.cfg.clearance)
+        if (
+            self.cfg.no_way == "nearest"
+            and self._clearance > 0
+            and not math.isfinite(self._entry(obs.x, obs.y, near_only=True)[1])
+        ):
+            self._search(occupied, goal, 0.0)
+
+    def _search(self, occupied: np.ndarray, goal: tuple[int, int] | None, clearance: float) -> None:
+        """`clear`, `dist` and `pred`: the ways to `goal`'s cell that keep the robot's edge
+        `clearance` m from the obstacles of `occupied`."""
+        grid = self.grid
+        assert grid is not None
         self.plans += 1
+        self._clearance = clearance
         if occupied.any():
             self.clear = edt.edt(~occupied, anisotropy=(grid.cell, grid.cell), black_border=False)
         else:
             self.clear = np.full(occupied.shape, np.inf)
-        passable = self.clear >= self.radius + self.cfg.clearance + grid.cell / 2
+        passable = self.clear >= self.radius + clearance + grid.cell / 2
         if goal is None:
             self.dist = np.full(passable.shape, np.inf)
             self.pred = np.full(passable.size, -1, dtype=np.int64)
@@ -251,24 +268,32 @@ class InternalMap:
         pred[~on_way] = -1
         return pred.ravel()
 
-    def _entry(self, x: float, y: float) -> tuple[int, float]:
+    def _entry(self, x: float, y: float, near_only: bool = False) -> tuple[int, float]:
         """Where the robot at (x, y) joins the way: the cell near it whose way to the goal plus
         the straight step to its centre is shortest; if none near it has a way (it stands within
         a widened obstacle, or mapped obstacles wall it in), the cell of the whole map that is
-        shortest so. Its flat index and that length (-1 and inf if no cell has a way)."""
+        shortest so (`map.no_way = "goal"`: the goal's own cell, whatever lies between) or that
+        is shortest so among the cells with a way nearest the robot ("nearest": within `reach`
+        cells of the nearest). Its flat index and that length (-1 and inf if no cell has a way)."""
         grid = self.grid
         assert grid is not None
         reach = math.ceil((self.radius + self.cfg.clearance) / grid.cell) + 1
         r, c, _ = grid.cells(np.array([x]), np.array([y]))
         rr = np.arange(max(0, r[0] - reach), min(grid.rows, r[0] + reach + 1))
         cc = np.arange(max(0, c[0] - reach), min(grid.cols, c[0] + reach + 1))
-        for rows, cols in ((rr, cc), (np.arange(grid.rows), np.arange(grid.cols))):
+        windows = [(rr, cc), (np.arange(grid.rows), np.arange(grid.cols))]
+        for whole, (rows, cols) in enumerate(windows[: 1 if near_only else 2]):
             if not rows.size or not cols.size:
                 continue
             dist = self.dist[np.ix_(rows, cols)]
             cx = grid.x0 + (cols + 0.5) * grid.cell
             cy = grid.y0 + (rows + 0.5) * grid.cell
-            total = dist + np.hypot(cx[None, :] - x, cy[:, None] - y)
+            straight = np.hypot(cx[None, :] - x, cy[:, None] - y)
+            total = dist + straight
+            if whole and self.cfg.no_way == "nearest":
+                # Out of the widened obstacle first: only the cells with a way nearest the robot.
+                near = np.where(np.isfinite(dist), straight, np.inf)
+                total = np.where(near <= near.min() + reach * grid.cell, total, np.inf)
             k = int(np.argmin(total))
             best = float(total.flat[k])
             if math.isfinite(best):

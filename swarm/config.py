@@ -267,6 +267,13 @@ class MapConfig:
     obstacle's evidence: 1, the whole arc (the sonar model); less, a narrower beam, so that a
     small obstacle read at the cone's width is not mapped that wide (the cone before the reading
     is cleared whole either way)."""
+    no_way: Literal["goal", "nearest"] = "goal"
+    """What the robot does when no cell near it has a way to the goal on its map (it stands
+    within an obstacle widened by its radius and `clearance`, or its goal does, or its map
+    walls it in): "goal" heads for the cell of least way plus straight step to it, which is
+    the goal's own, straight through what lies between; "nearest" looks for the way again
+    without the clearance (the robot's radius only), and if there is still none near it heads
+    for the nearest cells that have one (out of the widened obstacle first)."""
     progress: Literal["straight", "path"] = "path"
     """What the away reward measures with a map: the straight distance to the goal (as without
     a map), or the length of the way round on the robot's map, both ends on the current map."""

@@ -47,6 +47,13 @@ def test_quick_benchmark_reports_both_rates_and_cleans_up() -> None:
     assert result["flow_echo_ratio"] == pytest.approx(
         result["flow_echo_steps_per_s"] / result["echo_steps_per_s"], rel=1e-3
     )
+    # MPE's simple_spread beside it (mpe2 is in the test extras), and each process's CPU.
+    assert result["mpe_agent_steps_per_s"] > 0
+    assert result["ratio_to_mpe"] == pytest.approx(
+        result["emulator_steps_per_s"] / result["mpe_agent_steps_per_s"], rel=1e-3
+    )
+    assert set(result["cpu_us_per_robot_step"]) == {"world", "qserver", "robot"}
+    assert all(us > 0 for us in result["cpu_us_per_robot_step"].values())
 
 
 def run_swarm_script(*argv: str, timeout: float = 180) -> subprocess.CompletedProcess:

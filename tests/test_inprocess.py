@@ -41,7 +41,12 @@ PAPER = (
             "map.hit_arc=0.5",
             'learning.actions=["avoid", "ignore", "turn_l", "stop"]',
         ),
-        ('map.memory="kept"', "map.hit_arc=0.5", 'learning.actions=["orca"]'),
+        (
+            'map.memory="kept"',
+            "map.hit_arc=0.5",
+            'map.no_way="nearest"',
+            'learning.actions=["orca"]',
+        ),
         ('map.memory="episode"', 'learning.encoder="tiles"'),
     ],
     ids=[

@@ -105,10 +105,10 @@ def test_on_an_empty_map_the_way_is_the_octile_distance():
     assert m.path_distance(1.35, 1.25) == pytest.approx(0.0)
 
 
-def wall_map(memory="episode") -> tuple[InternalMap, Obs]:
+def wall_map(memory="episode", no_way="goal") -> tuple[InternalMap, Obs]:
     """A map with a wall of obstacle cells at x = 2.0 .. 2.1 from y = 0.6 to 1.4, across the straight
     way from (1, 1) to (3, 1)."""
-    m = InternalMap(scenario(memory=memory, clearance=0.1))
+    m = InternalMap(scenario(memory=memory, clearance=0.1, no_way=no_way))
     o = obs()
     m.sense(o)
     r0, c = cell_at(m, 2.05, 0.65)
@@ -175,6 +175,7 @@ def test_an_episode_map_starts_empty_and_a_kept_one_grows_and_remembers():
         ({"clearance": -0.1}, "map.clearance"),
         ({"hit_arc": 1.5}, "map.hit_arc"),
         ({"progress": "euclid"}, "map.progress"),
+        ({"no_way": "wait"}, "map.no_way"),
     ],
 )
 def test_bad_map_options_are_refused_by_name(fields, reason):
@@ -222,3 +223,53 @@ def test_a_robot_already_too_near_an_obstacle_is_led_away_from_it():
     assert math.isfinite(m.path_distance(o.x, o.y))
     sx, _ = m.subgoal(o)
     assert sx < 1.88
+
+
+def corridor_map(no_way: str) -> tuple[InternalMap, Obs]:
+    """The robot at (1, 1) between two walls of obstacle cells 0.4 m apart (x = 0.8 .. 0.9 and
+    1.2 .. 1.3, from y = 0.6 to 1.4), its goal at (3, 1) beyond the one ahead: no cell of the
+    corridor keeps the 0.1 m clearance (their centres are 0.2 m from the walls' at most; a way
+    needs 0.1 + 0.1 + half a cell), every one keeps the robot's radius and half a cell."""
+    m = InternalMap(scenario(clearance=0.1, no_way=no_way))
+    o = obs()
+    m.sense(o)
+    r0, _ = cell_at(m, 1.0, 0.65)
+    r1, _ = cell_at(m, 1.0, 1.35)
+    for x in (0.85, 1.25):
+        m.log_odds[r0 : r1 + 1, cell_at(m, x, 1.0)[1]] = 3.0
+    return m, o
+
+
+def test_with_no_way_near_it_the_robot_heads_for_the_goal_or_squeezes_out_along_the_corridor():
+    m, o = corridor_map("goal")
+    m.plan(o)
+    # No cell near the robot has a way: the whole map's least way plus straight step is the
+    # goal's own cell, so it heads straight at the wall ahead.
+    assert m.subgoal(o) == pytest.approx((3.0, 1.0), abs=m.grid.cell)
+    assert m.plans == 1
+    m, o = corridor_map("nearest")
+    m.plan(o)
+    # Searched again without the clearance: the corridor has a way, out of one of its ends.
+    assert m.plans == 2 and m.clear[cell_at(m, 1.05, 1.05)] == pytest.approx(0.2)
+    sx, sy = m.subgoal(o)
+    assert 0.9 < sx < 1.2 and abs(sy - 1.0) >= 0.3
+    assert m.path_distance(1.0, 1.0) > 2.0 + 0.4  # round a wall's end, not through it
+    m.plan(o)
+    assert m.plans == 2  # the squeezed plan stands while the map and the goal do
+
+
+def test_with_no_way_even_squeezed_the_robot_heads_for_the_nearest_cells_with_one():
+    walled = {}
+    for no_way in ("goal", "nearest"):
+        m, o = wall_map(no_way=no_way)
+        r, c = cell_at(m, 1.0, 1.0)
+        m.log_odds[r - 2 : r + 3, c - 2 : c + 3] = 3.0  # the robot stands in an obstacle block
+        m.log_odds[r, c] = 0.0
+        m.plan(o)
+        entry, _ = m._entry(1.0, 1.0)
+        ex, ey = m.grid.centre(*divmod(entry, m.grid.cols))
+        walled[no_way] = math.hypot(ex - 1.0, ey - 1.0)
+    assert walled["goal"] == pytest.approx(2.0, abs=m.grid.cell)  # the goal's own cell
+    # Out of the block first: the block's edge is 0.25 m off, the first cells with a way (0.15
+    # m from it, the radius and half a cell) 0.4 m; within `reach` (3) cells of those.
+    assert 0.4 <= walled["nearest"] <= 0.4 + 3 * m.grid.cell + 1e-9

@@ -533,7 +533,7 @@ def test_the_zero_shot_study_reports_each_scene_s_success_collisions_and_timeout
         "map, avoid alone",
         "map + tiles",
         "map (hit arc 0.5), avoid alone",
-        "kept map (hit arc 0.5), orca alone",
+        "kept map (hit arc 0.5, no way: nearest), orca alone",
     ]
     assert [r["preset"] for r in rows] == presets
     for r in rows:
