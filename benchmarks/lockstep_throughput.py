@@ -6,9 +6,10 @@ runs benchmarks/echo.py with the same process layout twice: the bare echo (the i
 and the echo of the emulator's own message flow with nothing computed (`--flow emulator`, the
 ceiling of any implementation of that flow). Beside them, what a user would pick for speed:
 PettingZoo MPE's `simple_spread` (the `mpe2` package, `pip install -e '.[bench]'`) with N agents
-taking random actions in this process, in agent-steps/s. Each process's own CPU counter
-(`cpu_s` in summary.json, start-up included) gives the world's, the Q service's and the robots'
-CPU per robot-step. One JSON document goes to stdout (progress to stderr):
+taking random actions in this process, in agent-steps/s. Each process's own CPU counter since
+its run began (`cpu_run_s` in summary.json: from the world's first tick, a robot's first act,
+the Q service's first tick or update) gives the world's, the Q service's and the robots' CPU
+per robot-step; what they spent before (start-up) is reported apart. One JSON document goes to stdout (progress to stderr):
 
     python benchmarks/lockstep_throughput.py --robots 4 16 64 --output bench.json
 """
@@ -116,16 +117,19 @@ def run_emulator(
     shutil.rmtree(run_dir)
     world = summary["world"]
     steps = world["robot_steps"]
-    robots_cpu = sum(r["cpu_s"] for r in summary["robots"].values())
+    processes = {
+        "world": [world],
+        "qserver": [summary["qserver"]],
+        "robot": list(summary["robots"].values()),
+    }
+    running = {k: sum(p["cpu_run_s"] or 0.0 for p in ps) for k, ps in processes.items()}
+    total = {k: sum(p["cpu_s"] for p in ps) for k, ps in processes.items()}
     return {
         "steps_per_s": steps / world["run_s"],
         "ticks": world["ticks"],
         "memory": memory,
-        "cpu_us_per_robot_step": {
-            "world": round(world["cpu_s"] / steps * 1e6, 1),
-            "qserver": round(summary["qserver"]["cpu_s"] / steps * 1e6, 1),
-            "robot": round(robots_cpu / steps * 1e6, 1),
-        },
+        "cpu_us_per_robot_step": {k: round(v / steps * 1e6, 1) for k, v in running.items()},
+        "cpu_s_before_run": {k: round(total[k] - running[k], 2) for k in processes},
     }
 
 
@@ -249,6 +253,7 @@ def measure(
         "ratio_to_flow_echo": ratio(emu["steps_per_s"], flow["robot_steps_per_s"]),
         **versus_mpe,
         "cpu_us_per_robot_step": emu["cpu_us_per_robot_step"],
+        "cpu_s_before_run": emu["cpu_s_before_run"],
         "emulator_ticks": emu["ticks"],
         "echo_ticks": echo["ticks"],
         **{f"robot_{k}": v for k, v in (emu["memory"] or {}).items()},

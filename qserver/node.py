@@ -130,6 +130,7 @@ class QNode(Node):
         tick = self.receive(sample, Tick)
         if tick is None:
             return
+        self.begin_run()
         if self.merger is not None:
             why = self.merger.check_tick(tick.tick, tick.robots, self.scenario.n_robots)
             if why:
@@ -188,6 +189,7 @@ class QNode(Node):
         upd = self.receive(sample, Update)
         if upd is None:
             return
+        self.begin_run()
         if upd.robot != self.keys.robot_of(key):
             self.reject(key, f"update of robot {upd.robot} on the key of another")
             return
@@ -340,7 +342,7 @@ class QNode(Node):
             }
         return {
             "pid": os.getpid(),
-            "cpu_s": round(time.process_time(), 3),
+            **self.cpu(),
             **t,
             **extra,
             "rejected_by_sender": dict(self.rejections.count),

@@ -372,6 +372,7 @@ class RobotNode(Node):
         return False
 
     def act(self, obs: Obs) -> None:
+        self.begin_run()
         self.last_tick = obs.tick
         self.waiting = None
         self.read_deltas()
@@ -427,7 +428,7 @@ class RobotNode(Node):
         s = {f.name: getattr(stats, f.name) for f in COUNTERS}
         return {
             "pid": os.getpid(),
-            "cpu_s": round(time.process_time(), 3),
+            **self.cpu(),
             **s,
             "seq": outbox.seq,
             "acked": outbox.acked,

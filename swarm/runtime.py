@@ -205,6 +205,21 @@ class Node:
         self.link_faults: LinkFaults | None = None
         """Injected link faults, for processes that accept them (`accept_faults`)."""
         self.delayer = Delayer()
+        self.cpu_at_run: float | None = None
+        """The process's CPU seconds when its run began (`begin_run`)."""
+
+    def begin_run(self) -> None:
+        """Mark the start of the run (the world's first tick, a robot's first act, the Q
+        service's first tick or update), once: `cpu` then tells the run from the start-up."""
+        if self.cpu_at_run is None:
+            self.cpu_at_run = time.process_time()
+
+    def cpu(self) -> dict[str, float | None]:
+        """The summary's CPU counters: `cpu_s`, all the process's CPU seconds, and `cpu_run_s`,
+        those since its run began (None if it never did), which per-step figures divide."""
+        now = time.process_time()
+        run = None if self.cpu_at_run is None else round(now - self.cpu_at_run, 3)
+        return {"cpu_s": round(now, 3), "cpu_run_s": run}
 
     def on(
         self,

@@ -54,6 +54,7 @@ def test_quick_benchmark_reports_both_rates_and_cleans_up() -> None:
     )
     assert set(result["cpu_us_per_robot_step"]) == {"world", "qserver", "robot"}
     assert all(us > 0 for us in result["cpu_us_per_robot_step"].values())
+    assert all(s > 0 for s in result["cpu_s_before_run"].values())  # imports, sessions
 
 
 def run_swarm_script(*argv: str, timeout: float = 180) -> subprocess.CompletedProcess:

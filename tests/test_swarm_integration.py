@@ -234,6 +234,7 @@ def test_lockstep_runs_with_the_same_seed_are_identical(procs, tmp_path):
             "table_pulls",
             "run_s",
             "cpu_s",
+            "cpu_run_s",
             "command_latency_ms",
             "incomplete_ticks",  # ticks merged at their deadline, e.g. the last one at exit
         }

@@ -295,6 +295,7 @@ class WorldNode(Node):
     def run(self, ticks: int, episodes: int) -> None:
         """Run until `ticks` ticks or `episodes` episodes (0: no limit) or a stop signal."""
         self.progress.start(ticks, episodes)
+        self.begin_run()
         self.started = next_tick = time.monotonic()
         try:
             self._loop(next_tick)
@@ -375,7 +376,7 @@ class WorldNode(Node):
     def summary(self) -> dict:
         return {
             "pid": os.getpid(),
-            "cpu_s": round(time.process_time(), 3),
+            **self.cpu(),
             "ticks": self.progress.ticks,
             "episodes": self.progress.episodes,
             **dataclasses.asdict(self.stats),
