@@ -205,3 +205,19 @@ def test_scaling_plot_draws_both_benchmarks_and_names_a_bad_file(tmp_path) -> No
     assert (
         bad.returncode == 1 and "world.json: not the JSON of lockstep_throughput.py" in bad.stderr
     )
+
+
+def test_env_benchmark_sets_the_parallel_env_beside_mpe() -> None:
+    proc = subprocess.run(
+        [sys.executable, "benchmarks/env_throughput.py", "--robots", "3", "--agent-steps", "300"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    [row] = json.loads(proc.stdout)["results"]
+    assert row["robots"] == 3 and row["env_agent_steps_per_s"] > 0
+    assert row["env_over_mpe"] == pytest.approx(
+        row["env_agent_steps_per_s"] / row["mpe_agent_steps_per_s"], rel=1e-2
+    )
