@@ -5,7 +5,8 @@
     obs, info = env.reset(seed=0)
 
 `SwarmParallelEnv` drives the world core in process (world/run.py's `World`, as lab/loop.py
-does): every robot of the scenario is an agent, and each step is one tick. What an agent sees,
+does): every robot of the scenario is an agent, and each step is one decision (the
+`learning.action_ticks` ticks a robot holds an action for). What an agent sees,
 what its action does and what it earns come from the robot's own code (`robots.learner.Learner`:
 its map and sub-goal with `[map]`, `motion` for the action's unicycle command, `reward` and
 `progress` for the paper's rewards), so a policy trained here meets the same robot in the
@@ -27,8 +28,8 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from robots.learner import Learner
+from robots.policy import observation, observation_bounds
 from swarm.config import Scenario, load_scenario
-from swarm.encoders import goal_bearing
 from swarm.protocol import NO_ACTION, Cmd, Motion, Obs, Status
 from world.core import World
 
@@ -50,7 +51,7 @@ def scenario_of(scenario: Scenario | str | Path) -> Scenario:
 
 
 class SwarmParallelEnv(ParallelEnv):
-    """Every robot of a scenario as a PettingZoo parallel agent, one tick a step.
+    """Every robot of a scenario as a PettingZoo parallel agent, one decision a step.
 
     Observation (float32 Box): each IR sector's kind (0 free, 1 obstacle or wall, 2 robot),
     each sector's distance read (m, `ir_range` when free), the robot's speed (m/s), and the
@@ -74,13 +75,7 @@ class SwarmParallelEnv(ParallelEnv):
         self.possible_agents = [f"robot_{i}" for i in range(self.scenario.n_robots)]
         self.agents: list[str] = []
         rc = self.scenario.robot
-        n = len(rc.sensor_angles_deg)
-        diagonal = math.hypot(self.scenario.arena.width, self.scenario.arena.height)
-        low = np.array([0] * n + [0.0] * n + [0.0, -math.pi, 0.0], dtype=np.float32)
-        high = np.array(
-            [2] * n + [rc.ir_range] * n + [rc.max_speed, math.pi, diagonal], dtype=np.float32
-        )
-        self._observation_space = spaces.Box(low, high, dtype=np.float32)
+        self._observation_space = spaces.Box(*observation_bounds(self.scenario), dtype=np.float32)
         self._max_rate = math.radians(rc.max_turn_rate_deg_s)
         if continuous:
             self._action_space: spaces.Space = spaces.Box(
@@ -113,58 +108,78 @@ class SwarmParallelEnv(ParallelEnv):
                 self._world.join(i)
             self._learners = {i: Learner.for_robot(scenario, i) for i in range(scenario.n_robots)}
         result = self._world.reset()
-        self._take(result.obs)
+        for i, o in result.obs.items():
+            self._take(i, o)
+            if self._learners[i].map is not None:
+                self._learners[i].map.plan(o)
         self.agents = [f"robot_{i}" for i in sorted(result.obs)]
         return {a: self._observe(a) for a in self.agents}, {a: {} for a in self.agents}
 
     def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
-        assert self._world is not None, "reset() first"
-        heard = self._broadcasts()
-        commands: dict[int, Cmd] = {}
-        for agent in self.agents:
-            i = _robot(agent)
-            o, learner = self._obs[i], self._learners[i]
-            if agent not in actions:
-                commands[i] = Cmd(i, o.tick, NO_ACTION, 0.0, 0.0)
-                continue
-            if self.continuous:
-                speed, turn = (float(v) for v in np.asarray(actions[agent], dtype=float))
-                column = NO_ACTION
-            else:
-                column = int(actions[agent])
-                neighbours = {j: heard[j] for j in sorted(o.ir_peers) if j in heard}
-                speed, turn = learner.motion(o, learner.heading_for(o), column, neighbours)
-            commands[i] = Cmd(i, o.tick, column, speed, turn)
+        """One decision of every agent: its action held for `learning.action_ticks` ticks, or
+        until its episode ends, as the robot process holds it (Ignore, Follow, Avoid and ORCA
+        work their command out anew each tick); the reward is the decision's, as the robot's."""
+        world = self._world
+        assert world is not None, "reset() first"
+        acting = {_robot(a): actions.get(a) for a in self.agents}
+        for i in acting:
+            o = self._obs[i]
             self._decided[i] = (math.hypot(o.goal_x - o.x, o.goal_y - o.y), o.x, o.y)
-        result = self._world.step(commands)
-        self._take(result.obs)
+        ended: dict[int, Status] = {}
+        over = False
+        for _ in range(self.scenario.learning.action_ticks):
+            heard = self._broadcasts()
+            commands = {
+                i: self._command(i, action, heard) for i, action in acting.items() if i not in ended
+            }
+            result = world.step(commands)
+            over = result.episode_over
+            for i, o in result.obs.items():
+                self._take(i, o)
+                if i in acting and i not in ended and Status(o.status).finished:
+                    ended[i] = Status(o.status)
+            if over or len(ended) == len(acting):
+                break
         obs, rewards, terminated, truncated, infos = {}, {}, {}, {}, {}
         for agent in self.agents:
             i = _robot(agent)
-            o = self._obs[i]
+            o, learner = self._obs[i], self._learners[i]
+            if learner.map is not None and i not in ended:
+                learner.map.plan(o)  # a decision's end: the robot plans there
             status = Status(o.status)
             d0, x0, y0 = self._decided[i]
             distance = math.hypot(o.goal_x - o.x, o.goal_y - o.y)
-            learner = self._learners[i]
             rewards[agent] = float(
                 learner.reward(status, *learner.progress(o, distance, d0, x0, y0))
             )
             terminated[agent] = status in (Status.REACHED, Status.COLLISION)
-            truncated[agent] = not terminated[agent] and (
-                status is Status.TIMEOUT or result.episode_over
-            )
+            truncated[agent] = not terminated[agent] and (status is Status.TIMEOUT or over)
             obs[agent] = self._observe(agent)
             infos[agent] = {"status": status.name.lower()}
         self.agents = [a for a in self.agents if not (terminated[a] or truncated[a])]
         return obs, rewards, terminated, truncated, infos
 
-    def _take(self, observed: dict[int, Obs]) -> None:
-        """Each robot's new observation, into its map (sensed, and planned on) if it has one."""
-        for i, o in observed.items():
-            self._obs[i] = o
-            learner = self._learners[i]
-            if learner.map is not None:
-                learner.map.sense(o)
+    def _command(self, i: int, action: Any, heard: dict[int, Motion]) -> Cmd:
+        """Robot `i`'s command this tick for `action` (None: standing still)."""
+        o, learner = self._obs[i], self._learners[i]
+        if action is None:
+            return Cmd(i, o.tick, NO_ACTION, 0.0, 0.0)
+        if self.continuous:
+            speed, turn = (float(v) for v in np.asarray(action, dtype=float))
+            return Cmd(i, o.tick, NO_ACTION, speed, turn)
+        column = int(action)
+        neighbours = {j: heard[j] for j in sorted(o.ir_peers) if j in heard}
+        speed, turn = learner.motion(o, learner.heading_for(o), column, neighbours)
+        return Cmd(i, o.tick, column, speed, turn)
+
+    def _take(self, i: int, o: Obs) -> None:
+        """Robot `i`'s new observation, into its map if it has one: sensed every tick, planned on
+        where the robot decides or its episode ends (the robot process's own order)."""
+        self._obs[i] = o
+        learner = self._learners[i]
+        if learner.map is not None:
+            learner.map.sense(o)
+            if Status(o.status).finished:
                 learner.map.plan(o)
 
     def _broadcasts(self) -> dict[int, Motion]:
@@ -173,17 +188,7 @@ class SwarmParallelEnv(ParallelEnv):
 
     def _observe(self, agent: str) -> np.ndarray:
         i = _robot(agent)
-        o = self._learners[i].heading_for(self._obs[i])
-        rc = self.scenario.robot
-        values = [
-            *o.ir_kind,
-            *(min(d, rc.ir_range) for d in o.ir_dist),
-            min(max(o.speed, 0.0), rc.max_speed),
-            goal_bearing(o),
-            math.hypot(o.goal_x - o.x, o.goal_y - o.y),
-        ]
-        box = self._observation_space
-        return np.clip(np.asarray(values, dtype=np.float32), box.low, box.high)
+        return observation(self._learners[i].heading_for(self._obs[i]), self.scenario)
 
 
 def _robot(agent: str) -> int:

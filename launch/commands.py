@@ -65,6 +65,12 @@ def add_launch_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--quiet", action="store_true", help="no progress display")
     p.add_argument(
+        "--policy",
+        metavar="SPEC",
+        help="robots act by this policy instead of the table, and learn nothing: module:callable "
+        "or a .onnx file (docs/ENVIRONMENTS.md)",
+    )
+    p.add_argument(
         "--faults",
         type=Path,
         metavar="FILE",
@@ -111,7 +117,9 @@ def check_up_args(ns: argparse.Namespace) -> None:
 def add_eval_args(p: argparse.ArgumentParser) -> None:
     add_launch_args(p)
     p.add_argument(
-        "--table", type=Path, required=True, help="the table to evaluate (qtable.npz of a run)"
+        "--table",
+        type=Path,
+        help="the table to evaluate (qtable.npz of a run); with --policy, none is needed",
     )
     p.add_argument(
         "--jitter",

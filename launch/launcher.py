@@ -30,6 +30,7 @@ from launch.summary import eval_block, report, write_summary
 from launch.supervisor import Child, Launcher, LaunchError, console
 from qserver import store
 from qserver.merge import QService
+from robots.policy import load_policy
 from swarm import evaluation
 from swarm.args import (
     override,
@@ -119,6 +120,7 @@ def commands(
     if ns.zenoh_config is not None:
         common += ["--zenoh-config", str(ns.zenoh_config.resolve())]
     world = ["world", str(ns.scenario), "--run-dir", str(run_dir), *common]
+    policy = [] if ns.policy is None else ["--policy", policy_arg(ns.policy)]
     if hold_ticks:
         world += ["--hold-at", ",".join(map(str, hold_ticks))]
     for *_, text in ns.overrides:
@@ -137,7 +139,7 @@ def commands(
         ("world", world),
         ("qserver", ["qserver", "--run-dir", str(run_dir), *common, *qserver_args]),
         *(
-            (f"robot-{i}", ["robot", str(i), "--run-dir", str(run_dir), *common])
+            (f"robot-{i}", ["robot", str(i), "--run-dir", str(run_dir), *common, *policy])
             for i in range(scenario.n_robots)
         ),
     ]
@@ -145,6 +147,11 @@ def commands(
         viz = ["viz", "--run-dir", str(run_dir), *common, "--recording-id", recording_id(run_dir)]
         specs.insert(1, ("viz", viz + [a for sink in ns.viz for a in ("--viz", str(sink))]))
     return [Child(name, argv, run_dir / f"{name}.out") for name, argv in specs]
+
+
+def policy_arg(spec: str) -> str:
+    """`--policy` as the robots take it: an ONNX file by its absolute path."""
+    return str(Path(spec).resolve()) if spec.endswith(".onnx") else spec
 
 
 def recording_id(run_dir: Path) -> str:
@@ -205,7 +212,9 @@ def wait_for_viz(launcher: Launcher, session, keys: Keys, viz: Child) -> None:
 
 def evaluate(ns: argparse.Namespace) -> int:
     """`swarm eval`: the same swarm, greedy on a frozen table, with jittered starts and goals."""
-    if not ns.table.is_file():
+    if ns.table is None and ns.policy is None:
+        raise ConfigError("give --table (the table to evaluate) or --policy")
+    if ns.table is not None and not ns.table.is_file():
         raise ConfigError(f"{ns.table}: --table: no such file")
     if ns.jitter < 0 or ns.heading_jitter < 0:
         raise ConfigError("--jitter and --heading-jitter must be >= 0")
@@ -222,6 +231,8 @@ def evaluate(ns: argparse.Namespace) -> int:
         ns.episodes = evaluation.EPISODES
     # The table as the Q service will load it, before any process starts: a file that is no
     # table, or one of another encoder or sharing, is one clear line and exit code 2.
+    if ns.table is None:
+        return up(ns, kind="eval")
     store.load(QService(scenario_from_args(ns)), ns.table, resume=False)
     return up(ns, qserver_args=("--table", str(ns.table.resolve())), kind="eval")
 
@@ -238,6 +249,8 @@ def up(ns: argparse.Namespace, qserver_args: tuple[str, ...] = (), kind: str = "
     if ns.zenoh_config is not None:  # every process would fail on it: say so once, before any
         make_config(ZenohArgs(ns.zenoh_mode, (endpoint,), (), config_file=str(ns.zenoh_config)))
     schedule = load_schedule(ns.faults, scenario.n_robots) if ns.faults else []
+    if ns.policy is not None:  # every robot would fail on it: say so once, before any starts
+        load_policy(ns.policy, scenario)
     eval_every = getattr(ns, "eval_every", None)  # `swarm up` only
     every = eval_every or getattr(ns, "snapshot_every", None)
     if every:

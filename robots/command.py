@@ -16,6 +16,12 @@ def add_args(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="a restart: continue the counters this robot left in --run-dir",
     )
+    p.add_argument(
+        "--policy",
+        metavar="SPEC",
+        help="act by this policy instead of the table, learning nothing: module:callable or a "
+        ".onnx file (docs/ENVIRONMENTS.md)",
+    )
     add_process_args(p, "the robot's counters")
 
 
@@ -30,7 +36,7 @@ def run(ns: argparse.Namespace) -> int:
     without_openssl()
     from robots.node import main
 
-    return main(ns.id, zenoh_args(ns), ns.swarm, ns.run_dir, ns.wait, ns.resume)
+    return main(ns.id, zenoh_args(ns), ns.swarm, ns.run_dir, ns.wait, ns.resume, ns.policy)
 
 
 COMMAND = Command("robot", "one robot", add_args, run, log_name=lambda ns: f"robot-{ns.id}")

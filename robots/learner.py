@@ -17,6 +17,7 @@ import numpy as np
 
 from robots.order import ObsOrder
 from robots.outbox import Outbox
+from robots.policy import Policy, observation
 from swarm import seeding
 from swarm.config import Scenario
 from swarm.encoders import Encoder, goal_bearing, make_encoder
@@ -173,6 +174,9 @@ class Learner:
             self.map = InternalMap(scenario)
         self.order = ObsOrder(scenario.episode.max_ticks)
         """The episode and tick acted on last, which the next observation must follow."""
+        self.policy: Policy | None = None
+        """A policy of one's own (`--policy`, robots/policy.py) that chooses in place of the
+        table: the robot then learns nothing (its Updates carry no transitions)."""
 
     # --- the table replica ------------------------------------------------------------------
 
@@ -378,7 +382,7 @@ class Learner:
             transition = (s0, a0, r, state, terminal)
             self.stats.reward_sum += r
             self._episode.reward += r
-            if not lrn.frozen:
+            if not lrn.frozen and self.policy is None:
                 self.batch.append(transition)
                 if lrn.merge == "td_delta":  # a constant step size (the config says so)
                     delta = self.q.td_delta(self.replica, transition, lrn.alpha, lrn.gamma)
@@ -391,7 +395,10 @@ class Learner:
             self._episode.table_version = self.version
             self.stats.episodes_log.append(self._episode)
             return Cmd(self.robot, obs.tick, NO_ACTION, 0.0, 0.0), transition
-        action = self.choose(state, free=all(k == IR_FREE for k in obs.ir_kind))
+        if self.policy is not None:
+            action = self.policy(observation(heading_for, self.scenario))
+        else:
+            action = self.choose(state, free=all(k == IR_FREE for k in obs.ir_kind))
         self._prev = (obs.episode, state, action, distance, 1, obs.x, obs.y)
         speed, turn = self.motion(obs, heading_for, action, neighbours)
         return Cmd(self.robot, obs.tick, action, speed, turn), transition

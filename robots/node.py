@@ -15,6 +15,7 @@ from pathlib import Path
 import zenoh
 
 from robots.learner import Learner, RobotEpisode, RobotStats, listens
+from robots.policy import load_policy
 from swarm.codec import decode, encode
 from swarm.config import Scenario
 from swarm.keys import Keys
@@ -567,6 +568,7 @@ def main(
     run_dir: Path | None,
     wait_s: float,
     resume: bool = False,
+    policy: str | None = None,
 ) -> int:
     keys = Keys(swarm)
     os.environ.setdefault("ZENOH_RUNTIME", ROBOT_ZENOH_RUNTIME)
@@ -576,8 +578,10 @@ def main(
             raise SystemExit(
                 f"error: robot id {robot}: scenario {scenario.name!r} has robots 0..{scenario.n_robots - 1}"
             )
+        act_by = None if policy is None else load_policy(policy, scenario)
         files = None if run_dir is None else RobotFiles(run_dir, robot, resume)
         node = RobotNode(scenario, robot, session, keys, files)
+        node.learner.policy = act_by
         node.inbox.stop_on_signals()
         try:
             log.info(

@@ -19,8 +19,9 @@ ALLOWED = {
     "robots": {"swarm"},
     "qserver": {"swarm"},
     "viz": {"swarm"},
-    # The fork server runs robots; eval checks its table; `swarm up --eval-every` evaluates the
-    # Q service's snapshots greedily in process after the run (lab.checkpoints).
+    # The fork server runs robots; eval checks its table and up a --policy; `swarm up
+    # --eval-every` evaluates the Q service's snapshots greedily in process after the run
+    # (lab.checkpoints).
     "launch": {"swarm", "robots", "qserver", "lab"},
     "lab": {"swarm", "world", "robots", "qserver"},  # the cores, in process
     "deploy": set(),  # data: scenarios, studies, fault schedules, zenoh configs

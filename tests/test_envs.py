@@ -1,7 +1,9 @@
 """The PettingZoo and Gymnasium environments (lab/envs.py): the libraries' own API and seed tests,
 and that an agent's commands and rewards are the robot's own."""
 
+import csv
 import math
+import subprocess
 
 import gymnasium
 import numpy as np
@@ -11,8 +13,10 @@ from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 from lab.envs import SwarmEnv, parallel_env
 from robots.learner import Learner
-from swarm.config import load_scenario
-from tests.helpers import SCENARIOS
+from robots.policy import load_policy
+from swarm.config import ConfigError, load_scenario
+from tests.helpers import ROOT, SCENARIOS, swarm_cmd
+from tests.policies import linear_onnx, veer
 
 
 @pytest.mark.parametrize("name", ["crossing3", "dynamic8", "random"])
@@ -39,8 +43,16 @@ def test_a_reset_with_a_seed_draws_that_seed_s_starts_and_goals():
     assert any(not np.array_equal(first[a], other[a]) for a in first)
 
 
+def test_a_step_is_a_decision_held_for_the_scenario_s_action_ticks():
+    env = parallel_env("crossing3")  # decisions held for 6 ticks
+    env.reset(seed=1)
+    tick = env._world.tick
+    env.step({a: 0 for a in env.agents})
+    assert env._world.tick == tick + env.scenario.learning.action_ticks == tick + 6
+
+
 def test_an_agent_s_command_and_rewards_are_the_robot_s_own():
-    scenario = load_scenario(SCENARIOS / "crossing3.toml")
+    scenario = load_scenario(SCENARIOS / "crossing3.toml").replace(learning={"action_ticks": 1})
     env = parallel_env(scenario)
     env.reset(seed=1)
     # The command of each action is Learner.motion's for the same observation.
@@ -90,3 +102,77 @@ def test_a_continuous_action_is_the_command_itself():
     assert all((env._obs[i].x, env._obs[i].y) == (before[i].x, before[i].y) for i in before)
     speed_index = 10  # after five kinds and five distances
     assert all(o[speed_index] == 0.0 for o in env.step(still)[0].values())
+
+
+@pytest.mark.integration
+def test_a_policy_drives_the_swarm_as_it_drives_the_environment(procs, tmp_path):
+    """`swarm up --policy tests.policies:veer` and the ParallelEnv with the same policy and seed
+    give the same episodes, robot by robot; the robots learn nothing."""
+    path = SCENARIOS / "crossing3.toml"
+    args = ("up", str(path), "--episodes", "2", "--seed", "4", *procs.own(tmp_path), "--quiet")
+    out = procs.run(*args, "--policy", "tests.policies:veer")
+    assert out.returncode == 0, out.stderr
+    with (tmp_path / "episodes.csv").open() as f:
+        swarm = [
+            (int(r["episode"]), int(r["robot"]), r["outcome"], int(r["ticks"]), r["path_length"])
+            for r in csv.DictReader(f)
+        ]
+    env = parallel_env(path)
+    obs, _ = env.reset(seed=4)
+    for episode in range(2):
+        if episode:
+            obs, _ = env.reset()
+        while env.agents:
+            obs, *_ = env.step({a: veer(obs[a]) for a in env.agents})
+    mine = [
+        (r.episode, r.robot, str(r.outcome), r.ticks, repr(r.path_length))
+        for r in env._world.records
+    ]
+    assert swarm == mine and len(mine) == 2 * 3
+    with np.load(tmp_path / "qtable.npz") as table:
+        assert not np.count_nonzero(table["values"])
+
+
+def test_a_bad_policy_is_refused_by_name_before_anything_starts(tmp_path):
+    out = subprocess.run(
+        [*swarm_cmd("up", str(SCENARIOS / "crossing3.toml"), "--ticks", "10"), "--policy",
+         "tests.policies:nope", "--run-dir", str(tmp_path / "run")],
+        cwd=ROOT, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert out.returncode != 0
+    assert "--policy tests.policies:nope: module 'tests.policies' has no 'nope'" in out.stderr
+    assert not (tmp_path / "run" / "world.log").exists()
+
+
+def test_an_onnx_policy_gives_the_column_of_its_highest_score(tmp_path):
+    scenario = load_scenario(SCENARIOS / "crossing3.toml")
+    rng = np.random.default_rng(0)
+    weights, bias = rng.normal(size=(13, 4)), rng.normal(size=4)
+    linear_onnx(tmp_path / "linear.onnx", weights, bias)
+    policy = load_policy(str(tmp_path / "linear.onnx"), scenario)
+    env = parallel_env(scenario)
+    obs, _ = env.reset(seed=0)
+    for o in obs.values():
+        expected = int(np.argmax(o.astype(np.float32) @ weights.astype(np.float32) + bias))
+        assert policy(o) == expected
+    (tmp_path / "junk.onnx").write_bytes(b"not a model")
+    with pytest.raises(ConfigError, match="not an ONNX model onnxruntime runs"):
+        load_policy(str(tmp_path / "junk.onnx"), scenario)
+
+
+@pytest.mark.integration
+def test_an_onnx_policy_drives_the_swarm_as_it_drives_the_environment(procs, tmp_path):
+    rng = np.random.default_rng(1)
+    linear_onnx(tmp_path / "p.onnx", rng.normal(size=(13, 4)), rng.normal(size=4))
+    path = SCENARIOS / "crossing3.toml"
+    args = ("up", str(path), "--episodes", "1", "--seed", "2", *procs.own(tmp_path), "--quiet")
+    out = procs.run(*args, "--policy", str(tmp_path / "p.onnx"))
+    assert out.returncode == 0, out.stderr
+    with (tmp_path / "episodes.csv").open() as f:
+        swarm = [(int(r["robot"]), r["outcome"], int(r["ticks"])) for r in csv.DictReader(f)]
+    policy = load_policy(str(tmp_path / "p.onnx"), load_scenario(path))
+    env = parallel_env(path)
+    obs, _ = env.reset(seed=2)
+    while env.agents:
+        obs, *_ = env.step({a: policy(obs[a]) for a in env.agents})
+    assert swarm == [(r.robot, str(r.outcome), r.ticks) for r in env._world.records]
