@@ -2,6 +2,7 @@
 and that an agent's commands and rewards are the robot's own."""
 
 import csv
+import json
 import math
 import subprocess
 
@@ -176,3 +177,18 @@ def test_an_onnx_policy_drives_the_swarm_as_it_drives_the_environment(procs, tmp
     while env.agents:
         obs, *_ = env.step({a: policy(obs[a]) for a in env.agents})
     assert swarm == [(r.robot, str(r.outcome), r.ticks) for r in env._world.records]
+
+
+@pytest.mark.integration
+def test_swarm_eval_takes_a_policy_in_place_of_a_table(procs, tmp_path):
+    path = str(SCENARIOS / "crossing3.toml")
+    out = procs.run(
+        "eval", path, "--policy", "tests.policies:veer", "--episodes", "2",
+        *procs.own(tmp_path), "--quiet",
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["eval"]["episodes"] == 2
+    assert sum(r["updates_sent"] for r in summary["robots"].values()) == 0
+    neither = procs.run("eval", path, "--episodes", "2", "--run-dir", str(tmp_path / "none"))
+    assert neither.returncode != 0 and "give --table" in neither.stderr
