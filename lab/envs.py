@@ -27,10 +27,11 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
+from lab.loop import broadcasts
 from robots.learner import Learner
 from robots.policy import observation, observation_bounds
 from swarm.config import Scenario, load_scenario
-from swarm.protocol import NO_ACTION, Cmd, Motion, Obs, Status
+from swarm.protocol import NO_ACTION, Cmd, Obs, Status
 from world.core import World
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "deploy" / "scenarios"
@@ -128,10 +129,7 @@ class SwarmParallelEnv(ParallelEnv):
         ended: dict[int, Status] = {}
         over = False
         for _ in range(self.scenario.learning.action_ticks):
-            heard = self._broadcasts()
-            commands = {
-                i: self._command(i, action, heard) for i, action in acting.items() if i not in ended
-            }
+            commands = {i: self._command(i, a) for i, a in acting.items() if i not in ended}
             result = world.step(commands)
             over = result.episode_over
             for i, o in result.obs.items():
@@ -159,7 +157,7 @@ class SwarmParallelEnv(ParallelEnv):
         self.agents = [a for a in self.agents if not (terminated[a] or truncated[a])]
         return obs, rewards, terminated, truncated, infos
 
-    def _command(self, i: int, action: Any, heard: dict[int, Motion]) -> Cmd:
+    def _command(self, i: int, action: Any) -> Cmd:
         """Robot `i`'s command this tick for `action` (None: standing still)."""
         o, learner = self._obs[i], self._learners[i]
         if action is None:
@@ -168,7 +166,7 @@ class SwarmParallelEnv(ParallelEnv):
             speed, turn = (float(v) for v in np.asarray(action, dtype=float))
             return Cmd(i, o.tick, NO_ACTION, speed, turn)
         column = int(action)
-        neighbours = {j: heard[j] for j in sorted(o.ir_peers) if j in heard}
+        neighbours = broadcasts(self._obs, sorted(o.ir_peers))
         speed, turn = learner.motion(o, learner.heading_for(o), column, neighbours)
         return Cmd(i, o.tick, column, speed, turn)
 
@@ -182,13 +180,10 @@ class SwarmParallelEnv(ParallelEnv):
             if Status(o.status).finished:
                 learner.map.plan(o)
 
-    def _broadcasts(self) -> dict[int, Motion]:
-        """What each observed robot broadcasts over its IR links this tick."""
-        return {i: Motion(i, o.tick, o.x, o.y, o.heading, o.speed) for i, o in self._obs.items()}
-
     def _observe(self, agent: str) -> np.ndarray:
         i = _robot(agent)
-        return observation(self._learners[i].heading_for(self._obs[i]), self.scenario)
+        box = self._observation_space
+        return observation(self._learners[i].heading_for(self._obs[i]), (box.low, box.high))
 
 
 def _robot(agent: str) -> int:

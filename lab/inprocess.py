@@ -21,7 +21,7 @@ from qserver import store
 from qserver.merge import LockstepMerger, QService
 from robots.learner import Learner
 from swarm.config import Scenario
-from swarm.protocol import Cmd, Motion
+from swarm.protocol import Cmd
 from world.core import EpisodeRecord, StepResult, World
 
 
@@ -113,17 +113,10 @@ def run_lockstep(
         if not inert:
             merger.on_tick(world.tick, sorted(result.obs), now=0.0)
         observed = {r: result.obs[r] for r in sorted(result.obs)}
-        # A robot's broadcast, made when a neighbour first hears it (most robots have none).
-        broadcasts: dict[int, Motion] = {}
         commands = {}
         for robot, obs in observed.items():
-            learner = learners[robot]
-            for j in obs.ir_peers:
-                if j not in broadcasts:
-                    o = observed[j]
-                    broadcasts[j] = Motion(j, o.tick, o.x, o.y, o.heading, o.speed)
-            neighbours = {j: broadcasts[j] for j in sorted(obs.ir_peers)}
-            commands[robot], update = learner.act(obs, neighbours, pulls[robot])
+            neighbours = loop.broadcasts(observed, sorted(obs.ir_peers))
+            commands[robot], update = learners[robot].act(obs, neighbours, pulls[robot])
             if not inert:
                 merger.on_update(update)
         while not inert and merger.merge_next(math.inf) is not None:

@@ -5,10 +5,10 @@ episodes and records the world process would give its robots' commands."""
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 
-from swarm.protocol import Cmd
+from swarm.protocol import Cmd, Motion, Obs
 from world.core import Commands, StepResult, World
 from world.run import Run
 
@@ -26,6 +26,16 @@ class Ran:
     episode_ends: list[tuple[int, float]]
     """Per episode in order, the world tick it ended at and wall-clock seconds from the start of
     the run to then (what the world process writes to episode-times.csv)."""
+
+
+def broadcasts(observed: Mapping[int, Obs], robots: Iterable[int]) -> dict[int, Motion]:
+    """The motion broadcasts of `robots` (ids in `observed`) at this tick, from their
+    observations: what a robot hears over its IR links of the robots in its range."""
+    heard = {}
+    for j in robots:
+        o = observed[j]
+        heard[j] = Motion(j, o.tick, o.x, o.y, o.heading, o.speed)
+    return heard
 
 
 def run(

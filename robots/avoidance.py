@@ -239,9 +239,8 @@ class Reciprocal:
             sim.add_obstacle([(obs.x + px, obs.y + py) for px, py in points[[0, -1]]])
         sim.process_obstacles()
         gx, gy = target[0] - obs.x, target[1] - obs.y
-        scale = min(self.max_speed, math.hypot(gx, gy) / self.tick_s) / max(
-            math.hypot(gx, gy), 1e-9
-        )
+        far = math.hypot(gx, gy)
+        scale = min(self.max_speed, far / self.tick_s) / max(far, 1e-9)
         me = sim.add_agent((obs.x, obs.y))
         sim.set_agent_velocity(
             me, (obs.speed * math.cos(obs.heading), obs.speed * math.sin(obs.heading))

@@ -17,7 +17,7 @@ import numpy as np
 
 from robots.order import ObsOrder
 from robots.outbox import Outbox
-from robots.policy import Policy, observation
+from robots.policy import Policy, observation, observation_bounds
 from swarm import seeding
 from swarm.config import Scenario
 from swarm.encoders import Encoder, goal_bearing, make_encoder
@@ -177,6 +177,8 @@ class Learner:
         self.policy: Policy | None = None
         """A policy of one's own (`--policy`, robots/policy.py) that chooses in place of the
         table: the robot then learns nothing (its Updates carry no transitions)."""
+        self.observation_bounds = observation_bounds(scenario)
+        """What the policy's observation is clipped to."""
 
     # --- the table replica ------------------------------------------------------------------
 
@@ -396,7 +398,7 @@ class Learner:
             self.stats.episodes_log.append(self._episode)
             return Cmd(self.robot, obs.tick, NO_ACTION, 0.0, 0.0), transition
         if self.policy is not None:
-            action = self.policy(observation(heading_for, self.scenario))
+            action = self.policy(observation(heading_for, self.observation_bounds))
         else:
             action = self.choose(state, free=all(k == IR_FREE for k in obs.ir_kind))
         self._prev = (obs.episode, state, action, distance, 1, obs.x, obs.y)

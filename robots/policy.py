@@ -43,9 +43,9 @@ def observation_bounds(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
     return low, high
 
 
-def observation(heading_for: Obs, scenario: Scenario) -> np.ndarray:
-    """What a policy sees of `heading_for` (the Obs with its goal or sub-goal), within
-    `observation_bounds`."""
+def observation(heading_for: Obs, bounds: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """What a policy sees of `heading_for` (the Obs with its goal or sub-goal), clipped to
+    `bounds` (`observation_bounds` of its scenario, worked out once by the caller)."""
     values = [
         *heading_for.ir_kind,
         *heading_for.ir_dist,
@@ -53,8 +53,7 @@ def observation(heading_for: Obs, scenario: Scenario) -> np.ndarray:
         goal_bearing(heading_for),
         math.hypot(heading_for.goal_x - heading_for.x, heading_for.goal_y - heading_for.y),
     ]
-    low, high = observation_bounds(scenario)
-    return np.clip(np.asarray(values, dtype=np.float32), low, high)
+    return np.clip(np.asarray(values, dtype=np.float32), *bounds)
 
 
 def load_policy(spec: str, scenario: Scenario) -> Policy:
