@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
+import numpy as np
 import pytest
 import rerun as rr
 from hypothesis import given, settings
@@ -79,6 +80,27 @@ def test_core_draws_ticks_links_sectors_events_and_the_table(tmp_path):
     assert rewards[2] == pytest.approx([-0.1, -0.1])
     [table] = [r for r in rows["/q/table/shared"] if r.get("Tensor:data")]
     assert table["Tensor:data"][0]["buffer"][1] == pytest.approx(-0.16)
+
+
+def test_a_batch_merged_after_its_tick_s_rewards_were_sent_is_sent_at_its_tick(tmp_path):
+    # A fast lockstep run: the Q service's report of tick 1 for robot 1 comes after 30 more
+    # ticks were drawn, when tick 1's row (robot 0's reward alone) has long been sent.
+    scenario = load_scenario(SCENARIOS / "crossing3.toml", robots=2)
+    path = tmp_path / "late.rrd"
+    rec = rr.RecordingStream("test", recording_id="late")
+    rec.set_sinks(rr.FileSink(str(path)))
+    view = SwarmView(scenario, rec, wall_clock=False)
+    for t in range(32):
+        view.on_state(state(t, (1.0, 2.0), ()), float(t))
+        view.on_merged(Merged(((0, t, -0.1, 0, 0),)), float(t))
+    view.flush(32.0)  # the adapter's periodic flush: tick 1's row goes out
+    view.on_merged(Merged(((1, 1, -5.0, 2, 0),)), 32.0)
+    view.close(33.0)
+    rec.disconnect()
+    rows = [r for r in read_rrd(path)["/robots/reward"] if r.get("Scalars:scalars") is not None]
+    at_1 = [r["Scalars:scalars"] for r in rows if r["tick"] == 1]
+    assert len(at_1) == 2 and np.nansum(at_1, axis=0) == pytest.approx([-0.1, -5.0])
+    assert view.counters.late == 0 and view.tally[1].reward == -5.0
 
 
 def test_ir_links_are_styled_by_the_faults_injected_on_either_robot(tmp_path):

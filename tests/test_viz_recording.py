@@ -104,7 +104,14 @@ def test_saved_recording_matches_the_run(procs, tmp_path):
     assert any(label.startswith("collision") for ls in markers.values() for label in ls)
 
     # Rewards, from the Q service's reports of what it merged: every batch, once, on time.
-    rewards = np.array(list(by_tick(rows["/robots/reward"], "Scalars:scalars").values()))
+    # (A batch reported after its tick's row was sent comes in a row of its own at that tick.)
+    rewards = np.array(
+        [
+            r["Scalars:scalars"]
+            for r in rows["/robots/reward"]
+            if r.get("Scalars:scalars") is not None
+        ]
+    )
     for r, robot in summary["robots"].items():
         assert np.nansum(rewards[:, int(r)]) == pytest.approx(robot["reward_sum"]), r
     assert summary["viz"]["merged"] == sum(r["seq"] for r in robots)

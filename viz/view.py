@@ -172,7 +172,9 @@ class Counters:
     collision_events: int = 0
     reached_events: int = 0
     late: int = 0
-    """States and merged batches that came after their tick was sent (not shown)."""
+    """States that came after their tick was drawn, and merged batches of ticks never drawn
+    (not shown). A batch merged after its tick's rewards were sent is sent later, at its tick:
+    in a fast lockstep run the Q service's report can trail the States by many ticks."""
     table_gaps: int = 0
     """Deltas that did not follow the version held (the adapter then pulls the table)."""
 
@@ -234,8 +236,6 @@ class SwarmView:
         self._states: dict[int, tuple[State, float]] = {}
         self._merged: dict[int, tuple[float, dict[int, tuple[float, int, int]]]] = {}
         """Per tick: wall time of the first batch merged, each robot's (reward, action, staleness)."""
-        self._merged_sent = -1
-        """Last tick whose merged batches were sent."""
         self._drawn = -1
         """Last tick drawn."""
         self._latest = -1
@@ -389,9 +389,6 @@ class SwarmView:
         """Batches the Q service applied: each robot's reward and action, how stale its table was."""
         for robot, tick, reward, action, stale in merged.batches:
             self.counters.merged += 1
-            if tick <= self._merged_sent:
-                self.counters.late += 1
-                continue
             self.tally[robot].reward += reward
             _, row = self._merged.setdefault(tick, (wall, {}))
             row[robot] = (reward, action, stale)
@@ -835,7 +832,6 @@ class SwarmView:
             )
         if not ticks:
             return
-        self._merged_sent = ticks[-1]
         walls = []
         reward = np.full((len(ticks), self.n), np.nan)
         action = np.full((len(ticks), self.n), np.nan)
