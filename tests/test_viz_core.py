@@ -50,12 +50,17 @@ def state(
     )  # fmt: skip
 
 
+def recorded(scenario, path) -> tuple[SwarmView, rr.RecordingStream]:
+    """A view of `scenario` without wall-clock times, recording into the file `path`."""
+    rec = rr.RecordingStream("test", recording_id=path.stem)
+    rec.set_sinks(rr.FileSink(str(path)))
+    return SwarmView(scenario, rec, wall_clock=False), rec
+
+
 def test_core_draws_ticks_links_sectors_events_and_the_table(tmp_path):
     scenario = load_scenario(SCENARIOS / "crossing3.toml", robots=2)
     path = tmp_path / "core.rrd"
-    rec = rr.RecordingStream("test", recording_id="core")
-    rec.set_sinks(rr.FileSink(str(path)))
-    view = SwarmView(scenario, rec, wall_clock=False)
+    view, rec = recorded(scenario, path)
     for t in range(4):
         collide = t == 3
         events = ((EVENT_COLLISION, 0, 1), (EVENT_COLLISION, 1, 0)) if collide else ()
@@ -87,9 +92,7 @@ def test_a_batch_merged_after_its_tick_s_rewards_were_sent_is_sent_at_its_tick(t
     # ticks were drawn, when tick 1's row (robot 0's reward alone) has long been sent.
     scenario = load_scenario(SCENARIOS / "crossing3.toml", robots=2)
     path = tmp_path / "late.rrd"
-    rec = rr.RecordingStream("test", recording_id="late")
-    rec.set_sinks(rr.FileSink(str(path)))
-    view = SwarmView(scenario, rec, wall_clock=False)
+    view, rec = recorded(scenario, path)
     for t in range(32):
         view.on_state(state(t, (1.0, 2.0), ()), float(t))
         view.on_merged(Merged(((0, t, -0.1, 0, 0),)), float(t))
@@ -106,9 +109,7 @@ def test_a_batch_merged_after_its_tick_s_rewards_were_sent_is_sent_at_its_tick(t
 def test_ir_links_are_styled_by_the_faults_injected_on_either_robot(tmp_path):
     scenario = load_scenario(SCENARIOS / "crossing3.toml")
     path = tmp_path / "faults.rrd"
-    rec = rr.RecordingStream("test", recording_id="faults")
-    rec.set_sinks(rr.FileSink(str(path)))
-    view = SwarmView(scenario, rec, wall_clock=False)
+    view, rec = recorded(scenario, path)
     for name in ("world", "robot 0", "robot 1", "robot 2"):
         view.on_alive(name, True, 0.0)
     faults = {  # scheduled at tick t: the world holds there, then they come
@@ -154,9 +155,7 @@ def test_ir_links_are_styled_by_the_faults_injected_on_either_robot(tmp_path):
 
 
 def test_a_delta_that_skips_a_version_asks_for_the_table(tmp_path):
-    rec = rr.RecordingStream("test", recording_id="gap")
-    rec.set_sinks(rr.FileSink(str(tmp_path / "gap.rrd")))
-    view = SwarmView(load_scenario(SCENARIOS / "crossing3.toml"), rec, wall_clock=False)
+    view, _rec = recorded(load_scenario(SCENARIOS / "crossing3.toml"), tmp_path / "gap.rrd")
     assert view.on_delta(Delta.of(-1, 0, 1, 0, (), ()), 0.0)
     assert not view.on_delta(Delta.of(-1, 5, 6, 0, (), ()), 0.0)
     assert view.counters.table_gaps == 1
@@ -190,9 +189,7 @@ def test_viz_values_and_addresses():
 
 def test_a_robot_the_world_lists_late_for_long_shows_as_paused(tmp_path):
     scenario = load_scenario(SCENARIOS / "crossing3.toml", robots=2)
-    rec = rr.RecordingStream("test", recording_id="paused")
-    rec.set_sinks(rr.FileSink(str(tmp_path / "paused.rrd")))
-    view = SwarmView(scenario, rec, wall_clock=False)
+    view, _rec = recorded(scenario, tmp_path / "paused.rrd")
     for name in ("world", "robot 0", "robot 1"):
         view.on_alive(name, True, 0.0)
     shown = []
@@ -261,9 +258,7 @@ def test_the_view_draws_every_state_it_accepts_and_names_the_rest(tmp_path_facto
     """A State whose columns do not fit the scenario is refused with a reason; every other one is
     drawn without an error, whatever its values."""
     scenario = load_scenario(SCENARIOS / "crossing3.toml")
-    rec = rr.RecordingStream("test", recording_id="fuzz")
-    rec.set_sinks(rr.FileSink(str(tmp_path_factory.mktemp("fuzz") / "fuzz.rrd")))
-    view = SwarmView(scenario, rec, wall_clock=False)
+    view, rec = recorded(scenario, tmp_path_factory.mktemp("fuzz") / "fuzz.rrd")
     for s in states:
         why = view.state_fault(s)
         fits = (
