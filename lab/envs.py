@@ -19,8 +19,9 @@ multi-process swarm. docs/ENVIRONMENTS.md documents the spaces and names.
 from __future__ import annotations
 
 import math
+import time
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import gymnasium
 import numpy as np
@@ -31,14 +32,16 @@ from lab.loop import broadcasts
 from robots.learner import Learner
 from robots.policy import observation, observation_bounds
 from swarm.config import Scenario, load_scenario
-from swarm.protocol import NO_ACTION, Cmd, Obs, Status
-from world.core import World
+from swarm.protocol import NO_ACTION, Cmd, Motion, Obs, Status
+from world.core import StepResult, World
+
+if TYPE_CHECKING:
+    import rerun
+
+    from viz.view import SwarmView
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "deploy" / "scenarios"
 """Where a scenario given by name (`"crossing3"`) is looked up."""
-OBSERVATION = ("ir_kind", "ir_dist", "speed", "goal_bearing", "goal_distance")
-"""The observation vector's parts, in order (each sector's kind and distance: 5 entries each
-with the paper's five sectors)."""
 
 
 def scenario_of(scenario: Scenario | str | Path) -> Scenario:
@@ -57,8 +60,10 @@ class SwarmParallelEnv(ParallelEnv):
     Observation (float32 Box): each IR sector's kind (0 free, 1 obstacle or wall, 2 robot),
     each sector's distance read (m, `ir_range` when free), the robot's speed (m/s), and the
     bearing (rad, left positive) and distance (m) of the goal, or of the map's sub-goal with
-    `[map]`. Action: a column of `learning.actions` (Discrete; the paper's four by default),
-    turned into the command as the robot process does; with `continuous`, the command itself,
+    `[map]`; then, with `neighbours` (`learning.policy_neighbours`) K, the K nearest robots
+    it hears over its IR links (robots/policy.py `NEIGHBOUR`). Action: a column of
+    `learning.actions` (Discrete; the paper's four by default), turned into the command as the
+    robot process does; with `continuous`, the command itself,
     (speed m/s, turn rate rad/s) within the robot's limits. Reward: the paper's, every step
     (`learning.reward_*`). Reaching the goal and colliding terminate an agent; the episode's
     tick limit truncates it.
@@ -66,12 +71,30 @@ class SwarmParallelEnv(ParallelEnv):
 
     metadata: ClassVar[dict[str, Any]] = {
         "name": "swarm_v0",
-        "render_modes": [],
+        "render_modes": ["rerun"],
         "is_parallelizable": True,
     }
 
-    def __init__(self, scenario: Scenario | str | Path, continuous: bool = False) -> None:
-        self.scenario = scenario_of(scenario).replace(clock={"mode": "lockstep"})
+    def __init__(
+        self,
+        scenario: Scenario | str | Path,
+        continuous: bool = False,
+        neighbours: int | None = None,
+        render_mode: str | None = None,
+        recording: rerun.RecordingStream | None = None,
+    ) -> None:
+        """`render_mode="rerun"` draws every tick with the swarm viewer's own view
+        (viz/view.py, as `swarm viz` draws a running swarm) into `recording`, or into a
+        native viewer it spawns; `render()` sends what is drawn so far."""
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"render_mode {render_mode!r}: expected None or 'rerun'")
+        self.render_mode = render_mode
+        self._recording = recording
+        self._view: SwarmView | None = None
+        changes: dict[str, Any] = {"clock": {"mode": "lockstep"}}
+        if neighbours is not None:
+            changes["learning"] = {"policy_neighbours": neighbours}
+        self.scenario = scenario_of(scenario).replace(**changes)
         self.continuous = continuous
         self.possible_agents = [f"robot_{i}" for i in range(self.scenario.n_robots)]
         self.agents: list[str] = []
@@ -90,6 +113,8 @@ class SwarmParallelEnv(ParallelEnv):
         self._learners: dict[int, Learner] = {}
         self._obs: dict[int, Obs] = {}
         self._decided: dict[int, tuple[float, float, float]] = {}
+        self._heard_at_end: dict[int, dict[int, Motion]] = {}
+        """What each robot whose episode ended heard at its last tick."""
 
     def observation_space(self, agent: str) -> spaces.Box:
         return self._observation_space
@@ -109,6 +134,8 @@ class SwarmParallelEnv(ParallelEnv):
                 self._world.join(i)
             self._learners = {i: Learner.for_robot(scenario, i) for i in range(scenario.n_robots)}
         result = self._world.reset()
+        self._heard_at_end.clear()
+        self._draw(result)
         for i, o in result.obs.items():
             self._take(i, o)
             if self._learners[i].map is not None:
@@ -131,11 +158,13 @@ class SwarmParallelEnv(ParallelEnv):
         for _ in range(self.scenario.learning.action_ticks):
             commands = {i: self._command(i, a) for i, a in acting.items() if i not in ended}
             result = world.step(commands)
+            self._draw(result)
             over = result.episode_over
             for i, o in result.obs.items():
                 self._take(i, o)
                 if i in acting and i not in ended and Status(o.status).finished:
                     ended[i] = Status(o.status)
+                    self._heard_at_end[i] = broadcasts(self._obs, sorted(o.ir_peers))
             if over or len(ended) == len(acting):
                 break
         obs, rewards, terminated, truncated, infos = {}, {}, {}, {}, {}
@@ -153,9 +182,58 @@ class SwarmParallelEnv(ParallelEnv):
             terminated[agent] = status in (Status.REACHED, Status.COLLISION)
             truncated[agent] = not terminated[agent] and (status is Status.TIMEOUT or over)
             obs[agent] = self._observe(agent)
-            infos[agent] = {"status": status.name.lower()}
+            infos[agent] = {"status": status.name.lower(), "tick": o.tick}
         self.agents = [a for a in self.agents if not (terminated[a] or truncated[a])]
         return obs, rewards, terminated, truncated, infos
+
+    def render(self) -> None:
+        """Send the ticks drawn so far to the recording (`render_mode="rerun"`)."""
+        if self._view is not None:
+            self._view.flush(time.monotonic())
+
+    def close(self) -> None:
+        """Send everything drawn, and wait for the recording to take it."""
+        if self._view is not None:
+            self._view.close(time.monotonic())
+            self._view.rec.flush()
+            self._view = None
+
+    def _draw(self, result: StepResult) -> None:
+        """The tick's State into the view, when rendering: what the world process publishes."""
+        if self.render_mode is None:
+            return
+        assert self._world is not None
+        if self._view is None:
+            import rerun as rr  # only when rendering
+
+            from viz.view import APP_ID, SwarmView, blueprint
+
+            layout = blueprint(self.scenario)
+            rec = self._recording
+            if rec is None:
+                rec = rr.RecordingStream(APP_ID)
+                rec.spawn(default_blueprint=layout)
+            else:
+                rec.send_blueprint(layout)
+            self._view = SwarmView(self.scenario, rec, wall_clock=False)
+        self._view.on_state(self._world.state(result.events, result.obs), wall=0.0)
+
+    def robot(self, agent: str) -> Learner:
+        """The agent's robot controller that the environment acts through (its encoder, map,
+        motion and rewards), for a learner that needs more than the observation vector: the
+        project's own tabular learner (lab/tabular.py)."""
+        return self._learners[_robot(agent)]
+
+    def message(self, agent: str) -> tuple[Obs, dict[int, Motion]]:
+        """The agent's last observation, as the robot process receives it, and the motion
+        broadcasts of the robots it hears at that tick (its IR links)."""
+        i = _robot(agent)
+        return self._obs[i], self._heard(i)
+
+    def _heard(self, i: int) -> dict[int, Motion]:
+        if i in self._heard_at_end:  # what it heard as it ended, not what the others did since
+            return self._heard_at_end[i]
+        return broadcasts(self._obs, sorted(self._obs[i].ir_peers))
 
     def _command(self, i: int, action: Any) -> Cmd:
         """Robot `i`'s command this tick for `action` (None: standing still)."""
@@ -166,8 +244,7 @@ class SwarmParallelEnv(ParallelEnv):
             speed, turn = (float(v) for v in np.asarray(action, dtype=float))
             return Cmd(i, o.tick, NO_ACTION, speed, turn)
         column = int(action)
-        neighbours = broadcasts(self._obs, sorted(o.ir_peers))
-        speed, turn = learner.motion(o, learner.heading_for(o), column, neighbours)
+        speed, turn = learner.motion(o, learner.heading_for(o), column, self._heard(i))
         return Cmd(i, o.tick, column, speed, turn)
 
     def _take(self, i: int, o: Obs) -> None:
@@ -183,26 +260,32 @@ class SwarmParallelEnv(ParallelEnv):
     def _observe(self, agent: str) -> np.ndarray:
         i = _robot(agent)
         box = self._observation_space
-        return observation(self._learners[i].heading_for(self._obs[i]), (box.low, box.high))
+        obs, heard = self.message(agent)
+        heading_for = self._learners[i].heading_for(obs)
+        return observation(heading_for, (box.low, box.high), heard, self.scenario)
 
 
 def _robot(agent: str) -> int:
     return int(agent.rpartition("_")[2])
 
 
-def parallel_env(scenario: Scenario | str | Path, continuous: bool = False) -> SwarmParallelEnv:
+def parallel_env(scenario: Scenario | str | Path, **options: Any) -> SwarmParallelEnv:
     """The PettingZoo parallel environment of a scenario (a Scenario, a path, or a shipped
-    scenario's name such as "crossing3")."""
-    return SwarmParallelEnv(scenario, continuous)
+    scenario's name such as "crossing3"); `options` are SwarmParallelEnv's: `continuous`,
+    `neighbours` (`learning.policy_neighbours`, the heard robots each observation holds),
+    `render_mode` and `recording`."""
+    return SwarmParallelEnv(scenario, **options)
 
 
 class SwarmEnv(gymnasium.Env):
     """The Gymnasium environment of a one-robot scenario: `SwarmParallelEnv`'s one agent."""
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rerun"]}
 
-    def __init__(self, scenario: Scenario | str | Path, continuous: bool = False) -> None:
-        self.parallel = SwarmParallelEnv(scenario, continuous)
+    def __init__(self, scenario: Scenario | str | Path, **options: Any) -> None:
+        """`options` are SwarmParallelEnv's (`continuous`, `render_mode`, `recording`)."""
+        self.parallel = SwarmParallelEnv(scenario, **options)
+        self.render_mode = self.parallel.render_mode
         if self.parallel.scenario.n_robots != 1:
             raise ValueError(
                 f"{self.parallel.scenario.name}: a Gymnasium env takes a one-robot scenario, "
@@ -224,9 +307,26 @@ class SwarmEnv(gymnasium.Env):
         a = self.agent
         return obs[a], rewards[a], terminated[a], truncated[a], infos[a]
 
+    def render(self) -> None:
+        self.parallel.render()
 
-REGISTERED = {"swarm/NarrowPassage-v0": "narrow_passage"}
-"""Gymnasium names of the shipped one-robot scenes."""
-for _name, _scene in REGISTERED.items():
+    def close(self) -> None:
+        self.parallel.close()
+
+
+SCENES = tuple(sorted(p.stem for p in SCENARIOS.glob("*.toml")))
+"""The shipped scenarios `parallel_env` takes by name."""
+REGISTERED = {
+    "swarm/NarrowPassage-v0": {"scenario": "narrow_passage"},
+    "swarm/NarrowPassageContinuous-v0": {"scenario": "narrow_passage", "continuous": True},
+    "swarm/NarrowPassageMap-v0": {
+        "scenario": load_scenario(SCENARIOS / "narrow_passage.toml").replace(
+            map={"memory": "kept", "hit_arc": 0.5, "no_way": "nearest"}
+        )
+    },
+}
+"""Gymnasium names of the shipped one-robot scene: its own actions; the command itself
+(continuous); its actions heading for the sub-goal of a map the robot keeps (issue 22's)."""
+for _name, _kwargs in REGISTERED.items():
     if _name not in gymnasium.registry:
-        gymnasium.register(_name, entry_point=SwarmEnv, kwargs={"scenario": _scene})
+        gymnasium.register(_name, entry_point=SwarmEnv, kwargs=_kwargs)

@@ -20,6 +20,7 @@ from lab import loop
 from qserver import store
 from qserver.merge import LockstepMerger, QService
 from robots.learner import Learner
+from robots.policy import Policy
 from swarm.config import Scenario
 from swarm.protocol import Cmd
 from world.core import EpisodeRecord, StepResult, World
@@ -84,16 +85,20 @@ def run_lockstep(
     tables: dict[int, np.ndarray] | None = None,
     snapshot_every: int = 0,
     on_tick: Callable[[StepResult, Mapping[int, Cmd]], None] | None = None,
+    policy: Policy | None = None,
 ) -> InProcessRun:
     """Run until `ticks` ticks or `episodes` episodes (at least one of them non-zero), starting
     from `tables` (table id -> values, as a Q service loads them) if given; with
     `snapshot_every`, the tables are copied before the first episode, after every
     `snapshot_every` episodes and after the last. `on_tick` sees each tick's observations and
-    the commands the robots chose on them (`lab.trace`)."""
+    the commands the robots chose on them (`lab.trace`). With `policy`, every robot acts by it
+    in place of the table and learns nothing, as `swarm up --policy` runs it."""
     world = World.for_scenario(scenario)
     # Its robots are lockstep ones whatever the scenario's clock: one batch a tick, deltas due.
     robots = scenario.replace(clock={"mode": "lockstep"})
     learners = [Learner.for_robot(robots, i) for i in range(scenario.n_robots)]
+    for learner in learners:
+        learner.policy = policy
     service = QService(scenario)
     if tables is not None:
         service.restore(tables, dict.fromkeys(tables, 0), {}, [])

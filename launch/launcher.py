@@ -245,12 +245,12 @@ def up(ns: argparse.Namespace, qserver_args: tuple[str, ...] = (), kind: str = "
     scenario = scenario_from_args(ns)
     ticks, episodes = stop_condition(ns, scenario)
     endpoint = ns.listen or DEFAULT_ENDPOINT
-    check_port_free(endpoint)
     if ns.zenoh_config is not None:  # every process would fail on it: say so once, before any
         make_config(ZenohArgs(ns.zenoh_mode, (endpoint,), (), config_file=str(ns.zenoh_config)))
     schedule = load_schedule(ns.faults, scenario.n_robots) if ns.faults else []
     if ns.policy is not None:  # every robot would fail on it: say so once, before any starts
         load_policy(ns.policy, scenario)
+    check_port_free(endpoint)  # after the checks of what was given, which say more
     eval_every = getattr(ns, "eval_every", None)  # `swarm up` only
     every = eval_every or getattr(ns, "snapshot_every", None)
     if every:

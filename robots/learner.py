@@ -50,9 +50,11 @@ _STATUS = tuple(Status)
 
 def listens(scenario: Scenario) -> bool:
     """Whether a robot of `scenario` uses its neighbours' motion broadcasts: its encoder reads
-    them, or its Avoid or ORCA action steers by them (robots that do not, need not hear them)."""
+    them, its Avoid or ORCA action steers by them, or a policy's observation holds them
+    (robots that do not, need not hear them)."""
     steers = {"avoid", "orca"} & set(scenario.learning.actions)
-    return make_encoder(scenario).uses_neighbours or bool(steers)
+    policy_hears = scenario.learning.policy_neighbours > 0
+    return make_encoder(scenario).uses_neighbours or bool(steers) or policy_hears
 
 
 @dataclass
@@ -361,8 +363,7 @@ class Learner:
         self.order.acted(obs.episode, obs.tick)
         prev = self._prev if self._prev is not None and self._prev[0] == obs.episode else None
         if prev is None:
-            self.stats.episodes += 1
-            self._episode = RobotEpisode(obs.episode, "", 0, 0.0, self.version, 0, 0)
+            self.begin_episode(obs.episode)
         self.stats.ticks += 1
         self._episode.ticks += 1
         if self.map is not None:
@@ -382,28 +383,36 @@ class Learner:
             r = self.reward(status, *self.progress(obs, distance, d0, x0, y0))
             terminal = status in (Status.REACHED, Status.COLLISION)
             transition = (s0, a0, r, state, terminal)
-            self.stats.reward_sum += r
-            self._episode.reward += r
-            if not lrn.frozen and self.policy is None:
-                self.batch.append(transition)
-                if lrn.merge == "td_delta":  # a constant step size (the config says so)
-                    delta = self.q.td_delta(self.replica, transition, lrn.alpha, lrn.gamma)
-                    self.batch_deltas.append(delta)
-                if lrn.local_updates:
-                    self.q.update(self.replica, transition, self.step_size, lrn.gamma, self.visits)
+            self.learn(transition)
         if status.finished:
-            self._count_outcome(status)
-            self._prev = None
-            self._episode.table_version = self.version
-            self.stats.episodes_log.append(self._episode)
+            self.end_episode(status)
             return Cmd(self.robot, obs.tick, NO_ACTION, 0.0, 0.0), transition
         if self.policy is not None:
-            action = self.policy(observation(heading_for, self.observation_bounds))
+            seen = observation(heading_for, self.observation_bounds, neighbours, self.scenario)
+            action = self.policy(seen)
         else:
             action = self.choose(state, free=all(k == IR_FREE for k in obs.ir_kind))
         self._prev = (obs.episode, state, action, distance, 1, obs.x, obs.y)
         speed, turn = self.motion(obs, heading_for, action, neighbours)
         return Cmd(self.robot, obs.tick, action, speed, turn), transition
+
+    def learn(self, transition: Transition) -> None:
+        """Take a decision's outcome: into its reward sums, and unless the table is frozen or a
+        policy chooses, into the batch for the Q service (and the replica, with
+        `learning.local_updates`). lab/tabular.py's learner over the environment calls it too."""
+        lrn = self.scenario.learning
+        r = transition[2]
+        self.stats.reward_sum += r
+        self._episode.reward += r
+        if lrn.frozen or self.policy is not None:
+            return
+        self.batch.append(transition)
+        if lrn.merge == "td_delta":  # a constant step size (the config says so)
+            self.batch_deltas.append(
+                self.q.td_delta(self.replica, transition, lrn.alpha, lrn.gamma)
+            )
+        if lrn.local_updates:
+            self.q.update(self.replica, transition, self.step_size, lrn.gamma, self.visits)
 
     def heading_for(self, obs: Obs) -> Obs:
         """The observation as the encoder and the actions take it: with a map, its goal is the
@@ -461,7 +470,13 @@ class Learner:
         self.batch_age = 0
         return update
 
-    def _count_outcome(self, status: Status) -> None:
+    def begin_episode(self, episode: int) -> None:
+        """The robot's first tick of `episode`: counted, and its log begun."""
+        self.stats.episodes += 1
+        self._episode = RobotEpisode(episode, "", 0, 0.0, self.version, 0, 0)
+
+    def end_episode(self, status: Status) -> None:
+        """The robot's episode ended with `status`: counted and logged, no decision in force."""
         self._episode.outcome = status.outcome
         if status is Status.REACHED:
             self.stats.reached += 1
@@ -469,6 +484,9 @@ class Learner:
             self.stats.collisions += 1
         elif status is Status.TIMEOUT:
             self.stats.timeouts += 1
+        self._prev = None
+        self._episode.table_version = self.version
+        self.stats.episodes_log.append(self._episode)
 
     @property
     def epsilon(self) -> float:

@@ -25,6 +25,8 @@ from swarm import formations, seeding
 Vec2 = tuple[float, float]
 
 
+MAX_POLICY_NEIGHBOURS = 16
+"""The most heard robots a policy's observation may hold (`learning.policy_neighbours`)."""
 SECTIONS = ("arena", "robot", "learning", "map", "clock", "episode", "run")
 """The scenario's tables of settings (what `--set SECTION.FIELD=VALUE` may change)."""
 
@@ -169,6 +171,10 @@ class LearningConfig:
     """Exploration ratio at the end of the decay."""
     frozen: bool = False
     """Greedy evaluation: epsilon 0, the replica never changes and no transition is sent."""
+    policy_neighbours: int = 0
+    """How many of the robots it hears over its IR links, nearest first, a policy's observation
+    holds besides the robot's own (`--policy` and lab/envs.py; docs/ENVIRONMENTS.md), five
+    values each; 0: none. The table's encoder does not read it."""
     merge: Literal["q_learning", "td_delta", "average"] = "q_learning"
     """How the Q service merges: it applies each transition's Q-learning update itself, in
     arrival order (one table updated by all); it adds the TD deltas robots computed on their own,
@@ -855,6 +861,12 @@ def _validate(s: Scenario, source: str) -> None:
     )
     check(lrn.batch_ticks >= 1, "learning.batch_ticks", "a positive integer", lrn.batch_ticks)
     check(lrn.action_ticks >= 1, "learning.action_ticks", "a positive integer", lrn.action_ticks)
+    check(
+        0 <= lrn.policy_neighbours <= MAX_POLICY_NEIGHBOURS,
+        "learning.policy_neighbours",
+        f"an integer in [0, {MAX_POLICY_NEIGHBOURS}]",
+        lrn.policy_neighbours,
+    )
     check(
         0 <= lrn.update_loss <= 1,
         "learning.update_loss",

@@ -9,6 +9,15 @@ def veer(obs: np.ndarray) -> int:
     return 3 if obs[2] else 0
 
 
+def shy(obs: np.ndarray) -> int:
+    """With `learning.policy_neighbours` >= 1: turn away from the nearest heard robot while it is
+    within 0.6 m and ahead (columns 2 TurnL, 3 TurnR), else as `veer`."""
+    present, distance, bearing = obs[13:16]
+    if present and distance < 0.6 and abs(bearing) < 1.2:
+        return 3 if bearing > 0 else 2
+    return veer(obs)
+
+
 def scores(obs: np.ndarray) -> np.ndarray:
     """One score per column: Follow's (column 1) highest, so the policy takes Follow."""
     return np.array([0.1, 0.9, 0.0, 0.0])

@@ -23,7 +23,8 @@ ALLOWED = {
     # --eval-every` evaluates the Q service's snapshots greedily in process after the run
     # (lab.checkpoints).
     "launch": {"swarm", "robots", "qserver", "lab"},
-    "lab": {"swarm", "world", "robots", "qserver"},  # the cores, in process
+    # The cores, in process; the viewer's core draws the environment (lab/envs.py render).
+    "lab": {"swarm", "world", "robots", "qserver", "viz"},
     "deploy": set(),  # data: scenarios, studies, fault schedules, zenoh configs
     "cli": {"swarm", "world", "robots", "qserver", "viz", "launch", "lab"},
 }
