@@ -68,7 +68,10 @@ class IRLinks:
     the robot listens to the cells within `margin` of its own, so every robot in range is heard.
     A margin of 2 keeps a cell subscribed long before a neighbour's broadcast needs it. A robot
     whose state encoder ignores its neighbours does not `listen` at all: receiving broadcasts
-    it never reads would cost every robot a message per neighbour per tick.
+    it never reads would cost every robot a message per neighbour per tick. In lockstep, where
+    a robot waits for the broadcast of every robot its receivers pick up, broadcasts go with
+    congestion control BLOCK: a router that dropped one (as it did now and then when robots
+    were its clients) made the robot wait out its deadline, and the run differ.
     """
 
     def __init__(self, node: RobotNode, margin: int, lazy: bool, listen: bool) -> None:
@@ -111,6 +114,7 @@ class IRLinks:
                 key,
                 lazy=self.lazy,
                 through=lambda k, deliver: self.node.through("ir", k, deliver),
+                reliable=not self.lazy,
             )
             if len(self.pubs) > 4:
                 self.pubs.popitem(last=False)[1].undeclare()

@@ -105,6 +105,31 @@ def test_in_process_run_equals_the_multi_process_swarm(procs, tmp_path, extra):
 
 
 @pytest.mark.integration
+def test_robots_that_hear_their_neighbours_as_zenoh_clients_equal_the_in_process_run(
+    procs, tmp_path
+):
+    """Every process a client of the router (as in the secure profile): the lockstep broadcasts
+    that robots wait for all go through the router, and none may be dropped there (they are
+    sent with congestion control BLOCK); a dropped one made a robot wait out its deadline and
+    the world act without its command, so the run differed from the in-process one."""
+    path = SCENARIOS / "dynamic8.toml"
+    sets = {"map": {"memory": "kept", "hit_arc": 0.5}, "learning": {"actions": ["orca", "ignore"]}}
+    result = procs.run(
+        "up", str(path), "--ticks", "1200", "--seed", "2", "--zenoh-mode", "client",
+        "--set", 'map.memory="kept"', "--set", "map.hit_arc=0.5",
+        "--set", 'learning.actions=["orca", "ignore"]', *procs.own(tmp_path / "run"), "--quiet",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    run = run_lockstep(load_scenario(path).replace(seed=2, **sets), ticks=1200)
+    assert read_json(tmp_path / "run" / "summary.json")["world"]["late_commands"] == 0
+    with (tmp_path / "run" / "episodes.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert rows == [{k: str(v) for k, v in dataclasses.asdict(r).items()} for r in run.records]
+    with np.load(tmp_path / "run" / "qtable.npz") as z:
+        assert np.array_equal(z["values"][0], run.service.tables[-1])
+
+
+@pytest.mark.integration
 def test_swarm_eval_reports_what_the_in_process_evaluation_gives(procs, tmp_path):
     """Every figure of `swarm eval`'s summary, min separation included, is the in-process
     greedy evaluation's for the same seed, table and jitter (what a study row reports)."""
