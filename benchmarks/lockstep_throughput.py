@@ -9,9 +9,14 @@ PettingZoo MPE's `simple_spread` (the `mpe2` package, `pip install -e '.[bench]'
 taking random actions in this process, in agent-steps/s. Each process's own CPU counter since
 its run began (`cpu_run_s` in summary.json: from the world's first tick, a robot's first act,
 the Q service's first tick or update) gives the world's, the Q service's and the robots' CPU
-per robot-step; what they spent before (start-up) is reported apart. One JSON document goes to stdout (progress to stderr):
+per robot-step; what they spent before (start-up) is reported apart. With `--secure`, each N's
+emulator run is also made in the secure profile (`swarm up --secure`, credentials from `swarm
+keys`), and as plain clients of the router (`--zenoh-mode client`), the three in turn
+`--secure-runs` times; the medians give the profile's cost, and how much of it the clients'
+routing through the router is. One JSON document goes to stdout (progress to stderr):
 
     python benchmarks/lockstep_throughput.py --robots 4 16 64 --output bench.json
+    python benchmarks/lockstep_throughput.py --robots 4 16 --secure --mpe-steps 0
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -92,13 +98,22 @@ def _robot_memory_mb(
 
 
 def run_emulator(
-    robots: int, ticks: int, timeout_s: float, up_flags: tuple[str, ...] = ()
+    robots: int,
+    ticks: int,
+    timeout_s: float,
+    up_flags: tuple[str, ...] = (),
+    secure: Path | None = None,
 ) -> dict[str, Any]:
-    """One `swarm up` run in lockstep; its logs are kept only if it fails."""
+    """One `swarm up` run in lockstep (in the secure profile with the credentials of
+    `secure`); its logs are kept only if it fails."""
     swarm = f"bench-{uuid.uuid4().hex[:12]}"
     run_dir = Path(tempfile.mkdtemp(prefix="bench-"))
+    endpoint = free_endpoint()
+    if secure is not None:
+        endpoint = "tls/" + endpoint.removeprefix("tcp/")
+        up_flags = (*up_flags, "--secure", str(secure))
     argv = [sys.executable, "-m", "cli", "up", str(SCENARIO), "--robots", str(robots)]
-    argv += ["--ticks", str(ticks), "--swarm", swarm, "--listen", free_endpoint()]
+    argv += ["--ticks", str(ticks), "--swarm", swarm, "--listen", endpoint]
     argv += ["--run-dir", str(run_dir), "--quiet", *up_flags]
     with (run_dir / "up.out").open("wb") as out:
         up = start(argv, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT)
@@ -197,7 +212,21 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
         metavar="SECTION.FIELD=VALUE",
         help="pass to swarm up, e.g. 'map.memory=\"episode\"' (a robot's own map)",
     )
+    ap.add_argument(
+        "--secure",
+        action="store_true",
+        help="also run the emulator in the secure profile (swarm up --secure): its cost",
+    )
+    ap.add_argument(
+        "--secure-runs",
+        type=int,
+        default=3,
+        metavar="K",
+        help="with --secure: plain, client and secure emulator runs per N, in turn (default: 3)",
+    )
     ns = ap.parse_args(argv)
+    if ns.secure_runs < 1:
+        raise SystemExit("error: --secure-runs: expected a number >= 1")
     if ns.quick:
         ns.robots = ns.robots or [2]
         ns.emulator_ticks = ns.emulator_ticks or [QUICK_TICKS]
@@ -219,6 +248,50 @@ def ratio(a: float, b: float) -> float:
     return float(f"{a / b:.4g}")
 
 
+def make_credentials(robots: int) -> Path:
+    """A `swarm keys` directory for robots 0 to `robots` - 1 (the caller removes it)."""
+    directory = Path(tempfile.mkdtemp(prefix="bench-keys-")) / "keys"
+    argv = [sys.executable, "-m", "cli", "keys", str(directory), "--robots", str(robots)]
+    made = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, check=False)
+    if made.returncode != 0:
+        raise BenchmarkError(f"swarm keys failed: {made.stderr.strip()}")
+    return directory
+
+
+def secure_cost(
+    robots: int, ticks: int, timeout_s: float, up_flags: tuple[str, ...], keys: Path, runs: int
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Plain, plain-client and secure emulator runs, in turn `runs` times (so all meet the same
+    load on a shared machine): the plain run of median rate, and the secure profile's rates and
+    cost, with the part of it that is the clients' routing through the router (`--zenoh-mode
+    client` without TLS or access control)."""
+    kinds = {
+        "plain": lambda: run_emulator(robots, ticks, timeout_s, up_flags),
+        "client": lambda: run_emulator(
+            robots, ticks, timeout_s, (*up_flags, "--zenoh-mode", "client")
+        ),
+        "secure": lambda: run_emulator(robots, ticks, timeout_s, up_flags, keys),
+    }
+    done: dict[str, list[dict[str, Any]]] = {kind: [] for kind in kinds}
+    for i in range(runs):
+        for kind, run in kinds.items():
+            done[kind].append(run())
+        rates = ", ".join(f"{r[-1]['steps_per_s']:,.0f} {k}" for k, r in done.items())
+        print(f"N={robots}: run {i + 1}/{runs}: {rates} robot-steps/s", file=sys.stderr)
+    for results in done.values():
+        results.sort(key=lambda r: r["steps_per_s"])
+    rate = {k: statistics.median(r["steps_per_s"] for r in v) for k, v in done.items()}
+    return done["plain"][(runs - 1) // 2], {
+        "steps_per_s": round(rate["secure"], 1),
+        "plain_steps_per_s": round(rate["plain"], 1),
+        "client_steps_per_s": round(rate["client"], 1),
+        "cost": round(1 - rate["secure"] / rate["plain"], 3),
+        "cost_over_client": round(1 - rate["secure"] / rate["client"], 3),
+        **{f"{k}_runs": [round(r["steps_per_s"], 1) for r in v] for k, v in done.items()},
+        "cpu_us_per_robot_step": done["secure"][(runs - 1) // 2]["cpu_us_per_robot_step"],
+    }
+
+
 def measure(
     robots: int,
     emulator_ticks: int,
@@ -226,9 +299,16 @@ def measure(
     mpe_steps: int,
     timeout_s: float,
     up_flags: tuple[str, ...],
+    keys: Path | None = None,
+    secure_runs: int = 1,
 ) -> dict[str, Any]:
     print(f"N={robots}: emulator, {emulator_ticks} ticks", file=sys.stderr)
-    emu = run_emulator(robots, emulator_ticks, timeout_s, up_flags)
+    secure: dict[str, Any] = {}
+    if keys is None:
+        emu = run_emulator(robots, emulator_ticks, timeout_s, up_flags)
+    else:
+        emu, profile = secure_cost(robots, emulator_ticks, timeout_s, up_flags, keys, secure_runs)
+        secure = {"secure": profile}
     print(f"N={robots}: {emu['steps_per_s']:,.0f} robot-steps/s; echo", file=sys.stderr)
     echo = run_echo(robots, echo_ticks, echo_warmup(echo_ticks), timeout_s)
     print(f"N={robots}: echo {echo['robot_steps_per_s']:,.0f} robot-steps/s", file=sys.stderr)
@@ -257,21 +337,36 @@ def measure(
         "emulator_ticks": emu["ticks"],
         "echo_ticks": echo["ticks"],
         **{f"robot_{k}": v for k, v in (emu["memory"] or {}).items()},
+        **secure,
     }
 
 
 def main(argv: list[str] | None = None) -> int:
     ns = parse(argv)
     exit_on_sigterm()
+    keys = None
     try:
         flags = ("--exec-robots",) if ns.exec_robots else ()
         flags += tuple(arg for text in ns.set for arg in ("--set", text))
         sizes = zip(ns.robots, ns.emulator_ticks, ns.echo_ticks, ns.mpe_steps, strict=True)
-        results = [measure(n, emu, echo, mpe, ns.timeout, flags) for n, emu, echo, mpe in sizes]
+        keys = make_credentials(max(ns.robots)) if ns.secure else None
+        results = [
+            measure(n, emu, echo, mpe, ns.timeout, flags, keys, ns.secure_runs)
+            for n, emu, echo, mpe in sizes
+        ]
     except (BenchmarkError, EchoError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    doc = {"machine": machine(), "exec_robots": ns.exec_robots, "set": ns.set, "results": results}
+    finally:
+        if keys is not None:
+            shutil.rmtree(keys.parent)
+    doc = {
+        "machine": machine(),
+        "exec_robots": ns.exec_robots,
+        "set": ns.set,
+        "secure_runs": ns.secure_runs if ns.secure else 0,
+        "results": results,
+    }
     emit(doc, ns.output)
     return 0
 

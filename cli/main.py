@@ -5,14 +5,14 @@ from __future__ import annotations
 
 from lab.command import STUDY
 from lab.scene import SCENE
-from launch.commands import EVAL, INJECT, ROUTER, UP
+from launch.commands import EVAL, INJECT, KEYS, ROUTER, UP
 from qserver.command import COMMAND as QSERVER
 from robots.command import COMMAND as ROBOT
 from swarm import args
 from viz.command import COMMAND as VIZ
 from world.command import COMMAND as WORLD
 
-COMMANDS = (ROUTER, WORLD, QSERVER, ROBOT, INJECT, UP, VIZ, STUDY, EVAL, SCENE)
+COMMANDS = (ROUTER, WORLD, QSERVER, ROBOT, INJECT, UP, VIZ, STUDY, EVAL, SCENE, KEYS)
 
 
 def main(argv: list[str] | None = None) -> int:

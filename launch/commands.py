@@ -1,9 +1,10 @@
 """The commands that start and steer a swarm: `swarm router`, `swarm up`, `swarm eval`,
-`swarm inject`."""
+`swarm inject`, and `swarm keys` (the credentials of the secure profile)."""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import sys
 from pathlib import Path
@@ -28,7 +29,14 @@ from swarm.faults import (
 )
 from swarm.keys import Keys
 from swarm.runtime import Inbox
-from swarm.transport import add_zenoh_args, open_session, zenoh_args
+from swarm.transport import (
+    CA_FILE,
+    ROLES,
+    add_zenoh_args,
+    open_session,
+    robot_identity,
+    zenoh_args,
+)
 
 log = logging.getLogger("swarm")
 
@@ -43,13 +51,21 @@ def add_launch_args(p: argparse.ArgumentParser) -> None:
         "--listen",
         default=None,
         metavar="ENDPOINT",
-        help="router endpoint (default: tcp/127.0.0.1:7447)",
+        help="router endpoint (default: tcp/127.0.0.1:7447; with --secure: tls/127.0.0.1:7447)",
     )
     p.add_argument(
         "--zenoh-mode",
         choices=("peer", "client"),
-        default="peer",
-        help="zenoh mode of world, Q service and robots",
+        default=None,
+        help="zenoh mode of world, Q service and robots (default: peer; with --secure: client)",
+    )
+    p.add_argument(
+        "--secure",
+        type=Path,
+        metavar="DIR",
+        help="the secure profile: mutual TLS with the credentials in DIR (from `swarm keys`), "
+        "every process a client of the router, whose access control gives each only its own "
+        "keys (docs/SECURITY.md)",
     )
     p.add_argument(
         "--exec-robots",
@@ -187,7 +203,7 @@ def run_inject(ns: argparse.Namespace) -> int:
     except FaultError as exc:
         raise ConfigError(str(exc)) from None
     keys = Keys(ns.swarm)
-    with open_session(zenoh_args(ns)) as session:
+    with open_session(zenoh_args(ns, "launcher")) as session:
         try:
             try:
                 answer = ask_launcher(session, keys, fault, timeout_s=10.0)
@@ -203,9 +219,29 @@ def run_inject(ns: argparse.Namespace) -> int:
     return 0
 
 
+def add_router_args(p: argparse.ArgumentParser) -> None:
+    add_zenoh_args(p, default_mode="router")
+    p.add_argument(
+        "--robots",
+        type=positive,
+        metavar="N",
+        help="with --secure: the swarm's robot count, which its access control gives keys to "
+        "(default: the robot certificates in DIR, robot-0.pem on)",
+    )
+
+
 def run_router(ns: argparse.Namespace) -> int:
-    """A Python zenoh session in router mode is the router; it runs until SIGTERM or Ctrl-C."""
-    z = zenoh_args(ns)
+    """A Python zenoh session in router mode is the router; it runs until SIGTERM or Ctrl-C.
+    With --secure it enforces the swarm's access control (`launch/access.py`)."""
+    z = zenoh_args(ns, "router")
+    if ns.robots is not None and z.secure is None:
+        raise ConfigError("--robots needs --secure: it sizes the router's access control")
+    if z.secure is not None:
+        from launch.access import access_control
+
+        n = ns.robots if ns.robots is not None else robot_credentials(z.secure.directory)
+        access = access_control(Keys(ns.swarm), n)
+        z = dataclasses.replace(z, secure=dataclasses.replace(z.secure, access=access))
     inbox = Inbox()
     inbox.stop_on_signals()
     with open_session(z):
@@ -214,12 +250,58 @@ def run_router(ns: argparse.Namespace) -> int:
     return 0
 
 
+def robot_credentials(directory: Path) -> int:
+    """How many robots, 0 to N - 1, have a certificate in a `swarm keys` directory (the router
+    needs none of their keys)."""
+    n = 0
+    while (directory / f"{robot_identity(n)}.pem").is_file():
+        n += 1
+    return n
+
+
+def add_keys_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("directory", type=Path, metavar="DIR", help="where the credentials go")
+    p.add_argument("--robots", type=positive, required=True, metavar="N", help="robots 0 to N - 1")
+    p.add_argument(
+        "--days", type=positive, default=365, help="validity of the certificates (default: 365)"
+    )
+    p.add_argument(
+        "--force", action="store_true", help="replace the credentials of a directory made before"
+    )
+
+
+def run_keys(ns: argparse.Namespace) -> int:
+    try:
+        from launch.keys import make_keys
+    except ImportError as exc:
+        raise ConfigError(
+            f"swarm keys needs the cryptography package ({exc}): pip install -e '.[secure]'"
+        ) from None
+    make_keys(ns.directory, ns.robots, ns.days, ns.force)
+    print(
+        f"{ns.directory}: a test CA ({CA_FILE}) and a certificate and key for "
+        f"{', '.join(ROLES)} and robots 0-{ns.robots - 1}, valid {ns.days} days; "
+        "run with --secure DIR (docs/SECURITY.md)"
+    )
+    return 0
+
+
 ROUTER = Command(
     "router",
     "the zenoh router every process connects to",
-    lambda p: add_zenoh_args(p, default_mode="router"),
+    add_router_args,
     run_router,
     log_name=lambda ns: "router",
+)
+KEYS = Command(
+    "keys",
+    "make a test CA and the credentials of the secure profile (--secure DIR)",
+    add_keys_args,
+    run_keys,
+    description="A test CA (ca.pem, ca.key) and, for the router, the world, the Q service, the "
+    "launcher (`swarm up`, `swarm inject`), the viewer and each robot, a private key (0600) and "
+    "a certificate whose common name is its identity. Keep ca.key off the hosts that run "
+    "processes; give each host only ca.pem and its processes' files.",
 )
 INJECT = Command(
     "inject",

@@ -10,6 +10,7 @@ from `launch.forkserver` (in the same group), unless `--exec-robots`.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import shlex
@@ -46,7 +47,19 @@ from swarm.keys import Keys
 from swarm.log import elapsed_and_eta, last_words
 from swarm.protocol import Episode, Fault, ProtocolError, QStats, Tick
 from swarm.runtime import liveliness_put, write_json
-from swarm.transport import DEFAULT_ENDPOINT, TransportError, ZenohArgs, make_config, open_session
+from swarm.transport import (
+    DEFAULT_ENDPOINT,
+    DEFAULT_SECURE_ENDPOINT,
+    ROLES,
+    Secure,
+    TransportError,
+    ZenohArgs,
+    check_credentials,
+    check_tls_endpoints,
+    make_config,
+    open_session,
+    robot_identity,
+)
 
 ROUTER_START_S = 20.0
 """How long the launcher waits for the router it started to accept connections."""
@@ -108,6 +121,24 @@ def default_run_dir(scenario: Scenario, kind: str) -> Path:
     return Path("runs") / f"{scenario.name}-{what}-{stamp}"
 
 
+def transport(ns: argparse.Namespace, scenario: Scenario) -> tuple[str, str]:
+    """The router's endpoint and the other processes' zenoh mode, checked before anything
+    starts; with --secure, that every credential the swarm needs is there."""
+    if ns.secure is None:
+        return ns.listen or DEFAULT_ENDPOINT, ns.zenoh_mode or "peer"
+    if ns.zenoh_mode == "peer":
+        raise ConfigError(
+            "--zenoh-mode peer: with --secure every process is a client of the router (its "
+            "access control acts only on what passes through it)"
+        )
+    endpoint = ns.listen or DEFAULT_SECURE_ENDPOINT
+    check_tls_endpoints((endpoint,))
+    roles = [r for r in ROLES if r != "viewer" or ns.viz]
+    robots = [robot_identity(i) for i in range(scenario.n_robots)]
+    check_credentials(ns.secure, roles + robots)
+    return endpoint, "client"
+
+
 def commands(
     ns: argparse.Namespace,
     scenario: Scenario,
@@ -117,8 +148,12 @@ def commands(
     hold_ticks: list[int] | None = None,
 ) -> list[Child]:
     common = ["--swarm", ns.swarm, "--connect", endpoint, "--mode", ns.zenoh_mode]
+    router = ["router", "--swarm", ns.swarm, "--listen", endpoint]
     if ns.zenoh_config is not None:
         common += ["--zenoh-config", str(ns.zenoh_config.resolve())]
+    if ns.secure is not None:
+        common += ["--secure", str(ns.secure.resolve())]
+        router += ["--secure", str(ns.secure.resolve()), "--robots", str(scenario.n_robots)]
     world = ["world", str(ns.scenario), "--run-dir", str(run_dir), *common]
     policy = [] if ns.policy is None else ["--policy", policy_arg(ns.policy)]
     if hold_ticks:
@@ -135,7 +170,7 @@ def commands(
         if value is not None:
             world += [flag, str(value)]
     specs = [
-        ("router", ["router", "--swarm", ns.swarm, "--listen", endpoint]),
+        ("router", router),
         ("world", world),
         ("qserver", ["qserver", "--run-dir", str(run_dir), *common, *qserver_args]),
         *(
@@ -163,7 +198,7 @@ def check_port_free(endpoint: str) -> None:
     """Refuse at once a tcp endpoint someone already listens on (else we would join their router)."""
     proto, _, address = endpoint.partition("/")
     host, _, port = address.rpartition(":")
-    if proto != "tcp" or not port.isdigit():
+    if proto not in ("tcp", "tls") or not port.isdigit():
         return
     with socket.socket(socket.AF_INET6 if ":" in host.strip("[]") else socket.AF_INET) as s:
         # As a listener binds: the connections of a run that just ended, in TIME_WAIT, do not
@@ -175,10 +210,13 @@ def check_port_free(endpoint: str) -> None:
             raise TransportError(f"cannot listen on {endpoint}: {exc.strerror.lower()}") from None
 
 
-def connect_observer(router: Child, endpoint: str):
+def connect_observer(router: Child, endpoint: str, secure: Path | None):
     """The launcher's own session, once the router accepts it; a router that died says why."""
+    z = ZenohArgs("client", (endpoint,), (), connect_timeout_s=ROUTER_START_S)
+    if secure is not None:
+        z = dataclasses.replace(z, secure=Secure(secure.resolve(), "launcher"))
     try:
-        return open_session(ZenohArgs("client", (endpoint,), (), connect_timeout_s=ROUTER_START_S))
+        return open_session(z)
     except TransportError:
         if router.proc is not None and router.proc.poll() is not None:
             raise TransportError(f"the router did not start: {last_words(router.log)}") from None
@@ -244,9 +282,11 @@ def up(ns: argparse.Namespace, qserver_args: tuple[str, ...] = (), kind: str = "
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     scenario = scenario_from_args(ns)
     ticks, episodes = stop_condition(ns, scenario)
-    endpoint = ns.listen or DEFAULT_ENDPOINT
+    endpoint, ns.zenoh_mode = transport(ns, scenario)
     if ns.zenoh_config is not None:  # every process would fail on it: say so once, before any
-        make_config(ZenohArgs(ns.zenoh_mode, (endpoint,), (), config_file=str(ns.zenoh_config)))
+        secure = None if ns.secure is None else Secure(ns.secure.resolve(), "world")
+        z = ZenohArgs(ns.zenoh_mode, (endpoint,), (), str(ns.zenoh_config), secure=secure)
+        make_config(z)
     schedule = load_schedule(ns.faults, scenario.n_robots) if ns.faults else []
     if ns.policy is not None:  # every robot would fail on it: say so once, before any starts
         load_policy(ns.policy, scenario)
@@ -277,7 +317,7 @@ def up(ns: argparse.Namespace, qserver_args: tuple[str, ...] = (), kind: str = "
         launcher.start(children[0])
         if not ns.exec_robots:
             launcher.start_fork_server(ns.swarm, run_dir / "forkserver.out")
-        with connect_observer(children[0], endpoint) as session:
+        with connect_observer(children[0], endpoint, ns.secure) as session:
             keys = Keys(ns.swarm)
             for c in viz:
                 launcher.start(c)

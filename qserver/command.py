@@ -32,9 +32,8 @@ def run(ns: argparse.Namespace) -> int:
     if ns.snapshot_every and ns.run_dir is None:
         raise ConfigError("--snapshot-every needs --run-dir: the snapshots go to RUN_DIR/snapshots")
     scenario = load_scenario(ns.scenario) if ns.scenario else None
-    return main(
-        zenoh_args(ns), ns.swarm, ns.run_dir, ns.table, scenario, ns.wait, ns.snapshot_every
-    )
+    z = zenoh_args(ns, "qserver")
+    return main(z, ns.swarm, ns.run_dir, ns.table, scenario, ns.wait, ns.snapshot_every)
 
 
 COMMAND = Command(

@@ -6,7 +6,7 @@ import argparse
 import sys
 
 from swarm.args import Command, add_process_args, non_negative
-from swarm.transport import zenoh_args
+from swarm.transport import robot_identity, zenoh_args
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
@@ -36,7 +36,8 @@ def run(ns: argparse.Namespace) -> int:
     without_openssl()
     from robots.node import main
 
-    return main(ns.id, zenoh_args(ns), ns.swarm, ns.run_dir, ns.wait, ns.resume, ns.policy)
+    z = zenoh_args(ns, robot_identity(ns.id))
+    return main(ns.id, z, ns.swarm, ns.run_dir, ns.wait, ns.resume, ns.policy)
 
 
 COMMAND = Command("robot", "one robot", add_args, run, log_name=lambda ns: f"robot-{ns.id}")

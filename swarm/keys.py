@@ -16,7 +16,7 @@ class Keys:
         self.swarm = swarm
         self.root = f"swarm/{swarm}"
 
-    def obs(self, robot: int) -> str:
+    def obs(self, robot: int | str) -> str:
         return f"{self.root}/robot/{robot}/obs"
 
     def cmd(self, robot: int | str) -> str:

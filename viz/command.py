@@ -27,7 +27,7 @@ def run(ns: argparse.Namespace) -> int:
     if ns.run_dir is None and any(s.kind == "save" and s.target is None for s in ns.viz):
         raise ConfigError("--viz save: give a file (save=FILE.rrd) or --run-dir")
     sinks = ns.viz or [VizSink("spawn")]
-    return main(zenoh_args(ns), ns.swarm, ns.run_dir, sinks, ns.recording_id, ns.wait)
+    return main(zenoh_args(ns, "viewer"), ns.swarm, ns.run_dir, sinks, ns.recording_id, ns.wait)
 
 
 COMMAND = Command(

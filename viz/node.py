@@ -67,7 +67,9 @@ class VizNode(Node):
     every sample (some eight a tick) cost more CPU than handling them (docs/PERFORMANCE.md).
     """
 
-    def __init__(self, session: zenoh.Session, keys: Keys) -> None:
+    def __init__(self, session: zenoh.Session, keys: Keys, overhear: bool = True) -> None:
+        """`overhear`: the faults on their way to robots and the world's holds too (queryables
+        that never answer); not in the secure profile, where the viewer may only listen."""
         super().__init__(session, log)
         self.keys = keys
         self.view: SwarmView | None = None
@@ -82,10 +84,8 @@ class VizNode(Node):
         self.subscribe(keys.qstats, "qstats", self._on_qstats)
         self.subscribe(keys.episode, "episode", self._on_episode)
         self.watch(f"{keys.root}/alive/**", "alive", self._on_alive)
-        for key, tag, handler in (
-            (keys.control("*"), "fault", self._on_fault),
-            (keys.hold, "hold", self._on_hold),
-        ):
+        faults = ((keys.control("*"), "fault", self._on_fault), (keys.hold, "hold", self._on_hold))
+        for key, tag, handler in faults if overhear else ():
             self.serve(key, self._overhear(tag, handler), inline=True)
 
     def _overhear(
@@ -281,7 +281,7 @@ def main(
     shown: list[str] = []
     os.nice(NICE)  # before the session and the sinks start their threads, which inherit it
     with open_session(z) as session:
-        node = VizNode(session, keys)
+        node = VizNode(session, keys, overhear=z.secure is None)
         node.stop_on_signals()
         rec = None
         try:

@@ -25,7 +25,8 @@ def run(ns: argparse.Namespace) -> int:
 
     scenario = scenario_from_args(ns)
     ticks, episodes = stop_condition(ns, scenario)
-    return main(scenario, zenoh_args(ns), ns.swarm, ns.run_dir, ticks, episodes, ns.hold_at)
+    z = zenoh_args(ns, "world")
+    return main(scenario, z, ns.swarm, ns.run_dir, ticks, episodes, ns.hold_at)
 
 
 COMMAND = Command(
