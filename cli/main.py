@@ -5,14 +5,16 @@ from __future__ import annotations
 
 from lab.command import STUDY
 from lab.scene import SCENE
-from launch.commands import EVAL, INJECT, KEYS, ROUTER, UP
+from launch.commands import EVAL, INJECT, KEYS, ROBOTS, ROUTER, STATUS, UP
 from qserver.command import COMMAND as QSERVER
 from robots.command import COMMAND as ROBOT
 from swarm import args
 from viz.command import COMMAND as VIZ
 from world.command import COMMAND as WORLD
 
-COMMANDS = (ROUTER, WORLD, QSERVER, ROBOT, INJECT, UP, VIZ, STUDY, EVAL, SCENE, KEYS)
+COMMANDS = (
+    ROUTER, WORLD, QSERVER, ROBOT, ROBOTS, INJECT, UP, STATUS, VIZ, STUDY, EVAL, SCENE, KEYS,
+)  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:

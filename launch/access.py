@@ -74,12 +74,14 @@ def grants(keys: Keys, n_robots: int) -> dict[str, Grants]:
             token=(keys.alive("viz"),),
             watch=(keys.alive("**"),),
         ),
-        # `swarm up` (progress, faults, the world's holds) and `swarm inject`.
+        # `swarm up` (progress, faults, the world's holds), `swarm inject`, `swarm robots`
+        # (the world's scenario, whether the world is there) and `swarm status`.
         "launcher": Grants(
             subscribe=(keys.episode, keys.qstats, keys.tick, keys.delta("*")),
             serve=(keys.launcher, keys.hold),
-            ask=(keys.launcher, keys.control("*")),
-            watch=(keys.alive("qserver"), keys.alive("viz")),
+            ask=(keys.launcher, keys.control("*"), keys.config),
+            token=(keys.alive("finished"),),
+            watch=(keys.alive("**"),),
         ),
     }
     for i in range(n_robots):

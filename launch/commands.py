@@ -11,11 +11,14 @@ from pathlib import Path
 
 from swarm import evaluation
 from swarm.args import (
+    PARTS,
     Command,
     add_scenario_args,
     add_viz_arg,
     check_viz_sinks,
+    parts,
     positive,
+    robot_ids,
 )
 from swarm.config import ConfigError
 from swarm.faults import (
@@ -31,6 +34,8 @@ from swarm.keys import Keys
 from swarm.runtime import Inbox
 from swarm.transport import (
     CA_FILE,
+    DEFAULT_ENDPOINT,
+    DEFAULT_SECURE_ENDPOINT,
     ROLES,
     add_zenoh_args,
     open_session,
@@ -41,18 +46,63 @@ from swarm.transport import (
 log = logging.getLogger("swarm")
 
 
-def add_launch_args(p: argparse.ArgumentParser) -> None:
-    """Flags of the commands that launch a whole swarm."""
-    add_scenario_args(p, ("--mode", "--clock"))
+def add_swarm_args(p: argparse.ArgumentParser) -> None:
+    """The swarm's name and how this launcher's processes reach its router."""
     p.add_argument(
         "--swarm", default="default", help="swarm name; namespaces every key (default: %(default)s)"
     )
-    p.add_argument(
+    where = p.add_mutually_exclusive_group()
+    where.add_argument(
         "--listen",
         default=None,
         metavar="ENDPOINT",
-        help="router endpoint (default: tcp/127.0.0.1:7447; with --secure: tls/127.0.0.1:7447)",
+        help="the endpoint of the router this launcher starts (default: tcp/127.0.0.1:7447; with "
+        "--secure: tls/127.0.0.1:7447)",
     )
+    where.add_argument(
+        "--connect",
+        default=None,
+        metavar="ENDPOINT",
+        help="start no router: join the one at ENDPOINT (this host's `swarm router`, which "
+        "reaches the other hosts': docs/DEPLOY.md)",
+    )
+
+
+def add_linger_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--linger",
+        type=float,
+        default=LINGER_S,
+        metavar="S",
+        help="without the world here: stop once it has been gone S seconds (a link cut shorter "
+        "than that heals; default: %(default)s)",
+    )
+
+
+LINGER_S = 20.0
+"""How long a launcher without the world keeps its processes once the world is gone."""
+
+
+def add_launch_args(p: argparse.ArgumentParser) -> None:
+    """Flags of the commands that launch a whole swarm."""
+    add_scenario_args(p, ("--mode", "--clock"))
+    add_swarm_args(p)
+    p.add_argument(
+        "--only",
+        type=parts,
+        default=frozenset(PARTS),
+        metavar="PARTS",
+        help=f"start only these parts of the swarm, the rest joining from elsewhere: any of "
+        f"{','.join(PARTS)} (default: all; without router, give --connect)",
+    )
+    p.add_argument(
+        "--robot-ids",
+        type=robot_ids,
+        metavar="IDS",
+        help="the robots this launcher starts, e.g. 0-49 or 0,3,5-9 (default: all)",
+    )
+    add_linger_arg(p)
+
     p.add_argument(
         "--zenoh-mode",
         choices=("peer", "client"),
@@ -151,6 +201,52 @@ def add_eval_args(p: argparse.ArgumentParser) -> None:
         metavar="DEG",
         help="start heading jitter (default: %(default)s)",
     )
+
+
+def add_robots_args(p: argparse.ArgumentParser) -> None:
+    """`swarm robots`: robots of a swarm whose world runs elsewhere; the scenario is the world's."""
+    p.add_argument("ids", type=robot_ids, metavar="IDS", help="robot ids, e.g. 0-49 or 0,3,5-9")
+    p.add_argument(
+        "--swarm", default="default", help="swarm name; namespaces every key (default: %(default)s)"
+    )
+    p.add_argument(
+        "--connect",
+        default=None,
+        metavar="ENDPOINT",
+        help="the router to join, this host's (default: tcp/127.0.0.1:7447; with --secure: "
+        "tls/127.0.0.1:7447)",
+    )
+    p.add_argument(
+        "--zenoh-mode", choices=("peer", "client"), default=None, help="the robots' zenoh mode"
+    )
+    p.add_argument("--secure", type=Path, metavar="DIR", help="the secure profile's credentials")
+    p.add_argument("--zenoh-config", type=Path, metavar="FILE", help="the robots' zenoh config")
+    p.add_argument("--exec-robots", action="store_true", help="exec each robot, not forked")
+    p.add_argument("--policy", metavar="SPEC", help="robots act by this policy (as swarm up)")
+    p.add_argument("--run-dir", type=Path, help="where the robots' logs and counters go")
+    p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.add_argument(
+        "--wait",
+        type=float,
+        default=60.0,
+        metavar="S",
+        help="seconds to wait for the world's config (default: %(default)s)",
+    )
+    add_linger_arg(p)
+    p.set_defaults(
+        scenario=None, overrides=[], robots=None, clock=None, seed=None, ticks=None,
+        episodes=None, viz=[], faults=None, listen=None, only=frozenset({"robots"}),
+    )  # fmt: skip
+
+
+def run_robots(ns: argparse.Namespace) -> int:
+    from launch.launcher import up
+
+    ns.robot_ids, ns.connect = (
+        ns.ids,
+        ns.connect or (DEFAULT_ENDPOINT if ns.secure is None else DEFAULT_SECURE_ENDPOINT),
+    )
+    return up(ns, kind="robots")
 
 
 def run_up(ns: argparse.Namespace) -> int:
@@ -292,6 +388,77 @@ ROUTER = Command(
     add_router_args,
     run_router,
     log_name=lambda ns: "router",
+)
+
+
+def add_status_args(p: argparse.ArgumentParser) -> None:
+    add_zenoh_args(p, default_mode="client")
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=2.0,
+        metavar="S",
+        help="seconds to wait for the answers (default: %(default)s)",
+    )
+
+
+def run_status(ns: argparse.Namespace) -> int:
+    """`swarm status`: which of the swarm's processes are up, seen through this host's router
+    (their liveliness tokens), and whether every robot of the world's scenario is among them.
+    Exit code 0 only for a whole swarm: the world, the Q service and every robot."""
+    from swarm.runtime import fetch_scenario
+
+    keys = Keys(ns.swarm)
+    with open_session(zenoh_args(ns, "launcher")) as session:
+        tokens = {
+            str(r.ok.key_expr).removeprefix(keys.alive("")).strip("/")
+            for r in session.liveliness().get(keys.alive("**"), timeout=ns.timeout)
+            if r.ok is not None
+        }
+        n = None
+        if "world" in tokens:
+            n = fetch_scenario(session, keys, ns.timeout, log).n_robots
+    robots = sorted(int(t.split("/")[1]) for t in tokens if t.startswith("robot/"))
+    names = {"world": "world", "qserver": "Q service", "viz": "viewer"}
+    print(
+        f"swarm {ns.swarm!r}: "
+        + ", ".join(f"{shown} {'up' if t in tokens else 'not seen'}" for t, shown in names.items())
+    )
+    missing = [] if n is None else sorted(set(range(n)) - set(robots))
+    of = "" if n is None else f" of {n}"
+    print(f"robots up: {len(robots)}{of}" + (f" ({ids_text(robots)})" if robots else ""))
+    if missing:
+        print(f"robots not seen: {ids_text(missing)}")
+    whole = {"world", "qserver"} <= tokens and n is not None and not missing
+    return 0 if whole else 1
+
+
+def ids_text(ids: list[int]) -> str:
+    """Sorted ids as ranges: [0, 1, 2, 5] -> "0-2, 5" (what `--robot-ids` takes, comma-spaced)."""
+    runs: list[list[int]] = []
+    for i in ids:
+        if runs and i == runs[-1][1] + 1:
+            runs[-1][1] = i
+        else:
+            runs.append([i, i])
+    return ", ".join(str(a) if a == b else f"{a}-{b}" for a, b in runs)
+
+
+STATUS = Command(
+    "status",
+    "which processes of a swarm are up, seen from this host",
+    add_status_args,
+    run_status,
+)
+ROBOTS = Command(
+    "robots",
+    "start robots of a swarm whose world runs elsewhere (e.g. robots 0-49 on this host)",
+    add_robots_args,
+    run_robots,
+    description="Start robots IDS from this host's fork server, joining the swarm through the "
+    "router at --connect, with the scenario the world serves. Exits, stopping them, once the "
+    "world has been gone --linger seconds, or on Ctrl-C; the code is non-zero if a robot "
+    "failed (docs/DEPLOY.md).",
 )
 KEYS = Command(
     "keys",

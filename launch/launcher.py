@@ -12,10 +12,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import logging
 import math
 import shlex
 import signal
 import socket
+import threading
 import time
 import uuid
 from collections import deque
@@ -34,6 +36,7 @@ from qserver.merge import QService
 from robots.policy import load_policy
 from swarm import evaluation
 from swarm.args import (
+    PARTS,
     override,
     scenario_from_args,
     serve_ports,
@@ -46,11 +49,10 @@ from swarm.faults import PROCESS_ACTIONS, FaultError, Target
 from swarm.keys import Keys
 from swarm.log import elapsed_and_eta, last_words
 from swarm.protocol import Episode, Fault, ProtocolError, QStats, Tick
-from swarm.runtime import liveliness_put, write_json
+from swarm.runtime import fetch_scenario, liveliness_put, write_json
 from swarm.transport import (
     DEFAULT_ENDPOINT,
     DEFAULT_SECURE_ENDPOINT,
-    ROLES,
     Secure,
     TransportError,
     ZenohArgs,
@@ -60,6 +62,8 @@ from swarm.transport import (
     open_session,
     robot_identity,
 )
+
+log = logging.getLogger("swarm")
 
 ROUTER_START_S = 20.0
 """How long the launcher waits for the router it started to accept connections."""
@@ -117,26 +121,65 @@ class Progress:
 
 def default_run_dir(scenario: Scenario, kind: str) -> Path:
     stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
-    what = "eval" if kind == "eval" else scenario.clock.mode
+    what = kind if kind in ("eval", "robots") else scenario.clock.mode
     return Path("runs") / f"{scenario.name}-{what}-{stamp}"
 
 
-def transport(ns: argparse.Namespace, scenario: Scenario) -> tuple[str, str]:
-    """The router's endpoint and the other processes' zenoh mode, checked before anything
-    starts; with --secure, that every credential the swarm needs is there."""
+def the_worlds_scenario(ns: argparse.Namespace) -> Scenario:
+    """`swarm robots`: the scenario the swarm's world serves, as its robots will fetch it."""
+    mode = "client" if ns.secure is not None else ns.zenoh_mode or "peer"
+    z = ZenohArgs(mode, (ns.connect,), (), connect_timeout_s=ROUTER_START_S)
+    if ns.secure is not None:
+        check_credentials(ns.secure, ["launcher"])
+        z = dataclasses.replace(z, secure=Secure(ns.secure.resolve(), "launcher"))
+    if ns.zenoh_config is not None:
+        z = dataclasses.replace(z, config_file=str(ns.zenoh_config))
+    with open_session(z) as session:
+        return fetch_scenario(session, Keys(ns.swarm), ns.wait, log)
+
+
+def transport(ns: argparse.Namespace, ids: list[int]) -> tuple[str, str]:
+    """The router's endpoint (the one this launcher starts, or `--connect`'s) and the other
+    processes' zenoh mode, checked before anything starts; with --secure, that every
+    credential the processes this launcher starts need is there (robots `ids`)."""
+    given = ns.connect or ns.listen
     if ns.secure is None:
-        return ns.listen or DEFAULT_ENDPOINT, ns.zenoh_mode or "peer"
+        return given or DEFAULT_ENDPOINT, ns.zenoh_mode or "peer"
     if ns.zenoh_mode == "peer":
         raise ConfigError(
             "--zenoh-mode peer: with --secure every process is a client of the router (its "
             "access control acts only on what passes through it)"
         )
-    endpoint = ns.listen or DEFAULT_SECURE_ENDPOINT
+    endpoint = given or DEFAULT_SECURE_ENDPOINT
     check_tls_endpoints((endpoint,))
-    roles = [r for r in ROLES if r != "viewer" or ns.viz]
-    robots = [robot_identity(i) for i in range(scenario.n_robots)]
-    check_credentials(ns.secure, roles + robots)
+    started = {"router": "router", "world": "world", "qserver": "qserver"}
+    roles = ["launcher", *(r for p, r in started.items() if p in ns.only)]
+    roles += ["viewer"] if ns.viz else []
+    check_credentials(ns.secure, roles + [robot_identity(i) for i in ids])
     return endpoint, "client"
+
+
+def check_parts(ns: argparse.Namespace) -> None:
+    """`--only`, `--connect` and `--robot-ids` together, before anything starts."""
+    if "router" in ns.only and ns.connect is not None:
+        raise ConfigError(
+            "--connect: this launcher starts no router then; leave router out of --only"
+        )
+    if "router" not in ns.only and ns.connect is None:
+        raise ConfigError("--only without router: give --connect ENDPOINT, the router to join")
+    if ns.robot_ids is not None and "robots" not in ns.only:
+        raise ConfigError("--robot-ids: --only starts no robots")
+    needs_world = [
+        flag
+        for flag, given in (
+            ("--faults", ns.faults),
+            ("--eval-every", getattr(ns, "eval_every", None)),
+            ("--snapshot-every", getattr(ns, "snapshot_every", None)),
+        )
+        if given
+    ]
+    if needs_world and not {"world", "qserver"} <= ns.only:
+        raise ConfigError(f"{needs_world[0]}: needs the world and the Q service in --only")
 
 
 def commands(
@@ -181,7 +224,24 @@ def commands(
     if ns.viz:
         viz = ["viz", "--run-dir", str(run_dir), *common, "--recording-id", recording_id(run_dir)]
         specs.insert(1, ("viz", viz + [a for sink in ns.viz for a in ("--viz", str(sink))]))
-    return [Child(name, argv, run_dir / f"{name}.out") for name, argv in specs]
+    ids = robots_of(ns, scenario)
+    wanted = {*(p for p in ns.only if p != "robots"), "viz", *(f"robot-{i}" for i in ids)}
+    return [Child(name, argv, run_dir / f"{name}.out") for name, argv in specs if name in wanted]
+
+
+def robots_of(ns: argparse.Namespace, scenario: Scenario) -> list[int]:
+    """The robots this launcher starts: `--robot-ids`, or all of them with robots in `--only`."""
+    if "robots" not in ns.only:
+        return []
+    if ns.robot_ids is None:
+        return list(range(scenario.n_robots))
+    beyond = sorted(i for i in ns.robot_ids if i >= scenario.n_robots)
+    if beyond:
+        raise ConfigError(
+            f"--robot-ids: robot {beyond[0]} is not in {scenario.name} "
+            f"(robots 0-{scenario.n_robots - 1})"
+        )
+    return sorted(ns.robot_ids)
 
 
 def policy_arg(spec: str) -> str:
@@ -210,15 +270,16 @@ def check_port_free(endpoint: str) -> None:
             raise TransportError(f"cannot listen on {endpoint}: {exc.strerror.lower()}") from None
 
 
-def connect_observer(router: Child, endpoint: str, secure: Path | None):
-    """The launcher's own session, once the router accepts it; a router that died says why."""
+def connect_observer(router: Child | None, endpoint: str, secure: Path | None):
+    """The launcher's own session, once the router accepts it; a router it started that died
+    says why."""
     z = ZenohArgs("client", (endpoint,), (), connect_timeout_s=ROUTER_START_S)
     if secure is not None:
         z = dataclasses.replace(z, secure=Secure(secure.resolve(), "launcher"))
     try:
         return open_session(z)
     except TransportError:
-        if router.proc is not None and router.proc.poll() is not None:
+        if router is not None and router.proc is not None and router.proc.poll() is not None:
             raise TransportError(f"the router did not start: {last_words(router.log)}") from None
         raise
 
@@ -276,21 +337,26 @@ def evaluate(ns: argparse.Namespace) -> int:
 
 
 def up(ns: argparse.Namespace, qserver_args: tuple[str, ...] = (), kind: str = "up") -> int:
+    """Start the swarm's processes (those `--only` names; all by default), show progress until
+    the world finishes (or, without the world here, until it has been gone `--linger` seconds),
+    stop them in order, and write the summary."""
     # Ctrl-C and SIGTERM both stop the swarm in order and write the summary, even when the
     # launcher was started in the background (where a shell makes it ignore SIGINT).
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, signal.default_int_handler)
-    scenario = scenario_from_args(ns)
+    check_parts(ns)
+    scenario = scenario_from_args(ns) if ns.scenario is not None else the_worlds_scenario(ns)
     ticks, episodes = stop_condition(ns, scenario)
-    endpoint, ns.zenoh_mode = transport(ns, scenario)
+    endpoint, ns.zenoh_mode = transport(ns, robots_of(ns, scenario))
     if ns.zenoh_config is not None:  # every process would fail on it: say so once, before any
-        secure = None if ns.secure is None else Secure(ns.secure.resolve(), "world")
+        secure = None if ns.secure is None else Secure(ns.secure.resolve(), "launcher")
         z = ZenohArgs(ns.zenoh_mode, (endpoint,), (), str(ns.zenoh_config), secure=secure)
         make_config(z)
     schedule = load_schedule(ns.faults, scenario.n_robots) if ns.faults else []
     if ns.policy is not None:  # every robot would fail on it: say so once, before any starts
         load_policy(ns.policy, scenario)
-    check_port_free(endpoint)  # after the checks of what was given, which say more
+    if "router" in ns.only:
+        check_port_free(endpoint)  # after the checks of what was given, which say more
     eval_every = getattr(ns, "eval_every", None)  # `swarm up` only
     every = eval_every or getattr(ns, "snapshot_every", None)
     if every:
@@ -300,8 +366,10 @@ def up(ns: argparse.Namespace, qserver_args: tuple[str, ...] = (), kind: str = "
     write_json(run_dir / "scenario.json", scenario.to_dict())
     faults = Faults(schedule, run_dir, scenario.n_robots)
     children = commands(ns, scenario, run_dir, endpoint, qserver_args, faults.hold_ticks)
+    here = "" if ns.only == frozenset(PARTS) else f" (here: {', '.join(c.name for c in children)})"
     console.print(
-        f"[bold]swarm {ns.swarm!r}: {scenario.name}, {scenario.n_robots} robots, {scenario.clock.mode}[/bold] -> {run_dir}"
+        f"[bold]swarm {ns.swarm!r}: {scenario.name}, {scenario.n_robots} robots, "
+        f"{scenario.clock.mode}[/bold]{escape(here)} -> {run_dir}"
     )
     console.print("processes (run each in its own terminal to launch by hand):")
     for c in children:
@@ -313,23 +381,31 @@ def up(ns: argparse.Namespace, qserver_args: tuple[str, ...] = (), kind: str = "
     failed: list[str] = []
     interrupted = False
     viz = [c for c in children if c.name == "viz"]
+    router = next((c for c in children if c.name == "router"), None)
+    linger = None if "world" in ns.only else ns.linger
     try:
-        launcher.start(children[0])
-        if not ns.exec_robots:
+        if router is not None:
+            launcher.start(router)
+        if not ns.exec_robots and "robots" in ns.only:
             launcher.start_fork_server(ns.swarm, run_dir / "forkserver.out")
-        with connect_observer(children[0], endpoint, ns.secure) as session:
+        with connect_observer(router, endpoint, ns.secure) as session:
             keys = Keys(ns.swarm)
             for c in viz:
                 launcher.start(c)
                 wait_for_viz(launcher, session, keys, c)
-            for c in children[1:]:
+            for c in children:
                 if c.proc is None:
                     launcher.start(c)
-            interrupted = watch(launcher, session, keys, ticks, episodes, ns.quiet, failed, faults)
+            interrupted = watch(
+                launcher, session, keys, ticks, episodes, ns.quiet, failed, faults, linger
+            )
             # Robots first, so their last updates reach the Q service and get acknowledged;
             # the viewer last, so it draws everything up to the final table.
             launcher.stop(["world"])
             launcher.stop([c.name for c in children if c.name.startswith("robot-")])
+            elsewhere = set(range(scenario.n_robots)) - set(robots_of(ns, scenario))
+            if "world" in ns.only and "qserver" in ns.only and elsewhere and not interrupted:
+                finish_elsewhere(session, keys, elsewhere, ns.linger)
             launcher.stop(["qserver"])
             launcher.stop(["viz"])
         launcher.stop(["router"])
@@ -340,7 +416,7 @@ def up(ns: argparse.Namespace, qserver_args: tuple[str, ...] = (), kind: str = "
     except KeyboardInterrupt:
         interrupted = True
         launcher.stop(["world"])
-        launcher.stop([c.name for c in children[1:]])
+        launcher.stop([c.name for c in children if c.name != "router"])
         launcher.stop(["router"])
     finally:
         launcher.kill_group()
@@ -367,6 +443,35 @@ def up(ns: argparse.Namespace, qserver_args: tuple[str, ...] = (), kind: str = "
     if interrupted:
         return 130
     return 1 if failed else 0
+
+
+def finish_elsewhere(session, keys: Keys, robots: set[int], timeout_s: float) -> None:
+    """The world finished and the robots run elsewhere: say so (the `alive/finished` token,
+    which their launchers stop them on), and keep the Q service until they are gone, so that
+    their last batches are merged and acknowledged; at most `timeout_s`."""
+    up: set[int] = set()
+    gone = threading.Event()
+
+    def on_robot(sample: zenoh.Sample) -> None:
+        robot = keys.robot_of(str(sample.key_expr))
+        if robot in robots:
+            (up.add if liveliness_put(sample) else up.discard)(robot)
+            if not up:
+                gone.set()
+
+    watcher = session.liveliness().declare_subscriber(
+        keys.alive("robot", "*"), zenoh.handlers.Callback(on_robot, indirect=False), history=True
+    )
+    token = session.liveliness().declare_token(keys.alive("finished"))
+    try:
+        if not gone.wait(timeout_s):
+            console.print(
+                f"[yellow]robots {sorted(up)} still up {timeout_s:g} s after the world "
+                "finished: stopping the Q service[/yellow]"
+            )
+    finally:
+        token.undeclare()
+        watcher.undeclare()
 
 
 def greedy_points(run_dir: Path, scenario: Scenario, ns: argparse.Namespace, q: Child) -> list:
@@ -408,9 +513,11 @@ def watch(
     quiet: bool,
     failed: list[str],
     faults: Faults,
+    linger: float | None = None,
 ) -> bool:
     """Show progress and carry out faults until the world finishes; True if interrupted.
-    Records unexpected deaths in `failed`."""
+    Records unexpected deaths in `failed`. With `linger` (the world runs elsewhere), until the
+    world has been gone that many seconds after it was seen, or every robot here has ended."""
     progress = Progress()
     inbox = launcher.inbox
     injector = Injector(
@@ -426,8 +533,19 @@ def watch(
         session.declare_subscriber(keys.qstats, inbox.handler("qstats")),
         session.declare_subscriber(keys.tick, zenoh.handlers.Callback(on_tick, indirect=False)),
         session.declare_queryable(keys.launcher, inbox.handler("inject")),
-        session.declare_queryable(keys.hold, inbox.handler("hold")),
     ]
+    ours = {c.name for c in launcher.children}
+    if "world" in ours:  # the world asks its own launcher to hold
+        decls.append(session.declare_queryable(keys.hold, inbox.handler("hold")))
+    else:  # the world's launcher says when the world finished (`finish_elsewhere`)
+        for role in ("world", "finished"):
+            decls.append(
+                session.liveliness().declare_subscriber(
+                    keys.alive(role), inbox.handler(role), history=True
+                )
+            )
+    gone_since: float | None = None
+    robots_left = {c for c in ours if c.startswith("robot-")}
     if any(s.at_tick is not None and s.fault.action in PROCESS_ACTIONS for s in faults.schedule):
         # Only then: decoding every delta costs the launcher a little CPU each tick.
         callback = zenoh.handlers.Callback(qservice.on_delta, indirect=False)
@@ -444,16 +562,27 @@ def watch(
     try:
         while True:
             due = injector.started + timed[0].at_s if timed else math.inf
+            if linger is not None and gone_since is not None:
+                if time.monotonic() >= gone_since + linger:
+                    console.print(f"the world has been gone {linger:g} s: stopping", markup=False)
+                    break
+                due = min(due, gone_since + linger)
             wake = min(next_print, due)
             item = inbox.get(None if wake == math.inf else wake - time.monotonic())
             while timed and time.monotonic() >= injector.started + timed[0].at_s:
                 scheduled_fault(injector, timed.popleft().fault)
             if item is not None:
                 tag, payload = item
-                if tag == "exit":
+                if tag == "world":
+                    gone_since = None if liveliness_put(payload) else time.monotonic()
+                elif tag == "finished" and liveliness_put(payload):
+                    console.print("the world finished: stopping", markup=False)
+                    break
+                elif tag == "exit":
                     child, proc = payload
                     if proc is not child.proc or proc.pid in child.injected:
                         continue  # an earlier life, or a death we injected
+                    robots_left.discard(child.name)
                     if child.name == "world":
                         if proc.returncode != 0:
                             failed.append("world")
@@ -473,10 +602,10 @@ def watch(
                         soft_wrap=True,
                     )
                     failed.append(child.name)
-                    if child.name == "qserver":
+                    if child.name == "qserver" or (linger is not None and not robots_left):
                         break
                 elif tag == "inject":
-                    answer_inject(injector, payload)
+                    answer_inject(injector, payload, ours)
                 elif tag == "hold":
                     q = launcher.child("qserver").proc
                     merging = q is not None and q.poll() is None
@@ -513,12 +642,17 @@ def scheduled_fault(injector: Injector, fault: Fault, tick: int | None = None) -
         console.print(f"[red]fault {describe(fault)} failed: {exc}[/red]")
 
 
-def answer_inject(injector: Injector, query: zenoh.Query) -> None:
-    """`swarm inject`: carry out the fault in the query; the reply says what happened."""
+def answer_inject(injector: Injector, query: zenoh.Query, ours: set[str]) -> None:
+    """`swarm inject`: carry out the fault in the query; the reply says what happened. A fault
+    on a process another host's launcher started is that launcher's to answer: no reply."""
     try:
         if query.payload is None:
             raise FaultError("no fault in the query")
         fault = decode(query.payload.to_bytes(), Fault)
+        target = Target.parse(fault.target)
+        elsewhere = target.robot is None or target.robot < injector.n_robots
+        if target.process not in ours and elsewhere:
+            return  # the swarm's, but not this launcher's: the one that started it answers
         result = injector.inject(fault, "inject")
         console.print(f"fault: {describe(fault)}: {result}", markup=False)
         query.reply(query.key_expr, result.encode())

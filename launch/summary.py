@@ -55,6 +55,8 @@ def write_summary(
     codes = {c.name: c.proc.returncode if c.proc else None for c in children}
     robots = {}
     for i in range(scenario.n_robots):
+        if f"robot-{i}" not in pids and not (run_dir / f"robot-{i}.json").exists():
+            continue  # a robot another host's launcher ran (`swarm up --only`, `swarm robots`)
         r = _read(run_dir / f"robot-{i}.json") | _journal_totals(run_dir / f"robot-{i}-updates.csv")
         robots[str(i)] = {
             "pid": pids.get(f"robot-{i}"),
@@ -67,18 +69,18 @@ def write_summary(
         "seed": scenario.seed,
         "n_robots": scenario.n_robots,
         "world": {
-            "pid": pids["world"],
-            "exit_code": codes["world"],
+            "pid": pids.get("world"),
+            "exit_code": codes.get("world"),
             **{k: v for k, v in world.items() if k != "pid"},
         },
         "qserver": {
-            "pid": pids["qserver"],
-            "exit_code": codes["qserver"],
+            "pid": pids.get("qserver"),
+            "exit_code": codes.get("qserver"),
             **{k: v for k, v in q.items() if k not in ("pid", "robots")},
             "per_robot": q.get("robots", {}),
         },
         "robots": robots,
-        "router": {"pid": pids["router"], "exit_code": codes["router"]},
+        "router": {"pid": pids.get("router"), "exit_code": codes.get("router")},
     }
     if "viz" in pids:
         counters = _read(run_dir / "viz.json")
@@ -92,7 +94,8 @@ def write_summary(
     if greedy_curve is not None:  # `swarm up --eval-every`: greedy_curve.csv's rows
         summary["greedy_curve"] = greedy_curve
     write_json(run_dir / "summary.json", summary)
-    _write_episode_staleness(run_dir)
+    if {"world", "qserver"} <= pids.keys():
+        _write_episode_staleness(run_dir)
     return summary
 
 

@@ -52,9 +52,11 @@ class Launcher:
         """Where robots are forked from, once `start_fork_server` ran (else each is exec'd)."""
 
     def start_fork_server(self, swarm: str, log: Path) -> None:
-        """Start the robots' fork server in the swarm's process group (the first child's)."""
-        assert self.group is not None
-        self.forks = ForkClient(swarm, log, self.group)
+        """Start the robots' fork server in the swarm's process group (the first child's), or
+        as the leader of a new one if it is the first (a launcher of robots only)."""
+        self.forks = ForkClient(swarm, log, 0 if self.group is None else self.group)
+        if self.group is None:
+            self.group = self.forks.proc.pid
 
     def start(self, child: Child, append: bool = False) -> None:
         if self.forks is not None and child.name.startswith("robot-"):

@@ -101,6 +101,40 @@ def tick_list(text: str) -> frozenset[int]:
     return ticks
 
 
+PARTS = ("router", "world", "qserver", "robots")
+"""What `swarm up --only` may start (the viewer comes with --viz)."""
+
+
+def parts(text: str) -> frozenset[str]:
+    """`--only world,qserver`: the parts of the swarm this launcher starts."""
+    chosen = frozenset(p.strip() for p in text.split(",") if p.strip())
+    unknown = sorted(chosen - set(PARTS))
+    if unknown or not chosen:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected a comma-separated list of {', '.join(PARTS)}"
+        )
+    return chosen
+
+
+def robot_ids(text: str) -> frozenset[int]:
+    """`0-49` or `0,3,5-9`: robot ids (checked against the scenario's robots once it is known)."""
+    ids: set[int] = set()
+    for part in text.split(","):
+        first, dash, last = part.strip().partition("-")
+        try:
+            lo, hi = int(first), int(last if dash else first)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"{text!r}: expected robot ids such as 0-49 or 0,3,5-9"
+            ) from None
+        if lo < 0 or hi < lo:
+            raise argparse.ArgumentTypeError(
+                f"{part.strip()!r}: expected FIRST-LAST, 0 <= FIRST <= LAST"
+            )
+        ids.update(range(lo, hi + 1))
+    return frozenset(ids)
+
+
 # --- the scenario -------------------------------------------------------------------------------
 
 

@@ -223,8 +223,12 @@ def make_config(z: ZenohArgs) -> zenoh.Config:
     if not z.mesh:
         conf.insert_json5("scouting/gossip/autoconnect", json.dumps(ROUTERS_ONLY))
     if z.connect:
-        conf.insert_json5("connect/timeout_ms", str(int(z.connect_timeout_s * 1000)))
-        conf.insert_json5("connect/exit_on_failure", "true")
+        # Give up within seconds, with a clear error, unless the file says otherwise: the router
+        # of a host (host-router.json5) starts without the other hosts' routers and keeps trying.
+        if conf.get_json("connect/timeout_ms") == "null":
+            conf.insert_json5("connect/timeout_ms", str(int(z.connect_timeout_s * 1000)))
+        if conf.get_json("connect/exit_on_failure") == "null":
+            conf.insert_json5("connect/exit_on_failure", "true")
     if z.secure is not None:
         fill_secure(conf, z.secure, z.mode, path)
     return conf
