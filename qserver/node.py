@@ -94,7 +94,8 @@ class QNode(Node):
             else None
         )
         self.pub_delta = {
-            tid: self.publisher(keys.delta(tid), lockstep=True) for tid in self.service.tables
+            tid: self.publisher(keys.delta(tid), express=True, lossless=self.merger is not None)
+            for tid in self.service.tables
         }
         self.pub_stats = self.publisher(keys.qstats)
         # Reliable: a recording holds every batch's reward (a full queue must not drop one).

@@ -189,8 +189,10 @@ class RobotNode(Node):
         self._snapshot_at = 0.0
         if files is not None and files.resume:
             self.restarts = files.take_over(self) + 1
-        self.pub_cmd = self.publisher(keys.cmd(robot), lockstep=True, link="cmd")
-        self.pub_update = self.publisher(keys.update(robot), lockstep=True)
+        self.pub_cmd = self.publisher(
+            keys.cmd(robot), express=True, lossless=self.lockstep, link="cmd"
+        )
+        self.pub_update = self.publisher(keys.update(robot), express=True, lossless=True)
         self.subscribe(keys.obs(robot), "obs", self._on_obs, link="obs")
         self.deltas: deque[zenoh.Sample] = deque(maxlen=None if self.lockstep else DELTA_BACKLOG)
         """Deltas received, read at the robot's next step (lockstep: as they come)."""

@@ -319,16 +319,16 @@ class Node:
         self._decls.append(self.session.declare_queryable(key, callback))
 
     def publisher(
-        self, key: str, *, lockstep: bool = False, link: str | None = None
+        self, key: str, *, express: bool = False, lossless: bool = False, link: str | None = None
     ) -> zenoh.Publisher | LinkPublisher:
-        """`lockstep` traffic is never dropped (congestion BLOCK) and skips batching (express);
-        with `link`, puts cross that link's injected faults."""
-        if lockstep:
-            pub = self.session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK, express=True
-            )
-        else:
-            pub = self.session.declare_publisher(key)
+        """`express` traffic skips batching. `lossless` traffic is never dropped for a full queue
+        (congestion BLOCK): what a lockstep run waits for, and the update batches, whose
+        accounting must hold. The rest is dropped then, as a radio would lose it, rather than
+        held: a router that cannot pass a BLOCK message on to a slow link holds every other
+        message behind it, the other hosts' too (docs/FAULTS.md, "Between hosts, emulated").
+        With `link`, puts cross that link's injected faults."""
+        congestion = zenoh.CongestionControl.BLOCK if lossless else zenoh.CongestionControl.DROP
+        pub = self.session.declare_publisher(key, congestion_control=congestion, express=express)
         wrapped = pub if link is None else LinkPublisher(self, link, pub)
         self._decls.append(wrapped)
         return wrapped

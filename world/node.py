@@ -138,12 +138,13 @@ class WorldNode(Node):
         self.qserver_alive = False
         self.lockstep = scenario.clock.mode == "lockstep"
         self.pub_obs = [
-            self.publisher(keys.obs(i), lockstep=True) for i in range(scenario.n_robots)
+            self.publisher(keys.obs(i), express=True, lossless=self.lockstep)
+            for i in range(scenario.n_robots)
         ]
-        self.pub_tick = self.publisher(keys.tick, lockstep=True)
+        self.pub_tick = self.publisher(keys.tick, express=True, lossless=self.lockstep)
         # Reliable: a recording holds every tick (a full queue must not drop one).
         self.pub_state = self.lazy_publisher(keys.state, reliable=True)
-        self.pub_episode = self.publisher(keys.episode, lockstep=True)
+        self.pub_episode = self.publisher(keys.episode, express=True, lossless=self.lockstep)
         config = encode(Config(scenario.to_dict(drawn=True)))
         self.serve(keys.config, lambda q: q.reply(keys.config, config), inline=True)
         self.subscribe(keys.cmd("*"), "cmd", self._on_cmd)
