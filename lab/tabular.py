@@ -28,13 +28,13 @@ def train(env: SwarmParallelEnv, seed: int, episodes: int) -> QService:
     """Train on `env` for `episodes` episodes from `reset(seed=seed)`; the Q service, with its
     tables and counters. The agents' Learners (`env.robot`) keep their statistics."""
     lrn = env.scenario.learning
-    given = [name for name in UNSUPPORTED if getattr(lrn, name)]
-    if given or lrn.merge == "average":
-        what = ", ".join(
-            [f"learning.{n}" for n in given]
-            + ["learning.merge = average"] * (lrn.merge == "average")
+    given = [f"learning.{name}" for name in UNSUPPORTED if getattr(lrn, name)]
+    if lrn.merge == "average":
+        given.append("learning.merge = average")
+    if given:
+        raise ConfigError(
+            f"{', '.join(given)}: the tabular learner over the environment merges at once"
         )
-        raise ConfigError(f"{what}: the tabular learner over the environment merges at once")
     service = QService(env.scenario)
     env.reset(seed=seed)
     for episode in range(episodes):

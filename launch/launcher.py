@@ -127,14 +127,9 @@ def default_run_dir(scenario: Scenario, kind: str) -> Path:
 
 def the_worlds_scenario(ns: argparse.Namespace) -> Scenario:
     """`swarm robots`: the scenario the swarm's world serves, as its robots will fetch it."""
-    mode = "client" if ns.secure is not None else ns.zenoh_mode or "peer"
-    z = ZenohArgs(mode, (ns.connect,), (), connect_timeout_s=ROUTER_START_S)
     if ns.secure is not None:
         check_credentials(ns.secure, ["launcher"])
-        z = dataclasses.replace(z, secure=Secure(ns.secure.resolve(), "launcher"))
-    if ns.zenoh_config is not None:
-        z = dataclasses.replace(z, config_file=str(ns.zenoh_config))
-    with open_session(z) as session:
+    with connect_observer(None, ns.connect, ns.secure) as session:
         return fetch_scenario(session, Keys(ns.swarm), ns.wait, log)
 
 
@@ -152,8 +147,7 @@ def transport(ns: argparse.Namespace, ids: list[int]) -> tuple[str, str]:
         )
     endpoint = given or DEFAULT_SECURE_ENDPOINT
     check_tls_endpoints((endpoint,))
-    started = {"router": "router", "world": "world", "qserver": "qserver"}
-    roles = ["launcher", *(r for p, r in started.items() if p in ns.only)]
+    roles = ["launcher", *(p for p in ("router", "world", "qserver") if p in ns.only)]
     roles += ["viewer"] if ns.viz else []
     check_credentials(ns.secure, roles + [robot_identity(i) for i in ids])
     return endpoint, "client"
@@ -347,7 +341,8 @@ def up(ns: argparse.Namespace, qserver_args: tuple[str, ...] = (), kind: str = "
     check_parts(ns)
     scenario = scenario_from_args(ns) if ns.scenario is not None else the_worlds_scenario(ns)
     ticks, episodes = stop_condition(ns, scenario)
-    endpoint, ns.zenoh_mode = transport(ns, robots_of(ns, scenario))
+    here = robots_of(ns, scenario)
+    endpoint, ns.zenoh_mode = transport(ns, here)
     if ns.zenoh_config is not None:  # every process would fail on it: say so once, before any
         secure = None if ns.secure is None else Secure(ns.secure.resolve(), "launcher")
         z = ZenohArgs(ns.zenoh_mode, (endpoint,), (), str(ns.zenoh_config), secure=secure)
@@ -366,10 +361,10 @@ def up(ns: argparse.Namespace, qserver_args: tuple[str, ...] = (), kind: str = "
     write_json(run_dir / "scenario.json", scenario.to_dict())
     faults = Faults(schedule, run_dir, scenario.n_robots)
     children = commands(ns, scenario, run_dir, endpoint, qserver_args, faults.hold_ticks)
-    here = "" if ns.only == frozenset(PARTS) else f" (here: {', '.join(c.name for c in children)})"
+    part = "" if ns.only == frozenset(PARTS) else f" (here: {', '.join(c.name for c in children)})"
     console.print(
         f"[bold]swarm {ns.swarm!r}: {scenario.name}, {scenario.n_robots} robots, "
-        f"{scenario.clock.mode}[/bold]{escape(here)} -> {run_dir}"
+        f"{scenario.clock.mode}[/bold]{escape(part)} -> {run_dir}"
     )
     console.print("processes (run each in its own terminal to launch by hand):")
     for c in children:
@@ -403,7 +398,7 @@ def up(ns: argparse.Namespace, qserver_args: tuple[str, ...] = (), kind: str = "
             # the viewer last, so it draws everything up to the final table.
             launcher.stop(["world"])
             launcher.stop([c.name for c in children if c.name.startswith("robot-")])
-            elsewhere = set(range(scenario.n_robots)) - set(robots_of(ns, scenario))
+            elsewhere = set(range(scenario.n_robots)) - set(here)
             if "world" in ns.only and "qserver" in ns.only and elsewhere and not interrupted:
                 finish_elsewhere(session, keys, elsewhere, ns.linger)
             launcher.stop(["qserver"])
