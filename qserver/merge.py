@@ -482,3 +482,11 @@ class LockstepMerger:
 
     def next_deadline(self) -> float | None:
         return self.deadline.get(self.next_tick) if self.next_tick is not None else None
+
+    def awaited(self) -> int:
+        """How many messages the next merge still waits for: the batches of the robots its
+        announcement names that are not in, or 1 (the announcement) if it has not come."""
+        t = self.next_tick
+        if t is None or t not in self.expected:
+            return 1
+        return len(self.expected[t] - set(self.pending.get(t, ())))

@@ -22,7 +22,7 @@ from swarm.config import Scenario
 from swarm.keys import Keys
 from swarm.protocol import Episode, Merged, QStats, Tick, Update
 from swarm.runtime import Node, fetch_scenario, liveliness_put, write_json
-from swarm.transport import ZenohArgs, open_session
+from swarm.transport import ZenohArgs, one_zenoh_thread, open_session
 
 log = logging.getLogger("qserver")
 STATS_PERIOD_S = 1.0
@@ -100,7 +100,9 @@ class QNode(Node):
         self.pub_stats = self.publisher(keys.qstats)
         # Reliable: a recording holds every batch's reward (a full queue must not drop one).
         self.pub_merged = self.lazy_publisher(keys.merged, reliable=True)
-        self.subscribe(keys.update("*"), "update", self._on_update)
+        # Batches are quiet items: a lockstep service wakes once a tick's last one is in, a
+        # realtime one when it publishes (`run`).
+        self.subscribe(keys.update("*"), "update", self._on_update, quiet=True)
         self.serve(f"{keys.root}/q/table/*", self._answer)
         self.watch(keys.alive("robot", "*"), "robot", self._on_robot)
         self.boundaries: snapshots.Boundaries | None = None
@@ -280,7 +282,10 @@ class QNode(Node):
             wake = min(next_stats, next_save, next_delta if self.merger is None else math.inf)
             if self.merger is not None and (d := self.merger.next_deadline()) is not None:
                 wake = min(wake, d)
+            self.inbox.expect(math.inf if self.merger is None else self.merger.awaited())
             self.handle(self.inbox.get(wake - time.monotonic()))
+            for item in self.inbox.take_quiet():
+                self.handle(item)
             now = time.monotonic()
             if self.merger is not None:
                 while self.merger.merge_next(now) is not None:
@@ -361,6 +366,7 @@ def main(
     snapshot_every: int = 0,
 ) -> int:
     keys = Keys(swarm)
+    one_zenoh_thread()
     with open_session(z) as session:
         if scenario is None:
             scenario = fetch_scenario(session, keys, wait_s, log)

@@ -21,20 +21,17 @@ from swarm.config import Scenario
 from swarm.keys import Keys
 from swarm.protocol import Delta, Motion, Obs, ProtocolError, Table, Update
 from swarm.runtime import STOP, LazyPublisher, Node, fetch_scenario, liveliness_put, write_json
-from swarm.transport import ZenohArgs, open_session
+from swarm.transport import ZenohArgs, one_zenoh_thread, open_session
 
-ROBOT_ZENOH_RUNTIME = (
-    "(rx: (worker_threads: 1), acc: (worker_threads: 1), app: (worker_threads: 1))"
-)
-"""Zenoh's thread pools in a robot (`ZENOH_RUNTIME`, unless set already), one thread each: a
-robot has a link or two, and its callbacks take Python's lock in turn anyway (the defaults start
-two receiving, two accepting and two application threads)."""
 ACK_WAIT_S = 5.0
 """How long a stopping robot waits for the Q service to acknowledge what it sent."""
 DELTA_BACKLOG = 4
 """Realtime: the most deltas a robot keeps unread between its steps. One that sits out its
 episode keeps only the newest and pulls the whole table when it acts again, instead of waking
 for, and decoding, every delta the Q service publishes meanwhile."""
+LOCKSTEP_UNREAD = 16
+"""Lockstep: the deltas a robot that waits for none may leave unread before one wakes it (a
+robot the world no longer serves would otherwise keep every delta of the run)."""
 SNAPSHOT_S = 5.0
 """How often a robot rewrites its counters file, which a restarted robot (`--resume`) continues
 (its update counters come exactly from its journal; a rewrite costs some 0.3 ms of CPU)."""
@@ -196,8 +193,9 @@ class RobotNode(Node):
         self.subscribe(keys.obs(robot), "obs", self._on_obs, link="obs")
         self.deltas: deque[zenoh.Sample] = deque(maxlen=None if self.lockstep else DELTA_BACKLOG)
         """Deltas received, read at the robot's next step (lockstep: as they come)."""
-        self.wake_on_delta = self.lockstep
-        """Whether a delta wakes the main thread: when it waits for one (lockstep, stopping)."""
+        self.wake_on_delta = False
+        """Whether a delta wakes the main thread: when it waits for one (lockstep, for the table
+        of the tick before; stopping)."""
         self.deltas_skipped = 0
         self._skipped_read = 0
         # In lockstep a lost delta would stall the robot until its deadline and a pull would
@@ -305,11 +303,11 @@ class RobotNode(Node):
 
     def _delta_arrived(self, sample: zenoh.Sample) -> None:
         """On zenoh's thread: keep the delta for the next step, and wake the main thread only
-        if it waits for deltas."""
+        if it waits for deltas, or (lockstep) if it has not acted for `LOCKSTEP_UNREAD` of them."""
         if len(self.deltas) == self.deltas.maxlen:
             self.deltas_skipped += 1
         self.deltas.append(sample)
-        if self.wake_on_delta:
+        if self.wake_on_delta or len(self.deltas) >= LOCKSTEP_UNREAD:
             self.inbox.put("delta")
 
     def read_deltas(self) -> None:
@@ -360,11 +358,7 @@ class RobotNode(Node):
         act anyway and count it."""
         if not self.lockstep:
             return True
-        table = (
-            not self.qserver_alive
-            or self.scenario.learning.frozen
-            or self.learner.has_table_for(obs.tick)
-        )
+        table = not self.qserver_alive or self.scenario.learning.frozen or self._table_for(obs.tick)
         heard = not self.exact_links or self.links.neighbours(obs, exact=True) is not None
         if table and heard:
             return True
@@ -378,10 +372,21 @@ class RobotNode(Node):
             return True
         return False
 
+    def _table_for(self, tick: int) -> bool:
+        """Whether the deltas in hold the table the robot acts on at `tick`; if not, the next
+        delta wakes it (deltas that come while it does not wait for one are read as it acts)."""
+        self.read_deltas()
+        if self.learner.has_table_for(tick):
+            return True
+        self.wake_on_delta = True
+        self.read_deltas()  # one that came before the flag was up
+        return self.learner.has_table_for(tick)
+
     def act(self, obs: Obs) -> None:
         self.begin_run()
         self.last_tick = obs.tick
         self.waiting = None
+        self.wake_on_delta = False
         self.read_deltas()
         neighbours = self.links.neighbours(obs, exact=self.exact_links)
         if neighbours is None:  # a broadcast did not come in time (counted as a stale act)
@@ -577,7 +582,7 @@ def main(
     policy: str | None = None,
 ) -> int:
     keys = Keys(swarm)
-    os.environ.setdefault("ZENOH_RUNTIME", ROBOT_ZENOH_RUNTIME)
+    one_zenoh_thread()
     session, scenario = _session(z, keys, wait_s)
     with session:
         if not 0 <= robot < scenario.n_robots:

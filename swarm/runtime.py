@@ -16,6 +16,7 @@ import queue
 import signal
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -30,13 +31,24 @@ from swarm.log import Rejections
 from swarm.protocol import Config, Fault, ProtocolError
 
 STOP = "stop"
+_WAKE = ("wake", None)
+"""What `Inbox.put_quiet` puts in the inbox's queue to wake the main thread."""
 
 
 class Inbox:
-    """A single queue of (tag, item) fed by zenoh callbacks and signal handlers."""
+    """A single queue of (tag, item) fed by zenoh callbacks and signal handlers.
+
+    Quiet items (`put_quiet`) wait in a side queue without waking the main thread until as many
+    are in as it said it `expect`s: a lockstep world waiting for 16 commands wakes once, not 16
+    times (each wake is a futex call on zenoh's thread, a context switch, and Python's lock
+    handed over and back). Every other item wakes it at once, and a wait's timeout still ends
+    it: a quiet item that never comes costs what it cost before, a late wake.
+    """
 
     def __init__(self) -> None:
         self._q: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
+        self._quiet: deque[tuple[str, Any]] = deque()
+        self._expected = 1
 
     def handler(self, tag: str) -> zenoh.handlers.Callback:
         """A zenoh callback that enqueues `(tag, item)` on zenoh's own thread: enqueueing is
@@ -48,12 +60,37 @@ class Inbox:
     def put(self, tag: str, item: Any = None) -> None:
         self._q.put((tag, item))
 
+    def put_quiet(self, tag: str, item: Any = None) -> None:
+        """Enqueue without waking the main thread, unless it expects no more than are in now."""
+        self._quiet.append((tag, item))
+        if len(self._quiet) >= self._expected:
+            self._q.put(_WAKE)  # once in too often is harmless: `get` skips what it finds
+
+    def expect(self, count: float) -> None:
+        """Main thread: wake for quiet items only once `count` of them are in (at least 1;
+        `math.inf`: only with another item or the timeout)."""
+        self._expected = max(1, count)
+
+    def take_quiet(self) -> list[tuple[str, Any]]:
+        """The quiet items in now, taken out."""
+        items = []
+        while self._quiet:
+            items.append(self._quiet.popleft())
+        return items
+
     def get(self, timeout: float | None) -> tuple[str, Any] | None:
-        """The next item, or None when `timeout` seconds pass first (None waits forever)."""
-        try:
-            return self._q.get(timeout=None if timeout is None else max(0.0, timeout))
-        except queue.Empty:
-            return None
+        """The next item (quiet ones first), or None when `timeout` seconds pass first (None waits forever)."""
+        deadline = None if timeout is None else time.monotonic() + max(0.0, timeout)
+        while True:
+            if self._quiet:
+                return self._quiet.popleft()
+            try:
+                left = None if deadline is None else max(0.0, deadline - time.monotonic())
+                item = self._q.get(timeout=left)
+            except queue.Empty:
+                return self._quiet.popleft() if self._quiet else None
+            if item is not _WAKE:
+                return item
 
     def stop_on_signals(self) -> None:
         """SIGTERM and SIGINT put STOP in the inbox, so the main loop ends cleanly."""
@@ -228,15 +265,16 @@ class Node:
         link: str | None = None,
         droppable: bool = True,
         deliver: Callable[[Any], None] | None = None,
+        quiet: bool = False,
     ) -> zenoh.handlers.Callback:
         """Handle inbox items tagged `tag`; returns the callback that enqueues them, through
-        the faults of `link` if given (delays only, unless `droppable`). With `deliver`, each
-        sample goes to it instead, on zenoh's thread, and it puts `tag` items in the inbox
-        when the main thread should wake."""
+        the faults of `link` if given (delays only, unless `droppable`), as quiet items if
+        `quiet` (`Inbox.put_quiet`). With `deliver`, each sample goes to it instead, on zenoh's
+        thread, and it puts `tag` items in the inbox when the main thread should wake."""
         self._handlers[tag] = handler
-        if link is None and deliver is None:
+        if link is None and deliver is None and not quiet:
             return self.inbox.handler(tag)
-        put = deliver or functools.partial(self.inbox.put, tag)
+        put = deliver or functools.partial(self.inbox.put_quiet if quiet else self.inbox.put, tag)
 
         def arrive(sample: zenoh.Sample) -> None:
             faults = self.link_faults
@@ -296,8 +334,9 @@ class Node:
         handler: Callable[[zenoh.Sample], None],
         link: str | None = None,
         droppable: bool = True,
+        quiet: bool = False,
     ) -> None:
-        callback = self.on(tag, handler, link, droppable)
+        callback = self.on(tag, handler, link, droppable, quiet=quiet)
         self._decls.append(self.session.declare_subscriber(key, callback))
 
     def watch(self, key: str, tag: str, handler: Callable[[zenoh.Sample], None]) -> None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import signal
 import socket
@@ -259,6 +260,23 @@ def fill_secure(conf: zenoh.Config, secure: Secure, mode: str, path: Path) -> No
             raise TransportError(
                 f"{path}: with --secure, {key.replace('/', '.')} must be {json.dumps(value)}"
             )
+
+
+ONE_THREAD_RUNTIME = (
+    "(app: (worker_threads: 1), rx: (handover: app), tx: (handover: app), acc: (handover: app),"
+    " net: (handover: app))"
+)
+"""Zenoh's thread pools in a world, Q service or robot process (`ZENOH_RUNTIME`, unless set
+already): all of them on one worker thread, which polls the sockets itself. zenoh's default
+runs its socket poller, receiving and sending on threads of their own, so each message woke
+two or three threads in turn; one thread cut a lockstep robot's CPU per step by 14-26 % and
+the world's and the Q service's by a few % (docs/PERFORMANCE.md). Callbacks still run on that
+thread: they only enqueue, and `put` releases Python's lock while zenoh sends."""
+
+
+def one_zenoh_thread() -> None:
+    """Before the process's first session: zenoh's pools on one thread (`ONE_THREAD_RUNTIME`)."""
+    os.environ.setdefault("ZENOH_RUNTIME", ONE_THREAD_RUNTIME)
 
 
 def open_session(z: ZenohArgs) -> zenoh.Session:

@@ -110,8 +110,10 @@ class VizNode(Node):
         handler: Callable[[Any, float], None],
         link: str | None = None,
         droppable: bool = True,
+        quiet: bool = False,
     ) -> zenoh.handlers.Callback:
-        """Like `Node.on` (the viewer has no link faults), with the arrival time of each item."""
+        """Like `Node.on` (the viewer has no link faults, and wakes on its own clock, so every
+        item is quiet), with the arrival time of each item."""
         return zenoh.handlers.Callback(self._stamped(tag, handler), indirect=False)
 
     def stop_on_signals(self) -> None:

@@ -7,6 +7,7 @@ import bisect
 import csv
 import dataclasses
 import logging
+import math
 import os
 import time
 from pathlib import Path
@@ -27,7 +28,7 @@ from swarm.protocol import (
     followed_table,
 )
 from swarm.runtime import Node, liveliness_put, write_json
-from swarm.transport import ZenohArgs, open_session
+from swarm.transport import ZenohArgs, one_zenoh_thread, open_session
 from world.core import EpisodeRecord, World
 from world.run import EpisodeEnd, Run
 
@@ -147,7 +148,11 @@ class WorldNode(Node):
         self.pub_episode = self.publisher(keys.episode, express=True, lossless=self.lockstep)
         config = encode(Config(scenario.to_dict(drawn=True)))
         self.serve(keys.config, lambda q: q.reply(keys.config, config), inline=True)
-        self.subscribe(keys.cmd("*"), "cmd", self._on_cmd)
+        # Commands are quiet items, stamped on arrival: a lockstep world wakes once the tick's
+        # last one is in, a realtime world only at its tick (`_collect_lockstep`, `_collect_until`).
+        put_cmd = self.inbox.put_quiet
+        cmds = self.on("cmd", self._on_cmd, deliver=lambda s: put_cmd("cmd", (s, time.monotonic())))
+        self._decls.append(self.session.declare_subscriber(keys.cmd("*"), cmds))
         self.watch(keys.alive("robot", "*"), "robot", self._on_robot)
         self.watch(keys.alive("qserver"), "qserver", self._on_qserver)
         self.announce(keys.alive("world"))
@@ -203,7 +208,8 @@ class WorldNode(Node):
         self.qserver_alive = liveliness_put(sample)
         log.info("Q service %s", "up" if self.qserver_alive else "gone")
 
-    def _on_cmd(self, sample: zenoh.Sample) -> None:
+    def _on_cmd(self, arrival: tuple[zenoh.Sample, float]) -> None:
+        sample, now = arrival
         key = str(sample.key_expr)
         cmd = self.receive(sample, Cmd)
         if cmd is None:
@@ -221,7 +227,6 @@ class WorldNode(Node):
         if self.lockstep and cmd.tick != self.world.tick:
             self.stats.stale_commands += 1
             return
-        now = time.monotonic()
         self.latency.arrived(cmd.robot, cmd.tick, now)
         self.cmds[cmd.robot] = (cmd, now)
 
@@ -354,15 +359,20 @@ class WorldNode(Node):
                     timeout_s,
                 )
                 return missing
+            self.inbox.expect(len(missing))
             self.handle(self.inbox.get(left))
         return missing
 
     def _collect_until(self, until: float) -> None:
+        """Realtime: take in what arrives until `until`; commands do not wake the world."""
+        self.inbox.expect(math.inf)
         while not self.stopping:
             left = until - time.monotonic()
             if left <= 0:
-                return
+                break
             self.handle(self.inbox.get(left))
+        for item in self.inbox.take_quiet():
+            self.handle(item)
 
     def _episode_done(self, end: EpisodeEnd) -> None:
         self.pub_episode.put(encode(end.message))
@@ -396,6 +406,7 @@ def main(
     hold_at: frozenset[int] = frozenset(),
 ) -> int:
     keys = Keys(swarm)
+    one_zenoh_thread()
     with open_session(z) as session:
         node = WorldNode(scenario, session, keys, run_dir, hold_at)
         node.inbox.stop_on_signals()
