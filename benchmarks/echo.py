@@ -39,7 +39,7 @@ from typing import Any
 import zenoh
 from common import exit_on_sigterm, free_endpoint, start, stop
 
-from swarm.transport import ZenohArgs, open_session
+from swarm.transport import ZenohArgs, one_zenoh_thread, open_session
 
 MESSAGE = struct.Struct("<iq")
 """Robot id and tick; robots send the whole message back unchanged."""
@@ -404,6 +404,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--swarm", help="echo swarm name (--role world|robot)")
     ap.add_argument("--connect", help="router endpoint (--role world|robot)")
     ns = ap.parse_args(argv)
+    if ns.role != "run":
+        one_zenoh_thread()  # zenoh's threads as in the emulator's processes, for an honest ceiling
     try:
         keys = EchoKeys(ns.swarm)
         if ns.role == "run":
