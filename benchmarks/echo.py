@@ -34,12 +34,13 @@ import sys
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from typing import Any
 
 import zenoh
 from common import exit_on_sigterm, free_endpoint, start, stop
 
-from swarm.transport import ZenohArgs, one_zenoh_thread, open_session
+from swarm.transport import ZenohArgs, few_zenoh_threads, open_session
 
 MESSAGE = struct.Struct("<iq")
 """Robot id and tick; robots send the whole message back unchanged."""
@@ -54,6 +55,8 @@ QSERVER = "qserver"
 """The Q service's name on the echo's liveliness key."""
 START_TIMEOUT_S = 90.0
 """How long the router may take to listen and the robots to join (64 starting on 2 cores)."""
+MERGE_TIMEOUT_S = 2.0
+"""The flow Q service's merge deadline, the emulator's default (`clock.merge_timeout_s`)."""
 REPLY_TIMEOUT_S = 10.0
 """How long a timed tick may wait for its answers before the run counts as failed."""
 RESEND_S = 0.5
@@ -229,12 +232,21 @@ def _tick(
 
 
 def _serve_until_stopped(
-    session: zenoh.Session, keys: EchoKeys, name: int | str, subs: list
+    session: zenoh.Session,
+    keys: EchoKeys,
+    name: int | str,
+    subs: list,
+    every: Callable[[], None] | None = None,
 ) -> None:
-    """Announce `name` and serve from zenoh's callback threads until SIGTERM or SIGINT."""
+    """Announce `name` and serve from zenoh's callback threads until SIGTERM or SIGINT, calling
+    `every` each `MERGE_TIMEOUT_S / 4` meanwhile."""
     # Declared last: once the world sees the token, the subscriptions are on their way too.
     token = session.liveliness().declare_token(keys.alive(name))
-    signal.sigwait(STOP_SIGNALS)
+    if every is None:
+        signal.sigwait(STOP_SIGNALS)
+    else:
+        while signal.sigtimedwait(STOP_SIGNALS, MERGE_TIMEOUT_S / 4) is None:
+            every()
     token.undeclare()
     for sub in subs:
         sub.undeclare()
@@ -309,34 +321,49 @@ def run_flow_robot(z: ZenohArgs, keys: EchoKeys, robot: int, warmup: int, flow: 
 
 
 def run_flow_qserver(z: ZenohArgs, keys: EchoKeys, robots: int, flow: str) -> None:
-    """Publish the Delta of a tick once every robot's Update for it is in; take the world's
-    Ticks too, as the emulator's Q service does."""
+    """Publish the Delta of a tick once every robot's Update for it is in, or `MERGE_TIMEOUT_S`
+    after its first one, as the emulator's Q service does; take the world's Ticks too. (The
+    timeout: in a warm-up tick a robot's Update may go out before its route to this service is
+    there, and without it every robot would wait for that tick's Delta for ever.)"""
     block_stop_signals()
     block = zenoh.CongestionControl.BLOCK
     lock = threading.Lock()
-    arrived: dict[int, set[int]] = {}
+    arrived: dict[int, tuple[set[int], float]] = {}
     padding = bytes(DELTA_BYTES - MESSAGE.size)
     with open_session(z) as session:
         pub = session.declare_publisher(keys.delta, congestion_control=block, express=True)
 
+        def merged(tick: int) -> None:
+            """Under `lock`: forget `tick` and the ticks before it."""
+            for t in [t for t in arrived if t <= tick]:
+                del arrived[t]
+
         def on_update(sample: zenoh.Sample) -> None:
             robot, tick = MESSAGE.unpack_from(sample.payload.to_bytes())
             with lock:
-                got = arrived.setdefault(tick, set())
+                got, _ = arrived.setdefault(tick, (set(), time.monotonic()))
                 got.add(robot)
                 done = len(got) == robots
                 if done:
-                    for t in [t for t in arrived if t <= tick]:
-                        del arrived[t]
+                    merged(tick)
             if done:
                 pub.put(MESSAGE.pack(-1, tick) + padding)
+
+        def overdue() -> None:
+            now = time.monotonic()
+            with lock:
+                late = [t for t, (_, first) in arrived.items() if now - first > MERGE_TIMEOUT_S]
+                if late:
+                    merged(max(late))
+            if late:
+                pub.put(MESSAGE.pack(-1, max(late)) + padding)
 
         updates = keys.cmd("*") if flow == "fused" else keys.update("*")
         subs = [
             session.declare_subscriber(updates, on_update),
             session.declare_subscriber(keys.tick, lambda sample: sample.payload.to_bytes()),
         ]
-        _serve_until_stopped(session, keys, QSERVER, subs)
+        _serve_until_stopped(session, keys, QSERVER, subs, every=overdue)
 
 
 # --- the layout: starting and stopping the processes ----------------------------------------
@@ -405,7 +432,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--connect", help="router endpoint (--role world|robot)")
     ns = ap.parse_args(argv)
     if ns.role != "run":
-        one_zenoh_thread()  # zenoh's threads as in the emulator's processes, for an honest ceiling
+        few_zenoh_threads()  # zenoh's threads as in the emulator's processes, for an honest ceiling
     try:
         keys = EchoKeys(ns.swarm)
         if ns.role == "run":

@@ -21,7 +21,7 @@ from swarm.config import Scenario
 from swarm.keys import Keys
 from swarm.protocol import Delta, Motion, Obs, ProtocolError, Table, Update
 from swarm.runtime import STOP, LazyPublisher, Node, fetch_scenario, liveliness_put, write_json
-from swarm.transport import ZenohArgs, one_zenoh_thread, open_session
+from swarm.transport import ZenohArgs, few_zenoh_threads, open_session
 
 ACK_WAIT_S = 5.0
 """How long a stopping robot waits for the Q service to acknowledge what it sent."""
@@ -582,7 +582,7 @@ def main(
     policy: str | None = None,
 ) -> int:
     keys = Keys(swarm)
-    one_zenoh_thread()
+    few_zenoh_threads()
     session, scenario = _session(z, keys, wait_s)
     with session:
         if not 0 <= robot < scenario.n_robots:

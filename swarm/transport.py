@@ -262,21 +262,21 @@ def fill_secure(conf: zenoh.Config, secure: Secure, mode: str, path: Path) -> No
             )
 
 
-ONE_THREAD_RUNTIME = (
-    "(app: (worker_threads: 1), rx: (handover: app), tx: (handover: app), acc: (handover: app),"
-    " net: (handover: app))"
+ZENOH_THREADS = (
+    "(app: (worker_threads: 1), rx: (handover: app), acc: (handover: app), net: (handover: app),"
+    " tx: (worker_threads: 1))"
 )
 """Zenoh's thread pools in a world, Q service or robot process (`ZENOH_RUNTIME`, unless set
-already): all of them on one worker thread, which polls the sockets itself. zenoh's default
-runs its socket poller, receiving and sending on threads of their own, so each message woke
-two or three threads in turn; one thread cut a lockstep robot's CPU per step by 14-26 % and
-the world's and the Q service's by a few % (docs/PERFORMANCE.md). Callbacks still run on that
-thread: they only enqueue, and `put` releases Python's lock while zenoh sends."""
+already): one worker thread that polls the sockets, receives and runs the callbacks, and one
+that sends. zenoh's default polls, receives and sends on threads of their own (two receiving),
+so each message that came in woke two threads in turn; with this a lockstep robot's CPU per
+step fell by 14-26 % (docs/PERFORMANCE.md). Sending keeps its own thread: a blocking put (a
+full queue) made on the receiving thread, as a callback may, must not wait on itself."""
 
 
-def one_zenoh_thread() -> None:
-    """Before the process's first session: zenoh's pools on one thread (`ONE_THREAD_RUNTIME`)."""
-    os.environ.setdefault("ZENOH_RUNTIME", ONE_THREAD_RUNTIME)
+def few_zenoh_threads() -> None:
+    """Before the process's first session: zenoh's pools on two threads (`ZENOH_THREADS`)."""
+    os.environ.setdefault("ZENOH_RUNTIME", ZENOH_THREADS)
 
 
 def open_session(z: ZenohArgs) -> zenoh.Session:
