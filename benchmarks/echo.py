@@ -431,8 +431,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--swarm", help="echo swarm name (--role world|robot)")
     ap.add_argument("--connect", help="router endpoint (--role world|robot)")
     ns = ap.parse_args(argv)
-    if ns.role != "run":
-        few_zenoh_threads()  # zenoh's threads as in the emulator's processes, for an honest ceiling
+    if ns.role == "robot":
+        few_zenoh_threads()  # zenoh's threads as in the emulator's robots, for an honest ceiling
     try:
         keys = EchoKeys(ns.swarm)
         if ns.role == "run":

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import math
 import os
 import shutil
 import statistics
@@ -63,6 +64,17 @@ from swarm.transport import TransportError, ZenohArgs, open_session
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIO = ROOT / "deploy" / "scenarios" / "random.toml"
+ROBOTS_PER_M2 = 100 / 36
+"""How densely the random scenario places robots: 100 in its 6 x 6 m arena, its most."""
+
+
+def arena_overrides(robots: int, overrides: list[str]) -> list[str]:
+    """A square arena large enough for `robots` at the scenario's density, for more robots than
+    its 6 x 6 m hold (200 robots: 8.5 x 8.5 m), unless `overrides` set the arena already."""
+    if robots <= 100 or any(kv.startswith("arena.") for kv in overrides):
+        return []
+    side = math.ceil(2 * math.sqrt(robots / ROBOTS_PER_M2)) / 2
+    return [f"arena.width={side}", f"arena.height={side}"]
 
 
 def robots_cpu_s(swarm: str) -> float:
@@ -103,6 +115,7 @@ def run(
     argv = [sys.executable, "-m", "cli", "up", str(SCENARIO), "--robots", str(robots)]
     argv += ["--mode", "realtime", "--ticks", str(ticks), "--set", f"clock.tick_s={1 / hz!r}"]
     argv += ["--swarm", swarm, "--listen", endpoint, "--run-dir", str(run_dir), "--quiet"]
+    overrides = [*arena_overrides(robots, overrides), *overrides]
     argv += [arg for kv in overrides for arg in ("--set", kv)]
     first, half = threading.Event(), threading.Event()
     first_at: list[float] = []

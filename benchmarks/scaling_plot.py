@@ -1,9 +1,11 @@
 """How cost grows with the swarm: one log-log PNG from the JSON of two benchmarks.
 
-Left: lockstep robot-steps per second of the emulator and of the bare zenoh echo (its
-ceiling) against the number of robot processes (`lockstep_throughput.py --output`). Right:
-milliseconds per world tick against the number of robots in one world, with the targets
-(`world_tick.py`, its stdout saved to a file). Prints where it wrote the PNG:
+Left: lockstep robot-steps per second of the emulator, of the bare zenoh echo and of the echo
+of the emulator's own message flow (its ceiling; issue 23's target is 0.6 of it), and PettingZoo
+MPE's agent-steps/s, against the number of robot processes (`lockstep_throughput.py --output`;
+with `--before`, the emulator of an earlier run too). Right: milliseconds per world tick against
+the number of robots in one world, with the targets (`world_tick.py`, its stdout saved to a
+file). Prints where it wrote the PNG:
 
     python benchmarks/lockstep_throughput.py --robots 4 16 64 --output lockstep.json
     python benchmarks/world_tick.py --robots 16 64 256 1000 4000 10000 > world.json
@@ -37,7 +39,12 @@ def load(path: Path, what: str) -> list[dict[str, Any]]:
     return results
 
 
-def plot(lockstep: list[dict[str, Any]], world: list[dict[str, Any]], out: Path) -> None:
+def plot(
+    lockstep: list[dict[str, Any]],
+    world: list[dict[str, Any]],
+    out: Path,
+    before: list[dict[str, Any]] | None = None,
+) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -47,10 +54,24 @@ def plot(lockstep: list[dict[str, Any]], world: list[dict[str, Any]], out: Path)
     fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4.5))
     n = [r["robots"] for r in lockstep]
     left.loglog(n, [r["emulator_steps_per_s"] for r in lockstep], "o-", label="emulator")
+    if before:
+        b = [r["robots"] for r in before]
+        left.loglog(b, [r["emulator_steps_per_s"] for r in before], "o:", label="emulator, before")
     left.loglog(n, [r["echo_steps_per_s"] for r in lockstep], "s--", label="bare zenoh echo")
-    left.loglog(
-        n, [r["echo_steps_per_s"] / 2 for r in lockstep], ":", color="grey", label="target: ½ echo"
-    )
+    flow = [
+        (r["robots"], r["flow_echo_steps_per_s"]) for r in lockstep if "flow_echo_steps_per_s" in r
+    ]
+    if flow:
+        fn, fs = zip(*flow, strict=True)
+        left.loglog(fn, fs, "^--", label="flow echo (ceiling)")
+        left.loglog(fn, [0.6 * v for v in fs], ":", color="grey", label="target: 0.6 flow echo")
+    mpe = [
+        (r["robots"], r["mpe_agent_steps_per_s"])
+        for r in lockstep
+        if r.get("mpe_agent_steps_per_s")
+    ]
+    if mpe:
+        left.loglog(*zip(*mpe, strict=True), "d-.", label="MPE simple_spread (agent-steps/s)")
     left.set(xlabel="robot processes", ylabel="robot-steps / s", title="Lockstep throughput")
     left.set_xticks(n, labels=[str(k) for k in n], minor=False)
     left.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
@@ -75,8 +96,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("lockstep", type=Path, help="JSON of lockstep_throughput.py")
     ap.add_argument("world", type=Path, help="JSON of world_tick.py")
     ap.add_argument("--output", type=Path, default=Path("scaling.png"))
+    ap.add_argument("--before", type=Path, help="JSON of an earlier lockstep_throughput.py run")
     ns = ap.parse_args(argv)
-    plot(load(ns.lockstep, "lockstep_throughput.py"), load(ns.world, "world_tick.py"), ns.output)
+    before = None if ns.before is None else load(ns.before, "lockstep_throughput.py")
+    lockstep = load(ns.lockstep, "lockstep_throughput.py")
+    plot(lockstep, load(ns.world, "world_tick.py"), ns.output, before)
     print(f"wrote {ns.output}")
     return 0
 

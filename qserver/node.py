@@ -22,7 +22,7 @@ from swarm.config import Scenario
 from swarm.keys import Keys
 from swarm.protocol import Episode, Merged, QStats, Tick, Update
 from swarm.runtime import Node, fetch_scenario, liveliness_put, write_json
-from swarm.transport import ZenohArgs, few_zenoh_threads, open_session
+from swarm.transport import ZenohArgs, open_session
 
 log = logging.getLogger("qserver")
 STATS_PERIOD_S = 1.0
@@ -366,7 +366,6 @@ def main(
     snapshot_every: int = 0,
 ) -> int:
     keys = Keys(swarm)
-    few_zenoh_threads()
     with open_session(z) as session:
         if scenario is None:
             scenario = fetch_scenario(session, keys, wait_s, log)

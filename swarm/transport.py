@@ -266,12 +266,14 @@ ZENOH_THREADS = (
     "(app: (worker_threads: 1), rx: (handover: app), acc: (handover: app), net: (handover: app),"
     " tx: (worker_threads: 1))"
 )
-"""Zenoh's thread pools in a world, Q service or robot process (`ZENOH_RUNTIME`, unless set
-already): one worker thread that polls the sockets, receives and runs the callbacks, and one
-that sends. zenoh's default polls, receives and sends on threads of their own (two receiving),
-so each message that came in woke two threads in turn; with this a lockstep robot's CPU per
-step fell by 14-26 % (docs/PERFORMANCE.md). Sending keeps its own thread: a blocking put (a
-full queue) made on the receiving thread, as a callback may, must not wait on itself."""
+"""Zenoh's thread pools in a robot process (`ZENOH_RUNTIME`, unless set already): one worker
+thread that polls the sockets, receives and runs the callbacks, and one that sends. zenoh's
+default polls, receives (on two threads) and sends on threads of their own, so each message that
+came in woke two threads in turn; with this a lockstep robot's CPU per step fell by 14-26 %
+(docs/PERFORMANCE.md). Sending keeps its own thread: a blocking put (a full queue) made on the
+receiving thread, as a callback may, must not wait on itself. The world and the Q service, with
+a link per robot, keep zenoh's default: on one receiving thread, a realtime world of 200 robots
+answered fewer steps in time."""
 
 
 def few_zenoh_threads() -> None:

@@ -195,10 +195,15 @@ def test_scaling_plot_draws_both_benchmarks_and_names_a_bad_file(tmp_path) -> No
         {"robots": n, "emulator_steps_per_s": 100.0 * n, "echo_steps_per_s": 900.0 * n}
         for n in (4, 16)
     ]
+    (tmp_path / "before.json").write_text(json.dumps({"results": rows}))
+    for r in rows:  # the newer benchmark's columns
+        r.update(flow_echo_steps_per_s=500.0 * r["robots"], mpe_agent_steps_per_s=3000.0)
     (tmp_path / "lockstep.json").write_text(json.dumps({"results": rows}))
     png = tmp_path / "scaling.png"
     args = [str(tmp_path / "lockstep.json"), str(tmp_path / "world.json"), "--output", str(png)]
-    proc = run_script("benchmarks/scaling_plot.py", *args)
+    proc = run_script(
+        "benchmarks/scaling_plot.py", *args, "--before", str(tmp_path / "before.json")
+    )
     assert proc.returncode == 0, proc.stderr
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
     bad = run_script("benchmarks/scaling_plot.py", str(tmp_path / "world.json"), *args[1:])

@@ -28,7 +28,7 @@ from swarm.protocol import (
     followed_table,
 )
 from swarm.runtime import Node, liveliness_put, write_json
-from swarm.transport import ZenohArgs, few_zenoh_threads, open_session
+from swarm.transport import ZenohArgs, open_session
 from world.core import EpisodeRecord, World
 from world.run import EpisodeEnd, Run
 
@@ -406,7 +406,6 @@ def main(
     hold_at: frozenset[int] = frozenset(),
 ) -> int:
     keys = Keys(swarm)
-    few_zenoh_threads()
     with open_session(z) as session:
         node = WorldNode(scenario, session, keys, run_dir, hold_at)
         node.inbox.stop_on_signals()
