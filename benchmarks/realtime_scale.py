@@ -18,8 +18,10 @@ For each N, runs `swarm up deploy/scenarios/random.toml --robots N` in realtime 
   is 2 cores.
 
 With `--repeat K` each N runs K times and `spread` gives the median, min and max of the
-figures that vary between runs. The ceiling is the clock: one tick every 1 / hz seconds, each
-robot answering within the period. Progress goes to stderr:
+figures that vary between runs. The ceilings are the clock (one tick every 1 / hz seconds, each
+robot answering within the period) and, for the latency, the bare zenoh echo of
+`benchmarks/echo.py` with the same N robot processes, run once per N after the emulator
+(`--echo-ticks`): `echo_answer_p99_ms` and `latency_p99_to_echo`. Progress goes to stderr:
 
     python benchmarks/realtime_scale.py --robots 100 --hz 20
     python benchmarks/realtime_scale.py --robots 25 50 100 --hz 10
@@ -56,6 +58,7 @@ from common import (
     start,
     stop,
 )
+from echo import EchoError, run_echo
 
 from swarm.codec import decode
 from swarm.keys import Keys
@@ -232,6 +235,13 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
         metavar="K",
         help="runs per N (default: 1); with more, `spread` gives their median, min and max",
     )
+    ap.add_argument(
+        "--echo-ticks",
+        type=int,
+        default=1000,
+        metavar="T",
+        help="ticks of the bare echo per N, the latency's ceiling; 0: none (default: 1000)",
+    )
     ap.add_argument("--output", type=Path, help="also write the JSON document here")
     ap.add_argument(
         "--set",
@@ -241,8 +251,11 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
         help="a scenario override passed to `swarm up` (repeatable), e.g. learning.publish_hz=10",
     )
     ns = ap.parse_args(argv)
-    if min(ns.robots) < 1 or ns.hz <= 0 or ns.seconds <= 0 or ns.repeat < 1:
-        ap.error("--robots and --repeat must be at least 1, --hz and --seconds above 0")
+    if min(ns.robots) < 1 or ns.hz <= 0 or ns.seconds <= 0 or ns.repeat < 1 or ns.echo_ticks < 0:
+        ap.error(
+            "--robots and --repeat must be at least 1, --hz and --seconds above 0, "
+            "--echo-ticks at least 0"
+        )
     return ns
 
 
@@ -262,7 +275,14 @@ def main(argv: list[str] | None = None) -> int:
                 f"robot RSS {r.get('robot_rss_mb', 0):.1f} MB (PSS {r.get('robot_pss_mb', 0):.1f})",
                 file=sys.stderr,
             )
-    except BenchmarkError as exc:
+        for n in dict.fromkeys(ns.robots) if ns.echo_ticks else ():
+            print(f"N={n}: bare echo, {ns.echo_ticks} ticks", file=sys.stderr)
+            echo = run_echo(n, ns.echo_ticks, max(50, ns.echo_ticks // 5), ns.timeout)
+            p99 = echo["answer_ms"]["p99"]
+            for r in (r for r in results if r["robots"] == n):
+                r["echo_answer_p99_ms"] = p99
+                r["latency_p99_to_echo"] = round(r["latency_ms"].get("p99", math.nan) / p99, 2)
+    except (BenchmarkError, EchoError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     doc = {

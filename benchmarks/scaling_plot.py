@@ -84,7 +84,10 @@ def plot(
     right.set(xlabel="robots in one world", ylabel="ms / tick", title="World core alone")
     for ax in (left, right):
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend()
+    low, high = left.get_ylim()
+    left.set_ylim(low, high * 6)  # room above the lines for the legend
+    left.legend(loc="upper right", fontsize="small", ncol=2)
+    right.legend()
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)

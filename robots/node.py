@@ -192,7 +192,8 @@ class RobotNode(Node):
         self.pub_update = self.publisher(keys.update(robot), express=True, lossless=True)
         self.subscribe(keys.obs(robot), "obs", self._on_obs, link="obs")
         self.deltas: deque[zenoh.Sample] = deque(maxlen=None if self.lockstep else DELTA_BACKLOG)
-        """Deltas received, read at the robot's next step (lockstep: as they come)."""
+        """Deltas received, read at the robot's next step (lockstep: also as they come while it
+        waits for one)."""
         self.wake_on_delta = False
         """Whether a delta wakes the main thread: when it waits for one (lockstep, for the table
         of the tick before; stopping)."""

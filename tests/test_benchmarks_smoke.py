@@ -164,7 +164,7 @@ def test_realtime_scale_benchmark_reports_the_clock_and_the_start() -> None:
     # Its waits (for the first tick, half the run, the end) fail the script at --timeout.
     proc = run_swarm_script(
         "benchmarks/realtime_scale.py", "--robots", "3", "--seconds", "3", "--repeat", "2",
-        "--timeout", "60",
+        "--timeout", "60", "--echo-ticks", "100",
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
@@ -178,6 +178,9 @@ def test_realtime_scale_benchmark_reports_the_clock_and_the_start() -> None:
     assert r["latency_ms"]["n"] > 0 and r["latency_ms"]["p99"] >= r["latency_ms"]["p50"] > 0
     assert r["robot_rss_mb"] > 10 and r["robot_cpu_ms_per_step"] > 0
     assert 0 < r["robot_uss_mb"] <= r["robot_pss_mb"] <= r["robot_rss_mb"]
+    # the bare echo's latency with the same robots, once, beside both runs
+    assert r["echo_answer_p99_ms"] == again["echo_answer_p99_ms"] > 0
+    assert r["latency_p99_to_echo"] == round(r["latency_ms"]["p99"] / r["echo_answer_p99_ms"], 2)
     bad = run_script("benchmarks/realtime_scale.py", "--hz", "0")
     assert bad.returncode == 2 and "--hz and --seconds above 0" in bad.stderr
     # A swarm that cannot start is named with swarm up's own error, not waited for.
