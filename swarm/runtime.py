@@ -177,6 +177,7 @@ class LazyPublisher:
         lazy: bool = True,
         through: Callable[[str, Callable[[], None]], bool] | None = None,
         reliable: bool = False,
+        on_match: Callable[[], None] | None = None,
     ) -> None:
         if reliable:
             self._pub = session.declare_publisher(
@@ -188,6 +189,8 @@ class LazyPublisher:
         self.lazy = lazy
         self._through = through
         """The link stage (`Node.through`) each send crosses, if any."""
+        self._on_match = on_match
+        """Called on zenoh's thread whenever `matched` changes."""
         self.matched = self._pub.matching_status.matching
         self._listener = self._pub.declare_matching_listener(
             zenoh.handlers.Callback(self._on_matching, indirect=False)
@@ -195,6 +198,8 @@ class LazyPublisher:
 
     def _on_matching(self, status: zenoh.MatchingStatus) -> None:
         self.matched = status.matching
+        if self._on_match is not None:
+            self._on_match()
 
     def send(self, make: Callable[[], Any]) -> None:
         """Encode and send the message `make()` builds, if anyone listens."""
@@ -372,8 +377,10 @@ class Node:
         self._decls.append(wrapped)
         return wrapped
 
-    def lazy_publisher(self, key: str, reliable: bool = False) -> LazyPublisher:
-        pub = LazyPublisher(self.session, key, reliable=reliable)
+    def lazy_publisher(
+        self, key: str, reliable: bool = False, on_match: Callable[[], None] | None = None
+    ) -> LazyPublisher:
+        pub = LazyPublisher(self.session, key, reliable=reliable, on_match=on_match)
         self._decls.append(pub)
         return pub
 

@@ -143,8 +143,12 @@ class WorldNode(Node):
             for i in range(scenario.n_robots)
         ]
         self.pub_tick = self.publisher(keys.tick, express=True, lossless=self.lockstep)
-        # Reliable: a recording holds every tick (a full queue must not drop one).
-        self.pub_state = self.lazy_publisher(keys.state, reliable=True)
+        # Reliable: a recording holds every tick (a full queue must not drop one). A change of
+        # its match wakes `wait_for_start`, which holds the first tick for a viewer that is up.
+        self._handlers["matched"] = lambda _: None
+        self.pub_state = self.lazy_publisher(
+            keys.state, reliable=True, on_match=lambda: self.inbox.put("matched")
+        )
         self.pub_episode = self.publisher(keys.episode, express=True, lossless=self.lockstep)
         config = encode(Config(scenario.to_dict(drawn=True)))
         self.serve(keys.config, lambda q: q.reply(keys.config, config), inline=True)
@@ -155,6 +159,8 @@ class WorldNode(Node):
         self._decls.append(self.session.declare_subscriber(keys.cmd("*"), cmds))
         self.watch(keys.alive("robot", "*"), "robot", self._on_robot)
         self.watch(keys.alive("qserver"), "qserver", self._on_qserver)
+        self.viz_alive = False
+        self.watch(keys.alive("viz"), "viz", self._on_viz)
         self.announce(keys.alive("world"))
         self.cmds: dict[int, tuple[Cmd, float]] = {}
         self.late: set[int] = set()
@@ -208,6 +214,9 @@ class WorldNode(Node):
         self.qserver_alive = liveliness_put(sample)
         log.info("Q service %s", "up" if self.qserver_alive else "gone")
 
+    def _on_viz(self, sample: zenoh.Sample) -> None:
+        self.viz_alive = liveliness_put(sample)
+
     def _on_cmd(self, arrival: tuple[zenoh.Sample, float]) -> None:
         sample, now = arrival
         key = str(sample.key_expr)
@@ -233,19 +242,26 @@ class WorldNode(Node):
     # --- the clock --------------------------------------------------------------------------
 
     def wait_for_start(self) -> None:
-        """Wait until every robot (and in lockstep the Q service) is up, or the start timeout."""
+        """Wait until every robot (and in lockstep the Q service) is up, and a viewer that is
+        up subscribes to the State (its token can come before its subscription: a recording
+        would miss the first ticks), or the start timeout."""
         n = self.scenario.n_robots
         deadline = time.monotonic() + self.scenario.clock.start_timeout_s
         log.info("waiting for %d robot(s)%s", n, " and the Q service" if self.lockstep else "")
         while not self.stopping and (
-            len(self.alive) < n or (self.lockstep and not self.qserver_alive)
+            len(self.alive) < n
+            or (self.lockstep and not self.qserver_alive)
+            or (self.viz_alive and not self.pub_state.matched)
         ):
             left = deadline - time.monotonic()
             if left <= 0:
                 log.warning(
-                    "starting without robots %s%s after %.0f s",
+                    "starting without robots %s%s%s after %.0f s",
                     sorted(set(range(n)) - self.alive),
                     " and without the Q service" if not self.qserver_alive else "",
+                    " (no State subscription of the viewer seen)"
+                    if self.viz_alive and not self.pub_state.matched
+                    else "",
                     self.scenario.clock.start_timeout_s,
                 )
                 return
