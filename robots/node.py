@@ -19,7 +19,7 @@ from robots.policy import load_policy
 from swarm.codec import decode, encode
 from swarm.config import Scenario
 from swarm.keys import Keys
-from swarm.protocol import Delta, Motion, Obs, ProtocolError, Table, Update
+from swarm.protocol import Delta, Motion, Obs, ProtocolError, Status, Table, Update
 from swarm.runtime import STOP, LazyPublisher, Node, fetch_scenario, liveliness_put, write_json
 from swarm.transport import ZenohArgs, few_zenoh_threads, open_session
 
@@ -201,14 +201,15 @@ class RobotNode(Node):
         self._skipped_read = 0
         # In lockstep a lost delta would stall the robot until its deadline and a pull would
         # fetch a table of the moment: q-link loss drops only the robot's own batches there.
-        on_delta = self.on(
+        self._on_delta_sample = self.on(
             "delta",
             lambda _: self.read_deltas(),
             link="q",
             droppable=not self.lockstep,
             deliver=self._delta_arrived,
         )
-        self._decls.append(self.session.declare_subscriber(keys.delta(self.table_id), on_delta))
+        self._delta_sub: zenoh.Subscriber | None = None
+        self.follow_deltas()
         self.enqueue_ir = self.on("ir", self._on_ir, link="ir")
         self.accept_faults(keys.control(robot), scenario.seed, f"robot:{robot}", log)
         self.watch(keys.alive("qserver"), "qserver", self._on_qserver)
@@ -221,7 +222,24 @@ class RobotNode(Node):
 
     def close(self) -> None:
         self.links.close()
+        self.unfollow_deltas()
         super().close()
+
+    def follow_deltas(self) -> bool:
+        """Subscribe to the followed table's deltas; False if it is subscribed already."""
+        if self._delta_sub is not None:
+            return False
+        key = self.keys.delta(self.table_id)
+        self._delta_sub = self.session.declare_subscriber(key, self._on_delta_sample)
+        return True
+
+    def unfollow_deltas(self) -> None:
+        """Realtime, once the robot's episode ended: it acts on nothing until its next one, and
+        pulls the table then, so each delta meanwhile would only cost it a wake of zenoh's
+        thread (at 100 robots most of them sat out most ticks, each receiving every delta)."""
+        if self._delta_sub is not None:
+            self._delta_sub.undeclare()
+            self._delta_sub = None
 
     # --- the Q service ----------------------------------------------------------------------
 
@@ -388,6 +406,8 @@ class RobotNode(Node):
         self.last_tick = obs.tick
         self.waiting = None
         self.wake_on_delta = False
+        if self.follow_deltas():  # after sitting out: subscribed first, so no delta is missed
+            self.pull_table()
         self.read_deltas()
         neighbours = self.links.neighbours(obs, exact=self.exact_links)
         if neighbours is None:  # a broadcast did not come in time (counted as a stale act)
@@ -396,6 +416,8 @@ class RobotNode(Node):
         cmd, update = self.learner.act(obs, neighbours, self.pull_missed, self.lose_update)
         self.pub_cmd.put(encode(cmd))  # first: the world waits for it
         self.send_update(update, obs.tick, dropped)
+        if not self.lockstep and obs.status != Status.RUNNING:
+            self.unfollow_deltas()
         if self.files is not None:
             self.files.episodes(self.learner.stats.episodes_log)
             now = time.monotonic()
@@ -426,6 +448,8 @@ class RobotNode(Node):
             update = self.learner.send(self.last_tick, flush=True, lose=self.lose_update)
             self.send_update(update, self.last_tick, dropped)
         self.wake_on_delta = True  # before reading: a delta that comes after wakes it
+        if self.follow_deltas():
+            self.pull_table()  # the acknowledgements of what it sent before sitting out
         self.read_deltas()
         deadline = time.monotonic() + ACK_WAIT_S
         outbox = self.learner.outbox
