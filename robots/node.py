@@ -233,6 +233,12 @@ class RobotNode(Node):
         self._delta_sub = self.session.declare_subscriber(key, self._on_delta_sample)
         return True
 
+    def follow_again(self) -> None:
+        """After sitting out (`unfollow_deltas`): subscribe first, so that no delta between the
+        two is missed, then pull the table, which also brings the acknowledgements."""
+        if self.follow_deltas():
+            self.pull_table()
+
     def unfollow_deltas(self) -> None:
         """Realtime, once the robot's episode ended: it acts on nothing until its next one, and
         pulls the table then, so each delta meanwhile would only cost it a wake of zenoh's
@@ -406,8 +412,7 @@ class RobotNode(Node):
         self.last_tick = obs.tick
         self.waiting = None
         self.wake_on_delta = False
-        if self.follow_deltas():  # after sitting out: subscribed first, so no delta is missed
-            self.pull_table()
+        self.follow_again()
         self.read_deltas()
         neighbours = self.links.neighbours(obs, exact=self.exact_links)
         if neighbours is None:  # a broadcast did not come in time (counted as a stale act)
@@ -448,8 +453,7 @@ class RobotNode(Node):
             update = self.learner.send(self.last_tick, flush=True, lose=self.lose_update)
             self.send_update(update, self.last_tick, dropped)
         self.wake_on_delta = True  # before reading: a delta that comes after wakes it
-        if self.follow_deltas():
-            self.pull_table()  # the acknowledgements of what it sent before sitting out
+        self.follow_again()  # the acknowledgements of what it sent before sitting out
         self.read_deltas()
         deadline = time.monotonic() + ACK_WAIT_S
         outbox = self.learner.outbox

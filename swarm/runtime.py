@@ -79,7 +79,8 @@ class Inbox:
         return items
 
     def get(self, timeout: float | None) -> tuple[str, Any] | None:
-        """The next item (quiet ones first), or None when `timeout` seconds pass first (None waits forever)."""
+        """The next item (quiet ones first), or None when `timeout` seconds pass first (None
+        waits forever)."""
         deadline = None if timeout is None else time.monotonic() + max(0.0, timeout)
         while True:
             if self._quiet:
