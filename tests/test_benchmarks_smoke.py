@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+import uuid
 
 import psutil
 import pytest
@@ -17,13 +18,28 @@ SWARM_PREFIX = "bench-"
 """Every swarm the benchmark starts (emulator and echo) is named bench-<uuid>."""
 
 
-def benchmark_processes() -> list[psutil.Process]:
-    """Processes whose command line passes the benchmark a swarm name."""
+TAG = "SWARM_SMOKE_RUN"
+"""An environment variable each script runs with, set to a name of its own, which every process
+it starts inherits: a test tells its processes from those of a test on the other worker."""
+
+
+def _started_by(p: psutil.Process, run: str) -> bool:
+    """Whether `p` or a parent of it carries `run` (a forked robot's own environment is its
+    process title's now: setproctitle writes over it, so its fork server's is asked)."""
+    try:
+        return any(q.environ().get(TAG) == run for q in [p, *p.parents()])
+    except psutil.Error:  # gone meanwhile
+        return False
+
+
+def benchmark_processes(run: str) -> list[psutil.Process]:
+    """Processes whose command line passes the benchmark a swarm name, started by `run`."""
     found = []
     for p in psutil.process_iter(["cmdline"]):
         cmd = p.info["cmdline"] or []
         names = [cmd[i + 1] for i, arg in enumerate(cmd[:-1]) if arg == "--swarm"]
-        if p.pid != os.getpid() and any(n.startswith(SWARM_PREFIX) for n in names):
+        ours = p.pid != os.getpid() and any(n.startswith(SWARM_PREFIX) for n in names)
+        if ours and _started_by(p, run):
             found.append(p)
     return found
 
@@ -60,7 +76,7 @@ def test_quick_benchmark_reports_both_rates_and_cleans_up() -> None:
 def run_swarm_script(*argv: str, timeout: float = 180) -> subprocess.CompletedProcess:
     """A benchmark script that starts a swarm: in a session of its own, with a deadline, and
     none of the processes it started may outlive it."""
-    before = {p.pid for p in benchmark_processes()}
+    run = uuid.uuid4().hex
     proc = subprocess.run(
         [sys.executable, *argv],
         cwd=ROOT,
@@ -68,8 +84,9 @@ def run_swarm_script(*argv: str, timeout: float = 180) -> subprocess.CompletedPr
         text=True,
         timeout=timeout,
         start_new_session=True,
+        env={**os.environ, TAG: run},
     )
-    left = [p for p in benchmark_processes() if p.pid not in before]
+    left = benchmark_processes(run)
     for p in left:  # started by this test: do not let them outlive it
         p.kill()
     assert left == [], f"benchmark processes left running: {[p.info['cmdline'] for p in left]}"
