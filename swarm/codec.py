@@ -12,8 +12,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import operator
 import reprlib
 import typing
+from collections.abc import Callable
 from typing import Annotated, Any
 
 import msgpack
@@ -33,9 +35,7 @@ from swarm.protocol import (
 
 def encode(msg: Any) -> bytes:
     """Pack a message dataclass into its versioned MessagePack array."""
-    return msgpack.packb(
-        [SCHEMA_VERSION, int(msg.KIND), *(getattr(msg, n) for n in _FIELDS[type(msg)])]
-    )
+    return _ENCODERS[type(msg)](msg)
 
 
 def decode(data: bytes | bytearray | memoryview, expected: type[Any]) -> Any:
@@ -76,13 +76,14 @@ def decode(data: bytes | bytearray | memoryview, expected: type[Any]) -> Any:
     if len(values) != len(names):
         raise ProtocolError(f"{expected.__name__}: {len(values)} fields, expected {len(names)}")
     try:
-        checked = [fast(v) for fast, v in zip(_FAST[expected], values, strict=True)]
+        msg = _DECODERS[expected](values)
     except _Refused:  # the detailed checks say what is wrong
-        checked = [
-            check(v, f"{expected.__name__}.{n}")
-            for check, v, n in zip(_CHECKS[expected], values, names, strict=True)
-        ]
-    msg = expected(*checked)
+        msg = expected(
+            *[
+                check(v, f"{expected.__name__}.{n}")
+                for check, v, n in zip(_CHECKS[expected], values, names, strict=True)
+            ]
+        )
     if expected is Delta and (why := msg.unpaired()):
         raise ProtocolError(f"Delta: {why}")
     return msg
@@ -314,3 +315,64 @@ _CHECKS: dict[type, list[Any]] = {
 _FAST: dict[type, list[Any]] = {
     cls: [_fast(_HINTS[cls][n]) for n in _FIELDS[cls]] for cls in MESSAGES.values()
 }
+
+
+def _to_float(v: Any) -> float:
+    """A float field's value that is not a finite float: an integer converted, else refused."""
+    if type(v) is int:
+        return float(v)
+    raise _Refused
+
+
+def _decoder(cls: type) -> Callable[[list[Any]], Any]:
+    """The fast check of a whole message (`_fast`'s rules), as one function generated for its
+    class: scalar fields are checked inline, in one condition, instead of by a call each (a
+    call per field was most of what decoding an Obs cost). Takes the fields, as many as the
+    class has; returns the message or raises `_Refused`.
+
+    The message is built by setting its slots, not through the frozen dataclass's `__init__`
+    (an `object.__setattr__` per field took half the time again): the fields are checked
+    already, and no message class has a `__post_init__` to skip. The source is made from the
+    class's own field names and types, never from a message."""
+    if hasattr(cls, "__post_init__"):
+        raise TypeError(f"{cls.__name__}: a message with __post_init__ needs its __init__")
+    env: dict[str, Any] = {"_cls": cls, "_Refused": _Refused, "_float": _to_float}
+    env["_new"] = object.__new__
+    args = [f"a{i}" for i in range(len(_FIELDS[cls]))]
+    same, converted = [], []
+    for i, (a, name) in enumerate(zip(args, _FIELDS[cls], strict=True)):
+        hint = _HINTS[cls][name]
+        if hint is int or typing.get_origin(hint) is Annotated:
+            same.append(f"type({a}) is int and {_lowest(hint)} <= {a} <= {INT_MAX}")
+        elif hint is float:  # inf - inf and nan - nan are nan
+            converted.append(f"if type({a}) is not float or {a} - {a} != 0.0: {a} = _float({a})")
+        elif hint in (bool, str, bytes, dict):
+            same.append(f"type({a}) is {hint.__name__}")
+        else:
+            env[f"_check{i}"] = _FAST[cls][i]
+            converted.append(f"{a} = _check{i}({a})")
+    body = [f"{', '.join(args)}, = fields"]
+    if same:
+        body.append(f"if not ({' and '.join(same)}): raise _Refused")
+    body += [*converted, "msg = _new(_cls)"]
+    for i, name in enumerate(_FIELDS[cls]):
+        env[f"_set{i}"] = cls.__dict__[name].__set__
+        body.append(f"_set{i}(msg, a{i})")
+    body.append("return msg")
+    exec("def fast_decode(fields):\n    " + "\n    ".join(body), env)
+    return env["fast_decode"]
+
+
+def _encoder(cls: type) -> Callable[[Any], bytes]:
+    """`encode` for one class: its fields read by one C call (`operator.attrgetter`)."""
+    head, packb = (SCHEMA_VERSION, int(cls.KIND)), msgpack.packb
+    names = _FIELDS[cls]
+    if len(names) == 1:
+        (name,) = names
+        return lambda msg: packb([*head, getattr(msg, name)])
+    fields = operator.attrgetter(*names)
+    return lambda msg: packb([*head, *fields(msg)])
+
+
+_DECODERS = {cls: _decoder(cls) for cls in MESSAGES.values()}
+_ENCODERS = {cls: _encoder(cls) for cls in MESSAGES.values()}

@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import functools
+
 from swarm.protocol import SHARED_TABLE
+
+ROBOT_KEYS = 4096
+"""The keys whose robot id a `Keys` keeps parsed (several per robot: command, update, token)."""
 
 
 class Keys:
@@ -15,6 +20,10 @@ class Keys:
             )
         self.swarm = swarm
         self.root = f"swarm/{swarm}"
+        self.robot_of = functools.lru_cache(maxsize=ROBOT_KEYS)(self._robot_of)
+        """The robot id in a `.../robot/<id>/...`, `.../update/<id>` or `alive/robot/<id>`
+        key, or None: parsed once per key (the world and the Q service ask it of every
+        command and batch; a bounded cache, as keys come from the network)."""
 
     def obs(self, robot: int | str) -> str:
         return f"{self.root}/robot/{robot}/obs"
@@ -78,8 +87,7 @@ class Keys:
         """Liveliness token of a process: `alive/world`, `alive/qserver`, `alive/robot/<id>`."""
         return f"{self.root}/alive/{role}" + ("" if robot is None else f"/{robot}")
 
-    def robot_of(self, key: str) -> int | None:
-        """The robot id in a `.../robot/<id>/...`, `.../update/<id>` or `alive/robot/<id>` key."""
+    def _robot_of(self, key: str) -> int | None:
         parts = str(key).removeprefix(self.root + "/").split("/")
         for i, p in enumerate(parts[:-1]):
             if p in ("robot", "update"):

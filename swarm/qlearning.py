@@ -219,9 +219,12 @@ def check_transition(
 
 
 def delta_arrays(delta: Delta) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A decoded Delta's states, actions and values (`Delta.columns`) as numpy arrays."""
-    states, actions, values = delta.columns()
-    return np.asarray(states), np.frombuffer(actions, np.uint8), np.asarray(values)
+    """A decoded Delta's states, actions and values as numpy arrays: views of its packed
+    columns, not a second unpacking (`decode` refused columns that do not pair up)."""
+    states, actions, values = (
+        np.frombuffer(getattr(delta, name), dtype) for name, dtype in DELTA_COLUMNS
+    )
+    return states, actions, values
 
 
 def delta_columns(table: np.ndarray, cells: Collection[tuple[int, int]]) -> tuple[bytes, ...]:

@@ -204,22 +204,25 @@ WIRE_VALUES = (
 """Anything MessagePack may carry, in the shapes of real fields (numbers, lists, rows)."""
 
 
-@settings(max_examples=400, deadline=None)
+@settings(max_examples=600, deadline=None)
 @given(st.data())
 def test_fast_checks_accept_exactly_what_the_detailed_checks_accept(data):
-    """decode checks every field with a fast path and names faults with the detailed one: they
-    must agree on every value, and convert it the same way."""
+    """decode checks a message with a fast function generated for its class and names faults
+    with the detailed checks: they must agree on every value of every field, and convert it
+    the same way."""
     from swarm import codec
 
-    cls = data.draw(st.sampled_from(sorted(MESSAGES.values(), key=lambda c: c.KIND)))
-    i = data.draw(st.integers(0, len(codec._FIELDS[cls]) - 1))
-    value = data.draw(WIRE_VALUES)
+    sample = data.draw(st.sampled_from(SAMPLES))
+    cls = type(sample)
+    values = msgpack.unpackb(encode(sample), strict_map_key=False)[2:]
+    i = data.draw(st.integers(0, len(values) - 1))
+    values[i] = data.draw(WIRE_VALUES)
     try:
-        fast = codec._FAST[cls][i](value)
+        fast = codec._DECODERS[cls](list(values))
     except codec._Refused:
         fast = None
     try:
-        slow = codec._CHECKS[cls][i](value, "x")
+        slow = cls(*(c(v, "x") for c, v in zip(codec._CHECKS[cls], values, strict=True)))
     except ProtocolError:
         slow = None
     assert fast == slow and repr(fast) == repr(slow)
