@@ -141,6 +141,18 @@ def test_robot_step_benchmark_times_every_part() -> None:
     assert bad.returncode == 2 and "--steps must be at least 1" in bad.stderr
 
 
+def test_codec_benchmark_times_each_hot_message_against_msgpack() -> None:
+    proc = run_script("benchmarks/codec.py", "--calls", "200", "--repeat", "2")
+    assert proc.returncode == 0, proc.stderr
+    messages = json.loads(proc.stdout)["messages"]
+    assert set(messages) == {"obs", "cmd", "motion", "update", "delta"}
+    for m in messages.values():
+        assert m["bytes"] > 0 and all(m[k] > 0 for k in ("decode_us", "unpack_us", "pack_us"))
+        assert m["decode_to_unpack"] == pytest.approx(m["decode_us"] / m["unpack_us"], abs=0.06)
+    bad = run_script("benchmarks/codec.py", "--repeat", "0")
+    assert bad.returncode == 2 and "--calls and --repeat must be at least 1" in bad.stderr
+
+
 def test_study_run_benchmark_splits_the_step_and_compares_a_checkout(tmp_path) -> None:
     # Against this checkout itself: the same code must give the same records and tables.
     args = ("--scenes", "narrow_passage", "--episodes", "2", "--repeat", "1", "--against", ROOT)
