@@ -20,7 +20,15 @@ from swarm.codec import decode, encode
 from swarm.config import Scenario
 from swarm.keys import Keys
 from swarm.protocol import Delta, Motion, Obs, ProtocolError, Status, Table, Update
-from swarm.runtime import STOP, LazyPublisher, Node, fetch_scenario, liveliness_put, write_json
+from swarm.runtime import (
+    STOP,
+    LazyPublisher,
+    Node,
+    fetch_scenario,
+    liveliness_put,
+    write_json,
+    yield_cpu,
+)
 from swarm.transport import ZenohArgs, few_zenoh_threads, open_session
 
 ACK_WAIT_S = 5.0
@@ -613,6 +621,8 @@ def main(
     keys = Keys(swarm)
     few_zenoh_threads()
     session, scenario = _session(z, keys, wait_s)
+    if scenario.clock.robots_yield:
+        yield_cpu()
     with session:
         if not 0 <= robot < scenario.n_robots:
             raise SystemExit(
@@ -625,10 +635,13 @@ def main(
         node.inbox.stop_on_signals()
         try:
             log.info(
-                "robot %d of %s (%s mode)%s",
+                "robot %d of %s (%s mode%s)%s",
                 robot,
                 scenario.name,
                 scenario.clock.mode,
+                f", nice {os.getpriority(os.PRIO_PROCESS, 0)}"
+                if scenario.clock.robots_yield
+                else "",
                 f", restart {node.restarts}" if node.restarts else "",
             )
             node.run()

@@ -303,6 +303,19 @@ class ClockConfig:
     """Lockstep: how long the Q service waits for every robot's updates of a tick."""
     start_timeout_s: float = 60.0
     """How long the world waits for all robots and the Q service before the first tick."""
+    robot_priority: Literal["auto", "low", "normal"] = "auto"
+    """How a robot process shares the host's CPU with the world, the Q service and the router:
+    "low" runs it at the lowest priority (nice 19), so that the world's clock and the Q
+    service's merges do not wait behind a hundred robots acting at once; "normal" as they do;
+    "auto": low in realtime, normal in lockstep (where the world waits for every robot anyway,
+    and a viewer beside the run would take the robots' CPU)."""
+
+    @property
+    def robots_yield(self) -> bool:
+        """Whether robot processes run at low priority (`robot_priority`)."""
+        if self.robot_priority == "auto":
+            return self.mode == "realtime"
+        return self.robot_priority == "low"
 
 
 @dataclass(frozen=True)

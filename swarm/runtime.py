@@ -416,6 +416,25 @@ class Node:
         self._decls.clear()
 
 
+LOW_PRIORITY = 19
+"""The nice value of a process that yields the CPU (`yield_cpu`): the lowest priority."""
+
+
+def yield_cpu(nice: int = LOW_PRIORITY) -> None:
+    """Run every thread of this process at `nice` from now on. Linux keeps a nice value per
+    thread, and a thread inherits its creator's: the threads zenoh started are lowered one by
+    one, and those it starts later are lowered with them. Raising a nice value needs no
+    privilege; one already higher is kept."""
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:  # no /proc: this thread alone
+        tids = [0]
+    for tid in tids:
+        with contextlib.suppress(OSError):  # a thread that ended meanwhile
+            now = os.getpriority(os.PRIO_PROCESS, tid)
+            os.setpriority(os.PRIO_PROCESS, tid, max(now, nice))
+
+
 def die_with_parent() -> None:
     """Die if the parent process dies (PR_SET_PDEATHSIG): in a child before it execs or runs."""
     with contextlib.suppress(OSError, AttributeError):

@@ -28,6 +28,21 @@ def test_paper_defaults(tmp_path):
     assert s.clock.mode == "lockstep" and s.clock.tick_s == 0.05
 
 
+@pytest.mark.parametrize(
+    ("mode", "priority", "yields"),
+    [
+        ("realtime", "auto", True),
+        ("lockstep", "auto", False),
+        ("lockstep", "low", True),
+        ("realtime", "normal", False),
+    ],
+)
+def test_robots_yield_the_cpu_in_realtime_unless_told(tmp_path, mode, priority, yields):
+    """Realtime robots run at low priority, so the world's clock does not wait behind them."""
+    text = MINIMAL + f"[clock]\nmode = '{mode}'\nrobot_priority = '{priority}'\n"
+    assert load_scenario(write(tmp_path, text)).clock.robots_yield is yields
+
+
 @pytest.mark.parametrize("path", SCENARIOS, ids=lambda p: p.stem)
 def test_shipped_scenarios_load_and_round_trip(path):
     s = load_scenario(path)

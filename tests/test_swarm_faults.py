@@ -3,11 +3,13 @@
 
 from __future__ import annotations
 
+import os
 import signal
 
 import pytest
 
 from swarm.keys import Keys
+from swarm.runtime import LOW_PRIORITY
 from tests.helpers import (
     CROSSING,
     free_endpoint,
@@ -27,7 +29,17 @@ def test_a_killed_robot_is_marked_failed_and_the_swarm_goes_on(procs, tmp_path):
     launcher = start_realtime(procs, tmp_path, endpoint, ticks=500)
     with observer(endpoint) as s:
         wait_for_tick(s, Keys(procs.swarm), 20)
-        (victim,) = [p for p in processes_of(procs.swarm) if p.cmdline()[3:5] == ["robot", "1"]]
+        running = processes_of(procs.swarm)
+        # Realtime: every thread of every robot at the lowest priority, the world's as it was.
+        roles = {p.pid: p.cmdline()[3] for p in running}
+        nice = {
+            p.pid: {os.getpriority(os.PRIO_PROCESS, t.id) for t in p.threads()} for p in running
+        }
+        base = os.getpriority(os.PRIO_PROCESS, 0)
+        robots = [n for pid, n in nice.items() if roles[pid] == "robot"]
+        assert len(robots) == 3 and all(n == {LOW_PRIORITY} for n in robots)
+        assert [n for pid, n in nice.items() if roles[pid] == "world"] == [{base}]
+        (victim,) = [p for p in running if p.cmdline()[3:5] == ["robot", "1"]]
         victim.send_signal(signal.SIGKILL)
     assert launcher.wait(timeout=180) == 1  # a process failed: the launcher says so
     summary = read_json(tmp_path / "summary.json")
