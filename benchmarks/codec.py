@@ -33,8 +33,8 @@ MESSAGES = {
     "update": Update.of(2, 7, 3, 11, ((1, 2, -0.1, 3, False),)),
     "delta": Delta.of(-1, 10, 12, 3, ((1, 2, -0.04),), ((2, 7),)),
 }
-"""One of each hot message, as a lockstep tick at 16 robots has them (one transition a batch,
-one changed entry and one acknowledgement a delta)."""
+"""One of each hot message, at its smallest: one transition a batch, one changed entry and one
+acknowledgement a delta (a lockstep tick of 16 robots changes a few entries)."""
 
 
 def best_us(fn: Callable[[], object], calls: int, repeat: int) -> float:

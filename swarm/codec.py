@@ -351,7 +351,7 @@ def _decoder(cls: type) -> Callable[[list[Any]], Any]:
         else:
             env[f"_check{i}"] = _FAST[cls][i]
             converted.append(f"{a} = _check{i}({a})")
-    body = [f"{', '.join(args)}, = fields"]
+    body = [f"{', '.join(args)}, = fields"] if args else []
     if same:
         body.append(f"if not ({' and '.join(same)}): raise _Refused")
     body += [*converted, "msg = _new(_cls)"]
@@ -359,7 +359,8 @@ def _decoder(cls: type) -> Callable[[list[Any]], Any]:
         env[f"_set{i}"] = cls.__dict__[name].__set__
         body.append(f"_set{i}(msg, a{i})")
     body.append("return msg")
-    exec("def fast_decode(fields):\n    " + "\n    ".join(body), env)
+    source = "def fast_decode(fields):\n    " + "\n    ".join(body)
+    exec(compile(source, f"<decode {cls.__name__}>", "exec"), env)
     return env["fast_decode"]
 
 
@@ -367,9 +368,8 @@ def _encoder(cls: type) -> Callable[[Any], bytes]:
     """`encode` for one class: its fields read by one C call (`operator.attrgetter`)."""
     head, packb = (SCHEMA_VERSION, int(cls.KIND)), msgpack.packb
     names = _FIELDS[cls]
-    if len(names) == 1:
-        (name,) = names
-        return lambda msg: packb([*head, getattr(msg, name)])
+    if len(names) <= 1:  # attrgetter of one name returns the value, of none fails
+        return lambda msg: packb([*head, *(getattr(msg, n) for n in names)])
     fields = operator.attrgetter(*names)
     return lambda msg: packb([*head, *fields(msg)])
 

@@ -305,8 +305,8 @@ class ClockConfig:
     """How long the world waits for all robots and the Q service before the first tick."""
     robot_priority: Literal["auto", "low", "normal"] = "auto"
     """How a robot process shares the host's CPU with the world, the Q service and the router:
-    "low" runs it at the lowest priority (nice 19), so that the world's clock and the Q
-    service's merges do not wait behind a hundred robots acting at once; "normal" as they do;
+    "low" runs it at the lowest priority (nice 19), so that the world's clock waits less
+    behind a hundred robots acting at once (docs/PERFORMANCE.md); "normal" as they do;
     "auto": low in realtime, normal in lockstep (where the world waits for every robot anyway,
     and a viewer beside the run would take the robots' CPU)."""
 

@@ -7,7 +7,11 @@ import functools
 from swarm.protocol import SHARED_TABLE
 
 ROBOT_KEYS = 4096
-"""The keys whose robot id a `Keys` keeps parsed (several per robot: command, update, token)."""
+"""The keys whose robot id `Keys.robot_of` keeps parsed (several per robot: command, update,
+token)."""
+CACHED_KEY_CHARS = 64
+"""Keys longer than the swarm's root by more than this are parsed each time, not kept: none of
+the swarm's own is."""
 
 
 class Keys:
@@ -20,10 +24,6 @@ class Keys:
             )
         self.swarm = swarm
         self.root = f"swarm/{swarm}"
-        self.robot_of = functools.lru_cache(maxsize=ROBOT_KEYS)(self._robot_of)
-        """The robot id in a `.../robot/<id>/...`, `.../update/<id>` or `alive/robot/<id>`
-        key, or None: parsed once per key (the world and the Q service ask it of every
-        command and batch; a bounded cache, as keys come from the network)."""
 
     def obs(self, robot: int | str) -> str:
         return f"{self.root}/robot/{robot}/obs"
@@ -87,12 +87,14 @@ class Keys:
         """Liveliness token of a process: `alive/world`, `alive/qserver`, `alive/robot/<id>`."""
         return f"{self.root}/alive/{role}" + ("" if robot is None else f"/{robot}")
 
-    def _robot_of(self, key: str) -> int | None:
-        parts = str(key).removeprefix(self.root + "/").split("/")
-        for i, p in enumerate(parts[:-1]):
-            if p in ("robot", "update"):
-                return parse_id(parts[i + 1])
-        return None
+    def robot_of(self, key: str) -> int | None:
+        """The robot id in a `.../robot/<id>/...`, `.../update/<id>` or `alive/robot/<id>` key.
+        Parsed once per key (the world and the Q service ask it of every command and batch):
+        short keys are kept in a bounded cache, as keys come from the network."""
+        key = str(key)
+        if len(key) - len(self.root) > CACHED_KEY_CHARS:
+            return _robot_id(self.root, key)
+        return _cached_robot_id(self.root, key)
 
     def robot_of_ir(self, key: str) -> int | None:
         """The sender id of an IR broadcast key `ir/<cx>/<cy>/<id>`."""
@@ -102,6 +104,17 @@ class Keys:
         """The table id of a `q/table/<chunk>` or `q/delta/<chunk>` key."""
         chunk = str(key).rsplit("/", 1)[-1]
         return SHARED_TABLE if chunk == "shared" else parse_id(chunk)
+
+
+def _robot_id(root: str, key: str) -> int | None:
+    parts = key.removeprefix(root + "/").split("/")
+    for i, p in enumerate(parts[:-1]):
+        if p in ("robot", "update"):
+            return parse_id(parts[i + 1])
+    return None
+
+
+_cached_robot_id = functools.lru_cache(maxsize=ROBOT_KEYS)(_robot_id)
 
 
 def parse_id(chunk: str) -> int | None:

@@ -219,8 +219,10 @@ def check_transition(
 
 
 def delta_arrays(delta: Delta) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A decoded Delta's states, actions and values as numpy arrays: views of its packed
-    columns, not a second unpacking (`decode` refused columns that do not pair up)."""
+    """A Delta's states, actions and values as numpy arrays: views of its packed columns, not a
+    second unpacking; ValueError if they do not pair up (`decode` refuses such a Delta)."""
+    if why := delta.unpaired():
+        raise ValueError(why)
     states, actions, values = (
         np.frombuffer(getattr(delta, name), dtype) for name, dtype in DELTA_COLUMNS
     )

@@ -423,16 +423,22 @@ LOW_PRIORITY = 19
 def yield_cpu(nice: int = LOW_PRIORITY) -> None:
     """Run every thread of this process at `nice` from now on. Linux keeps a nice value per
     thread, and a thread inherits its creator's: the threads zenoh started are lowered one by
-    one, and those it starts later are lowered with them. Raising a nice value needs no
-    privilege; one already higher is kept."""
-    try:
-        tids = [int(t) for t in os.listdir("/proc/self/task")]
-    except OSError:  # no /proc: this thread alone
-        tids = [0]
-    for tid in tids:
-        with contextlib.suppress(OSError):  # a thread that ended meanwhile
-            now = os.getpriority(os.PRIO_PROCESS, tid)
-            os.setpriority(os.PRIO_PROCESS, tid, max(now, nice))
+    one (until a pass finds none new: one not yet lowered may start another meanwhile), and
+    those started later are lowered with them. Raising a nice value needs no privilege; one
+    already higher is kept."""
+    lowered: set[int] = set()
+    while True:
+        try:
+            tids = {int(t) for t in os.listdir("/proc/self/task")} - lowered
+        except OSError:  # no /proc: this thread alone
+            tids = set() if lowered else {0}
+        if not tids:
+            return
+        for tid in tids:
+            with contextlib.suppress(OSError):  # a thread that ended meanwhile
+                now = os.getpriority(os.PRIO_PROCESS, tid)
+                os.setpriority(os.PRIO_PROCESS, tid, max(now, nice))
+        lowered |= tids
 
 
 def die_with_parent() -> None:

@@ -147,7 +147,8 @@ def test_codec_benchmark_times_each_hot_message_against_msgpack() -> None:
     messages = json.loads(proc.stdout)["messages"]
     assert set(messages) == {"obs", "cmd", "motion", "update", "delta"}
     for m in messages.values():
-        assert m["bytes"] > 0 and all(m[k] > 0 for k in ("decode_us", "unpack_us", "pack_us"))
+        assert m["bytes"] > 0
+        assert all(m[k] > 0 for k in ("decode_us", "unpack_us", "encode_us", "pack_us"))
         assert m["decode_to_unpack"] == pytest.approx(m["decode_us"] / m["unpack_us"], abs=0.06)
     bad = run_script("benchmarks/codec.py", "--repeat", "0")
     assert bad.returncode == 2 and "--calls and --repeat must be at least 1" in bad.stderr

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 
@@ -24,6 +25,15 @@ from tests.helpers import (
 pytestmark = pytest.mark.integration
 
 
+def nice_of_threads(p) -> set[int]:
+    """The nice values of a process's threads (one that ends meanwhile is skipped)."""
+    found = set()
+    for t in p.threads():
+        with contextlib.suppress(ProcessLookupError):
+            found.add(os.getpriority(os.PRIO_PROCESS, t.id))
+    return found
+
+
 def test_a_killed_robot_is_marked_failed_and_the_swarm_goes_on(procs, tmp_path):
     endpoint = free_endpoint()
     launcher = start_realtime(procs, tmp_path, endpoint, ticks=500)
@@ -32,9 +42,7 @@ def test_a_killed_robot_is_marked_failed_and_the_swarm_goes_on(procs, tmp_path):
         running = processes_of(procs.swarm)
         # Realtime: every thread of every robot at the lowest priority, the world's as it was.
         roles = {p.pid: p.cmdline()[3] for p in running}
-        nice = {
-            p.pid: {os.getpriority(os.PRIO_PROCESS, t.id) for t in p.threads()} for p in running
-        }
+        nice = {p.pid: nice_of_threads(p) for p in running}
         base = os.getpriority(os.PRIO_PROCESS, 0)
         robots = [n for pid, n in nice.items() if roles[pid] == "robot"]
         assert len(robots) == 3 and all(n == {LOW_PRIORITY} for n in robots)
