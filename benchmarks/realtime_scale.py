@@ -6,7 +6,8 @@ For each N, runs `swarm up deploy/scenarios/random.toml --robots N` in realtime 
 - `first_tick_s`: from starting `swarm up` to the first Tick heard on zenoh (every process
   started, every robot joined);
 - `on_time`: the fraction of ticks the world published within a tenth of a period of their
-  schedule (`late_ticks` in the world's summary);
+  schedule (`late_ticks` in the world's summary), and `tick_lateness_ms`: how long after its
+  schedule each was published, p50, p99 and max;
 - `latency_ms`: p50, p99 and max over every robot's commands, from the world publishing the
   observations of a tick to the robot's command for it arriving;
 - `answered`: the fraction of robot-steps for which the robot's command was fresh (younger than
@@ -182,6 +183,7 @@ def run(
         "on_time": round(1 - world["late_ticks"] / max(1, world["ticks"]), 4),
         "overruns": world["overruns"],
         "latency_ms": world["command_latency_ms"].get("all", {}),
+        "tick_lateness_ms": world["tick_lateness_ms"],
         "answered": round(1 - world["missed_commands"] / steps, 4),
         **{f"robot_{k}": v for k, v in memory.items()},
         "cpu_s": {

@@ -206,6 +206,8 @@ def test_realtime_scale_benchmark_reports_the_clock_and_the_start() -> None:
     assert r["robots"] == 3 and r["hz"] == 20 and r["ticks"] == 60
     assert r["first_tick_s"] > 0 and 0 <= r["on_time"] <= 1 and 0 <= r["answered"] <= 1
     assert r["latency_ms"]["n"] > 0 and r["latency_ms"]["p99"] >= r["latency_ms"]["p50"] > 0
+    late = r["tick_lateness_ms"]
+    assert late["n"] == r["ticks"] and late["p99"] >= late["p50"] > 0 and late["max"] > 0
     assert r["robot_rss_mb"] > 10 and r["robot_cpu_ms_per_step"] > 0
     assert 0 < r["robot_uss_mb"] <= r["robot_pss_mb"] <= r["robot_rss_mb"]
     # the bare echo's latency with the same robots, once, beside both runs

@@ -107,6 +107,10 @@ def test_realtime_swarm_up_balances_its_accounts(procs, tmp_path):
     assert result.returncode == 0, result.stderr
     s = read_json(tmp_path / "summary.json")
     assert s["mode"] == "realtime" and s["world"]["ticks"] == 100
+    # every tick's lateness against its schedule, the late ones among them
+    late, w = s["world"]["tick_lateness_ms"], s["world"]
+    assert late["n"] == 100 and late["p99"] >= late["p50"] > 0 and late["max"] > 0
+    assert (late["max"] > 0.1 * 50) >= (w["late_ticks"] > 0)  # 50 ms: the default tick
     sent = sum(r["updates_sent"] for r in s["robots"].values())
     assert sent > 0 and sent == s["qserver"]["updates_applied"]
 

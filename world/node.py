@@ -41,20 +41,52 @@ LATE_TICK = 0.1
 log = logging.getLogger("world")
 
 
-class CommandLatency:
-    """Per robot: seconds from the world publishing a tick's observations to that robot's
-    command for the tick arriving (the robot's whole round trip, injected delays included).
-
-    Kept as histograms with bins 1 % wide from 10 us to 100 s, so a long run costs no memory.
-    """
+class Durations:
+    """A histogram of durations with bins 1 % wide from 10 us to 100 s, so a long run costs no
+    memory; its summary is n, p50, p99 and max in milliseconds (p50 and p99 the upper edges of
+    their bins, up to 1 % above; max exact)."""
 
     EDGES = np.geomspace(1e-5, 100.0, 1621).tolist()
+
+    def __init__(self) -> None:
+        self.counts = [0] * (len(self.EDGES) + 1)
+        self.worst = 0.0
+
+    def add(self, seconds: float) -> None:
+        self.counts[bisect.bisect_left(self.EDGES, seconds)] += 1
+        self.worst = max(self.worst, seconds)
+
+    def merge(self, other: Durations) -> None:
+        self.counts = [a + b for a, b in zip(self.counts, other.counts, strict=True)]
+        self.worst = max(self.worst, other.worst)
+
+    def percentile(self, q: float) -> float:
+        """Upper edge of the bin holding the q-th percentile, in seconds."""
+        cum = np.cumsum(self.counts)
+        i = int(np.searchsorted(cum, q / 100.0 * cum[-1]))
+        return self.EDGES[min(i, len(self.EDGES) - 1)]
+
+    def summary(self) -> dict[str, float]:
+        """n, p50, p99 and max in milliseconds; empty if nothing was added."""
+        if not any(self.counts):
+            return {}
+        return {
+            "n": sum(self.counts),
+            "p50": round(1000 * self.percentile(50), 3),
+            "p99": round(1000 * self.percentile(99), 3),
+            "max": round(1000 * self.worst, 3),
+        }
+
+
+class CommandLatency:
+    """Per robot: seconds from the world publishing a tick's observations to that robot's
+    command for the tick arriving (the robot's whole round trip, injected delays included)."""
+
     RECENT = 4096
     """Ticks whose send times are kept, for commands that arrive ticks late."""
 
     def __init__(self, n_robots: int) -> None:
-        self.counts = [[0] * (len(self.EDGES) + 1) for _ in range(n_robots)]
-        self.worst = [0.0] * n_robots
+        self.robots = [Durations() for _ in range(n_robots)]
         self._ticks = [-1] * self.RECENT
         self._times = [0.0] * self.RECENT
 
@@ -69,29 +101,17 @@ class CommandLatency:
             self.add(robot, now - self._times[i])
 
     def add(self, robot: int, seconds: float) -> None:
-        self.counts[robot][bisect.bisect_left(self.EDGES, seconds)] += 1
-        self.worst[robot] = max(self.worst[robot], seconds)
-
-    def percentile(self, counts: list[int], q: float) -> float:
-        """Upper edge of the bin of `counts` holding the q-th percentile, in seconds."""
-        cum = np.cumsum(counts)
-        i = int(np.searchsorted(cum, q / 100.0 * cum[-1]))
-        return self.EDGES[min(i, len(self.EDGES) - 1)]
+        self.robots[robot].add(seconds)
 
     def summary(self) -> dict[str, dict[str, float]]:
         """Per robot id, and `all` robots together: n, p50, p99 and max in milliseconds."""
-        rows = {str(r): (c, self.worst[r]) for r, c in enumerate(self.counts) if any(c)}
+        rows = {str(r): d.summary() for r, d in enumerate(self.robots) if any(d.counts)}
         if rows:
-            rows["all"] = ([sum(col) for col in zip(*self.counts, strict=True)], max(self.worst))
-        return {
-            name: {
-                "n": sum(counts),
-                "p50": round(1000 * self.percentile(counts, 50), 3),
-                "p99": round(1000 * self.percentile(counts, 99), 3),
-                "max": round(1000 * worst, 3),
-            }
-            for name, (counts, worst) in rows.items()
-        }
+            every = Durations()
+            for d in self.robots:
+                every.merge(d)
+            rows["all"] = every.summary()
+        return rows
 
 
 @dataclasses.dataclass
@@ -129,6 +149,8 @@ class WorldNode(Node):
         super().__init__(session, log)
         self.hold_at = hold_at
         self.latency = CommandLatency(scenario.n_robots)
+        self.tick_lateness = Durations()
+        """Realtime: how long after its schedule each tick was published (0 if on it)."""
         self.scenario = scenario
         self.keys = keys
         self.world = World.for_scenario(scenario)
@@ -329,8 +351,11 @@ class WorldNode(Node):
         while not self.stopping:
             if self.lockstep:
                 self.cmds.clear()
-            elif time.monotonic() - next_tick > LATE_TICK * clock.tick_s:
-                self.stats.late_ticks += 1
+            else:
+                behind = max(0.0, time.monotonic() - next_tick)
+                self.tick_lateness.add(behind)
+                if behind > LATE_TICK * clock.tick_s:
+                    self.stats.late_ticks += 1
             self.publish()
             observed = set(run.result.obs)
             if self.lockstep:
@@ -409,6 +434,7 @@ class WorldNode(Node):
             **dataclasses.asdict(self.stats),
             "rejected_by_sender": dict(self.rejections.count),
             "command_latency_ms": self.latency.summary(),
+            "tick_lateness_ms": self.tick_lateness.summary(),
         }
 
 
