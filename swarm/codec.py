@@ -336,8 +336,12 @@ def _decoder(cls: type) -> Callable[[list[Any]], Any]:
     class's own field names and types, never from a message."""
     if hasattr(cls, "__post_init__"):
         raise TypeError(f"{cls.__name__}: a message with __post_init__ needs its __init__")
-    env: dict[str, Any] = {"_cls": cls, "_Refused": _Refused, "_float": _to_float}
-    env["_new"] = object.__new__
+    env: dict[str, Any] = {
+        "_cls": cls,
+        "_Refused": _Refused,
+        "_float": _to_float,
+        "_new": object.__new__,
+    }
     args = [f"a{i}" for i in range(len(_FIELDS[cls]))]
     same, converted = [], []
     for i, (a, name) in enumerate(zip(args, _FIELDS[cls], strict=True)):

@@ -105,7 +105,7 @@ class CommandLatency:
 
     def summary(self) -> dict[str, dict[str, float]]:
         """Per robot id, and `all` robots together: n, p50, p99 and max in milliseconds."""
-        rows = {str(r): d.summary() for r, d in enumerate(self.robots) if any(d.counts)}
+        rows = {str(r): row for r, d in enumerate(self.robots) if (row := d.summary())}
         if rows:
             every = Durations()
             for d in self.robots:
