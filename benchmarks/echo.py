@@ -15,6 +15,11 @@ this is the ceiling of any implementation of the emulator's message flow on this
 `--flow fused`
 is that flow with the Update inside the Cmd (one publication, which the world and the Q service
 both receive).
+`--robot-step` has each robot of a flow also run the emulator robot's own Python for its step
+(benchmarks/robot_step.py's `RobotStep`: decode and check an Obs, learn and choose, encode the
+Cmd and the Update, journal the batch, decode, check and apply a Delta) before it answers, on
+zenoh's thread where the echo answers: the flow with the robot's work in it and nothing else
+of the emulator's (no physics, sensing or merge), the ceiling of an emulator with this robot.
 
 Run alone: `python benchmarks/echo.py --robots 16 --ticks 3000` prints the world's JSON result.
 The same file is the world, robot and Q service processes (`--role world|robot|qserver`).
@@ -23,6 +28,7 @@ The same file is the world, robot and Q service processes (`--role world|robot|q
 from __future__ import annotations
 
 import argparse
+import atexit
 import json
 import os
 import queue
@@ -31,10 +37,12 @@ import statistics
 import struct
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 import uuid
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -44,6 +52,8 @@ from swarm.transport import ZenohArgs, few_zenoh_threads, open_session
 
 MESSAGE = struct.Struct("<iq")
 """Robot id and tick; robots send the whole message back unchanged."""
+STEPPED = b"\x01"
+"""The first byte after a flow robot's `MESSAGE` when it ran the robot's step (`--robot-step`)."""
 PAYLOAD_BYTES = 100
 PADDING = bytes(PAYLOAD_BYTES - MESSAGE.size)
 FLOWS = ("bare", "emulator", "fused")
@@ -127,12 +137,14 @@ def run_world(
         ]
 
         latencies: list[float] = []
+        stepped = 0  # timed answers after a robot's step
 
         def tick(t: int, timeout_s: float, resend_s: float | None) -> None:
             if flow != "bare":
                 pub_tick.put(MESSAGE.pack(-1, t) + tick_padding)
+            nonlocal stepped
             timed = latencies if resend_s is None else None
-            _tick(pubs, replies, t, timeout_s, resend_s, padding, timed)
+            stepped += _tick(pubs, replies, t, timeout_s, resend_s, padding, timed)
 
         try:
             began = time.monotonic()
@@ -146,6 +158,7 @@ def run_world(
                 file=sys.stderr,
             )
             started = time.perf_counter()
+            stepped = 0
             for t in range(warmup, warmup + ticks):
                 tick(t, REPLY_TIMEOUT_S, None)
             seconds = time.perf_counter() - started
@@ -162,6 +175,7 @@ def run_world(
         "ticks_per_s": round(ticks / seconds, 1),
         "robot_steps_per_s": round(ticks * robots / seconds, 1),
         "answer_ms": {"p50": ms(cuts[49]), "p99": ms(cuts[98])},
+        "answers_after_robot_step": stepped,
     }
 
 
@@ -195,10 +209,11 @@ def _tick(
     resend_s: float | None,
     padding: bytes = PADDING,
     latencies: list[float] | None = None,
-) -> None:
+) -> int:
     """Publish one message per robot and wait until every robot has answered this tick; append
     to `latencies` the seconds from the first publication to each robot's answer (what the
-    world's `command_latency_ms` measures in the emulator)."""
+    world's `command_latency_ms` measures in the emulator). Returns how many of the answers say
+    that their robot ran the robot's step for them (`STEPPED`)."""
     messages = [MESSAGE.pack(i, tick) + padding for i in range(len(pubs))]
     sent = time.monotonic()
     for pub, message in zip(pubs, messages, strict=True):
@@ -207,6 +222,7 @@ def _tick(
     now = time.monotonic()
     deadline = now + timeout_s
     resend_at = now + resend_s if resend_s is not None else deadline
+    stepped = 0
     while missing:
         now = time.monotonic()
         if now >= deadline:
@@ -221,11 +237,14 @@ def _tick(
             sample = replies.get(timeout=min(deadline, resend_at) - now)
         except queue.Empty:
             continue
-        robot, answered = MESSAGE.unpack_from(sample.payload.to_bytes())
+        answer = sample.payload.to_bytes()
+        robot, answered = MESSAGE.unpack_from(answer)
         if answered == tick and robot in missing:
             missing.discard(robot)
+            stepped += answer[MESSAGE.size : MESSAGE.size + 1] == STEPPED
             if latencies is not None:
                 latencies.append(time.monotonic() - sent)
+    return stepped
 
 
 # --- a robot process ------------------------------------------------------------------------
@@ -269,10 +288,17 @@ def run_robot(z: ZenohArgs, keys: EchoKeys, robot: int) -> None:
         _serve_until_stopped(session, keys, robot, [sub])
 
 
-def run_flow_robot(z: ZenohArgs, keys: EchoKeys, robot: int, warmup: int, flow: str) -> None:
+def run_flow_robot(
+    z: ZenohArgs,
+    keys: EchoKeys,
+    robot: int,
+    warmup: int,
+    flow: str,
+    step: Callable[[int], object] | None = None,
+) -> None:
     """Answer tick t's message with a Cmd and an Update (`fused`: one Cmd carrying both) once
-    the Delta of tick t-1 has come; during the warm-up without waiting for it (a subscription
-    may reach its publisher a moment after the token)."""
+    the Delta of tick t-1 has come, after `step(t)` if given; during the warm-up without
+    waiting for the Delta (a subscription may reach its publisher a moment after the token)."""
     block_stop_signals()
     block = zenoh.CongestionControl.BLOCK
     lock = threading.Lock()
@@ -280,6 +306,8 @@ def run_flow_robot(z: ZenohArgs, keys: EchoKeys, robot: int, warmup: int, flow: 
     waiting: int | None = None
     fused = flow == "fused"
     cmd_padding = bytes(CMD_BYTES + UPDATE_BYTES * fused - MESSAGE.size)
+    if step is not None:
+        cmd_padding = STEPPED + cmd_padding[1:]
     update_padding = bytes(UPDATE_BYTES - MESSAGE.size)
     with open_session(z) as session:
         pub_cmd = session.declare_publisher(keys.cmd(robot), congestion_control=block, express=True)
@@ -288,6 +316,8 @@ def run_flow_robot(z: ZenohArgs, keys: EchoKeys, robot: int, warmup: int, flow: 
         )
 
         def answer(tick: int) -> None:
+            if step is not None:
+                step(tick)
             pub_cmd.put(MESSAGE.pack(robot, tick) + cmd_padding)
             if not fused:
                 pub_update.put(MESSAGE.pack(robot, tick) + update_padding)
@@ -366,6 +396,19 @@ def run_flow_qserver(z: ZenohArgs, keys: EchoKeys, robots: int, flow: str) -> No
         _serve_until_stopped(session, keys, QSERVER, subs, every=overdue)
 
 
+def robot_step(robot: int, ticks: int) -> Callable[[int], object]:
+    """The emulator robot's step for ticks 0 to `ticks` (`--robot-step`), its journal in a
+    directory removed at exit."""
+    from robot_step import RobotStep  # the robot's code, imported only by robots that run it
+
+    run_dir = tempfile.TemporaryDirectory(prefix=f"echo-robot-{robot}-")
+    atexit.register(run_dir.cleanup)
+    step = RobotStep(ticks + 1, 1, 0, Path(run_dir.name), seed=robot)
+    atexit.register(step.close)
+    clock = time.process_time_ns
+    return lambda tick: step(tick, clock)
+
+
 # --- the layout: starting and stopping the processes ----------------------------------------
 
 
@@ -388,10 +431,15 @@ def _wait_until_listening(router: subprocess.Popen, timeout_s: float) -> None:
 
 
 def run_echo(
-    robots: int, ticks: int, warmup: int, timeout_s: float = 600.0, flow: str = "bare"
+    robots: int,
+    ticks: int,
+    warmup: int,
+    timeout_s: float = 600.0,
+    flow: str = "bare",
+    step: bool = False,
 ) -> dict[str, Any]:
     """Run router, world, `robots` robots (and the Q service of a flow with one) as separate
-    processes; the world's result."""
+    processes; the world's result. `step`: the robots run the emulator robot's step too."""
     swarm = f"bench-{uuid.uuid4().hex[:12]}"
     endpoint = free_endpoint()
     me = [sys.executable, os.path.abspath(__file__)]
@@ -402,19 +450,21 @@ def run_echo(
     try:
         _wait_until_listening(router, START_TIMEOUT_S)
         common += ["--flow", flow, "--robots", str(robots), "--warmup", str(warmup)]
-        world_argv = [*me, "--role", "world", *common, "--ticks", str(ticks)]
+        common += ["--ticks", str(ticks)]  # robots that run the robot's step need it too
+        world_argv = [*me, "--role", "world", *common]
         world = start(world_argv, stdout=subprocess.PIPE, text=True)
         others.append(world)
         if flow != "bare":
             others.append(start([*me, "--role", "qserver", *common]))
-        others += [start([*me, "--role", "robot", "--id", str(i), *common]) for i in range(robots)]
+        robot_argv = [*me, "--role", "robot", *common, *(["--robot-step"] if step else [])]
+        others += [start([*robot_argv, "--id", str(i)]) for i in range(robots)]
         try:
             out, _ = world.communicate(timeout=timeout_s)
         except subprocess.TimeoutExpired:
             raise EchoError(f"the echo world did not finish within {timeout_s:g} s") from None
         if world.returncode != 0:
             raise EchoError(f"the echo world exited with code {world.returncode}")
-        return json.loads(out)
+        return {**json.loads(out), "robot_step": step}
     finally:
         stop(others)
         stop([router])
@@ -427,6 +477,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--robots", type=int, default=4, metavar="N", help="robot processes")
     ap.add_argument("--ticks", type=int, default=5000, help="timed ticks (default: %(default)s)")
     ap.add_argument("--warmup", type=int, default=200, help="untimed first ticks")
+    ap.add_argument(
+        "--robot-step",
+        action="store_true",
+        help="robots of a flow also run the emulator robot's step (module docstring)",
+    )
     ap.add_argument("--id", type=int, default=0, help="robot id (--role robot)")
     ap.add_argument("--swarm", help="echo swarm name (--role world|robot)")
     ap.add_argument("--connect", help="router endpoint (--role world|robot)")
@@ -437,7 +492,9 @@ def main(argv: list[str] | None = None) -> int:
         keys = EchoKeys(ns.swarm)
         if ns.role == "run":
             exit_on_sigterm()
-            result = run_echo(ns.robots, ns.ticks, ns.warmup, flow=ns.flow)
+            if ns.robot_step and ns.flow == "bare":
+                ap.error("--robot-step needs --flow emulator or fused")
+            result = run_echo(ns.robots, ns.ticks, ns.warmup, flow=ns.flow, step=ns.robot_step)
         elif ns.role == "world":
             exit_on_sigterm()
             result = run_world(peer(ns.connect), keys, ns.robots, ns.ticks, ns.warmup, ns.flow)
@@ -448,7 +505,8 @@ def main(argv: list[str] | None = None) -> int:
             run_robot(peer(ns.connect, mesh=False), keys, ns.id)
             return 0
         else:
-            run_flow_robot(peer(ns.connect, mesh=False), keys, ns.id, ns.warmup, ns.flow)
+            step = robot_step(ns.id, ns.warmup + ns.ticks) if ns.robot_step else None
+            run_flow_robot(peer(ns.connect, mesh=False), keys, ns.id, ns.warmup, ns.flow, step)
             return 0
     except EchoError as exc:
         print(f"echo: error: {exc}", file=sys.stderr)

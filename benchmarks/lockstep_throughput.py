@@ -4,7 +4,9 @@ For each N it runs `swarm up` on the random scenario with N robot processes and 
 world's counters from summary.json, samples the robots' resident memory while they run, then
 runs benchmarks/echo.py with the same process layout twice: the bare echo (the issue's ceiling)
 and the echo of the emulator's own message flow with nothing computed (`--flow emulator`, the
-ceiling of any implementation of that flow). Beside them, what a user would pick for speed:
+ceiling of any implementation of that flow), and that flow again with each robot running the
+emulator robot's own Python for its step (`--robot-step`: the ceiling of an emulator with this
+robot, whatever its world and Q service do). Beside them, what a user would pick for speed:
 PettingZoo MPE's `simple_spread` (the `mpe2` package, `pip install -e '.[bench]'`) with N agents
 taking random actions in this process, in agent-steps/s. Each process's own CPU counter since
 its run began (`cpu_run_s` in summary.json: from the world's first tick, a robot's first act,
@@ -314,6 +316,14 @@ def measure(
     print(f"N={robots}: echo {echo['robot_steps_per_s']:,.0f} robot-steps/s", file=sys.stderr)
     flow = run_echo(robots, echo_ticks, echo_warmup(echo_ticks), timeout_s, flow="emulator")
     print(f"N={robots}: flow echo {flow['robot_steps_per_s']:,.0f} robot-steps/s", file=sys.stderr)
+    stepped = run_echo(
+        robots, echo_ticks, echo_warmup(echo_ticks), timeout_s, flow="emulator", step=True
+    )
+    print(
+        f"N={robots}: flow echo with the robot's step {stepped['robot_steps_per_s']:,.0f} "
+        "robot-steps/s",
+        file=sys.stderr,
+    )
     mpe = run_mpe(robots, mpe_steps) if mpe_steps else "not run (--mpe-steps 0)"
     if isinstance(mpe, dict):
         print(f"N={robots}: MPE {mpe['agent_steps_per_s']:,.0f} agent-steps/s", file=sys.stderr)
@@ -331,6 +341,13 @@ def measure(
         "flow_echo_steps_per_s": flow["robot_steps_per_s"],
         "flow_echo_ratio": ratio(flow["robot_steps_per_s"], echo["robot_steps_per_s"]),
         "ratio_to_flow_echo": ratio(emu["steps_per_s"], flow["robot_steps_per_s"]),
+        "flow_echo_answers_after_robot_step": flow["answers_after_robot_step"],
+        "flow_step_echo_steps_per_s": stepped["robot_steps_per_s"],
+        "flow_step_echo_answers_after_robot_step": stepped["answers_after_robot_step"],
+        "flow_step_echo_ratio_to_flow_echo": ratio(
+            stepped["robot_steps_per_s"], flow["robot_steps_per_s"]
+        ),
+        "ratio_to_flow_step_echo": ratio(emu["steps_per_s"], stepped["robot_steps_per_s"]),
         **versus_mpe,
         "cpu_us_per_robot_step": emu["cpu_us_per_robot_step"],
         "cpu_s_before_run": emu["cpu_s_before_run"],

@@ -8,20 +8,33 @@ the robot's own, `RobotFiles`), and times each with the CPU clock, so the sum is
 what the robot's Python does per step; the rest of a robot's CPU per step, measured by
 benchmarks/realtime_scale.py, goes to messaging (zenoh's threads, the kernel, thread wake-ups).
 The ceiling is the echo robot's work in the same run: decode a payload and put one back on a
-zenoh publisher (a session of its own with nobody else on it). Prints JSON:
+zenoh publisher (a session of its own with nobody else on it).
+
+`--turns K` also runs the step in K robot processes taking turns (`turns`: a ring of pipes, no
+zenoh), against one process taking its turns alone the same way: what K processes sharing the
+cores cost a step, as in a lockstep tick, whose robots all step between two steps of one. Prints
+JSON:
 
     python benchmarks/robot_step.py --steps 5000
+    python benchmarks/robot_step.py --steps 5000 --turns 4 16 64
     python benchmarks/robot_step.py --steps 5000 --delta-entries 100 --delta-acks 100
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
+import select
+import signal
+import statistics
 import sys
 import tempfile
 import time
+import traceback
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -32,6 +45,7 @@ from robots.node import RobotFiles
 from swarm.codec import decode, encode
 from swarm.config import load_scenario
 from swarm.protocol import Delta, Motion, Obs
+from swarm.runtime import die_with_parent
 from swarm.transport import ZenohArgs, open_session
 
 SCENARIO = Path(__file__).resolve().parent.parent / "deploy" / "scenarios" / "random.toml"
@@ -58,60 +72,168 @@ def per_call_us(fn: Callable[[int], object], n: int) -> float:
     return round((time.process_time() - start) / n * 1e6, 2)
 
 
+class RobotStep:
+    """One robot's inputs and state (robot 3 of the random scenario at 16 robots), so that the
+    same step runs in process (`parts`) and in processes taking turns (`turns`)."""
+
+    def __init__(self, n: int, entries: int, acks: int, run_dir: Path, seed: int = 1) -> None:
+        scenario = load_scenario(SCENARIO, robots=16)
+        self.learner = Learner(scenario, 3, np.random.default_rng(seed))
+        spec = scenario.robots[3]
+        sensed = ((0, 0, 1, 0, 0), (0.0, 0.0, 0.3, 0.0, 0.0), ())
+        x, y = spec.start
+        self.payloads = [
+            encode(Obs(t, 0, 0, x + 0.001 * t, y, 0.3, 0.25, *spec.goal, *sensed)) for t in range(n)
+        ]
+        n_states = self.learner.replica.shape[0]
+        cells = [(k * 7 % n_states, k % 4, -0.01 * k) for k in range(entries)]
+        acked = tuple((r, 10 + r) for r in range(acks))
+        self.deltas = [
+            encode(Delta.of(-1, t, t + 1, t, tuple(sorted(cells)), acked)) for t in range(n)
+        ]
+        self.files = RobotFiles(run_dir, 3, resume=False)
+
+    def __call__(self, i: int, clock: Callable[[], int]) -> tuple[int, ...]:
+        """Step `i`: the clock's reading before the first part and after each (`PARTS`)."""
+        learner, files = self.learner, self.files
+        t0 = clock()
+        obs = decode(self.payloads[i], Obs)
+        t1 = clock()
+        learner.check(obs)
+        t2 = clock()
+        Motion(3, obs.tick, obs.x, obs.y, obs.heading, obs.speed)
+        t3 = clock()
+        cmd, _ = learner.step(obs, {})
+        t4 = clock()
+        encode(cmd)
+        t5 = clock()
+        update = learner.outgoing(obs.tick, lockstep=True, flush=False)
+        t6 = clock()
+        payload = encode(update)
+        t7 = clock()
+        files.journal(learner, obs.tick, len(update.states), payload)
+        t8 = clock()
+        got = decode(self.deltas[i], Delta)
+        t9 = clock()
+        learner.check_delta(got)
+        t10 = clock()
+        learner.apply_delta(got)
+        t11 = clock()
+        return t0, t1, t2, t3, t4, t5, t6, t7, t8, t9, t10, t11
+
+    def close(self) -> None:
+        self.files.close()
+
+
 def parts(n: int, entries: int = 1, acks: int = 0) -> dict[str, float]:
     """CPU µs per step of each part, in the order a robot does them, step after step (so each
     batch holds one tick's transition, as in lockstep), less the clock's own cost; each step's
     Delta holds `entries` changed entries and `acks` acknowledgements."""
-    scenario = load_scenario(SCENARIO, robots=16)
-    learner = Learner(scenario, 3, np.random.default_rng(1))
-    spec = scenario.robots[3]
-    sensed = ((0, 0, 1, 0, 0), (0.0, 0.0, 0.3, 0.0, 0.0), ())
-    x, y = spec.start
-    payloads = [
-        encode(Obs(t, 0, 0, x + 0.001 * t, y, 0.3, 0.25, *spec.goal, *sensed)) for t in range(n)
-    ]
-    n_states = learner.replica.shape[0]
-    cells = [(k * 7 % n_states, k % 4, -0.01 * k) for k in range(entries)]
-    acked = tuple((r, 10 + r) for r in range(acks))
-    deltas = [encode(Delta.of(-1, t, t + 1, t, tuple(sorted(cells)), acked)) for t in range(n)]
-    spent = dict.fromkeys(PARTS, 0)
+    spent = [0] * len(PARTS)
     clock = time.process_time_ns
     with tempfile.TemporaryDirectory() as run_dir:
-        files = RobotFiles(Path(run_dir), 3, resume=False)
+        step = RobotStep(n, entries, acks, Path(run_dir))
         try:
             for i in range(n):
-                t0 = clock()
-                obs = decode(payloads[i], Obs)
-                t1 = clock()
-                learner.check(obs)
-                t2 = clock()
-                Motion(3, obs.tick, obs.x, obs.y, obs.heading, obs.speed)
-                t3 = clock()
-                cmd, _ = learner.step(obs, {})
-                t4 = clock()
-                encode(cmd)
-                t5 = clock()
-                update = learner.outgoing(obs.tick, lockstep=True, flush=False)
-                t6 = clock()
-                payload = encode(update)
-                t7 = clock()
-                files.journal(learner, obs.tick, len(update.states), payload)
-                t8 = clock()
-                got = decode(deltas[i], Delta)
-                t9 = clock()
-                learner.check_delta(got)
-                t10 = clock()
-                learner.apply_delta(got)
-                t11 = clock()
-                for part, dt in zip(
-                    PARTS, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5, t7 - t6,
-                            t8 - t7, t9 - t8, t10 - t9, t11 - t10), strict=True
-                ):  # fmt: skip
-                    spent[part] += dt
+                times = step(i, clock)
+                for j in range(len(PARTS)):
+                    spent[j] += times[j + 1] - times[j]
         finally:
-            files.close()
+            step.close()
     timer = timer_ns(clock, n)
-    return {part: round((ns / n - timer) / 1000, 2) for part, ns in spent.items()}
+    return {part: round((ns / n - timer) / 1000, 2) for part, ns in zip(PARTS, spent, strict=True)}
+
+
+TURNS_TIMEOUT_S = 300.0
+"""How long the processes taking turns may take, before they are killed and the run fails."""
+
+
+def turns(k: int, n: int, entries: int = 1, acks: int = 0) -> list[float]:
+    """CPU µs per step of each of `k` robot processes taking turns, in a ring: each waits for a
+    byte on its pipe, steps (as `parts` does, each with a learner of its own) and passes the
+    byte on, so between two steps of one process the other k - 1 ran theirs, as in a lockstep
+    tick. No zenoh and nothing else runs: what the sharing of the cores alone costs a step.
+    The first fifth of the steps is a warm-up, not counted."""
+    rings = [os.pipe() for _ in range(k)]
+    results_r, results_w = os.pipe()
+    pids = []
+    with tempfile.TemporaryDirectory() as run_dir:
+        for me in range(k):
+            pid = os.fork()
+            if pid == 0:  # a robot: it keeps its own read end and the next one's write end
+                status = 1
+                try:
+                    inbox, outbox = rings[me][0], rings[(me + 1) % k][1]
+                    for fd in {fd for pair in rings for fd in pair} - {inbox, outbox}:
+                        os.close(fd)
+                    os.close(results_r)
+                    die_with_parent()
+                    status = _take_turns(me, k, inbox, outbox, results_w, n, entries, acks, run_dir)
+                except BaseException:
+                    traceback.print_exc()
+                finally:
+                    os._exit(status)
+            pids.append(pid)
+        os.write(rings[0][1], b"t")  # the first turn
+        for fd in {fd for pair in rings for fd in pair} | {results_w}:
+            os.close(fd)  # the robots' alone: one that ends ends the ring
+        try:
+            report = _read_all(results_r, time.monotonic() + TURNS_TIMEOUT_S)
+        finally:
+            os.close(results_r)
+            for pid in pids:
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(pid, signal.SIGKILL)
+                os.waitpid(pid, 0)
+    us = [float(v) for v in report.split()]
+    if len(us) != k:
+        raise RuntimeError(f"{len(us)} of the {k} processes taking turns reported")
+    return us
+
+
+def _take_turns(
+    me: int,
+    k: int,
+    inbox: int,
+    outbox: int,
+    results: int,
+    n: int,
+    entries: int,
+    acks: int,
+    run_dir: str,
+) -> int:
+    """Process `me` of `k` in `turns`: its steps, then its CPU µs per counted step on `results`."""
+    folder = Path(run_dir) / str(me)
+    folder.mkdir()
+    step = RobotStep(n, entries, acks, folder, seed=me)
+    clock = time.thread_time_ns
+    spent = 0
+    try:
+        for i in range(n):
+            if not os.read(inbox, 1):
+                return 1  # the ring broke: another process ended
+            times = step(i, clock)
+            if i >= n // 5:
+                spent += times[-1] - times[0]
+            if i < n - 1 or me < k - 1:  # the first process has taken its last turn
+                os.write(outbox, b"t")
+    finally:
+        step.close()
+    os.write(results, f"{spent / (n - n // 5) / 1000:.2f}\n".encode())
+    return 0
+
+
+def _read_all(fd: int, deadline: float) -> str:
+    """Everything written on `fd` until its last writer closed it, or RuntimeError at `deadline`."""
+    chunks = []
+    while True:
+        ready, _, _ = select.select([fd], [], [], max(0.0, deadline - time.monotonic()))
+        if not ready:
+            raise RuntimeError(f"the processes taking turns did not end in {TURNS_TIMEOUT_S:g} s")
+        chunk = os.read(fd, 65536)
+        if not chunk:
+            return b"".join(chunks).decode()
+        chunks.append(chunk)
 
 
 def timer_ns(clock: Callable[[], int], n: int) -> float:
@@ -151,14 +273,37 @@ def main(argv: list[str] | None = None) -> int:
         metavar="A",
         help="acknowledgements in each step's Delta (default: 0; one per robot after a checkpoint)",
     )
+    ap.add_argument(
+        "--turns",
+        type=int,
+        nargs="+",
+        default=[],
+        metavar="K",
+        help="also run the step in K processes taking turns, for each K (`turns`), and alone in "
+        "one process the same way, which the figures are compared with",
+    )
     ap.add_argument("--output", type=Path, help="also write the JSON document here")
     ns = ap.parse_args(argv)
-    if ns.steps < 1 or ns.delta_entries < 0 or ns.delta_acks < 0:
-        print("error: --steps must be at least 1, --delta-entries and --delta-acks at least 0",
-              file=sys.stderr)  # fmt: skip
+    if ns.steps < 5 or ns.delta_entries < 0 or ns.delta_acks < 0 or min(ns.turns, default=1) < 1:
+        print("error: --steps must be at least 5, --turns at least 1, --delta-entries and "
+              "--delta-acks at least 0", file=sys.stderr)  # fmt: skip
         return 2
     costs = parts(ns.steps, ns.delta_entries, ns.delta_acks)
     total = round(sum(costs.values()), 1)
+    taking_turns: dict[str, Any] = {}  # before any zenoh session: the robots are forked
+    if ns.turns:
+        (alone,) = turns(1, ns.steps, ns.delta_entries, ns.delta_acks)
+        processes = {}
+        for k in ns.turns:
+            us = turns(k, ns.steps, ns.delta_entries, ns.delta_acks)
+            mid = statistics.median(us)
+            processes[str(k)] = {
+                "median_us": round(mid, 1),
+                "min_us": round(min(us), 1),
+                "max_us": round(max(us), 1),
+                "over_alone": round(mid / alone, 2),
+            }
+        taking_turns = {"alone_us": round(alone, 1), "processes": processes}
     echo = echo_answer_us(ns.steps)
     emit(
         {
@@ -170,6 +315,7 @@ def main(argv: list[str] | None = None) -> int:
             "robot_python_us_per_step": total,
             "echo_answer_us": echo,
             "ratio": round(total / echo, 1),
+            **({"turns": taking_turns} if taking_turns else {}),
         },
         ns.output,
     )

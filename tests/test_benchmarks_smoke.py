@@ -63,6 +63,13 @@ def test_quick_benchmark_reports_both_rates_and_cleans_up() -> None:
     assert result["flow_echo_ratio"] == pytest.approx(
         result["flow_echo_steps_per_s"] / result["echo_steps_per_s"], rel=1e-3
     )
+    # And that flow with the robot's step in each robot: every timed answer came after one.
+    assert result["flow_step_echo_steps_per_s"] > 0
+    assert result["flow_step_echo_answers_after_robot_step"] == 2 * result["echo_ticks"]
+    assert result["flow_echo_answers_after_robot_step"] == 0
+    assert result["ratio_to_flow_step_echo"] == pytest.approx(
+        result["emulator_steps_per_s"] / result["flow_step_echo_steps_per_s"], rel=1e-3
+    )
     # MPE's simple_spread beside it (mpe2 is in the test extras), and each process's CPU.
     assert result["mpe_agent_steps_per_s"] > 0
     assert result["ratio_to_mpe"] == pytest.approx(
@@ -129,7 +136,9 @@ def test_q_merge_benchmark_merges_every_transition() -> None:
 
 
 def test_robot_step_benchmark_times_every_part() -> None:
-    proc = run_script("benchmarks/robot_step.py", "--steps", "50", "--delta-entries", "20")
+    proc = run_script(
+        "benchmarks/robot_step.py", "--steps", "50", "--delta-entries", "20", "--turns", "3"
+    )
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
     parts = doc["cpu_us"]
@@ -137,8 +146,17 @@ def test_robot_step_benchmark_times_every_part() -> None:
     assert {"decode_obs", "learner_step", "encode_cmd", "decode_delta", "apply_delta"} <= set(parts)
     assert all(v > 0 for v in parts.values()) and doc["echo_answer_us"] > 0
     assert doc["robot_python_us_per_step"] == pytest.approx(sum(parts.values()), abs=0.1)
-    bad = run_script("benchmarks/robot_step.py", "--steps", "0")
-    assert bad.returncode == 2 and "--steps must be at least 1" in bad.stderr
+    # The step in 3 processes taking turns: each of them reported its own figure.
+    turns = doc["turns"]
+    assert turns["alone_us"] > 0 and set(turns["processes"]) == {"3"}
+    three = turns["processes"]["3"]
+    assert 0 < three["min_us"] <= three["median_us"] <= three["max_us"]
+    assert three["over_alone"] == pytest.approx(three["median_us"] / turns["alone_us"], abs=0.01)
+    for argv in (("--steps", "4"), ("--turns", "0")):
+        bad = run_script("benchmarks/robot_step.py", *argv)
+        assert (
+            bad.returncode == 2 and "--steps must be at least 5, --turns at least 1" in bad.stderr
+        )
 
 
 def test_codec_benchmark_times_each_hot_message_against_msgpack() -> None:
