@@ -12,14 +12,15 @@ Delta from it to every robot once all of a tick's Updates are in; a robot answer
 once the Delta of tick t-1 has arrived, as the emulator's robots do. Messages have the sizes
 of the emulator's (docs/PERFORMANCE.md, "Bytes on each key"), and still nothing is computed:
 this is the ceiling of any implementation of the emulator's message flow on this machine.
-`--flow fused`
-is that flow with the Update inside the Cmd (one publication, which the world and the Q service
-both receive).
+`--flow fused` is that flow with the Update inside the Cmd (one publication, which the world
+and the Q service both receive).
+
 `--robot-step` has each robot of a flow also run the emulator robot's own Python for its step
 (benchmarks/robot_step.py's `RobotStep`: decode and check an Obs, learn and choose, encode the
 Cmd and the Update, journal the batch, decode, check and apply a Delta) before it answers, on
 zenoh's thread where the echo answers: the flow with the robot's work in it and nothing else
-of the emulator's (no physics, sensing or merge), the ceiling of an emulator with this robot.
+of the emulator's (no physics, sensing or merge). Flow robots send their CPU seconds over the
+timed ticks with their last answer, and the world reports its own and theirs per robot-step.
 
 Run alone: `python benchmarks/echo.py --robots 16 --ticks 3000` prints the world's JSON result.
 The same file is the world, robot and Q service processes (`--role world|robot|qserver`).
@@ -52,6 +53,8 @@ from swarm.transport import ZenohArgs, few_zenoh_threads, open_session
 
 MESSAGE = struct.Struct("<iq")
 """Robot id and tick; robots send the whole message back unchanged."""
+CPU = struct.Struct("<d")
+"""A flow robot's CPU seconds over the timed ticks, after its flag byte in its last timed Cmd."""
 STEPPED = b"\x01"
 """The first byte after a flow robot's `MESSAGE` when it ran the robot's step (`--robot-step`)."""
 PAYLOAD_BYTES = 100
@@ -139,12 +142,15 @@ def run_world(
         latencies: list[float] = []
         stepped = 0  # timed answers after a robot's step
 
+        last: list[bytes] = []  # the answers of the last timed tick
+
         def tick(t: int, timeout_s: float, resend_s: float | None) -> None:
             if flow != "bare":
                 pub_tick.put(MESSAGE.pack(-1, t) + tick_padding)
             nonlocal stepped
             timed = latencies if resend_s is None else None
-            stepped += _tick(pubs, replies, t, timeout_s, resend_s, padding, timed)
+            answers = last if t == warmup + ticks - 1 else None
+            stepped += _tick(pubs, replies, t, timeout_s, resend_s, padding, timed, answers)
 
         try:
             began = time.monotonic()
@@ -158,10 +164,12 @@ def run_world(
                 file=sys.stderr,
             )
             started = time.perf_counter()
+            cpu_at = time.process_time()
             stepped = 0
             for t in range(warmup, warmup + ticks):
                 tick(t, REPLY_TIMEOUT_S, None)
             seconds = time.perf_counter() - started
+            world_cpu = time.process_time() - cpu_at
             cuts = statistics.quantiles(latencies, n=100, method="inclusive")
         finally:
             for d in decls:
@@ -176,6 +184,22 @@ def run_world(
         "robot_steps_per_s": round(ticks * robots / seconds, 1),
         "answer_ms": {"p50": ms(cuts[49]), "p99": ms(cuts[98])},
         "answers_after_robot_step": stepped,
+        "cpu_us_per_robot_step": _cpu_per_step(world_cpu, last, ticks * robots, flow),
+    }
+
+
+def _cpu_per_step(
+    world_s: float, answers: list[bytes], steps: int, flow: str
+) -> dict[str, float | None]:
+    """The world's and the robots' CPU µs per robot-step over the timed ticks; the robots'
+    from the CPU seconds each flow robot sent with its last answer (None unless every one did:
+    the bare flow's robots send none)."""
+    size = MESSAGE.size + 1 + CPU.size
+    robots = [CPU.unpack_from(a, MESSAGE.size + 1)[0] for a in answers if len(a) == size]
+    every = flow != "bare" and len(robots) == len(answers)
+    return {
+        "world": round(world_s / steps * 1e6, 1),
+        "robot": round(sum(robots) / steps * 1e6, 1) if every else None,
     }
 
 
@@ -209,11 +233,13 @@ def _tick(
     resend_s: float | None,
     padding: bytes = PADDING,
     latencies: list[float] | None = None,
+    answers: list[bytes] | None = None,
 ) -> int:
     """Publish one message per robot and wait until every robot has answered this tick; append
     to `latencies` the seconds from the first publication to each robot's answer (what the
-    world's `command_latency_ms` measures in the emulator). Returns how many of the answers say
-    that their robot ran the robot's step for them (`STEPPED`)."""
+    world's `command_latency_ms` measures in the emulator), and to `answers` each robot's
+    answer. Returns how many of the answers say that their robot ran the robot's step for them
+    (`STEPPED`)."""
     messages = [MESSAGE.pack(i, tick) + padding for i in range(len(pubs))]
     sent = time.monotonic()
     for pub, message in zip(pubs, messages, strict=True):
@@ -242,6 +268,8 @@ def _tick(
         if answered == tick and robot in missing:
             missing.discard(robot)
             stepped += answer[MESSAGE.size : MESSAGE.size + 1] == STEPPED
+            if answers is not None:
+                answers.append(answer)
             if latencies is not None:
                 latencies.append(time.monotonic() - sent)
     return stepped
@@ -293,12 +321,15 @@ def run_flow_robot(
     keys: EchoKeys,
     robot: int,
     warmup: int,
+    ticks: int,
     flow: str,
     step: Callable[[int], object] | None = None,
 ) -> None:
     """Answer tick t's message with a Cmd and an Update (`fused`: one Cmd carrying both) once
     the Delta of tick t-1 has come, after `step(t)` if given; during the warm-up without
-    waiting for the Delta (a subscription may reach its publisher a moment after the token)."""
+    waiting for the Delta (a subscription may reach its publisher a moment after the token).
+    The last timed tick's Cmd also carries the process's CPU seconds over the timed ticks
+    (`CPU`)."""
     block_stop_signals()
     block = zenoh.CongestionControl.BLOCK
     lock = threading.Lock()
@@ -315,10 +346,17 @@ def run_flow_robot(
             keys.update(robot), congestion_control=block, express=True
         )
 
+        cpu_at = [0.0]  # when the first timed tick came
+
         def answer(tick: int) -> None:
+            if tick == warmup:
+                cpu_at[0] = time.process_time()
             if step is not None:
                 step(tick)
-            pub_cmd.put(MESSAGE.pack(robot, tick) + cmd_padding)
+            message = MESSAGE.pack(robot, tick) + cmd_padding
+            if tick == warmup + ticks - 1:
+                message = message[: MESSAGE.size + 1] + CPU.pack(time.process_time() - cpu_at[0])
+            pub_cmd.put(message)
             if not fused:
                 pub_update.put(MESSAGE.pack(robot, tick) + update_padding)
 
@@ -506,7 +544,9 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         else:
             step = robot_step(ns.id, ns.warmup + ns.ticks) if ns.robot_step else None
-            run_flow_robot(peer(ns.connect, mesh=False), keys, ns.id, ns.warmup, ns.flow, step)
+            run_flow_robot(
+                peer(ns.connect, mesh=False), keys, ns.id, ns.warmup, ns.ticks, ns.flow, step
+            )
             return 0
     except EchoError as exc:
         print(f"echo: error: {exc}", file=sys.stderr)

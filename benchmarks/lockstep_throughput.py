@@ -2,16 +2,17 @@
 
 For each N it runs `swarm up` on the random scenario with N robot processes and reads the
 world's counters from summary.json, samples the robots' resident memory while they run, then
-runs benchmarks/echo.py with the same process layout twice: the bare echo (the issue's ceiling)
-and the echo of the emulator's own message flow with nothing computed (`--flow emulator`, the
-ceiling of any implementation of that flow), and that flow again with each robot running the
-emulator robot's own Python for its step (`--robot-step`: the ceiling of an emulator with this
-robot, whatever its world and Q service do). Beside them, what a user would pick for speed:
+runs benchmarks/echo.py with the same process layout three times: the bare echo (the issue's
+ceiling), the echo of the emulator's own message flow with nothing computed (`--flow emulator`,
+the ceiling of any implementation of that flow), and that flow with each robot running the
+emulator robot's own Python for its step (`--robot-step`: what this robot's step alone costs
+the flow, with no world or Q service work). Beside them, what a user would pick for speed:
 PettingZoo MPE's `simple_spread` (the `mpe2` package, `pip install -e '.[bench]'`) with N agents
 taking random actions in this process, in agent-steps/s. Each process's own CPU counter since
 its run began (`cpu_run_s` in summary.json: from the world's first tick, a robot's first act,
 the Q service's first tick or update) gives the world's, the Q service's and the robots' CPU
-per robot-step; what they spent before (start-up) is reported apart. With `--secure`, each N's
+per robot-step; what they spent before (start-up) is reported apart. The echoes report their
+world's and their robots' CPU per robot-step over their timed ticks. With `--secure`, each N's
 emulator run is also made in the secure profile (`swarm up --secure`, credentials from `swarm
 keys`), and as plain clients of the router (`--zenoh-mode client`), the three in turn
 `--secure-runs` times; the medians give the profile's cost, and how much of it the clients'
@@ -342,8 +343,10 @@ def measure(
         "flow_echo_ratio": ratio(flow["robot_steps_per_s"], echo["robot_steps_per_s"]),
         "ratio_to_flow_echo": ratio(emu["steps_per_s"], flow["robot_steps_per_s"]),
         "flow_echo_answers_after_robot_step": flow["answers_after_robot_step"],
+        "flow_echo_cpu_us_per_robot_step": flow["cpu_us_per_robot_step"],
         "flow_step_echo_steps_per_s": stepped["robot_steps_per_s"],
         "flow_step_echo_answers_after_robot_step": stepped["answers_after_robot_step"],
+        "flow_step_echo_cpu_us_per_robot_step": stepped["cpu_us_per_robot_step"],
         "flow_step_echo_ratio_to_flow_echo": ratio(
             stepped["robot_steps_per_s"], flow["robot_steps_per_s"]
         ),

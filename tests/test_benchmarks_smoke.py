@@ -67,6 +67,8 @@ def test_quick_benchmark_reports_both_rates_and_cleans_up() -> None:
     assert result["flow_step_echo_steps_per_s"] > 0
     assert result["flow_step_echo_answers_after_robot_step"] == 2 * result["echo_ticks"]
     assert result["flow_echo_answers_after_robot_step"] == 0
+    for echo in ("flow_echo", "flow_step_echo"):  # every robot sent its CPU with its last answer
+        assert all(us > 0 for us in result[f"{echo}_cpu_us_per_robot_step"].values())
     assert result["ratio_to_flow_step_echo"] == pytest.approx(
         result["emulator_steps_per_s"] / result["flow_step_echo_steps_per_s"], rel=1e-3
     )
