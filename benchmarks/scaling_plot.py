@@ -1,7 +1,8 @@
 """How cost grows with the swarm: one log-log PNG from the JSON of two benchmarks.
 
 Left: lockstep robot-steps per second of the emulator, of the bare zenoh echo and of the echo
-of the emulator's own message flow (its ceiling; issue 23's target is 0.6 of it), and PettingZoo
+of the emulator's own message flow (its ceiling; issue 23's target is 0.6 of it), of that flow
+with the robot's own step in each robot (`echo.py --robot-step`), and PettingZoo
 MPE's agent-steps/s, against the number of robot processes (`lockstep_throughput.py --output`;
 with `--before`, the emulator of an earlier run too). Right: milliseconds per world tick against
 the number of robots in one world, with the targets (`world_tick.py`, its stdout saved to a
@@ -65,6 +66,13 @@ def plot(
         fn, fs = zip(*flow, strict=True)
         left.loglog(fn, fs, "^--", label="flow echo (ceiling)")
         left.loglog(fn, [0.6 * v for v in fs], ":", color="grey", label="target: 0.6 flow echo")
+    stepped = [
+        (r["robots"], r["flow_step_echo_steps_per_s"])
+        for r in lockstep
+        if "flow_step_echo_steps_per_s" in r
+    ]
+    if stepped:
+        left.loglog(*zip(*stepped, strict=True), "v--", label="flow echo with the robot's step")
     mpe = [
         (r["robots"], r["mpe_agent_steps_per_s"])
         for r in lockstep
