@@ -54,7 +54,8 @@ from swarm.transport import ZenohArgs, few_zenoh_threads, open_session
 MESSAGE = struct.Struct("<iq")
 """Robot id and tick; robots send the whole message back unchanged."""
 CPU = struct.Struct("<d")
-"""A flow robot's CPU seconds over the timed ticks, after its flag byte in its last timed Cmd."""
+"""A flow robot's CPU seconds over the timed ticks, after its flag byte in its last timed Cmd
+(the only answer of `MESSAGE.size + 1 + CPU.size` bytes: a Cmd has 14, a fused one 30)."""
 STEPPED = b"\x01"
 """The first byte after a flow robot's `MESSAGE` when it ran the robot's step (`--robot-step`)."""
 PAYLOAD_BYTES = 100
@@ -145,9 +146,9 @@ def run_world(
         last: list[bytes] = []  # the answers of the last timed tick
 
         def tick(t: int, timeout_s: float, resend_s: float | None) -> None:
+            nonlocal stepped
             if flow != "bare":
                 pub_tick.put(MESSAGE.pack(-1, t) + tick_padding)
-            nonlocal stepped
             timed = latencies if resend_s is None else None
             answers = last if t == warmup + ticks - 1 else None
             stepped += _tick(pubs, replies, t, timeout_s, resend_s, padding, timed, answers)
@@ -435,16 +436,25 @@ def run_flow_qserver(z: ZenohArgs, keys: EchoKeys, robots: int, flow: str) -> No
 
 
 def robot_step(robot: int, ticks: int) -> Callable[[int], object]:
-    """The emulator robot's step for ticks 0 to `ticks` (`--robot-step`), its journal in a
-    directory removed at exit."""
+    """The emulator robot's step for ticks 0 to `ticks` - 1 (`--robot-step`), with no clock in
+    it, each tick's once (a warm-up resend is answered again, not stepped again); its journal
+    in a directory removed at exit. Its Deltas hold one entry, where the emulator's hold one
+    for each robot that updated the table in that tick."""
     from robot_step import RobotStep  # the robot's code, imported only by robots that run it
 
     run_dir = tempfile.TemporaryDirectory(prefix=f"echo-robot-{robot}-")
     atexit.register(run_dir.cleanup)
-    step = RobotStep(ticks + 1, 1, 0, Path(run_dir.name), seed=robot)
+    step = RobotStep(ticks, 1, 0, Path(run_dir.name), seed=robot)
     atexit.register(step.close)
-    clock = time.process_time_ns
-    return lambda tick: step(tick, clock)
+    done = -1
+
+    def once(tick: int) -> None:
+        nonlocal done
+        if tick > done:
+            done = tick
+            step(tick, int)
+
+    return once
 
 
 # --- the layout: starting and stopping the processes ----------------------------------------

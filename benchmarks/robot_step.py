@@ -91,7 +91,7 @@ class RobotStep:
         self.deltas = [
             encode(Delta.of(-1, t, t + 1, t, tuple(sorted(cells)), acked)) for t in range(n)
         ]
-        self.files = RobotFiles(run_dir, 3, resume=False)
+        self.files = RobotFiles(run_dir, 3, resume=False)  # makes `run_dir`
 
     def __call__(self, i: int, clock: Callable[[], int]) -> tuple[int, ...]:
         """Step `i`: the clock's reading before the first part and after each (`PARTS`)."""
@@ -144,43 +144,53 @@ def parts(n: int, entries: int = 1, acks: int = 0) -> dict[str, float]:
     return {part: round((ns / n - timer) / 1000, 2) for part, ns in zip(PARTS, spent, strict=True)}
 
 
-TURNS_TIMEOUT_S = 300.0
-"""How long the processes taking turns may take, before they are killed and the run fails."""
+TURNS_S_PER_STEP = 2e-3
+"""How long a step in turns may take at most, the machine busy, before the run fails."""
 
 
-def turns(k: int, n: int, entries: int = 1, acks: int = 0) -> list[float]:
+def turns(
+    k: int, n: int, entries: int = 1, acks: int = 0, make: Callable[..., RobotStep] = RobotStep
+) -> list[float]:
     """CPU µs per step of each of `k` robot processes taking turns, in a ring: each waits for a
-    byte on its pipe, steps (as `parts` does, each with a learner of its own) and passes the
-    byte on, so between two steps of one process the other k - 1 ran theirs, as in a lockstep
-    tick. No zenoh and nothing else runs: what the sharing of the cores alone costs a step.
-    The first fifth of the steps is a warm-up, not counted."""
-    rings = [os.pipe() for _ in range(k)]
-    results_r, results_w = os.pipe()
-    pids = []
+    byte on its pipe, steps (each with a step of its own, `make`; as `parts` does, but timed
+    whole, with no clock inside) and passes the byte on. One runs at a time, and between two
+    steps of one process the other k - 1 ran theirs, as in a lockstep tick: what switching
+    among k processes costs a step, with no zenoh and nothing else running. The first fifth of
+    the steps is a warm-up, not counted. RuntimeError if a process fails (the ring then ends)
+    or the whole takes longer than `TURNS_S_PER_STEP` a step; no process is left running."""
+    timeout_s = max(60.0, TURNS_S_PER_STEP * k * n)
+    pids: list[int] = []
+    fds: set[int] = set()
     with tempfile.TemporaryDirectory() as run_dir:
-        for me in range(k):
-            pid = os.fork()
-            if pid == 0:  # a robot: it keeps its own read end and the next one's write end
-                status = 1
-                try:
-                    inbox, outbox = rings[me][0], rings[(me + 1) % k][1]
-                    for fd in {fd for pair in rings for fd in pair} - {inbox, outbox}:
-                        os.close(fd)
-                    os.close(results_r)
-                    die_with_parent()
-                    status = _take_turns(me, k, inbox, outbox, results_w, n, entries, acks, run_dir)
-                except BaseException:
-                    traceback.print_exc()
-                finally:
-                    os._exit(status)
-            pids.append(pid)
-        os.write(rings[0][1], b"t")  # the first turn
-        for fd in {fd for pair in rings for fd in pair} | {results_w}:
-            os.close(fd)  # the robots' alone: one that ends ends the ring
         try:
-            report = _read_all(results_r, time.monotonic() + TURNS_TIMEOUT_S)
+            rings = [os.pipe() for _ in range(k)]
+            results_r, results_w = os.pipe()
+            fds = {fd for pair in rings for fd in pair} | {results_r, results_w}
+            for me in range(k):
+                pid = os.fork()
+                if pid == 0:  # a robot: it keeps its own read end and the next one's write end
+                    status = 1
+                    try:
+                        inbox, outbox = rings[me][0], rings[(me + 1) % k][1]
+                        for fd in fds - {inbox, outbox, results_w}:
+                            os.close(fd)
+                        die_with_parent()
+                        step = make(n, entries, acks, Path(run_dir) / str(me), seed=me)
+                        status = _take_turns(me, k, step, inbox, outbox, results_w, n)
+                    except BaseException:
+                        traceback.print_exc()
+                    finally:
+                        os._exit(status)
+                pids.append(pid)
+            os.write(rings[0][1], b"t")  # the first turn
+            for fd in fds - {results_r}:
+                os.close(fd)  # the robots' alone: one that ends ends the ring
+            fds = {results_r}
+            report = _read_all(results_r, time.monotonic() + timeout_s, timeout_s)
         finally:
-            os.close(results_r)
+            for fd in fds:
+                with contextlib.suppress(OSError):  # closed before a failure
+                    os.close(fd)
             for pid in pids:
                 with contextlib.suppress(ProcessLookupError):
                     os.kill(pid, signal.SIGKILL)
@@ -192,29 +202,19 @@ def turns(k: int, n: int, entries: int = 1, acks: int = 0) -> list[float]:
 
 
 def _take_turns(
-    me: int,
-    k: int,
-    inbox: int,
-    outbox: int,
-    results: int,
-    n: int,
-    entries: int,
-    acks: int,
-    run_dir: str,
+    me: int, k: int, step: RobotStep, inbox: int, outbox: int, results: int, n: int
 ) -> int:
     """Process `me` of `k` in `turns`: its steps, then its CPU µs per counted step on `results`."""
-    folder = Path(run_dir) / str(me)
-    folder.mkdir()
-    step = RobotStep(n, entries, acks, folder, seed=me)
     clock = time.thread_time_ns
     spent = 0
     try:
         for i in range(n):
             if not os.read(inbox, 1):
                 return 1  # the ring broke: another process ended
-            times = step(i, clock)
+            began = clock()
+            step(i, int)  # no clock inside the step
             if i >= n // 5:
-                spent += times[-1] - times[0]
+                spent += clock() - began
             if i < n - 1 or me < k - 1:  # the first process has taken its last turn
                 os.write(outbox, b"t")
     finally:
@@ -223,13 +223,13 @@ def _take_turns(
     return 0
 
 
-def _read_all(fd: int, deadline: float) -> str:
+def _read_all(fd: int, deadline: float, timeout_s: float) -> str:
     """Everything written on `fd` until its last writer closed it, or RuntimeError at `deadline`."""
     chunks = []
     while True:
         ready, _, _ = select.select([fd], [], [], max(0.0, deadline - time.monotonic()))
         if not ready:
-            raise RuntimeError(f"the processes taking turns did not end in {TURNS_TIMEOUT_S:g} s")
+            raise RuntimeError(f"the processes taking turns did not end in {timeout_s:g} s")
         chunk = os.read(fd, 65536)
         if not chunk:
             return b"".join(chunks).decode()

@@ -161,6 +161,39 @@ def test_robot_step_benchmark_times_every_part() -> None:
         )
 
 
+TURN_FAILS = """
+import sys
+sys.path.insert(0, "benchmarks")
+import psutil
+import robot_step
+
+class Fails(robot_step.RobotStep):
+    def __init__(self, *args, seed, **kwargs):
+        super().__init__(*args, seed=seed, **kwargs)
+        self.fails = seed == 1
+
+    def __call__(self, i, clock):
+        if self.fails and i == 5:
+            raise ValueError("this robot fails")
+        return super().__call__(i, clock)
+
+try:
+    robot_step.turns(3, 50, make=Fails)
+except RuntimeError as exc:
+    print("refused:", exc)
+print("left:", len(psutil.Process().children(recursive=True)))
+"""
+"""A ring of 3 processes taking turns whose second fails at its sixth step."""
+
+
+def test_processes_taking_turns_end_together_when_one_fails() -> None:
+    proc = run_script("-c", TURN_FAILS)
+    assert proc.returncode == 0, proc.stderr
+    assert "ValueError: this robot fails" in proc.stderr  # the failing robot's own traceback
+    assert "refused: 0 of the 3 processes taking turns reported" in proc.stdout
+    assert "left: 0" in proc.stdout
+
+
 def test_codec_benchmark_times_each_hot_message_against_msgpack() -> None:
     proc = run_script("benchmarks/codec.py", "--calls", "200", "--repeat", "2")
     assert proc.returncode == 0, proc.stderr
