@@ -142,7 +142,6 @@ def run_world(
 
         latencies: list[float] = []
         stepped = 0  # timed answers after a robot's step
-
         last: list[bytes] = []  # the answers of the last timed tick
 
         def tick(t: int, timeout_s: float, resend_s: float | None) -> None:
@@ -347,16 +346,17 @@ def run_flow_robot(
             keys.update(robot), congestion_control=block, express=True
         )
 
-        cpu_at = [0.0]  # when the first timed tick came
+        cpu_at = 0.0  # when the first timed tick came
 
         def answer(tick: int) -> None:
+            nonlocal cpu_at
             if tick == warmup:
-                cpu_at[0] = time.process_time()
+                cpu_at = time.process_time()
             if step is not None:
                 step(tick)
             message = MESSAGE.pack(robot, tick) + cmd_padding
             if tick == warmup + ticks - 1:
-                message = message[: MESSAGE.size + 1] + CPU.pack(time.process_time() - cpu_at[0])
+                message = message[: MESSAGE.size + 1] + CPU.pack(time.process_time() - cpu_at)
             pub_cmd.put(message)
             if not fused:
                 pub_update.put(MESSAGE.pack(robot, tick) + update_padding)
