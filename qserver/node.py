@@ -304,7 +304,9 @@ class QNode(Node):
                 next_save = now + lrn.checkpoint_s
 
     def finish(self) -> None:
-        """Merge what is still pending, publish it (robots wait for their acks), save."""
+        """Merge what is still pending, publish it (robots wait for their acks), save; last, an
+        empty Merged: observers that stop after the Q service wait for it, which comes after
+        everything it published on the same path (docs/PROTOCOL.md)."""
         if self.merger is not None:
             while self.merger.merge_next(math.inf) is not None:
                 self.publish_deltas()
@@ -314,6 +316,7 @@ class QNode(Node):
         self.close_snapshots()
         self.save(wait=True)  # publishes the last deltas, with every batch acknowledged
         self.publish_stats()
+        self.pub_merged.send(lambda: Merged(()))
 
     def close_snapshots(self) -> None:
         """Wait until every snapshot is on disk."""

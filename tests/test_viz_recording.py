@@ -3,16 +3,25 @@ own reader it agrees with the run's summary."""
 
 from __future__ import annotations
 
+import os
 import subprocess
+import threading
 from collections import defaultdict
 
 import numpy as np
 import pytest
+import rerun as rr
 from rerun.chunk import RrdReader
 
-from swarm.protocol import IR_FREE, IR_OBSTACLE, IR_ROBOT
+from swarm.codec import encode
+from swarm.config import load_scenario
+from swarm.keys import Keys
+from swarm.protocol import IR_FREE, IR_OBSTACLE, IR_ROBOT, Merged, QStats
+from swarm.runtime import STOP
+from swarm.transport import ZenohArgs, free_endpoint, open_session
 from tests.helpers import SCENARIOS, by_tick, read_json, read_rrd
-from viz.view import LINK_CLEAN, LINK_DELAYED
+from viz.node import VizNode
+from viz.view import LINK_CLEAN, LINK_DELAYED, SwarmView
 
 pytestmark = pytest.mark.integration
 
@@ -112,10 +121,12 @@ def test_saved_recording_matches_the_run(procs, tmp_path):
             if r.get("Scalars:scalars") is not None
         ]
     )
-    for r, robot in summary["robots"].items():
-        assert np.nansum(rewards[:, int(r)]) == pytest.approx(robot["reward_sum"]), r
+    # The viewer stopped after the Q service, and heard its end: what it sent last came too.
+    assert summary["viz"]["qserver_ends"] == 1
     assert summary["viz"]["merged"] == sum(r["seq"] for r in robots)
     assert summary["viz"]["late"] == 0
+    for r, robot in summary["robots"].items():
+        assert np.nansum(rewards[:, int(r)]) == pytest.approx(robot["reward_sum"]), r
 
     # The Q-table heatmap: its last version is the table the Q service saved.
     tables = [r for r in rows["/q/table/shared"] if r.get("Tensor:data")]
@@ -146,3 +157,55 @@ def test_saved_recording_matches_the_run(procs, tmp_path):
     assert styled[True, False] | styled[False, True] | styled[False, False] == {(LINK_CLEAN, "")}
     injected = lines.index("robot 0: latency: ir: 40±10 ms, loss 0")
     assert lines.index("robot 0: heal: no link faults") > injected
+
+
+class _Stopping(VizNode):
+    """The viewer, with an event set as it begins waiting for the Q service's end once stopped."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.draining = threading.Event()
+
+    def _end_wait(self, deadline: float) -> float:
+        self.draining.set()
+        return super()._end_wait(deadline)
+
+
+@pytest.mark.timeout(60)
+def test_a_stopped_viewer_takes_what_the_q_service_sent_until_its_end(tmp_path):
+    """`swarm up` stops the viewer right after the Q service: batches still on their way when
+    the stop comes are drawn, until the Q service's end (an empty Merged) comes after them."""
+    endpoint = free_endpoint()
+    scenario = load_scenario(SCENARIOS / "crossing3.toml")
+    keys = Keys(f"vizend{os.getpid()}")
+    with (
+        open_session(ZenohArgs("peer", (), (endpoint,))) as viewer_side,
+        open_session(ZenohArgs("peer", (endpoint,), ("tcp/127.0.0.1:0",))) as q_side,
+    ):
+        node = _Stopping(viewer_side, keys, overhear=False)
+        rec = rr.RecordingStream("test", recording_id="end")
+        rec.set_sinks(rr.FileSink(str(tmp_path / "end.rrd")))
+        node.view = SwarmView(scenario, rec, wall_clock=False)
+        pubs = {k: q_side.declare_publisher(k) for k in (keys.qstats, keys.merged)}
+        matched = {k: threading.Event() for k in pubs}
+        listeners = [  # noqa: F841 (kept: a dropped listener stops listening)
+            p.declare_matching_listener(lambda st, e=matched[k]: st.matching and e.set())
+            for k, p in pubs.items()
+        ]
+        assert all(e.wait(10.0) for e in matched.values()), "the viewer did not subscribe"
+        pubs[keys.qstats].put(encode(QStats(0, 0, 0, 0, 0)))  # the viewer hears the Q service
+        node.handle(node.inbox.get(10.0))
+        assert node.view.qserver_open
+        node.inbox.put(STOP)
+        try:
+            late = threading.Thread(target=node.run)
+            late.start()
+            assert node.draining.wait(10.0), "the stopped viewer did not wait for the end"
+            pubs[keys.merged].put(encode(Merged(((1, 3, -5.0, 2, 0),))))
+            pubs[keys.merged].put(encode(Merged(())))
+            late.join(10.0)
+            assert not late.is_alive()
+        finally:
+            node.close()
+        assert node.view.counters.merged == 1 and node.view.counters.qserver_ends == 1
+        assert node.view.tally[1].reward == -5.0 and not node.view.qserver_open

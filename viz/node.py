@@ -48,6 +48,10 @@ SPAWN_PORT = 9876
 """Port of the native viewer that `--viz spawn` starts (rerun's default)."""
 RECORDING = "swarm.rrd"
 """File name of `--viz save` without a file, in the run directory."""
+END_WAIT_S = 2.0
+"""How long a stopping viewer waits for the Q service's end (an empty Merged) if it heard the
+Q service since its last one: `swarm up` stops the Q service first, and its last batches may
+still be on the way."""
 NICE = 19
 """How much lower the viewer's scheduling priority is than the swarm's: it only watches, and a
 lockstep tick is a serial chain of processes that must not wait for a core the viewer holds."""
@@ -203,7 +207,8 @@ class VizNode(Node):
         log.warning("no Q service answered on %s: the Q-table view is incomplete", key)
 
     def run(self) -> None:
-        """Every FLUSH_S: handle what arrived, draw; once stopped, what is still queued."""
+        """Every FLUSH_S: handle what arrived, draw; once stopped, what is still queued and, for
+        up to END_WAIT_S, what comes until the Q service's end."""
         self.ready_cpu_s = time.process_time()
         next_flush = time.monotonic() + FLUSH_S
         while not self.stopping:
@@ -213,9 +218,17 @@ class VizNode(Node):
             if time.monotonic() >= next_flush:
                 self.view.flush(time.time())
                 next_flush = time.monotonic() + FLUSH_S
-        while (item := self.inbox.get(0)) is not None:
+        deadline = time.monotonic() + END_WAIT_S
+        while (item := self.inbox.get(self._end_wait(deadline))) is not None:
             if item[0] != STOP:
                 self.handle(item)
+        if self.view.qserver_open:
+            log.warning("the Q service's end was not heard within %g s", END_WAIT_S)
+
+    def _end_wait(self, deadline: float) -> float:
+        """How long to wait for the next item once stopped: until the deadline while the Q
+        service has not ended, else not at all."""
+        return max(0.0, deadline - time.monotonic()) if self.view.qserver_open else 0.0
 
     def summary(self, recording_id: str, sinks: list[str]) -> dict:
         counters = vars(self.view.counters) if self.view is not None else {}

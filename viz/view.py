@@ -177,6 +177,8 @@ class Counters:
     in a fast lockstep run the Q service's report can trail the States by many ticks."""
     table_gaps: int = 0
     """Deltas that did not follow the version held (the adapter then pulls the table)."""
+    qserver_ends: int = 0
+    """Empty Merged heard: the last message of a Q service that exits (docs/PROTOCOL.md)."""
 
 
 @dataclass
@@ -266,6 +268,9 @@ class SwarmView:
         self._table_at = -math.inf
         self.processes: dict[str, Liveness] = {}
         self._processes_changed = False
+        self.qserver_open = False
+        """Whether the Q service was heard since its last end (an empty Merged): a viewer that
+        stops waits a little for that end, so that it has all the Q service sent."""
         self.link_faults: dict[int, LinkFaults] = {}
         """Each robot's link faults now, kept by the robot's own rules (swarm/faults.py)."""
         self._ir_changes: list[tuple[int, int, LinkFault | None]] = []
@@ -386,7 +391,13 @@ class SwarmView:
         return None
 
     def on_merged(self, merged: Merged, wall: float) -> None:
-        """Batches the Q service applied: each robot's reward and action, how stale its table was."""
+        """Batches the Q service applied: each robot's reward and action, how stale its table was;
+        none, once it has sent all it will (it exits)."""
+        if not merged.batches:
+            self.counters.qserver_ends += 1
+            self.qserver_open = False
+            return
+        self._heard("qserver", wall)
         for robot, tick, reward, action, stale in merged.batches:
             self.counters.merged += 1
             self.tally[robot].reward += reward
@@ -497,6 +508,7 @@ class SwarmView:
             self._place(tick, change)
 
     def _heard(self, name: str, wall: float) -> None:
+        self.qserver_open |= name == "qserver"
         p = self.processes.get(name)
         if p is not None:
             p.heard = wall
