@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import subprocess
 import threading
+import time
 from collections import defaultdict
 
 import numpy as np
@@ -194,7 +195,9 @@ def test_a_stopped_viewer_takes_what_the_q_service_sent_until_its_end(tmp_path):
         ]
         assert all(e.wait(10.0) for e in matched.values()), "the viewer did not subscribe"
         pubs[keys.qstats].put(encode(QStats(0, 0, 0, 0, 0)))  # the viewer hears the Q service
-        node.handle(node.inbox.get(10.0))
+        heard_by = time.monotonic() + 10.0
+        while not node.view.qserver_open and time.monotonic() < heard_by:
+            node.handle(node.inbox.get(heard_by - time.monotonic()))
         assert node.view.qserver_open
         node.inbox.put(STOP)
         try:
