@@ -217,6 +217,7 @@ def commands(
     ]
     if ns.viz:
         viz = ["viz", "--run-dir", str(run_dir), *common, "--recording-id", recording_id(run_dir)]
+        viz[viz.index("--mode") + 1] = "client"  # not in the peers' mesh (viz/command.py)
         specs.insert(1, ("viz", viz + [a for sink in ns.viz for a in ("--viz", str(sink))]))
     ids = robots_of(ns, scenario)
     wanted = {*(p for p in ns.only if p != "robots"), "viz", *(f"robot-{i}" for i in ids)}

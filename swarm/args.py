@@ -223,7 +223,7 @@ def stop_condition(ns: argparse.Namespace, scenario: Scenario) -> tuple[int, int
     return ns.ticks or 0, ns.episodes or 0
 
 
-def add_process_args(p: argparse.ArgumentParser, keeps: str) -> None:
+def add_process_args(p: argparse.ArgumentParser, keeps: str, default_mode: str = "peer") -> None:
     """Flags of a process that takes its scenario from the world."""
     p.add_argument("--run-dir", type=Path, help=f"where {keeps} go")
     p.add_argument(
@@ -233,7 +233,7 @@ def add_process_args(p: argparse.ArgumentParser, keeps: str) -> None:
         metavar="S",
         help="seconds to wait for the world's config",
     )
-    add_zenoh_args(p)
+    add_zenoh_args(p, default_mode)
 
 
 # --- the viewer's sinks -------------------------------------------------------------------------

@@ -20,9 +20,10 @@ from swarm.keys import Keys
 from swarm.protocol import IR_FREE, IR_OBSTACLE, IR_ROBOT, Merged, QStats
 from swarm.runtime import STOP
 from swarm.transport import ZenohArgs, free_endpoint, open_session
-from tests.helpers import SCENARIOS, by_tick, read_json, read_rrd
+from tests.helpers import CROSSING, SCENARIOS, by_tick, read_json, read_rrd
 from viz.node import VizNode
 from viz.view import LINK_CLEAN, LINK_DELAYED, SwarmView
+from world.node import WorldNode
 
 pytestmark = pytest.mark.integration
 
@@ -63,6 +64,9 @@ def test_saved_recording_matches_the_run(procs, tmp_path):
         timeout=100,
     )
     assert out.returncode == 0, out.stderr
+    # The viewer joins as a client of the router, outside the peers' mesh (viz/command.py).
+    [viewer] = [line for line in out.stderr.splitlines() if line.strip().startswith("swarm viz ")]
+    assert "--mode client" in viewer, viewer
     summary = read_json(tmp_path / "summary.json")
     assert summary["viz"]["exit_code"] == 0
     verify = subprocess.run(
@@ -172,43 +176,75 @@ class _Stopping(VizNode):
         return super()._end_wait(deadline)
 
 
+@pytest.fixture
+def linked():
+    """Two zenoh peer sessions linked on loopback: a process's and the test's."""
+    endpoint = free_endpoint()
+    with (
+        open_session(ZenohArgs("peer", (), (endpoint,))) as first,
+        open_session(ZenohArgs("peer", (endpoint,), ("tcp/127.0.0.1:0",))) as second,
+    ):
+        yield first, second
+
+
 @pytest.mark.timeout(60)
-def test_a_stopped_viewer_takes_what_the_q_service_sent_until_its_end(tmp_path):
+def test_a_stopped_viewer_takes_what_the_q_service_sent_until_its_end(linked, tmp_path):
     """`swarm up` stops the viewer right after the Q service: batches still on their way when
     the stop comes are drawn, until the Q service's end (an empty Merged) comes after them."""
-    endpoint = free_endpoint()
-    scenario = load_scenario(SCENARIOS / "crossing3.toml")
+    viewer_side, q_side = linked
+    scenario = load_scenario(CROSSING)
     keys = Keys(f"vizend{os.getpid()}")
-    with (
-        open_session(ZenohArgs("peer", (), (endpoint,))) as viewer_side,
-        open_session(ZenohArgs("peer", (endpoint,), ("tcp/127.0.0.1:0",))) as q_side,
-    ):
-        node = _Stopping(viewer_side, keys, overhear=False)
-        rec = rr.RecordingStream("test", recording_id="end")
-        rec.set_sinks(rr.FileSink(str(tmp_path / "end.rrd")))
-        node.view = SwarmView(scenario, rec, wall_clock=False)
-        pubs = {k: q_side.declare_publisher(k) for k in (keys.qstats, keys.merged)}
-        matched = {k: threading.Event() for k in pubs}
-        listeners = [  # noqa: F841 (kept: a dropped listener stops listening)
-            p.declare_matching_listener(lambda st, e=matched[k]: st.matching and e.set())
-            for k, p in pubs.items()
-        ]
-        assert all(e.wait(10.0) for e in matched.values()), "the viewer did not subscribe"
-        pubs[keys.qstats].put(encode(QStats(0, 0, 0, 0, 0)))  # the viewer hears the Q service
-        heard_by = time.monotonic() + 10.0
-        while not node.view.qserver_open and time.monotonic() < heard_by:
-            node.handle(node.inbox.get(heard_by - time.monotonic()))
-        assert node.view.qserver_open
-        node.inbox.put(STOP)
-        try:
-            late = threading.Thread(target=node.run)
-            late.start()
-            assert node.draining.wait(10.0), "the stopped viewer did not wait for the end"
-            pubs[keys.merged].put(encode(Merged(((1, 3, -5.0, 2, 0),))))
-            pubs[keys.merged].put(encode(Merged(())))
-            late.join(10.0)
-            assert not late.is_alive()
-        finally:
-            node.close()
-        assert node.view.counters.merged == 1 and node.view.counters.qserver_ends == 1
-        assert node.view.tally[1].reward == -5.0 and not node.view.qserver_open
+    node = _Stopping(viewer_side, keys, overhear=False)
+    rec = rr.RecordingStream("test", recording_id="end")
+    rec.set_sinks(rr.FileSink(str(tmp_path / "end.rrd")))
+    node.view = SwarmView(scenario, rec, wall_clock=False)
+    pubs = {k: q_side.declare_publisher(k) for k in (keys.qstats, keys.merged)}
+    matched = {k: threading.Event() for k in pubs}
+    listeners = [  # noqa: F841 (kept: a dropped listener stops listening)
+        p.declare_matching_listener(lambda st, e=matched[k]: st.matching and e.set())
+        for k, p in pubs.items()
+    ]
+    assert all(e.wait(10.0) for e in matched.values()), "the viewer did not subscribe"
+    pubs[keys.qstats].put(encode(QStats(0, 0, 0, 0, 0)))  # the viewer hears the Q service
+    heard_by = time.monotonic() + 10.0
+    while not node.view.qserver_open and time.monotonic() < heard_by:
+        node.handle(node.inbox.get(heard_by - time.monotonic()))
+    assert node.view.qserver_open
+    node.inbox.put(STOP)
+    try:
+        late = threading.Thread(target=node.run)
+        late.start()
+        assert node.draining.wait(10.0), "the stopped viewer did not wait for the end"
+        pubs[keys.merged].put(encode(Merged(((1, 3, -5.0, 2, 0),))))
+        pubs[keys.merged].put(encode(Merged(())))
+        late.join(10.0)
+        assert not late.is_alive()
+    finally:
+        node.close()
+    assert node.view.counters.merged == 1 and node.view.counters.qserver_ends == 1
+    assert node.view.tally[1].reward == -5.0 and not node.view.qserver_open
+
+
+@pytest.mark.timeout(60)
+def test_a_starting_world_asks_whether_a_viewer_is_up(linked):
+    """The world's watch may hand it the viewer's token after the robots' (it could then start
+    before the viewer's State subscription matched, and the recording miss the first ticks), so
+    its start asks outright."""
+    viewer_side, world_side = linked
+    scenario = load_scenario(CROSSING)
+    keys = Keys(f"vizup{os.getpid()}")
+    token = viewer_side.liveliness().declare_token(keys.alive("viz"))
+    up = threading.Event()
+    seen = world_side.liveliness().declare_subscriber(  # noqa: F841 (kept: it listens)
+        keys.alive("viz"), lambda _: up.set(), history=True
+    )
+    assert up.wait(10.0), "the viewer's token did not reach the world's session"
+    world = WorldNode(scenario, world_side, keys, None)
+    elsewhere = WorldNode(scenario, world_side, Keys(f"vizup{os.getpid()}b"), None)
+    try:
+        assert world._viewer_up()
+        assert not elsewhere._viewer_up()  # another swarm's world
+    finally:
+        world.close()
+        elsewhere.close()
+        token.undeclare()

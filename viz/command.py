@@ -17,7 +17,12 @@ def add_args(p: argparse.ArgumentParser) -> None:
         help="rerun recording id; processes logging with the same id merge into one recording "
         "(default: a new one)",
     )
-    add_process_args(p, "the recording (--viz save without FILE) and the viewer's counters")
+    # A client of the router, not a peer in the swarm's mesh: the world and the Q service
+    # would link to it directly, and while a busy, niced viewer was slow to take those links the
+    # router no longer brokered their samples to it (a recording without a run's first ticks).
+    add_process_args(
+        p, "the recording (--viz save without FILE) and the viewer's counters", "client"
+    )
 
 
 def run(ns: argparse.Namespace) -> int:

@@ -35,6 +35,9 @@ from world.run import EpisodeEnd, Run
 HOLD_S = 60.0
 """How long the world waits at a scheduled tick for the launcher to carry out its faults."""
 
+VIEWER_QUERY_S = 2.0
+"""How long the world's start waits for the answer to whether a viewer is up."""
+
 LATE_TICK = 0.1
 """Realtime: a tick published more than this fraction of a period after it was due is late."""
 
@@ -270,6 +273,7 @@ class WorldNode(Node):
         n = self.scenario.n_robots
         deadline = time.monotonic() + self.scenario.clock.start_timeout_s
         log.info("waiting for %d robot(s)%s", n, " and the Q service" if self.lockstep else "")
+        self.viz_alive |= self._viewer_up()
         while not self.stopping and (
             len(self.alive) < n
             or (self.lockstep and not self.qserver_alive)
@@ -288,6 +292,13 @@ class WorldNode(Node):
                 )
                 return
             self.handle(self.inbox.get(left))
+
+    def _viewer_up(self) -> bool:
+        """Whether a viewer's token is there now, asked outright: the watch's history of it can
+        come after the robots' tokens, and the ticks published before the viewer's State
+        subscription matches would be missing from its recording."""
+        replies = self.session.liveliness().get(self.keys.alive("viz"), timeout=VIEWER_QUERY_S)
+        return any(r.ok is not None for r in replies)
 
     def continue_ticks(self) -> None:
         """Lockstep: a world that (re)starts while the Q service has merged ticks of an earlier
