@@ -184,13 +184,15 @@ def commands(
     qserver_args: tuple[str, ...] = (),
     hold_ticks: list[int] | None = None,
 ) -> list[Child]:
-    common = ["--swarm", ns.swarm, "--connect", endpoint, "--mode", ns.zenoh_mode]
+    common = ["--swarm", ns.swarm, "--connect", endpoint]
     router = ["router", "--swarm", ns.swarm, "--listen", endpoint]
     if ns.zenoh_config is not None:
         common += ["--zenoh-config", str(ns.zenoh_config.resolve())]
     if ns.secure is not None:
         common += ["--secure", str(ns.secure.resolve())]
         router += ["--secure", str(ns.secure.resolve()), "--robots", str(scenario.n_robots)]
+    viewer = [*common, "--mode", "client"]  # outside the peers' mesh (viz/command.py)
+    common += ["--mode", ns.zenoh_mode]
     world = ["world", str(ns.scenario), "--run-dir", str(run_dir), *common]
     policy = [] if ns.policy is None else ["--policy", policy_arg(ns.policy)]
     if hold_ticks:
@@ -216,8 +218,7 @@ def commands(
         ),
     ]
     if ns.viz:
-        viz = ["viz", "--run-dir", str(run_dir), *common, "--recording-id", recording_id(run_dir)]
-        viz[viz.index("--mode") + 1] = "client"  # not in the peers' mesh (viz/command.py)
+        viz = ["viz", "--run-dir", str(run_dir), *viewer, "--recording-id", recording_id(run_dir)]
         specs.insert(1, ("viz", viz + [a for sink in ns.viz for a in ("--viz", str(sink))]))
     ids = robots_of(ns, scenario)
     wanted = {*(p for p in ns.only if p != "robots"), "viz", *(f"robot-{i}" for i in ids)}
